@@ -5,11 +5,12 @@ from __future__ import annotations
 import argparse
 from collections.abc import Sequence
 
-from .paper_data import MAPS, TEAMS
+from .paper_data import MAPS, PARAMETER_SETS, TEAMS
 
 TABLES = ("I", "II", "convergence", "paths")
 MAP_NAMES = tuple(MAPS)
 TEAM_KEYS = tuple(TEAMS)
+__all__ = ["MAP_NAMES", "PARAMETER_SETS", "TABLES", "TEAM_KEYS", "map_list", "table_list", "team_list"]
 
 
 def _names(text: str, allowed: Sequence[str], what: str) -> tuple[str, ...]:

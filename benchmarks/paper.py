@@ -67,6 +67,7 @@ from .paper_data import (
     SOLVER_TARGET_S,
     TEAMS,
     PaperMap,
+    collision_d_half,
     paper_team,
 )
 
@@ -104,6 +105,7 @@ class BenchOptions:
     json_path: Path | None = None
     plot_path: Path | None = None
     seed: int = 0
+    parameters: str = "readme"
 
 
 def run(args: argparse.Namespace) -> int:
@@ -121,6 +123,7 @@ def run(args: argparse.Namespace) -> int:
         json_path=args.json,
         plot_path=args.plot,
         seed=args.seed,
+        parameters=args.parameters,
     )
     run_bench(opts)
     return 0
@@ -256,6 +259,7 @@ class MapRun:
     """Everything measured on one map."""
 
     pmap: PaperMap
+    parameters: str = "readme"
     targets: int = 0
     find_targets_ms: float = 0.0
     timings: dict[str, list[float]] = field(default_factory=dict)
@@ -296,7 +300,7 @@ class MapBench:
         self.target_list: tuple[Target, ...] = find_targets(
             self.grid, TargetParams(safety_distance=pmap.safety_distance)
         )
-        self.out = MapRun(pmap=pmap, targets=len(self.target_list))
+        self.out = MapRun(pmap=pmap, parameters=opts.parameters, targets=len(self.target_list))
         self.out.find_targets_ms = (time.perf_counter() - t0) * 1000.0
         self._models: dict[tuple[str, str], CostModel] = {}
 
@@ -305,7 +309,7 @@ class MapBench:
         if key not in self._models:
             self._models[key] = build_cost_model(
                 self.grid,
-                paper_team(team, self.pmap),
+                paper_team(team, self.pmap, self.opts.parameters),
                 self.target_list,
                 method=Method(method),
                 safety_distance=self.pmap.safety_distance,
@@ -318,7 +322,7 @@ class MapBench:
         for i in range(self.opts.repeat + 1):  # the first run warms caches up and is not counted
             model = build_cost_model(
                 self.grid,
-                paper_team("ga", self.pmap),
+                paper_team("ga", self.pmap, self.opts.parameters),
                 self.target_list,
                 method=Method.HETEROGENEOUS,
                 safety_distance=self.pmap.safety_distance,
@@ -712,7 +716,8 @@ def map_json(r: MapRun, curves: dict[str, dict[float, float]]) -> dict[str, Any]
     doc["parameters"] = {
         "resolution": r.pmap.resolution,
         "safety_distance": r.pmap.safety_distance,
-        "d_half": r.pmap.d_half,
+        "d_half": collision_d_half(r.pmap, r.parameters),
+        "set": r.parameters,
     }
     if r.timings:
         doc["timings_ms"] = {s: _stats(v) for s, v in r.timings.items()}
@@ -869,6 +874,7 @@ def run_bench(opts: BenchOptions, emit: Callable[[str], None] = print) -> dict[s
             "time_limit_s": opts.time_limit_s,
             "repeat": opts.repeat,
             "seed": opts.seed,
+            "parameters": opts.parameters,
             "budgets_s": list(budgets_for(opts.time_limit_s)),
             "engines": {c.key: c.label for c in ENGINES},
             "default_engine": DEFAULT_ENGINE,

@@ -43,10 +43,26 @@ GROUND_RATES = {"default": 1e-5, "rough": 0.05}
 TEAMS: dict[str, tuple[str, int, int]] = {"ga": ("G,A", 1, 1), "2g2a": ("2G,2A", 2, 2)}
 
 
-def paper_team(key: str, pmap: PaperMap) -> Team:
-    """The paper's team ``key`` ("ga" or "2g2a") with the map's collision d_0.5."""
+#: Parameter sets: "readme", the paper's parameters as ``../shared/maps/README.md`` lists them
+#: (per-map d_0.5, safety weight 3); "results", those recorded in every row of the paper's
+#: raw results (``paper_results.csv``: d_0.5 = 0.1 m and cost_scaling 2 on every map).
+PARAMETER_SETS = ("readme", "results")
+_RESULTS_D_HALF = 0.1
+_RESULTS_SAFETY_WEIGHT = 2.0
+
+
+def collision_d_half(pmap: PaperMap, parameters: str = "readme") -> float:
+    """The collision logistic's d_0.5 on ``pmap`` under a parameter set."""
+    if parameters not in PARAMETER_SETS:
+        raise ValueError(f"parameters must be one of {PARAMETER_SETS}, got {parameters!r}")
+    return _RESULTS_D_HALF if parameters == "results" else pmap.d_half
+
+
+def paper_team(key: str, pmap: PaperMap, parameters: str = "readme") -> Team:
+    """The paper's team ``key`` ("ga" or "2g2a") on ``pmap`` under a parameter set."""
     _, n_aerial, n_ground = TEAMS[key]
-    collision = CollisionModel(beta=COLLISION_BETA, d_half=pmap.d_half)
+    collision = CollisionModel(beta=COLLISION_BETA, d_half=collision_d_half(pmap, parameters))
+    weight = _RESULTS_SAFETY_WEIGHT if parameters == "results" else SAFETY_WEIGHT
     aerial = [
         RobotSpec(f"uav{i + 1}", Platform.AERIAL, AERIAL_SPEED, {"default": 0.0}, collision)
         for i in range(n_aerial)
@@ -54,7 +70,7 @@ def paper_team(key: str, pmap: PaperMap) -> Team:
     ground = [
         RobotSpec(f"ugv{i + 1}", Platform.GROUND, GROUND_SPEED, dict(GROUND_RATES)) for i in range(n_ground)
     ]
-    return Team(robots=(*aerial, *ground), safety_weight=SAFETY_WEIGHT, safety_scale="normalised")
+    return Team(robots=(*aerial, *ground), safety_weight=weight, safety_scale="normalised")
 
 
 #: Table I of the paper: map -> (tasks, build PRM ms, all-pairs distances ms, heterogeneous costs ms).

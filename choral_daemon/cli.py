@@ -229,6 +229,13 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     )
     p.add_argument("--repeat", type=int, default=5, help="runs per map for Table I (default 5)")
     p.add_argument("--seed", type=int, default=0, help="seed of roadmaps and solvers (default 0)")
+    p.add_argument(
+        "--parameters",
+        choices=paper.PARAMETER_SETS,
+        default="readme",
+        help="readme: the paper's parameters as the maps' README lists them (default); results: those "
+        "recorded in the paper's raw results (d_0.5 0.1 m, safety weight 2)",
+    )
     p.add_argument("--json", type=Path, metavar="FILE", help="write every figure to FILE")
     p.add_argument("--plot", type=Path, metavar="FILE", help="write the convergence plot (PNG) to FILE")
     p.set_defaults(run=_run_bench)

@@ -30,6 +30,7 @@ from .costs import (
 from .errors import TeamError
 from .grid import SemanticGrid
 from .roadmap import (
+    NODE_CLEARANCE,
     NODE_TERRAIN,
     PairPaths,
     Roadmap,
@@ -151,6 +152,22 @@ def _path_key(robot: RobotSpec) -> tuple[object, ...]:
     return (robot.speed, tuple(sorted(robot.terrain_rates.items())), robot.collision)
 
 
+#: Clearance rings lie where a robot's collision rate has fallen to this many accidents per metre.
+_RING_RATE = 0.01
+
+
+def clearance_rings(team: Team, safety_distance: float) -> tuple[float, ...]:
+    """Metres beyond the safety distance where each collision model's rate falls to 1% per metre."""
+    rings = set()
+    for robot in team.robots:
+        c = robot.collision
+        if c is not None:
+            beyond = c.d_half + math.log(1.0 / _RING_RATE - 1.0) / c.beta - safety_distance
+            if beyond > 0:
+                rings.add(round(beyond, 3))
+    return tuple(sorted(rings))
+
+
 def _normaliser(shortest: PairPaths, length: FloatArray, lam: FloatArray) -> float:
     """Safety in the units of the longest pair, as the paper's code normalises its matrices.
 
@@ -227,17 +244,24 @@ def build_cost_model(
             start_terminals.append(len(points))
             points.append(s)
 
-    params = RoadmapParams(safety_distance=safety_distance, waypoint_spacing=waypoint_spacing, seed=seed)
+    rings = clearance_rings(team, safety_distance) if method is Method.HETEROGENEOUS else ()
+    params = RoadmapParams(
+        safety_distance=safety_distance, waypoint_spacing=waypoint_spacing, seed=seed, clearance_rings=rings
+    )
     with _stopwatch(timings, "roadmap"):
         roadmap = build_roadmap(grid, np.array(points), params, anchors=sorted(set(start_terminals)))
     length = roadmap.edge_length
-    # Terrain-corner nodes only help robots whose terrain rates differ between classes.
-    terrain_edge = (roadmap.node_kind[roadmap.edges] == NODE_TERRAIN).any(axis=1)
+    # Terrain corners only help robots whose terrain rates differ between classes, and
+    # clearance rings only robots that fear collisions: others search without them.
+    end_kinds = roadmap.node_kind[roadmap.edges]
+    terrain_edge = (end_kinds == NODE_TERRAIN).any(axis=1)
+    ring_edge = (end_kinds == NODE_CLEARANCE).any(axis=1)
 
-    def search(weight: FloatArray, use_terrain: bool) -> PairPaths:
-        if use_terrain or not terrain_edge.any():
+    def search(weight: FloatArray, use_terrain: bool, use_rings: bool = False) -> PairPaths:
+        skip = (terrain_edge if not use_terrain else False) | (ring_edge if not use_rings else False)
+        if not np.any(skip):
             return shortest_paths(roadmap, weight)
-        pp = shortest_paths(roadmap, np.where(terrain_edge, np.inf, weight))
+        pp = shortest_paths(roadmap, np.where(skip, np.inf, weight))
         joined = roadmap.component[roadmap.terminal_nodes]
         same = joined[:, None] == joined[None, :]
         if np.isinf(pp.weight[same]).any():  # a terminal reached only through terrain corners
@@ -275,7 +299,7 @@ def build_cost_model(
             robot = team.robots[i]
             weight = length / robot.speed + alpha * lam[:, col]
             with _stopwatch(timings, "distances"):
-                pp = search(weight, terrain_matters(grid, robot))
+                pp = search(weight, terrain_matters(grid, robot), robot.collision is not None)
             with _stopwatch(timings, "costs"):
                 d = pp.accumulate(length)
                 if alpha > 0:

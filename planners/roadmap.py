@@ -72,6 +72,7 @@ __all__ = [
     "CANDIDATE_TERMINAL_PAIR",
     "CANDIDATE_VISIBLE",
     "NODE_BRIDGE",
+    "NODE_CLEARANCE",
     "NODE_CORNER",
     "NODE_PASSAGE",
     "NODE_TERMINAL",
@@ -89,7 +90,7 @@ __all__ = [
 ]
 
 #: ``Roadmap.node_kind`` values.
-NODE_TERMINAL, NODE_WAYPOINT, NODE_BRIDGE, NODE_PASSAGE, NODE_CORNER, NODE_TERRAIN = 0, 1, 2, 3, 4, 5
+NODE_TERMINAL, NODE_WAYPOINT, NODE_BRIDGE, NODE_PASSAGE, NODE_CORNER, NODE_TERRAIN, NODE_CLEARANCE = range(7)
 #: ``Roadmap.candidate_kind`` values.
 CANDIDATE_TERMINAL_PAIR, CANDIDATE_TERMINAL_LATTICE, CANDIDATE_LATTICE, CANDIDATE_BRIDGE = 0, 1, 2, 3
 CANDIDATE_PASSAGE, CANDIDATE_VISIBLE = 4, 5
@@ -135,7 +136,11 @@ class RoadmapParams:
     Corner graph: ``corner_margin`` is how far beyond the safety distance obstacle corners
     lie, in metres (``None``: two cells); it is also the tolerance to which the obstacles'
     outlines are simplified. ``terrain_corners`` adds the corners of terrain-class regions
-    (where a ground robot bends to go around rough ground). ``edge_reach``: longest
+    (where a ground robot bends to go around rough ground). ``clearance_rings``: distances
+    from obstacles, in metres beyond the safety distance, at which further rings of corners
+    are traced, with the medial-axis points of the gaps narrower than the ring (where a
+    robot that fears collisions passes between obstacles at its middle); their nodes have
+    kind ``NODE_CLEARANCE``. ``edge_reach``: longest
     candidate edge, in multiples of the nodes' mean spacing ``sqrt(safe area / nodes)``
     (``None``: any length). ``prune_tolerance``: an edge is left out when two shorter edges
     through another node are at most this much (relative) longer.
@@ -163,6 +168,7 @@ class RoadmapParams:
     graph: str = "corners"
     corner_margin: float | None = None
     terrain_corners: bool = True
+    clearance_rings: tuple[float, ...] = ()
     prune_tolerance: float = 0.01
     edge_reach: float | None = 8.0
 
@@ -207,6 +213,12 @@ class RoadmapParams:
             raise RoadmapError(f"corner_margin must be a positive number of metres or None, got {cm!r}")
         if not isinstance(self.terrain_corners, bool):
             raise RoadmapError(f"terrain_corners must be True or False, got {self.terrain_corners!r}")
+        rings = self.clearance_rings
+        if not isinstance(rings, tuple) or not all(
+            isinstance(r, int | float) and not isinstance(r, bool) and math.isfinite(r) and r > 0
+            for r in rings
+        ):
+            raise RoadmapError(f"clearance_rings must be a tuple of positive metres, got {rings!r}")
         er = self.edge_reach
         if er is not None and (
             isinstance(er, bool) or not isinstance(er, int | float) or not (math.isfinite(er) and er > 0)
@@ -693,12 +705,14 @@ def _convex_vertices(loops: list[FloatArray], tol: float) -> tuple[FloatArray, F
 
 
 def _obstacle_corners(
-    grid: SemanticGrid, safety: float, margin: float, stride: int
+    grid: SemanticGrid, safety: float, margin: float, stride: int, tol: float | None = None
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Convex corners of the region within ``safety + margin`` of obstacles (cell coordinates)."""
+    """Convex corners of the region within ``safety + margin`` of obstacles (cell coordinates),
+    the outline simplified to within ``tol`` cells (``None``: ``margin``)."""
     o = stride // 2
     sub = grid.distance[o::stride, o::stride]
-    return _convex_vertices(_contours(sub, safety + margin * grid.resolution, stride, 0.0), margin)
+    level = safety + margin * grid.resolution
+    return _convex_vertices(_contours(sub, level, stride, 0.0), margin if tol is None else tol)
 
 
 def _terrain_corners(
@@ -959,6 +973,15 @@ def _build_corner_graph(
     if params.terrain_corners:
         tv, tp, tq = _terrain_corners(grid, margin, stride)
         parts.append((tv, tp, tq, NODE_TERRAIN))
+    for ring in params.clearance_rings:
+        # Corners further out, traced as the safety outline is but ``ring`` metres beyond it,
+        # and the middle of every gap that ring closes over.
+        ring_margin = margin + ring / res
+        ring_stride = max(1, int((s / res + ring_margin) * _TRACE_STEP))
+        rv, rp, rq = _obstacle_corners(grid, s, ring_margin, ring_stride, margin)
+        parts.append((rv, rp, rq, NODE_CLEARANCE))
+        mv = _gap_points(grid, s + margin * res, ring / res, 2 * ring_stride)
+        parts.append((mv, np.full_like(mv, np.nan), np.full_like(mv, np.nan), NODE_CLEARANCE))
     nodes_u = np.concatenate([p[0] for p in parts])
     prev = np.concatenate([p[1] for p in parts])
     nxt = np.concatenate([p[2] for p in parts])

@@ -10,7 +10,7 @@ from choral_daemon.plan_report import plan_document
 from planners.costs import Method, rates_at
 from planners.errors import TeamError
 from planners.geometry import sample_segments
-from planners.grid import SemanticGrid
+from planners.grid import SemanticGrid, make_grid
 from planners.planning import PlanParams, build_cost_model, plan_mission, solve_plan
 from planners.scenarios import scenario
 from planners.targets import TargetParams, find_targets
@@ -163,3 +163,38 @@ def test_normalised_safety_weighs_the_riskiest_pair_like_the_longest(rough_band:
                 assert weight == pytest.approx(expected, rel=1e-4)
     with pytest.raises(TeamError, match="safety_scale"):
         Team(robots=(DRONE,), safety_scale="relative")
+
+
+def test_drones_keep_clear_of_obstacles_through_clearance_rings() -> None:
+    """Around a pillar, the ground robot (no collision model) hugs the safety distance; the
+    drone takes the ring of corners where its collision rate has fallen to 1% per metre."""
+    from planners.planning import clearance_rings
+    from planners.roadmap import NODE_CLEARANCE
+
+    from .conftest import CLASSES, FREE, OBSTACLE, TASK
+
+    res = 0.1
+    labels = np.full((120, 200), FREE, dtype=np.uint8)
+    labels[:, 0] = labels[:, -1] = labels[0, :] = labels[-1, :] = OBSTACLE
+    labels[50:70, 90:110] = OBSTACLE  # a 2 x 2 m pillar between the depot and the target
+    labels[60, 170] = TASK
+    grid = make_grid(labels, CLASSES, resolution=res, depot=(3.05, 6.05), source="pillar")
+    team = Team(robots=(DRONE, GROUND), safety_weight=3.0)
+    safety = 0.3
+    (ring,) = clearance_rings(team, safety)
+    assert ring == pytest.approx(0.25 + np.log(99.0) / 10.0 - safety, abs=1e-3)
+    targets = find_targets(grid, TargetParams(safety_distance=safety))
+    model = build_cost_model(grid, team, targets, safety_distance=safety)
+    assert (model.roadmap.node_kind == NODE_CLEARANCE).any()
+    (task,) = [t for t in targets if t.kind.value == "task"]
+    a, b = model.start_terminals[0], model.terminal_of_target[task.id]
+    clearance = {}
+    for k, robot in enumerate(team.robots):
+        path = model.paths[k].polyline(a, b)
+        assert np.allclose(path[0], model.roadmap.nodes[a]) and np.allclose(path[-1], task.inspect_xy)
+        points, _, _ = sample_segments(path[:-1], path[1:], res / 4)
+        d = grid.distance_at(points)
+        assert d.min() >= safety - 1e-9
+        clearance[robot.name] = float(d.min())
+    assert clearance["ugv1"] < safety + 0.15
+    assert clearance["uav1"] >= safety + ring - 0.1
