@@ -1,0 +1,503 @@
+"""A fake Nav2 ground robot in its own process, speaking Zenoh as zenoh-bridge-ros2dds would.
+
+It listens on one Zenoh endpoint (``--zenoh tcp/127.0.0.1:PORT``), as the bridge on a robot
+does, and serves under its namespace:
+
+- ``NS/navigate_through_poses/_action/{send_goal,cancel_goal,get_result}``: the
+  NavigateThroughPoses action's queryables (``get_result`` replies when the goal ends);
+- ``NS/navigate_through_poses/_action/{feedback,status}``: the action's topics;
+- ``NS/odom`` (nav_msgs/Odometry, 20 Hz wall; its odom frame coincides with the map frame)
+  and ``NS/battery_state`` (sensor_msgs/BatteryState, 0..1 percentage).
+
+It drives kinematically through the goal's poses at ``--speed`` metres per mission second,
+with ``--time-scale`` mission seconds per wall second, and drains its battery as
+:class:`adapters.sim.SimulatedRobot` does. Faults (``--fault KIND:SECONDS[:DURATION]``,
+SECONDS in mission time since start) follow the simulated robot:
+
+- ``link_loss``: silent (no topics, no replies) and holding; its goal is aborted, and a
+  waiting get_result hears so when the link returns;
+- ``failed_leg``: the current goal (or the next one) is ABORTED part-way;
+- ``stuck``: stops moving but keeps reporting;
+- ``flat_battery``: the battery empties; the goal is aborted and new goals are rejected.
+
+It prints ``READY namespace=NS`` once serving and exits 0 on SIGTERM or SIGINT. Run it as
+``python -m adapters.fake_ground`` or ``choral sim ground``. Zenoh and rosbags are imported
+when it runs, so building the CLI's parser stays cheap.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import signal
+import sys
+import threading
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from types import FrameType
+from typing import Any
+
+from .ros_messages import (
+    CancelCode,
+    GoalStatus,
+    GoalStatusEntry,
+    Nav2Codec,
+    NavFeedback,
+    NavResult,
+    Odometry,
+    Pose2D,
+    action_keys,
+    codec,
+    ros_key,
+)
+from .sim import Fault, FaultKind
+
+PUBLISH_HZ = 20.0  # odometry, wall time
+FEEDBACK_EVERY = 2  # ticks between feedback messages (10 Hz)
+BATTERY_EVERY = 10  # ticks between battery messages (2 Hz)
+STATUS_EVERY = 10
+BATTERY_PER_M = 1.0 / 3000.0
+BATTERY_PER_S = 1.0 / 20000.0
+KEEP_FINISHED = 16  # finished goals remembered for get_result and the status topic
+
+
+def parse_fault(text: str) -> Fault:
+    """``KIND:SECONDS[:DURATION]``, e.g. ``link_loss:20`` or ``stuck:10:5``."""
+    parts = text.split(":")
+    kinds = [k.value for k in FaultKind]
+    if len(parts) not in (2, 3) or parts[0] not in kinds:
+        raise argparse.ArgumentTypeError(
+            f"fault {text!r}: expected KIND:SECONDS[:DURATION] with KIND one of {kinds}"
+        )
+    try:
+        return Fault(FaultKind(parts[0]), float(parts[1]), float(parts[2]) if len(parts) == 3 else None)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(f"fault {text!r}: {e}") from None
+
+
+def _point(text: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    if not (math.isfinite(x) and math.isfinite(y)):
+        raise argparse.ArgumentTypeError(f"expected finite X,Y, got {text!r}")
+    return x, y
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
+    return value
+
+
+def _endpoint(text: str) -> str:
+    if "/" not in text or not text.split("/", 1)[1]:
+        raise argparse.ArgumentTypeError(f"expected a Zenoh endpoint like tcp/127.0.0.1:7447, got {text!r}")
+    return text
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--zenoh", type=_endpoint, required=True, metavar="ENDPOINT", help="endpoint to listen on"
+    )
+    parser.add_argument(
+        "--connect",
+        type=_endpoint,
+        action="append",
+        default=[],
+        metavar="ENDPOINT",
+        help="a peer to join (repeatable)",
+    )
+    parser.add_argument("--namespace", required=True, help="the robot's ROS namespace, e.g. ugv1")
+    parser.add_argument("--start", type=_point, default=(0.0, 0.0), metavar="X,Y", help="start position")
+    parser.add_argument("--speed", type=_positive, default=0.5, help="metres per mission second")
+    parser.add_argument("--time-scale", type=_positive, default=1.0, help="mission seconds per wall second")
+    parser.add_argument("--distro", choices=["humble", "jazzy"], default="humble")
+    parser.add_argument(
+        "--fault",
+        type=parse_fault,
+        action="append",
+        default=[],
+        metavar="KIND:SECONDS[:DURATION]",
+        help="inject a fault (repeatable)",
+    )
+    parser.add_argument("--reject-goals", action="store_true", help="reject every goal")
+    parser.add_argument("--exit-after", type=_positive, metavar="S", help="exit after S wall seconds")
+
+
+@dataclass(slots=True)
+class _Goal:
+    goal_id: bytes
+    poses: tuple[Pose2D, ...]
+    started_s: float
+    next: int = 0
+    status: GoalStatus = GoalStatus.EXECUTING
+    error_msg: str = ""
+
+
+@dataclass(slots=True)
+class _State:
+    x: float
+    y: float
+    yaw: float = 0.0
+    vx: float = 0.0
+    vy: float = 0.0
+    battery: float = 1.0
+    link_up: bool = True
+    stuck: bool = False
+    dead: bool = False
+    fail_next_leg: bool = False
+    goal: _Goal | None = None
+    finished: dict[bytes, _Goal] = field(default_factory=dict)
+    waiting: dict[bytes, list[Any]] = field(default_factory=dict)  # goal id -> get_result queries
+
+
+class FakeNav2Robot:
+    """The fake robot's state and its Zenoh handlers; :meth:`serve` runs it until told to stop."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.namespace: str = args.namespace
+        self.time_scale: float = args.time_scale
+        self.speed: float = args.speed
+        x, y = args.start
+        self.state = _State(x=x, y=y)
+        self.faults: tuple[Fault, ...] = tuple(args.fault)
+        self.phase = [0] * len(self.faults)  # 0 pending, 1 active, 2 over
+        self.lock = threading.Lock()
+        self.t0 = 0.0
+        self.session: Any = None
+        self.codec: Nav2Codec | None = None
+        self.keys = action_keys(self.namespace)
+        self._declared: list[Any] = []
+        self._pub: dict[str, Any] = {}
+
+    # -- time ------------------------------------------------------------------------
+
+    def now(self) -> float:
+        """Mission seconds since start."""
+        return (time.monotonic() - self.t0) * self.time_scale
+
+    # -- Zenoh handlers (Zenoh threads) -----------------------------------------------
+
+    def _on_send_goal(self, query: Any) -> None:
+        codec = self._codec()
+        with self.lock:
+            if not self.state.link_up:
+                query.drop()
+                return
+            try:
+                goal = codec.decode_send_goal_request(_payload(query))
+            except Exception as e:  # a malformed request gets an error reply
+                query.reply_err(f"malformed send_goal request: {e}".encode())
+                query.drop()
+                return
+            accepted = not (self.args.reject_goals or self.state.dead or not goal.poses)
+            if accepted:
+                current = self.state.goal
+                if current is not None:  # Nav2 aborts the goal a new one preempts
+                    self._finish(current, GoalStatus.ABORTED, "preempted by a new goal")
+                self.state.goal = _Goal(goal.goal_id, goal.poses, self.now())
+            reply = codec.encode_send_goal_response(accepted, self.now())
+        query.reply(self.keys.send_goal, reply)
+        query.drop()
+        if accepted:
+            self._publish_status()
+
+    def _on_cancel_goal(self, query: Any) -> None:
+        codec = self._codec()
+        with self.lock:
+            if not self.state.link_up:
+                query.drop()
+                return
+            goal_id, stamp = codec.decode_cancel_request(_payload(query))
+            goal = self.state.goal
+            everything = goal_id == bytes(16) and stamp == 0.0
+            if goal is not None and (everything or goal.goal_id == goal_id):
+                self._finish(goal, GoalStatus.CANCELED, "canceled")
+                reply = codec.encode_cancel_response(CancelCode.NONE, [goal.goal_id])
+            elif goal_id in self.state.finished:
+                reply = codec.encode_cancel_response(CancelCode.GOAL_TERMINATED)
+            elif everything:
+                reply = codec.encode_cancel_response(CancelCode.NONE)
+            else:
+                reply = codec.encode_cancel_response(CancelCode.UNKNOWN_GOAL_ID)
+        query.reply(self.keys.cancel_goal, reply)
+        query.drop()
+        self._publish_status()
+
+    def _on_get_result(self, query: Any) -> None:
+        codec = self._codec()
+        with self.lock:
+            goal_id = codec.decode_get_result_request(_payload(query))
+            if self.state.link_up and (done := self.state.finished.get(goal_id)) is not None:
+                reply = codec.encode_get_result_response(
+                    NavResult(GoalStatus(done.status), 0, done.error_msg)
+                )
+            elif self.state.link_up and (self.state.goal is None or self.state.goal.goal_id != goal_id):
+                reply = codec.encode_get_result_response(NavResult(GoalStatus.UNKNOWN))
+            else:  # answered when the goal ends (or the link returns)
+                self.state.waiting.setdefault(goal_id, []).append(query)
+                return
+        query.reply(self.keys.get_result, reply)
+        query.drop()
+
+    # -- the robot (the main thread, or a handler holding the lock) -------------------
+
+    def _finish(self, goal: _Goal, status: GoalStatus, why: str = "") -> None:
+        """End ``goal`` with ``status``; called with the lock held."""
+        goal.status, goal.error_msg = status, why
+        if self.state.goal is goal:
+            self.state.goal = None
+        self.state.vx = self.state.vy = 0.0
+        self.state.finished[goal.goal_id] = goal
+        while len(self.state.finished) > KEEP_FINISHED:
+            del self.state.finished[next(iter(self.state.finished))]
+        if self.state.link_up:
+            self._answer_waiting(goal)
+
+    def _answer_waiting(self, goal: _Goal) -> None:
+        queries = self.state.waiting.pop(goal.goal_id, [])
+        if not queries:
+            return
+        reply = self._codec().encode_get_result_response(
+            NavResult(GoalStatus(goal.status), 0, goal.error_msg)
+        )
+        for q in queries:
+            try:
+                q.reply(self.keys.get_result, reply)
+            except Exception as e:  # the querier may have given up: nothing to answer
+                print(f"get_result reply failed: {e}", file=sys.stderr)
+            q.drop()
+
+    def _apply_faults(self, now: float) -> None:
+        s = self.state
+        for i, f in enumerate(self.faults):
+            if self.phase[i] == 0 and now >= f.at_s:
+                if f.kind is FaultKind.FAILED_LEG and s.goal is None:
+                    continue  # fails the next leg driven
+                self.phase[i] = 1
+                print(f"fault {f.kind.value} at {now:.1f} s", file=sys.stderr, flush=True)
+                if f.kind is FaultKind.LINK_LOSS:
+                    s.link_up = False
+                    if s.goal is not None:  # holds where it is, as a lost-link failsafe would
+                        self._finish(s.goal, GoalStatus.ABORTED, "the link to the ground station was lost")
+                elif f.kind is FaultKind.STUCK:
+                    s.stuck = True
+                elif f.kind is FaultKind.FLAT_BATTERY:
+                    s.battery = 0.0
+                elif f.kind is FaultKind.FAILED_LEG and s.goal is not None:
+                    self._finish(s.goal, GoalStatus.ABORTED, "a leg of the route failed")
+            if self.phase[i] == 1 and f.duration_s is not None and now >= f.at_s + f.duration_s:
+                self.phase[i] = 2
+                if f.kind is FaultKind.LINK_LOSS:
+                    s.link_up = True
+                    for goal_id in [g for g in s.waiting if g in s.finished]:
+                        self._answer_waiting(s.finished[goal_id])
+                elif f.kind is FaultKind.STUCK:
+                    s.stuck = False
+
+    def _move(self, dt: float) -> bool:
+        """Drive ``dt`` mission seconds along the goal; True when a pose was reached."""
+        s = self.state
+        goal = s.goal
+        if goal is None or s.stuck or s.dead:
+            s.vx = s.vy = 0.0
+            return False
+        x0, y0 = s.x, s.y
+        budget = self.speed * dt
+        reached = False
+        while budget > 0 and goal.next < len(goal.poses):
+            p = goal.poses[goal.next]
+            d = math.hypot(p.x - s.x, p.y - s.y)
+            if d > 1e-9:
+                s.yaw = math.atan2(p.y - s.y, p.x - s.x)
+            if d <= budget:
+                s.x, s.y = p.x, p.y
+                budget -= d
+                goal.next += 1
+                reached = True
+            else:
+                s.x += (p.x - s.x) * budget / d
+                s.y += (p.y - s.y) * budget / d
+                budget = 0.0
+        travelled = math.hypot(s.x - x0, s.y - y0)
+        s.vx = s.vy = 0.0
+        if dt > 0 and travelled > 0:
+            s.vx = self.speed * math.cos(s.yaw)
+            s.vy = self.speed * math.sin(s.yaw)
+        s.battery = max(0.0, s.battery - travelled * BATTERY_PER_M)
+        if goal.next >= len(goal.poses):
+            s.yaw = goal.poses[-1].yaw
+            self._finish(goal, GoalStatus.SUCCEEDED)
+        return reached
+
+    def _tick(self, dt: float, now: float) -> bool:
+        with self.lock:
+            self._apply_faults(now)
+            reached = self._move(dt)
+            s = self.state
+            s.battery = max(0.0, s.battery - dt * BATTERY_PER_S)
+            if s.battery <= 0.0 and not s.dead:
+                s.dead = True
+                if s.goal is not None:
+                    self._finish(s.goal, GoalStatus.ABORTED, "the battery is flat")
+            return reached
+
+    # -- publishing ------------------------------------------------------------------
+
+    def _put(self, topic: str, payload: bytes) -> None:
+        if self.state.link_up:
+            self._pub[topic].put(payload)
+
+    def _publish_odometry(self, now: float) -> None:
+        s = self.state
+        odom = Odometry(Pose2D(s.x, s.y, s.yaw), s.vx, s.vy, 0.0, "odom", "base_link", now)
+        self._put("odom", self._codec().encode_odometry(odom))
+
+    def _publish_battery(self, now: float) -> None:
+        self._put("battery", self._codec().encode_battery(self.state.battery, now))
+
+    def _publish_feedback(self, now: float) -> None:
+        s = self.state
+        goal = s.goal
+        if goal is None:
+            return
+        remaining = 0.0
+        x, y = s.x, s.y
+        for p in goal.poses[goal.next :]:
+            remaining += math.hypot(p.x - x, p.y - y)
+            x, y = p.x, p.y
+        feedback = NavFeedback(
+            goal_id=goal.goal_id,
+            current=Pose2D(s.x, s.y, s.yaw),
+            frame_id="map",
+            navigation_time_s=now - goal.started_s,
+            estimated_time_remaining_s=remaining / self.speed,
+            number_of_recoveries=0,
+            distance_remaining=remaining,
+            number_of_poses_remaining=len(goal.poses) - goal.next,
+        )
+        self._put("feedback", self._codec().encode_feedback(feedback, now))
+
+    def _publish_status(self) -> None:
+        with self.lock:
+            goals = [*self.state.finished.values()]
+            if self.state.goal is not None:
+                goals.append(self.state.goal)
+            entries = [GoalStatusEntry(g.goal_id, GoalStatus(g.status), g.started_s) for g in goals]
+            self._put("status", self._codec().encode_status(entries))
+
+    # -- lifecycle -------------------------------------------------------------------
+
+    def _codec(self) -> Nav2Codec:
+        assert self.codec is not None
+        return self.codec
+
+    def open(self) -> None:
+        import zenoh
+
+        self.codec = codec(self.args.distro)
+        config = zenoh.Config()
+        config.insert_json5("mode", '"peer"')
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("scouting/gossip/enabled", "false")
+        config.insert_json5("listen/endpoints", json.dumps([self.args.zenoh]))
+        config.insert_json5("connect/endpoints", json.dumps(list(self.args.connect)))
+        self.session = zenoh.open(config)
+        s = self.session
+        self._pub = {
+            "odom": s.declare_publisher(ros_key(self.namespace, "odom")),
+            "battery": s.declare_publisher(ros_key(self.namespace, "battery_state")),
+            "feedback": s.declare_publisher(self.keys.feedback),
+            "status": s.declare_publisher(self.keys.status),
+        }
+        self._declared = [
+            s.declare_queryable(self.keys.send_goal, self._on_send_goal),
+            s.declare_queryable(self.keys.cancel_goal, self._on_cancel_goal),
+            s.declare_queryable(self.keys.get_result, self._on_get_result),
+        ]
+
+    def close(self) -> None:
+        for q in self._declared:
+            q.undeclare()
+        for p in self._pub.values():
+            p.undeclare()
+        self._declared, self._pub = [], {}
+        with self.lock:
+            waiting, self.state.waiting = self.state.waiting, {}
+        for queries in waiting.values():
+            for q in queries:
+                q.drop()
+        if self.session is not None:
+            self.session.close()
+            self.session = None
+
+    def serve(self, stop: threading.Event) -> None:
+        """Tick at 20 Hz wall until ``stop`` is set or ``--exit-after`` has passed."""
+        period = 1.0 / PUBLISH_HZ
+        self.t0 = time.monotonic()
+        deadline = None if self.args.exit_after is None else self.t0 + self.args.exit_after
+        last = self.now()
+        tick = 0
+        print(f"READY namespace={self.namespace}", flush=True)
+        next_wake = time.monotonic()
+        while not stop.is_set():
+            next_wake += period
+            if stop.wait(max(0.0, next_wake - time.monotonic())):
+                break
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            now = self.now()
+            reached = self._tick(now - last, now)
+            last, tick = now, tick + 1
+            with self.lock:
+                self._publish_odometry(now)
+                if reached or tick % FEEDBACK_EVERY == 0:
+                    self._publish_feedback(now)
+                if tick % BATTERY_EVERY == 0:
+                    self._publish_battery(now)
+            if reached or tick % STATUS_EVERY == 0:
+                self._publish_status()
+
+
+def run(args: argparse.Namespace) -> int:
+    robot = FakeNav2Robot(args)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        robot.open()
+        robot.serve(stop)
+    finally:
+        robot.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="python -m adapters.fake_ground", description="A fake Nav2 ground robot over Zenoh."
+    )
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
+
+
+def _payload(query: Any) -> bytes:
+    payload = query.payload
+    return b"" if payload is None else bytes(payload.to_bytes())
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,723 @@
+"""Ground robots running Nav2, reached over Zenoh through zenoh-bridge-ros2dds.
+
+A :class:`ZenohGroundRobot` is one robot behind the :class:`~adapters.protocol.Robot`
+interface. It follows a route with Nav2's ``navigate_through_poses`` action and reports
+from the robot's topics, all under the robot's namespace as the bridge maps them
+(``/ugv1`` + ``/odom`` -> ``ugv1/odom``):
+
+- telemetry from ``NS/odom`` (nav_msgs/Odometry, taken to be in the planning frame) and
+  ``NS/battery_state`` (sensor_msgs/BatteryState) when the robot publishes it;
+- per-target progress from the action's feedback (``number_of_poses_remaining``);
+- the route's outcome from ``get_result``: SUCCEEDED completes it, ABORTED (or a CANCELED
+  we did not ask for) fails it with the status name as the code;
+- the link from odometry: no message for ``link_timeout_s`` wall seconds is a lost link.
+
+Robots that reach the same endpoints share one :class:`ZenohSession`: a Zenoh peer with
+scouting off that connects (and optionally listens) only where it is told. Zenoh calls back
+on its own threads; every callback hands its payload to the event loop and nothing else.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import math
+import uuid
+from collections.abc import AsyncIterator, Callable, Coroutine, Iterable, Mapping, Sequence
+from dataclasses import KW_ONLY, dataclass, field
+from typing import Any
+
+from .clock import Clock
+from .errors import AdapterConfigError, CommandRejectedError, NotConnectedError
+from .ros_messages import (
+    DISTROS,
+    CancelCode,
+    GoalStatus,
+    NavGoal,
+    Pose2D,
+    action_keys,
+    codec,
+    ros_key,
+)
+from .types import (
+    LinkChanged,
+    LinkState,
+    RobotUpdate,
+    Route,
+    RouteCompleted,
+    RouteFailed,
+    TargetReached,
+    Telemetry,
+    Waypoint,
+)
+
+log = logging.getLogger(__name__)
+
+MOVING_SPEED = 0.05  # m/s (or rad/s) above which odometry's twist counts as moving
+
+
+def _check_endpoint(endpoint: object) -> str:
+    if not isinstance(endpoint, str) or "/" not in endpoint or not endpoint.split("/", 1)[1]:
+        raise ValueError(f"expected a Zenoh endpoint like 'tcp/127.0.0.1:7447', got {endpoint!r}")
+    return endpoint
+
+
+@dataclass(frozen=True, slots=True)
+class ZenohGroundConfig:
+    """One Nav2 ground robot reached over Zenoh.
+
+    ``namespace`` is the robot's ROS namespace (default: its name). ``connect`` and ``listen``
+    are Zenoh endpoints (``tcp/HOST:PORT``); the robot's bridge usually listens and the
+    ground station connects to it. ``link_timeout_s`` and ``goal_timeout_s`` are wall
+    seconds; ``home`` (planning frame) defaults to the first position the robot reports.
+    """
+
+    name: str
+    namespace: str = ""
+    connect: tuple[str, ...] = ()
+    _: KW_ONLY
+    listen: tuple[str, ...] = ()
+    distro: str = "humble"
+    frame_id: str = "map"
+    link_timeout_s: float = 3.0
+    goal_timeout_s: float = 5.0
+    home: tuple[float, float] | None = None
+    behavior_tree: str = ""
+    telemetry_period_s: float = 0.5  # mission seconds between Telemetry updates
+    result_poll_s: float = 30.0  # wall seconds one get_result query waits before it is re-sent
+
+    def __post_init__(self) -> None:
+        if not self.name:
+            raise ValueError("a robot needs a name")
+        if not self.namespace:
+            object.__setattr__(self, "namespace", self.name)
+        object.__setattr__(self, "connect", tuple(_check_endpoint(e) for e in self.connect))
+        object.__setattr__(self, "listen", tuple(_check_endpoint(e) for e in self.listen))
+        if not (self.connect or self.listen):
+            raise ValueError(f"{self.name}: give at least one Zenoh endpoint to connect to or listen on")
+        if self.distro not in DISTROS:
+            raise ValueError(f"{self.name}: distro must be one of {list(DISTROS)}, got {self.distro!r}")
+        if not self.frame_id:
+            raise ValueError(f"{self.name}: frame_id must not be empty")
+        for label in ("link_timeout_s", "goal_timeout_s", "telemetry_period_s", "result_poll_s"):
+            value = getattr(self, label)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{self.name}: {label} must be a positive number of seconds, got {value}")
+        if self.home is not None and not all(math.isfinite(v) for v in self.home):
+            raise ValueError(f"{self.name}: home must be finite, got {self.home}")
+
+
+_TABLE_KEYS = frozenset(
+    {"namespace", "connect", "listen", "distro", "frame_id", "link_timeout_s", "goal_timeout_s", "home"}
+)
+
+
+def zenoh_config_from_table(name: str, table: Mapping[str, Any], where: str) -> ZenohGroundConfig:
+    """A robot's Zenoh settings from a TOML table, e.g.
+    ``{namespace = "ugv1", connect = ["tcp/127.0.0.1:7447"], distro = "humble"}``.
+
+    Raises :class:`~adapters.errors.AdapterConfigError` naming ``where.field`` and what was
+    expected.
+    """
+
+    def bad(key: str, expected: str, got: object) -> AdapterConfigError:
+        return AdapterConfigError(where, key, f"{expected}, got {got!r}")
+
+    unknown = sorted(set(table) - _TABLE_KEYS)
+    if unknown:
+        raise AdapterConfigError(where, unknown[0], f"one of the settings {sorted(_TABLE_KEYS)}")
+
+    def text(key: str, default: str) -> str:
+        value = table.get(key, default)
+        if not isinstance(value, str) or not value:
+            raise bad(key, "a non-empty string", value)
+        return value
+
+    def endpoints(key: str) -> tuple[str, ...]:
+        value = table.get(key, [])
+        if not isinstance(value, list | tuple):
+            raise bad(key, "a list of Zenoh endpoints like 'tcp/127.0.0.1:7447'", value)
+        try:
+            return tuple(_check_endpoint(e) for e in value)
+        except ValueError:
+            raise bad(key, "a list of Zenoh endpoints like 'tcp/127.0.0.1:7447'", value) from None
+
+    def seconds(key: str, default: float) -> float:
+        value = table.get(key, default)
+        if (
+            isinstance(value, bool)
+            or not isinstance(value, int | float)
+            or not (math.isfinite(value) and value > 0)
+        ):
+            raise bad(key, "a positive number of seconds", value)
+        return float(value)
+
+    namespace = text("namespace", name)
+    connect, listen = endpoints("connect"), endpoints("listen")
+    if not (connect or listen):
+        raise bad("connect", "at least one Zenoh endpoint (in connect or listen)", table.get("connect"))
+    distro = text("distro", "humble")
+    if distro not in DISTROS:
+        raise bad("distro", f"one of {list(DISTROS)}", distro)
+    home_raw = table.get("home")
+    home: tuple[float, float] | None = None
+    if home_raw is not None:
+        if (
+            not isinstance(home_raw, list | tuple)
+            or len(home_raw) != 2
+            or not all(
+                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in home_raw
+            )
+        ):
+            raise bad("home", "[x, y] in metres", home_raw)
+        home = (float(home_raw[0]), float(home_raw[1]))
+    return ZenohGroundConfig(
+        name,
+        namespace,
+        connect,
+        listen=listen,
+        distro=distro,
+        frame_id=text("frame_id", "map"),
+        link_timeout_s=seconds("link_timeout_s", 3.0),
+        goal_timeout_s=seconds("goal_timeout_s", 5.0),
+        home=home,
+    )
+
+
+class ZenohQueryError(Exception):
+    """A queryable answered with an error reply."""
+
+
+class ZenohSession:
+    """One Zenoh peer session, shared by the robots that reach the same endpoints.
+
+    Constructing it does no I/O. The first :meth:`acquire` opens the session in an executor
+    (opening blocks while Zenoh tries the endpoints); the last :meth:`release` closes it.
+    Multicast and gossip scouting are off, so it talks only to the endpoints it is given.
+    """
+
+    def __init__(self, connect: Sequence[str] = (), listen: Sequence[str] = ()) -> None:
+        self.connect = tuple(_check_endpoint(e) for e in connect)
+        self.listen = tuple(_check_endpoint(e) for e in listen)
+        self._session: Any = None
+        self._users = 0
+        self._lock = asyncio.Lock()
+
+    @property
+    def endpoints(self) -> tuple[tuple[str, ...], tuple[str, ...]]:
+        return self.connect, self.listen
+
+    @property
+    def is_open(self) -> bool:
+        return self._session is not None
+
+    def zenoh_config(self) -> Any:
+        import json
+
+        import zenoh
+
+        config = zenoh.Config()
+        config.insert_json5("mode", '"peer"')
+        config.insert_json5("scouting/multicast/enabled", "false")
+        config.insert_json5("scouting/gossip/enabled", "false")
+        config.insert_json5("listen/endpoints", json.dumps(list(self.listen)))
+        config.insert_json5("connect/endpoints", json.dumps(list(self.connect)))
+        # Keep retrying a robot that is not up yet, but not so slowly that it looks lost.
+        config.insert_json5(
+            "connect/retry", "{period_init_ms: 250, period_max_ms: 2000, period_increase_factor: 2}"
+        )
+        return config
+
+    async def acquire(self) -> None:
+        async with self._lock:
+            if self._session is None:
+                import zenoh
+
+                config = self.zenoh_config()
+                self._session = await asyncio.get_running_loop().run_in_executor(None, zenoh.open, config)
+            self._users += 1
+
+    async def release(self) -> None:
+        async with self._lock:
+            if self._users == 0:
+                return
+            self._users -= 1
+            if self._users == 0 and self._session is not None:
+                session, self._session = self._session, None
+                await asyncio.get_running_loop().run_in_executor(None, session.close)
+
+    @property
+    def session(self) -> Any:
+        if self._session is None:
+            raise RuntimeError("the Zenoh session is not open: await acquire() first")
+        return self._session
+
+    def subscribe(self, key: str, handler: Callable[[bytes], None]) -> Any:
+        """Declare a subscriber whose payloads reach ``handler`` on the running event loop."""
+        import zenoh
+
+        loop = asyncio.get_running_loop()
+
+        def on_sample(sample: zenoh.Sample) -> None:
+            data = sample.payload.to_bytes()
+            with contextlib.suppress(RuntimeError):  # the loop has closed: nobody is listening
+                loop.call_soon_threadsafe(handler, data)
+
+        return self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample))
+
+    async def undeclare(self, declared: Iterable[Any]) -> None:
+        """Undeclare subscribers or queryables (off the event loop: undeclaring waits for callbacks)."""
+        items = list(declared)
+        if not items or self._session is None:
+            return
+
+        def undeclare_all() -> None:
+            for item in items:
+                item.undeclare()
+
+        await asyncio.get_running_loop().run_in_executor(None, undeclare_all)
+
+    async def query(self, key: str, payload: bytes, timeout_s: float) -> bytes | None:
+        """The first reply's payload, or None when nothing answered within ``timeout_s`` seconds.
+
+        Raises :class:`ZenohQueryError` when the queryable replies with an error.
+        """
+        import zenoh
+
+        loop = asyncio.get_running_loop()
+        done: asyncio.Future[bytes | None] = loop.create_future()
+
+        def settle(value: bytes | None, error: bytes | None = None) -> None:
+            if done.done():
+                return
+            if error is not None:
+                done.set_exception(ZenohQueryError(error.decode(errors="replace")))
+            else:
+                done.set_result(value)
+
+        def on_reply(reply: zenoh.Reply) -> None:
+            ok = reply.ok
+            with contextlib.suppress(RuntimeError):
+                if ok is not None:
+                    loop.call_soon_threadsafe(settle, ok.payload.to_bytes())
+                else:
+                    err = reply.err
+                    loop.call_soon_threadsafe(
+                        settle, None, b"error" if err is None else err.payload.to_bytes()
+                    )
+
+        def on_final() -> None:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(settle, None)
+
+        self.session.get(
+            key,
+            zenoh.handlers.Callback(on_reply, on_final),
+            payload=payload,
+            timeout=timeout_s,
+            consolidation=zenoh.ConsolidationMode.NONE,
+        )
+        try:
+            async with asyncio.timeout(timeout_s + 1.0):
+                return await done
+        except TimeoutError:
+            return None
+
+
+def shared_sessions(configs: Iterable[ZenohGroundConfig]) -> dict[str, ZenohSession]:
+    """Robot name -> session, one session per distinct set of endpoints."""
+    by_endpoints: dict[tuple[tuple[str, ...], tuple[str, ...]], ZenohSession] = {}
+    out: dict[str, ZenohSession] = {}
+    for c in configs:
+        key = (tuple(sorted(c.connect)), tuple(sorted(c.listen)))
+        if key not in by_endpoints:
+            by_endpoints[key] = ZenohSession(c.connect, c.listen)
+        out[c.name] = by_endpoints[key]
+    return out
+
+
+@dataclass(eq=False, slots=True)
+class _Leg:
+    """One NavigateThroughPoses goal sent for a route (a resumed route sends another)."""
+
+    goal_id: bytes
+    waypoints: tuple[Waypoint, ...]
+    passed: int = 0  # waypoints of this goal reached so far
+    cancel_requested: bool = False
+
+
+@dataclass(eq=False, slots=True)
+class _Run:
+    route: Route
+    leg: _Leg | None = None
+    paused: bool = False
+    reported: set[int] = field(default_factory=set)
+
+    def remaining(self) -> tuple[Waypoint, ...]:
+        if self.leg is None:
+            return self.route.waypoints
+        return self.leg.waypoints[self.leg.passed :]
+
+
+class ZenohGroundRobot:
+    """A Nav2 ground robot over Zenoh, behind the :class:`~adapters.protocol.Robot` interface."""
+
+    def __init__(self, config: ZenohGroundConfig, clock: Clock, session: ZenohSession) -> None:
+        self._config = config
+        self._clock = clock
+        self._zenoh = session
+        self._keys = action_keys(config.namespace)
+        self._odom_key = ros_key(config.namespace, "odom")
+        self._battery_key = ros_key(config.namespace, "battery_state")
+        self._queue: asyncio.Queue[RobotUpdate | None] = asyncio.Queue()
+        self._declared: list[Any] = []
+        self._tasks: set[asyncio.Task[None]] = set()
+        self._connected = False
+        self._acquired = False
+        self._link: LinkState | None = None  # None until the first odometry
+        self._last_odom = 0.0  # loop time (wall)
+        self._first_odom: asyncio.Event | None = None
+        self._pose: Pose2D | None = None
+        self._moving = False
+        self._battery = 1.0  # until the robot reports one
+        self._home = config.home
+        self._next_telemetry = -math.inf
+        self._run: _Run | None = None
+
+    # -- Robot protocol ------------------------------------------------------------------
+
+    @property
+    def name(self) -> str:
+        return self._config.name
+
+    @property
+    def config(self) -> ZenohGroundConfig:
+        return self._config
+
+    @property
+    def link(self) -> LinkState | None:
+        """The link as last judged from odometry; None before the first message."""
+        return self._link
+
+    async def connect(self) -> None:
+        """Join the Zenoh network and wait (up to ``link_timeout_s``) for the first odometry.
+
+        A robot that stays silent is reported with ``LinkChanged(LOST)``; connect() still
+        returns, and commands are refused with code ``no_link`` until it reports.
+        """
+        if self._connected:
+            return
+        loop = asyncio.get_running_loop()
+        self._first_odom = asyncio.Event()
+        await self._zenoh.acquire()
+        self._acquired = True
+        try:
+            self._declared = [
+                self._zenoh.subscribe(self._odom_key, self._on_odometry),
+                self._zenoh.subscribe(self._battery_key, self._on_battery),
+                self._zenoh.subscribe(self._keys.feedback, self._on_feedback),
+            ]
+            self._last_odom = loop.time()
+            self._connected = True
+            self._spawn(self._watch_link(), "link")
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(self._config.link_timeout_s):
+                    await self._first_odom.wait()
+        except BaseException:
+            await self.close()
+            raise
+
+    async def close(self) -> None:
+        self._connected = False
+        tasks, self._tasks = self._tasks, set()
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+        declared, self._declared = self._declared, []
+        await self._zenoh.undeclare(declared)
+        if self._acquired:
+            self._acquired = False
+            await self._zenoh.release()
+            self._queue.put_nowait(None)  # ends updates()
+
+    async def updates(self) -> AsyncIterator[RobotUpdate]:
+        self._require_connected()
+        while True:
+            update = await self._queue.get()
+            if update is None:
+                return
+            yield update
+
+    async def follow(self, route: Route) -> None:
+        self._command("follow")
+        if not route.waypoints:
+            raise CommandRejectedError(self.name, "follow", "empty", "the route has no waypoints")
+        run = _Run(route)
+        run.leg = await self._send_goal(route.waypoints, "follow")
+        self._run = run  # a goal this replaces is preempted (Nav2 aborts it); its result is ignored
+
+    async def pause(self) -> None:
+        self._command("pause")
+        run = self._run
+        if run is None or run.paused:
+            return
+        if run.leg is not None:
+            await self._cancel_goal(run.leg, "pause")
+        run.paused = True
+
+    async def resume(self) -> None:
+        self._command("resume")
+        run = self._run
+        if run is None or not run.paused:
+            return
+        remaining = run.remaining()
+        if not remaining:
+            self._complete(run)
+            return
+        run.leg = await self._send_goal(remaining, "resume")
+        run.paused = False
+
+    async def cancel(self) -> None:
+        self._command("cancel")
+        run, self._run = self._run, None
+        if run is not None and run.leg is not None and not run.paused:
+            try:
+                await self._cancel_goal(run.leg, "cancel")
+            except BaseException:
+                self._run = run
+                raise
+
+    async def return_home(self) -> None:
+        self._command("return_home")
+        home = self._home
+        if home is None:
+            raise CommandRejectedError(self.name, "return_home", "no_home", "no position reported yet")
+        await self.follow(Route(f"{self.name}:home", (Waypoint(*home),)))
+
+    # -- commands ------------------------------------------------------------------------
+
+    def _require_connected(self) -> None:
+        if not self._connected:
+            raise NotConnectedError(self.name, "not connected: call await connect() first")
+
+    def _command(self, command: str) -> None:
+        self._require_connected()
+        if self._link is not LinkState.UP:
+            raise CommandRejectedError(self.name, command, "no_link", "no odometry from the robot")
+
+    def _poses(self, waypoints: Sequence[Waypoint]) -> tuple[Pose2D, ...]:
+        """The waypoints as poses heading along the path (from the robot's position)."""
+        here = self._pose
+        x, y, yaw = (here.x, here.y, here.yaw) if here is not None else (waypoints[0].x, waypoints[0].y, 0.0)
+        poses = []
+        for w in waypoints:
+            if math.hypot(w.x - x, w.y - y) > 1e-6:
+                yaw = math.atan2(w.y - y, w.x - x)
+            poses.append(Pose2D(w.x, w.y, yaw))
+            x, y = w.x, w.y
+        return tuple(poses)
+
+    async def _send_goal(self, waypoints: tuple[Waypoint, ...], command: str) -> _Leg:
+        c = codec(self._config.distro)
+        goal_id = uuid.uuid4().bytes
+        goal = NavGoal(
+            goal_id=goal_id,
+            poses=self._poses(waypoints),
+            frame_id=self._config.frame_id,
+            behavior_tree=self._config.behavior_tree,
+            stamp_s=self._clock.now(),
+        )
+        try:
+            reply = await self._zenoh.query(
+                self._keys.send_goal, c.encode_send_goal_request(goal), self._config.goal_timeout_s
+            )
+        except ZenohQueryError as e:
+            raise CommandRejectedError(self.name, command, "error", str(e)) from None
+        if reply is None:
+            raise CommandRejectedError(
+                self.name, command, "timeout", f"no reply to send_goal within {self._config.goal_timeout_s} s"
+            )
+        if not c.decode_send_goal_response(reply):
+            raise CommandRejectedError(self.name, command, "rejected", "the robot rejected the goal")
+        leg = _Leg(goal_id, waypoints)
+        self._spawn(self._await_result(leg), f"result:{goal_id.hex()[:8]}")
+        return leg
+
+    async def _cancel_goal(self, leg: _Leg, command: str) -> None:
+        c = codec(self._config.distro)
+        leg.cancel_requested = True
+        try:
+            reply = await self._zenoh.query(
+                self._keys.cancel_goal,
+                c.encode_cancel_request(leg.goal_id, self._clock.now()),
+                self._config.goal_timeout_s,
+            )
+        except ZenohQueryError as e:
+            leg.cancel_requested = False
+            raise CommandRejectedError(self.name, command, "error", str(e)) from None
+        if reply is None:
+            leg.cancel_requested = False
+            raise CommandRejectedError(
+                self.name,
+                command,
+                "timeout",
+                f"no reply to cancel_goal within {self._config.goal_timeout_s} s",
+            )
+        response = c.decode_cancel_response(reply)
+        if response.code not in (CancelCode.NONE, CancelCode.GOAL_TERMINATED):
+            leg.cancel_requested = False
+            raise CommandRejectedError(
+                self.name, command, response.code.name.lower(), "the robot refused to cancel"
+            )
+
+    # -- background ----------------------------------------------------------------------
+
+    def _spawn(self, coro: Coroutine[Any, Any, None], label: str) -> None:
+        task: asyncio.Task[None] = asyncio.create_task(coro, name=f"zenoh-ground:{self.name}:{label}")
+        self._tasks.add(task)
+        task.add_done_callback(self._task_done)
+
+    def _task_done(self, task: asyncio.Task[None]) -> None:
+        self._tasks.discard(task)
+        if not task.cancelled() and task.exception() is not None:
+            log.error("%s: background task %s failed", self.name, task.get_name(), exc_info=task.exception())
+
+    async def _watch_link(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = min(0.2, self._config.link_timeout_s / 5)
+        while True:
+            await asyncio.sleep(period)
+            if (
+                self._link is not LinkState.LOST
+                and loop.time() - self._last_odom > self._config.link_timeout_s
+            ):
+                self._link = LinkState.LOST
+                log.warning("%s: link lost (no odometry for %.1f s)", self.name, self._config.link_timeout_s)
+                self._queue.put_nowait(LinkChanged(self.name, self._clock.now(), LinkState.LOST))
+
+    async def _await_result(self, leg: _Leg) -> None:
+        """Ask for the goal's result until it comes (get_result answers only when the goal ends)."""
+        c = codec(self._config.distro)
+        loop = asyncio.get_running_loop()
+        request = c.encode_get_result_request(leg.goal_id)
+        while self._run is not None and self._run.leg is leg:
+            started = loop.time()
+            try:
+                reply = await self._zenoh.query(self._keys.get_result, request, self._config.result_poll_s)
+            except ZenohQueryError as e:
+                log.warning("%s: get_result failed: %s", self.name, e)
+                reply = None
+            if reply is not None:
+                result = c.decode_get_result_response(reply)
+                if result.status.terminal or result.status is GoalStatus.UNKNOWN:
+                    self._on_result(leg, result.status, result.error_msg)
+                    return
+            if loop.time() - started < 0.5:  # nothing is serving the action yet: do not spin
+                await asyncio.sleep(0.5)
+
+    # -- handlers (on the event loop) ----------------------------------------------------
+
+    def _emit(self, update: RobotUpdate) -> None:
+        self._queue.put_nowait(update)
+
+    def _on_odometry(self, data: bytes) -> None:
+        if not self._connected:
+            return
+        try:
+            odom = codec(self._config.distro).decode_odometry(data)
+        except Exception as e:
+            log.warning("%s: malformed odometry: %s", self.name, e)
+            return
+        now = self._clock.now()
+        self._last_odom = asyncio.get_running_loop().time()
+        self._pose = odom.pose
+        self._moving = math.hypot(odom.vx, odom.vy) > MOVING_SPEED or abs(odom.wz) > MOVING_SPEED
+        if self._home is None:
+            self._home = (odom.pose.x, odom.pose.y)
+        if self._link is not LinkState.UP:
+            if self._link is LinkState.LOST:
+                log.info("%s: link up again", self.name)
+                self._emit(LinkChanged(self.name, now, LinkState.UP))
+            self._link = LinkState.UP
+            self._next_telemetry = -math.inf
+            if self._first_odom is not None:
+                self._first_odom.set()
+        if now >= self._next_telemetry:
+            self._next_telemetry = now + self._config.telemetry_period_s
+            self._emit(self._telemetry(now))
+
+    def _telemetry(self, now: float) -> Telemetry:
+        assert self._pose is not None
+        run = self._run
+        mode = "hold" if run is None else ("paused" if run.paused else "mission")
+        return Telemetry(
+            robot=self.name,
+            at_s=now,
+            x=self._pose.x,
+            y=self._pose.y,
+            battery=self._battery,
+            moving=self._moving,
+            armed=self._battery > 0.0,
+            mode=mode,
+            healthy=self._battery > 0.0,
+        )
+
+    def _on_battery(self, data: bytes) -> None:
+        if not self._connected:
+            return
+        try:
+            percentage = codec(self._config.distro).decode_battery(data)
+        except Exception as e:
+            log.warning("%s: malformed battery state: %s", self.name, e)
+            return
+        if math.isfinite(percentage):
+            self._battery = min(1.0, max(0.0, percentage))
+
+    def _on_feedback(self, data: bytes) -> None:
+        run = self._run
+        if not self._connected or run is None or run.leg is None:
+            return
+        try:
+            feedback = codec(self._config.distro).decode_feedback(data)
+        except Exception as e:
+            log.warning("%s: malformed feedback: %s", self.name, e)
+            return
+        leg = run.leg
+        if feedback.goal_id != leg.goal_id:
+            return
+        passed = len(leg.waypoints) - max(0, feedback.number_of_poses_remaining)
+        self._advance(run, leg, passed)
+
+    def _advance(self, run: _Run, leg: _Leg, passed: int) -> None:
+        """Report the targets among ``leg``'s first ``passed`` waypoints, each once, in order."""
+        passed = min(len(leg.waypoints), passed)
+        if passed <= leg.passed:
+            return
+        now = self._clock.now()
+        for w in leg.waypoints[leg.passed : passed]:
+            if w.target is not None and w.target not in run.reported:
+                run.reported.add(w.target)
+                self._emit(TargetReached(self.name, run.route.id, w.target, now))
+        leg.passed = passed
+
+    def _complete(self, run: _Run) -> None:
+        if self._run is run:
+            self._run = None
+        self._emit(RouteCompleted(self.name, run.route.id, self._clock.now()))
+
+    def _on_result(self, leg: _Leg, status: GoalStatus, message: str) -> None:
+        run = self._run
+        if run is None or run.leg is not leg:
+            return  # a goal we replaced or forgot
+        if status is GoalStatus.SUCCEEDED:
+            self._advance(run, leg, len(leg.waypoints))
+            self._complete(run)
+        elif status is GoalStatus.CANCELED and leg.cancel_requested:
+            return  # paused (the run keeps its remaining waypoints) or cancelled
+        else:
+            self._run = None
+            reason = message or f"the robot ended the route with status {status.name}"
+            self._emit(RouteFailed(self.name, run.route.id, self._clock.now(), reason, status.name))
