@@ -22,3 +22,13 @@ class CommandRejectedError(AdapterError):
         super().__init__(robot, f"{command} rejected ({code}){': ' + message if message else ''}")
         self.command = command
         self.code = code
+
+
+class AdapterConfigError(ValueError):
+    """An adapter's configuration is wrong: ``where.field`` names the value, ``expected`` what it must be."""
+
+    def __init__(self, where: str, field: str, expected: str) -> None:
+        super().__init__(f"{where}.{field}: expected {expected}")
+        self.where = where
+        self.field = field
+        self.expected = expected

@@ -1,0 +1,712 @@
+"""Drones over MAVLink through MAVSDK: a :class:`~adapters.protocol.Robot` per PX4 vehicle.
+
+One :class:`MavsdkHub` is one MAVSDK instance listening on one URL (``udpin://HOST:PORT``:
+the ground station listens, vehicles send to it); every drone on that URL shares it and
+finds its vehicle by system id. A :class:`MavsdkDrone` turns a :class:`~adapters.types.Route`
+into a raw MAVLink mission (take-off when on the ground, the route's points at a fixed
+altitude and speed, hovers at targets, then hold or return to launch), flies it, and
+reports telemetry, per-target progress, the route's outcome and link changes.
+
+Progress comes from the vehicle's own MISSION_ITEM_REACHED and MISSION_CURRENT messages,
+read in the order they arrive, and is mapped back to the route's waypoints through the
+mission sequence numbers of the upload. A mission counts as aborted when the vehicle
+leaves mission mode on its own before finishing (PX4 holds on a failed item, lands on a
+critical battery).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import logging
+import math
+import time
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
+from dataclasses import KW_ONLY, dataclass
+from typing import Any, Literal
+
+from .clock import Clock
+from .errors import AdapterConfigError, AdapterError, CommandRejectedError, NotConnectedError
+from .geo import GeoOrigin, to_geodetic, to_planning
+from .types import (
+    LinkChanged,
+    LinkState,
+    RobotUpdate,
+    Route,
+    RouteCompleted,
+    RouteFailed,
+    TargetReached,
+    Telemetry,
+)
+
+log = logging.getLogger(__name__)
+
+DEFAULT_URL = "udpin://127.0.0.1:14540"
+AUTOPILOT_COMPONENT = 1
+
+# MAVLink numbers the mission is built from (common.xml).
+_FRAME_MISSION = 2
+_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+_CMD_NAV_WAYPOINT = 16
+_CMD_NAV_RETURN_TO_LAUNCH = 20
+_CMD_NAV_TAKEOFF = 22
+_CMD_DO_CHANGE_SPEED = 178
+_SPEED_TYPE_GROUND = 1
+_MISSION_STATE_ACTIVE = 3
+_MISSION_STATE_COMPLETE = 5
+_SEVERITY_WARNING = 4
+_PX4_AUTO, _PX4_AUTO_MISSION = 4, 4
+
+_ACCEPTANCE_M = 0.5
+_TELEMETRY_PERIOD_S = 0.2  # wall seconds between Telemetry updates at most
+_MOVING_M_S = 0.2
+_LOW_BATTERY = 0.15  # an abort with less charge than this is put down to the battery
+
+
+# -- configuration --------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class MavsdkDroneConfig:
+    """One drone: where its vehicle is heard, and how its routes are flown.
+
+    ``speed`` None flies at the route's speed, or the vehicle's own cruise speed when the
+    route has none. ``hover_s`` is the hover at each target when the route sets none.
+    ``link_timeout_s`` is wall seconds without any message from the vehicle before the link
+    counts as lost. ``end`` is what the vehicle does after the route: hold there or return
+    to launch.
+    """
+
+    name: str
+    _: KW_ONLY
+    origin: GeoOrigin
+    url: str = DEFAULT_URL
+    sysid: int = 1
+    altitude_m: float = 10.0
+    speed: float | None = None
+    hover_s: float = 0.0
+    link_timeout_s: float = 3.0
+    end: Literal["hold", "rtl"] = "hold"
+    connect_timeout_s: float = 10.0
+
+    def __post_init__(self) -> None:
+        where = self.name or "drone"
+        if not self.name:
+            raise AdapterConfigError(where, "name", "a non-empty name")
+        if not isinstance(self.origin, GeoOrigin):
+            raise AdapterConfigError(where, "origin", f"a GeoOrigin, got {self.origin!r}")
+        if not (
+            isinstance(self.url, str) and self.url.partition("://")[0] in ("udpin", "udp", "tcpin", "tcp")
+        ):
+            raise AdapterConfigError(where, "url", f"a MAVSDK URL like {DEFAULT_URL!r}, got {self.url!r}")
+        if isinstance(self.sysid, bool) or not isinstance(self.sysid, int) or not 1 <= self.sysid <= 254:
+            raise AdapterConfigError(where, "sysid", f"an integer in 1..254, got {self.sysid!r}")
+        _positive(where, "altitude_m", self.altitude_m)
+        if self.speed is not None:
+            _positive(where, "speed", self.speed)
+        if not (math.isfinite(self.hover_s) and self.hover_s >= 0):
+            raise AdapterConfigError(where, "hover_s", f"a number of seconds >= 0, got {self.hover_s!r}")
+        _positive(where, "link_timeout_s", self.link_timeout_s)
+        _positive(where, "connect_timeout_s", self.connect_timeout_s)
+        if self.end not in ("hold", "rtl"):
+            raise AdapterConfigError(where, "end", f"'hold' or 'rtl', got {self.end!r}")
+
+
+def _positive(where: str, field: str, value: object) -> None:
+    ok = isinstance(value, int | float) and not isinstance(value, bool) and math.isfinite(value) and value > 0
+    if not ok:
+        raise AdapterConfigError(where, field, f"a positive number, got {value!r}")
+
+
+def _number(table: Mapping[str, Any], key: str, where: str) -> float | None:
+    value = table.get(key)
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise AdapterConfigError(where, key, f"a number, got {value!r}")
+    return float(value)
+
+
+def _origin(value: object, where: str) -> GeoOrigin:
+    expected = "[lat, lon] or [lat, lon, alt] in degrees and metres, or {lat, lon, alt}"
+    if isinstance(value, Mapping):
+        parts: list[object] = [value.get("lat"), value.get("lon"), value.get("alt", 0.0)]
+        if set(value) - {"lat", "lon", "alt"}:
+            raise AdapterConfigError(where, "origin", f"{expected}, got {value!r}")
+    elif isinstance(value, list | tuple) and len(value) in (2, 3):
+        parts = [*value, 0.0] if len(value) == 2 else list(value)
+    else:
+        raise AdapterConfigError(where, "origin", f"{expected}, got {value!r}")
+    if not all(isinstance(p, int | float) and not isinstance(p, bool) for p in parts):
+        raise AdapterConfigError(where, "origin", f"{expected}, got {value!r}")
+    try:
+        return GeoOrigin(*(float(p) for p in parts))  # type: ignore[arg-type]
+    except ValueError as e:
+        raise AdapterConfigError(where, "origin", f"{expected}: {e}") from None
+
+
+def mavsdk_config_from_table(name: str, table: Mapping[str, Any], where: str) -> MavsdkDroneConfig:
+    """A drone's configuration from a TOML table, e.g.
+
+    ``{url = "udpin://127.0.0.1:14540", sysid = 1, origin = [47.3977, 8.5456, 488.0],
+    altitude_m = 10, speed = 5, hover_s = 2, link_timeout_s = 3, end = "hold"}``.
+
+    Only ``origin`` is required. Keys it does not know are left to the caller. Raises
+    :class:`~adapters.errors.AdapterConfigError` naming ``where.KEY`` on a bad value.
+    """
+    if "origin" not in table:
+        raise AdapterConfigError(where, "origin", "[lat, lon, alt]: the planning frame's origin is required")
+    kwargs: dict[str, Any] = {"origin": _origin(table["origin"], where)}
+    if "url" in table:
+        if not isinstance(table["url"], str):
+            raise AdapterConfigError(where, "url", f"a MAVSDK URL like {DEFAULT_URL!r}, got {table['url']!r}")
+        kwargs["url"] = table["url"]
+    if "sysid" in table:
+        sysid = table["sysid"]
+        if isinstance(sysid, bool) or not isinstance(sysid, int):
+            raise AdapterConfigError(where, "sysid", f"an integer in 1..254, got {sysid!r}")
+        kwargs["sysid"] = sysid
+    for key in ("altitude_m", "speed", "hover_s", "link_timeout_s", "connect_timeout_s"):
+        value = _number(table, key, where)
+        if value is not None:
+            kwargs[key] = value
+    if "end" in table:
+        kwargs["end"] = table["end"]
+    try:
+        return MavsdkDroneConfig(name, **kwargs)
+    except AdapterConfigError as e:
+        raise AdapterConfigError(where, e.field, e.expected) from None
+
+
+# -- the shared MAVSDK instance -------------------------------------------------------------------
+
+
+def _route_mavsdk_logs() -> None:
+    """Send MAVSDK's own log lines to this module's logger instead of stdout (once per process)."""
+    from mavsdk import LogLevel, log_subscribe
+
+    levels = {
+        LogLevel.DEBUG: logging.DEBUG,
+        LogLevel.INFO: logging.INFO,
+        LogLevel.WARN: logging.WARNING,
+        LogLevel.ERROR: logging.ERROR,
+    }
+    mavsdk_log = logging.getLogger("mavsdk")
+
+    def on_log(level: Any, message: str, file: str | None, line: int) -> bool:
+        mavsdk_log.log(levels.get(level, logging.INFO), "%s", message)
+        return True
+
+    log_subscribe(on_log)
+
+
+_logs_routed = False
+
+
+class MavsdkHub:
+    """One MAVSDK instance listening on ``url``, shared by every drone heard there.
+
+    Constructing it does no I/O. The first drone's ``connect()`` opens it; it closes when
+    the last drone closes, or on an explicit :meth:`close`.
+    """
+
+    def __init__(self, url: str = DEFAULT_URL, *, poll_s: float = 0.05) -> None:
+        self._url = url
+        self._poll_s = poll_s
+        self._mavsdk: Any = None
+        self._users = 0
+        self._claimed: dict[int, str] = {}
+        self._lock = asyncio.Lock()
+
+    @property
+    def url(self) -> str:
+        return self._url
+
+    @property
+    def is_open(self) -> bool:
+        return self._mavsdk is not None
+
+    async def acquire(self, user: str, sysid: int) -> None:
+        """Open the instance if it is not open yet and claim ``sysid`` for ``user``."""
+        async with self._lock:
+            if sysid in self._claimed:
+                raise AdapterError(
+                    user, f"system id {sysid} on {self._url} is already {self._claimed[sysid]}'s"
+                )
+            if self._mavsdk is None:
+                await self._open()
+            self._claimed[sysid] = user
+            self._users += 1
+
+    async def _open(self) -> None:
+        global _logs_routed
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+
+        if not _logs_routed:
+            _route_mavsdk_logs()
+            _logs_routed = True
+        mavsdk = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
+        try:
+            await mavsdk.add_any_connection(self._url)
+        except BaseException:
+            await asyncio.get_running_loop().run_in_executor(None, mavsdk.destroy)
+            raise
+        self._mavsdk = mavsdk
+        log.info("mavsdk listening on %s", self._url)
+
+    async def release(self, sysid: int) -> None:
+        """Give ``sysid`` back; the last release closes the instance."""
+        async with self._lock:
+            if self._claimed.pop(sysid, None) is None:
+                return
+            self._users -= 1
+            if self._users == 0:
+                await self._destroy()
+
+    async def system(self, sysid: int, timeout_s: float) -> Any:
+        """The vehicle with system id ``sysid`` and an autopilot, once discovered; None on timeout."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            mavsdk = self._mavsdk
+            if mavsdk is None:
+                raise RuntimeError(f"the MAVSDK hub on {self._url} is not open")
+            for system in await mavsdk.get_systems():
+                if await system.get_system_id() == sysid and await system.has_autopilot():
+                    return system
+            if time.monotonic() >= deadline:
+                return None
+            await asyncio.sleep(self._poll_s)
+
+    async def close(self) -> None:
+        """Close the instance now, whoever still uses it."""
+        async with self._lock:
+            self._claimed.clear()
+            self._users = 0
+            await self._destroy()
+
+    async def _destroy(self) -> None:
+        mavsdk, self._mavsdk = self._mavsdk, None
+        if mavsdk is not None:
+            await asyncio.get_running_loop().run_in_executor(None, mavsdk.destroy)
+            log.info("mavsdk on %s closed", self._url)
+
+
+# -- the drone ------------------------------------------------------------------------------------
+
+
+@dataclass(slots=True)
+class _Flight:
+    """The route being flown and how its waypoints map to the uploaded mission."""
+
+    route: Route
+    seqs: tuple[int, ...]  # mission seq of each waypoint
+    total: int  # items in the mission
+    reported: int = 0  # waypoints passed, in order
+    expect_mission: bool = False  # the vehicle should be in mission mode (started and not paused)
+    active_seen: bool = False  # the vehicle has been seen flying this mission since the last (re)start
+    done: bool = False
+
+
+class MavsdkDrone:
+    """A PX4 drone behind the :class:`~adapters.protocol.Robot` interface, through MAVSDK."""
+
+    def __init__(self, config: MavsdkDroneConfig, clock: Clock, hub: MavsdkHub) -> None:
+        if hub.url != config.url:
+            raise AdapterConfigError(config.name, "url", f"the hub's URL {hub.url!r}, got {config.url!r}")
+        self._config = config
+        self._clock = clock
+        self._hub = hub
+        self._queue: asyncio.Queue[RobotUpdate] = asyncio.Queue()
+        self._tasks: list[asyncio.Task[None]] = []
+        self._plugins: list[Any] = []
+        self._connected = False
+        self._telemetry: Any = None
+        self._mission: Any = None
+        self._action: Any = None
+        self._link_up = True
+        self._last_heard = 0.0
+        self._last_report = -math.inf
+        self._lat = math.nan
+        self._lon = math.nan
+        self._battery = math.nan
+        self._armed = False
+        self._mode = ""
+        self._healthy = False
+        self._in_air = False
+        self._speed = 0.0
+        self._flight: _Flight | None = None
+        self._last_text = ""
+
+    # -- Robot protocol --------------------------------------------------------------------------
+
+    @property
+    def name(self) -> str:
+        return self._config.name
+
+    @property
+    def config(self) -> MavsdkDroneConfig:
+        return self._config
+
+    @property
+    def link_up(self) -> bool:
+        return self._link_up
+
+    async def connect(self) -> None:
+        """Find the vehicle on the hub's URL and start following its streams."""
+        if self._connected:
+            return
+        cfg = self._config
+        await self._hub.acquire(cfg.name, cfg.sysid)
+        try:
+            system = await self._hub.system(cfg.sysid, cfg.connect_timeout_s)
+            if system is None:
+                raise CommandRejectedError(
+                    cfg.name,
+                    "connect",
+                    "NO_SYSTEM",
+                    f"no autopilot with system id {cfg.sysid} on {cfg.url} within {cfg.connect_timeout_s} s",
+                )
+            self._start(system)
+        except BaseException:
+            await self._stop()
+            await self._hub.release(cfg.sysid)
+            raise
+        self._connected = True
+
+    async def close(self) -> None:
+        if not self._connected:
+            return
+        self._connected = False
+        await self._stop()
+        await self._hub.release(self._config.sysid)
+
+    async def updates(self) -> AsyncIterator[RobotUpdate]:
+        self._require_connected()
+        while True:
+            yield await self._queue.get()
+
+    async def follow(self, route: Route) -> None:
+        """Upload ``route`` as a mission, arm if needed, and start it."""
+        self._command("follow")
+        if not route.waypoints:
+            raise CommandRejectedError(self.name, "follow", "INVALID_ARGUMENT", "the route has no waypoints")
+        from mavsdk.plugins.action import ActionError
+        from mavsdk.plugins.mission_raw import MissionRawError
+
+        items, seqs = self._mission_items(route)
+        self._flight = None
+        self._last_text = ""
+        try:
+            await self._mission.upload_mission(items)
+        except MissionRawError as e:
+            raise CommandRejectedError(
+                self.name, "follow", e.result.name, "the vehicle refused the mission"
+            ) from e
+        flight = _Flight(route, seqs, len(items))
+        self._flight = flight
+        try:
+            if not self._armed:
+                await self._action.arm()
+            flight.expect_mission = True
+            await self._mission.start_mission()
+        except (ActionError, MissionRawError) as e:
+            self._flight = None
+            raise CommandRejectedError(self.name, "follow", e.result.name, _origin_of(e)) from e
+        log.info("%s: flying route %s (%d items)", self.name, route.id, len(items))
+
+    async def pause(self) -> None:
+        """Hold where it is; the mission stays loaded for :meth:`resume`."""
+        self._command("pause")
+        flight = self._flight
+        if flight is not None:
+            flight.expect_mission = False
+        try:
+            await self._call("pause", self._mission.pause_mission)
+        except CommandRejectedError:
+            if flight is not None:
+                flight.expect_mission = True
+            raise
+
+    async def resume(self) -> None:
+        """Continue the route from where it was paused."""
+        self._command("resume")
+        flight = self._flight
+        if flight is None or flight.done:
+            return
+        flight.active_seen = False
+        flight.expect_mission = True
+        try:
+            await self._call("resume", self._mission.start_mission)
+        except CommandRejectedError:
+            flight.expect_mission = False
+            raise
+
+    async def cancel(self) -> None:
+        """Hold where it is and forget the route."""
+        self._command("cancel")
+        self._flight = None
+        await self._call("cancel", self._action.hold)
+
+    async def return_home(self) -> None:
+        """Return to launch (and land there), forgetting the route."""
+        self._command("return_home")
+        self._flight = None
+        await self._call("return_home", self._action.return_to_launch)
+
+    # -- commands --------------------------------------------------------------------------------
+
+    def _require_connected(self) -> None:
+        if not self._connected:
+            raise NotConnectedError(self.name, "not connected: call await connect() first")
+
+    def _command(self, command: str) -> None:
+        self._require_connected()
+        if not self._link_up:
+            raise CommandRejectedError(self.name, command, "no_link", "no message from the vehicle")
+
+    async def _call(self, command: str, call: Callable[[], Awaitable[Any]]) -> None:
+        from mavsdk.plugins.action import ActionError
+        from mavsdk.plugins.mission_raw import MissionRawError
+
+        try:
+            await call()
+        except (ActionError, MissionRawError) as e:
+            raise CommandRejectedError(self.name, command, e.result.name, _origin_of(e)) from e
+
+    def _mission_items(self, route: Route) -> tuple[list[Any], tuple[int, ...]]:
+        """The raw mission for ``route`` and the mission seq of each of its waypoints."""
+        from mavsdk.plugins.mission_raw import MissionItem
+
+        cfg = self._config
+        nan = math.nan
+        items: list[Any] = []
+
+        def add(
+            command: int,
+            frame: int,
+            params: tuple[float, float, float, float],
+            lat: float,
+            lon: float,
+            z: float,
+        ) -> int:
+            seq = len(items)
+            x, y = (0, 0) if math.isnan(lat) else (round(lat * 1e7), round(lon * 1e7))
+            items.append(MissionItem(seq, frame, command, int(seq == 0), 1, *params, x, y, z, 0))
+            return seq
+
+        if not self._in_air:
+            add(
+                _CMD_NAV_TAKEOFF,
+                _FRAME_GLOBAL_RELATIVE_ALT_INT,
+                (0.0, 0.0, 0.0, nan),
+                self._lat,
+                self._lon,
+                cfg.altitude_m,
+            )
+        speed = cfg.speed or route.speed
+        if speed:
+            add(_CMD_DO_CHANGE_SPEED, _FRAME_MISSION, (_SPEED_TYPE_GROUND, speed, -1.0, 0.0), nan, nan, 0.0)
+        hover = route.hover_s or cfg.hover_s
+        seqs = []
+        for w in route.waypoints:
+            p = to_geodetic(cfg.origin, w.x, w.y)
+            hold = hover if w.target is not None else 0.0
+            params = (hold, _ACCEPTANCE_M, 0.0, nan)
+            seqs.append(
+                add(_CMD_NAV_WAYPOINT, _FRAME_GLOBAL_RELATIVE_ALT_INT, params, p.lat, p.lon, cfg.altitude_m)
+            )
+        if cfg.end == "rtl":
+            add(_CMD_NAV_RETURN_TO_LAUNCH, _FRAME_MISSION, (0.0, 0.0, 0.0, 0.0), nan, nan, 0.0)
+        return items, tuple(seqs)
+
+    # -- streams ---------------------------------------------------------------------------------
+
+    def _start(self, system: Any) -> None:
+        from mavsdk.asyncio.plugins.action import ActionAsync
+        from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
+        from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        self._telemetry = telemetry = TelemetryAsync(system)
+        self._mission = MissionRawAsync(system)
+        self._action = ActionAsync(system)
+        direct = MavlinkDirectAsync(system)
+        self._plugins = [telemetry, self._mission, self._action, direct]
+        self._link_up = True
+        self._last_heard = time.monotonic()
+        streams: list[tuple[str, AsyncIterator[Any], Callable[[Any], None]]] = [
+            ("position", telemetry.subscribe_position(), self._on_position),
+            ("battery", telemetry.subscribe_battery(), self._on_battery),
+            ("armed", telemetry.subscribe_armed(), self._on_armed),
+            ("mode", telemetry.subscribe_flight_mode(), self._on_flight_mode),
+            ("health", telemetry.subscribe_health_all_ok(), self._on_health),
+            ("in_air", telemetry.subscribe_in_air(), self._on_in_air),
+            ("velocity", telemetry.subscribe_velocity_ned(), self._on_velocity),
+            ("mavlink", direct.subscribe_message(""), self._on_mavlink),
+        ]
+        for label, stream, handler in streams:
+            self._tasks.append(
+                asyncio.create_task(self._follow_stream(stream, handler), name=f"{self.name}:{label}")
+            )
+        self._tasks.append(asyncio.create_task(self._watch_link(), name=f"{self.name}:link"))
+
+    async def _stop(self) -> None:
+        tasks, self._tasks = self._tasks, []
+        for task in tasks:
+            task.cancel()
+        for task in tasks:
+            with contextlib.suppress(asyncio.CancelledError):
+                try:
+                    await task
+                except Exception:
+                    log.exception("%s: stream task %s had failed", self.name, task.get_name())
+        plugins, self._plugins = self._plugins, []
+        for plugin in plugins:
+            plugin.destroy()
+        self._telemetry = self._mission = self._action = None
+        self._flight = None
+
+    async def _follow_stream(self, stream: AsyncIterator[Any], handler: Callable[[Any], None]) -> None:
+        async with contextlib.aclosing(stream):  # type: ignore[type-var]
+            async for value in stream:
+                handler(value)
+
+    async def _watch_link(self) -> None:
+        timeout = self._config.link_timeout_s
+        period = min(0.1, timeout / 4)
+        while True:
+            await asyncio.sleep(period)
+            if self._link_up and time.monotonic() - self._last_heard > timeout:
+                self._link_up = False
+                log.warning("%s: link lost (nothing heard for %.1f s)", self.name, timeout)
+                self._emit(LinkChanged(self.name, self._clock.now(), LinkState.LOST))
+
+    def _emit(self, update: RobotUpdate) -> None:
+        self._queue.put_nowait(update)
+
+    def _heard(self) -> None:
+        self._last_heard = time.monotonic()
+        if not self._link_up:
+            self._link_up = True
+            log.warning("%s: link up again", self.name)
+            self._emit(LinkChanged(self.name, self._clock.now(), LinkState.UP))
+
+    # telemetry
+
+    def _on_position(self, p: Any) -> None:
+        self._lat, self._lon = p.latitude_deg, p.longitude_deg
+        now = time.monotonic()
+        if now - self._last_report >= _TELEMETRY_PERIOD_S and self._link_up:
+            self._last_report = now
+            self._emit(self._telemetry_update())
+
+    def _telemetry_update(self) -> Telemetry:
+        x, y, _ = to_planning(self._config.origin, self._lat, self._lon)
+        return Telemetry(
+            robot=self.name,
+            at_s=self._clock.now(),
+            x=x,
+            y=y,
+            battery=0.0 if math.isnan(self._battery) else self._battery,
+            moving=self._speed > _MOVING_M_S,
+            armed=self._armed,
+            mode=self._mode,
+            healthy=self._healthy,
+        )
+
+    def _on_battery(self, b: Any) -> None:
+        if math.isfinite(b.remaining_percent):
+            self._battery = min(1.0, max(0.0, b.remaining_percent / 100.0))
+
+    def _on_armed(self, armed: bool) -> None:
+        self._armed = bool(armed)
+
+    def _on_flight_mode(self, mode: Any) -> None:
+        self._mode = str(getattr(mode, "name", mode)).lower()
+
+    def _on_health(self, ok: bool) -> None:
+        self._healthy = bool(ok)
+
+    def _on_in_air(self, in_air: bool) -> None:
+        self._in_air = bool(in_air)
+
+    def _on_velocity(self, v: Any) -> None:
+        self._speed = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s)
+
+    # mission progress, in the order the vehicle sent it
+
+    def _on_mavlink(self, msg: Any) -> None:
+        if msg.system_id != self._config.sysid or msg.component_id != AUTOPILOT_COMPONENT:
+            return
+        self._heard()
+        kind = msg.message_name
+        if kind not in ("HEARTBEAT", "MISSION_CURRENT", "MISSION_ITEM_REACHED", "STATUSTEXT"):
+            return
+        try:
+            fields = json.loads(msg.fields_json)
+        except ValueError:
+            log.warning("%s: unreadable %s: %r", self.name, kind, msg.fields_json)
+            return
+        if kind == "STATUSTEXT":
+            if int(fields.get("severity", 7)) <= _SEVERITY_WARNING:
+                self._last_text = str(fields.get("text", "")).rstrip("\x00")
+            return
+        flight = self._flight
+        if flight is None or flight.done:
+            return
+        if kind == "HEARTBEAT":
+            self._on_heartbeat(flight, int(fields.get("custom_mode", 0)))
+        elif kind == "MISSION_ITEM_REACHED":
+            seq = int(fields.get("seq", -1))
+            if seq in flight.seqs:
+                self._pass(flight, flight.seqs.index(seq) + 1)
+        else:
+            self._on_mission_current(flight, fields)
+
+    def _on_heartbeat(self, flight: _Flight, custom_mode: int) -> None:
+        main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+        in_mission = main == _PX4_AUTO and sub == _PX4_AUTO_MISSION
+        if in_mission:
+            if flight.expect_mission:
+                flight.active_seen = True
+        elif flight.expect_mission and flight.active_seen:
+            self._fail(flight)
+
+    def _on_mission_current(self, flight: _Flight, fields: Mapping[str, Any]) -> None:
+        if int(fields.get("total", -1)) != flight.total:
+            return  # from another mission than the one uploaded
+        seq, state = int(fields.get("seq", -1)), int(fields.get("mission_state", 0))
+        if state == _MISSION_STATE_ACTIVE and flight.expect_mission:
+            flight.active_seen = True
+        if not flight.active_seen:
+            return
+        if state == _MISSION_STATE_COMPLETE or seq > flight.seqs[-1]:
+            self._pass(flight, len(flight.seqs))
+            flight.done = True
+            self._flight = None
+            self._emit(RouteCompleted(self.name, flight.route.id, self._clock.now()))
+        else:
+            self._pass(flight, sum(1 for s in flight.seqs if s < seq))
+
+    def _pass(self, flight: _Flight, count: int) -> None:
+        """Mark the first ``count`` waypoints passed, reporting each target among them once."""
+        now = self._clock.now()
+        while flight.reported < count:
+            w = flight.route.waypoints[flight.reported]
+            flight.reported += 1
+            if w.target is not None:
+                self._emit(TargetReached(self.name, flight.route.id, w.target, now))
+
+    def _fail(self, flight: _Flight) -> None:
+        flight.done = True
+        self._flight = None
+        low = not math.isnan(self._battery) and self._battery <= _LOW_BATTERY
+        code = "battery" if low or "battery" in self._last_text.lower() else "aborted"
+        reason = self._last_text or f"the vehicle left mission mode ({self._mode or 'unknown'})"
+        log.warning("%s: route %s failed: %s", self.name, flight.route.id, reason)
+        self._emit(RouteFailed(self.name, flight.route.id, self._clock.now(), reason, code))
+
+
+def _origin_of(error: Any) -> str:
+    return f"{getattr(error, 'origin', 'the vehicle')} failed"
