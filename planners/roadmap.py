@@ -809,10 +809,22 @@ def _visibility_pairs(
     return np.concatenate(out) if out else np.zeros((0, 2), dtype=np.intp)
 
 
-def _redundant(n: int, cand: IntArray, length: FloatArray, valid: BoolArray, tol: float) -> BoolArray:
+def _optional_class(node_kind: U8Array) -> U8Array:
+    """0 for nodes every search uses; another value for each kind some searches leave out."""
+    out = np.zeros(node_kind.shape, dtype=np.uint8)
+    out[node_kind == NODE_TERRAIN] = 1
+    out[node_kind == NODE_CLEARANCE] = 2
+    return out
+
+
+def _redundant(
+    n: int, cand: IntArray, length: FloatArray, valid: BoolArray, tol: float, optional: U8Array
+) -> BoolArray:
     """Valid candidates that two strictly shorter valid candidates through another node
     replace at most ``tol`` (relative) longer. Replacements only use shorter candidates, so
     dropping them all at once keeps every pair within ``(1 + tol)`` per level of nesting.
+    A replacement may pass through an optional node (``optional`` > 0: one that some
+    searches leave out) only when an end of the candidate is of the same optional class.
     """
     red = np.zeros(cand.shape[0], dtype=bool)
     vi = np.nonzero(valid)[0]
@@ -842,7 +854,9 @@ def _redundant(n: int, cand: IntArray, length: FloatArray, valid: BoolArray, tol
     found = (key[pos] == q) & (w != v[e])
     lwv = np.where(found, dl[pos], np.inf)
     le = ln[e]
-    hit = found & (luw < le) & (lwv < le) & (luw + lwv <= (1.0 + tol) * le)
+    ow = optional[w]
+    usable = (ow == 0) | (ow == optional[a[e]]) | (ow == optional[b[e]])
+    hit = found & usable & (luw < le) & (lwv < le) & (luw + lwv <= (1.0 + tol) * le)
     red[vi[np.unique(e[hit])]] = True
     return red
 
@@ -997,7 +1011,9 @@ def _build_corner_graph(
     kind = np.full(cand.shape[0], CANDIDATE_VISIBLE, np.uint8)
     valid = _check_segments(f, nodes_u[cand[:, 0]], nodes_u[cand[:, 1]])
     length = np.hypot(*(nodes_u[cand[:, 1]] - nodes_u[cand[:, 0]]).T) * res
-    redundant = _redundant(nodes_u.shape[0], cand, length, valid, params.prune_tolerance)
+    redundant = _redundant(
+        nodes_u.shape[0], cand, length, valid, params.prune_tolerance, _optional_class(node_kind)
+    )
     g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant)
     safe = grid.distance >= s
     return _assemble(grid, params, f, safe, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
@@ -1689,7 +1705,9 @@ def update_roadmap(roadmap: Roadmap, grid: SemanticGrid, changed_cells: npt.Arra
         np.zeros_like(valid),
     )
     if not params.uses_lattice:
-        g.redundant = _redundant(nodes_u.shape[0], g.cand, g.length, valid, params.prune_tolerance)
+        g.redundant = _redundant(
+            nodes_u.shape[0], g.cand, g.length, valid, params.prune_tolerance, _optional_class(g.node_kind)
+        )
     return _assemble(
         grid,
         params,
