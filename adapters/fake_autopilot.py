@@ -148,7 +148,7 @@ class Px4Mode(Enum):
 class FaultKind(StrEnum):
     LINK_LOSS = "link_loss"  # silent both ways, for DURATION or for good; flight goes on
     FAILED_LEG = "failed_leg"  # the current (or next) mission item fails: the mission aborts and it holds
-    FLAT_BATTERY = "flat_battery"  # the battery drops to critical: the mission aborts and it lands
+    FLAT_BATTERY = "flat_battery"  # in flight, the battery drops to critical: the mission aborts, it lands
     BATTERY_SAG = "battery_sag"  # the battery drops by a large step
     ARMING_REFUSED = "arming_refused"  # ARM commands are denied, for DURATION or for good
 
@@ -551,12 +551,13 @@ class Autopilot:
         self.wall0 = time.monotonic()
         self.upload: _Upload | None = None
         self.gcs: tuple[int, int] = (255, 190)
+        # Sent in this order each period: health and home go out just before the heartbeat.
         self.intervals: dict[int, float] = {
-            MSG_HEARTBEAT: 0.5,
             MSG_SYS_STATUS: 0.5,
+            MSG_HOME_POSITION: 0.5,
+            MSG_HEARTBEAT: 0.5,
             MSG_BATTERY_STATUS: 0.5,
             MSG_EXTENDED_SYS_STATE: 0.5,
-            MSG_HOME_POSITION: 1.0,
             MSG_GLOBAL_POSITION_INT: 0.1,
             MSG_MISSION_CURRENT: 0.5,
         }
@@ -916,8 +917,9 @@ class Autopilot:
                     text = f"Mission item {v.current} failed"
                     v.abort_mission(Px4Mode.AUTO_LOITER, MAV_SEVERITY_CRITICAL, text)
             elif f.kind is FaultKind.FLAT_BATTERY:
-                self.fired.add(i)
-                v.battery = min(v.battery, CRITICAL_BATTERY * 0.5)
+                if v.armed and v.in_air:  # a battery that fails on the ground fails the next flight
+                    self.fired.add(i)
+                    v.battery = min(v.battery, CRITICAL_BATTERY * 0.5)
             elif f.kind is FaultKind.BATTERY_SAG:
                 self.fired.add(i)
                 v.battery = max(0.0, v.battery - BATTERY_SAG_STEP)

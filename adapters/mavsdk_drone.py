@@ -61,6 +61,7 @@ _PX4_AUTO, _PX4_AUTO_MISSION = 4, 4
 _ACCEPTANCE_M = 0.5
 _TELEMETRY_PERIOD_S = 0.2  # wall seconds between Telemetry updates at most
 _MOVING_M_S = 0.2
+_HEALTH_SETTLE_S = 1.5  # wall seconds after connect before a vehicle reported not healthy is believed
 _LOW_BATTERY = 0.15  # an abort with less charge than this is put down to the battery
 
 
@@ -250,7 +251,7 @@ class MavsdkHub:
         try:
             await mavsdk.add_any_connection(self._url)
         except BaseException:
-            await asyncio.get_running_loop().run_in_executor(None, mavsdk.destroy)
+            mavsdk.destroy()
             raise
         self._mavsdk = mavsdk
         log.info("mavsdk listening on %s", self._url)
@@ -262,7 +263,7 @@ class MavsdkHub:
                 return
             self._users -= 1
             if self._users == 0:
-                await self._destroy()
+                self._destroy()
 
     async def system(self, sysid: int, timeout_s: float) -> Any:
         """The vehicle with system id ``sysid`` and an autopilot, once discovered; None on timeout."""
@@ -283,12 +284,14 @@ class MavsdkHub:
         async with self._lock:
             self._claimed.clear()
             self._users = 0
-            await self._destroy()
+            self._destroy()
 
-    async def _destroy(self) -> None:
+    def _destroy(self) -> None:
         mavsdk, self._mavsdk = self._mavsdk, None
         if mavsdk is not None:
-            await asyncio.get_running_loop().run_in_executor(None, mavsdk.destroy)
+            # On the loop's thread: the systems it releases are also released by the garbage
+            # collector here, and the two must not run at once.
+            mavsdk.destroy()
             log.info("mavsdk on %s closed", self._url)
 
 
@@ -332,7 +335,8 @@ class MavsdkDrone:
         self._battery = math.nan
         self._armed = False
         self._mode = ""
-        self._healthy = False
+        self._healthy: bool | None = None  # None until first heard
+        self._health_settles_at = 0.0
         self._in_air = False
         self._speed = 0.0
         self._flight: _Flight | None = None
@@ -535,6 +539,7 @@ class MavsdkDrone:
         self._plugins = [telemetry, self._mission, self._action, direct]
         self._link_up = True
         self._last_heard = time.monotonic()
+        self._health_settles_at = self._last_heard + _HEALTH_SETTLE_S
         streams: list[tuple[str, AsyncIterator[Any], Callable[[Any], None]]] = [
             ("position", telemetry.subscribe_position(), self._on_position),
             ("battery", telemetry.subscribe_battery(), self._on_battery),
@@ -597,7 +602,11 @@ class MavsdkDrone:
     def _on_position(self, p: Any) -> None:
         self._lat, self._lon = p.latitude_deg, p.longitude_deg
         now = time.monotonic()
-        if now - self._last_report >= _TELEMETRY_PERIOD_S and self._link_up:
+        # MAVSDK's health combines SYS_STATUS and HOME_POSITION, which arrive apart: a first
+        # "not ok" is believed only once both have had time to arrive.
+        settled = self._healthy or (self._healthy is not None and now >= self._health_settles_at)
+        known = not math.isnan(self._battery) and self._mode != "" and settled
+        if known and self._link_up and now - self._last_report >= _TELEMETRY_PERIOD_S:
             self._last_report = now
             self._emit(self._telemetry_update())
 
@@ -608,11 +617,11 @@ class MavsdkDrone:
             at_s=self._clock.now(),
             x=x,
             y=y,
-            battery=0.0 if math.isnan(self._battery) else self._battery,
+            battery=self._battery,
             moving=self._speed > _MOVING_M_S,
             armed=self._armed,
             mode=self._mode,
-            healthy=self._healthy,
+            healthy=bool(self._healthy),
         )
 
     def _on_battery(self, b: Any) -> None:
