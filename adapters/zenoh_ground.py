@@ -82,6 +82,7 @@ class ZenohGroundConfig:
     frame_id: str = "map"
     link_timeout_s: float = 3.0
     goal_timeout_s: float = 5.0
+    connect_timeout_s: float = 5.0  # wall seconds connect() waits for the first odometry
     home: tuple[float, float] | None = None
     behavior_tree: str = ""
     telemetry_period_s: float = 0.5  # mission seconds between Telemetry updates
@@ -100,7 +101,13 @@ class ZenohGroundConfig:
             raise ValueError(f"{self.name}: distro must be one of {list(DISTROS)}, got {self.distro!r}")
         if not self.frame_id:
             raise ValueError(f"{self.name}: frame_id must not be empty")
-        for label in ("link_timeout_s", "goal_timeout_s", "telemetry_period_s", "result_poll_s"):
+        for label in (
+            "link_timeout_s",
+            "goal_timeout_s",
+            "connect_timeout_s",
+            "telemetry_period_s",
+            "result_poll_s",
+        ):
             value = getattr(self, label)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{self.name}: {label} must be a positive number of seconds, got {value}")
@@ -109,7 +116,18 @@ class ZenohGroundConfig:
 
 
 _TABLE_KEYS = frozenset(
-    {"namespace", "connect", "listen", "distro", "frame_id", "link_timeout_s", "goal_timeout_s", "home"}
+    {
+        "namespace",
+        "connect",
+        "listen",
+        "distro",
+        "frame_id",
+        "link_timeout_s",
+        "goal_timeout_s",
+        "connect_timeout_s",
+        "home",
+        "behavior_tree",
+    }
 )
 
 
@@ -160,6 +178,9 @@ def zenoh_config_from_table(name: str, table: Mapping[str, Any], where: str) -> 
     distro = text("distro", "humble")
     if distro not in DISTROS:
         raise bad("distro", f"one of {list(DISTROS)}", distro)
+    behavior_tree = table.get("behavior_tree", "")
+    if not isinstance(behavior_tree, str):
+        raise bad("behavior_tree", "a behaviour tree file or ID (a string)", behavior_tree)
     home_raw = table.get("home")
     home: tuple[float, float] | None = None
     if home_raw is not None:
@@ -181,7 +202,9 @@ def zenoh_config_from_table(name: str, table: Mapping[str, Any], where: str) -> 
         frame_id=text("frame_id", "map"),
         link_timeout_s=seconds("link_timeout_s", 3.0),
         goal_timeout_s=seconds("goal_timeout_s", 5.0),
+        connect_timeout_s=seconds("connect_timeout_s", 5.0),
         home=home,
+        behavior_tree=behavior_tree,
     )
 
 
@@ -279,7 +302,7 @@ class ZenohSession:
         await asyncio.get_running_loop().run_in_executor(None, undeclare_all)
 
     async def query(self, key: str, payload: bytes, timeout_s: float) -> bytes | None:
-        """The first reply's payload, or None when nothing answered within ``timeout_s`` seconds.
+        """The first reply's payload, or None when nothing answered within ``timeout_s`` wall seconds.
 
         Raises :class:`ZenohQueryError` when the queryable replies with an error.
         """
@@ -303,9 +326,9 @@ class ZenohSession:
                     loop.call_soon_threadsafe(settle, ok.payload.to_bytes())
                 else:
                     err = reply.err
-                    loop.call_soon_threadsafe(
-                        settle, None, b"error" if err is None else err.payload.to_bytes()
-                    )
+                    message = b"error" if err is None else err.payload.to_bytes()
+                    # Zenoh ends an unanswered query with an error reply that says "Timeout".
+                    loop.call_soon_threadsafe(settle, None, None if message == b"Timeout" else message)
 
         def on_final() -> None:
             with contextlib.suppress(RuntimeError):
@@ -401,7 +424,7 @@ class ZenohGroundRobot:
         return self._link
 
     async def connect(self) -> None:
-        """Join the Zenoh network and wait (up to ``link_timeout_s``) for the first odometry.
+        """Join the Zenoh network and wait (up to ``connect_timeout_s``) for the first odometry.
 
         A robot that stays silent is reported with ``LinkChanged(LOST)``; connect() still
         returns, and commands are refused with code ``no_link`` until it reports.
@@ -422,7 +445,7 @@ class ZenohGroundRobot:
             self._connected = True
             self._spawn(self._watch_link(), "link")
             with contextlib.suppress(TimeoutError):
-                async with asyncio.timeout(self._config.link_timeout_s):
+                async with asyncio.timeout(self._config.connect_timeout_s):
                     await self._first_odom.wait()
         except BaseException:
             await self.close()
