@@ -119,12 +119,28 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "an optional :DURATION ends it",
     )
     p.add_argument("--time-limit", type=_positive, default=2.0, help="solver time limit of the first plan, s")
+    p.add_argument(
+        "--drones",
+        choices=["sim", "mavlink"],
+        default="sim",
+        help="sim: in-process drones (default); mavlink: fake PX4 autopilot processes over MAVLink "
+        "on loopback UDP, flown through MAVSDK",
+    )
+    p.add_argument(
+        "--ground",
+        choices=["sim", "zenoh"],
+        default="sim",
+        help="sim: in-process ground robots (default); zenoh: fake Nav2 robot processes over Zenoh "
+        "on loopback TCP",
+    )
     p.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out)")
     p.set_defaults(run=_run_demo)
 
 
 def _run_demo(args: argparse.Namespace) -> int:
     import asyncio
+
+    from adapters.sitl import SitlError
 
     from .config import ConfigError
     from .demo import demo_succeeded, quiet_logs, run_demo
@@ -138,9 +154,11 @@ def _run_demo(args: argparse.Namespace) -> int:
                 injections=args.inject,
                 out=args.out,
                 time_limit_s=args.time_limit,
+                drones=args.drones,
+                ground=args.ground,
             )
         )
-    except ConfigError as e:
+    except (ConfigError, SitlError) as e:
         print(f"choral demo: error: {e}", file=sys.stderr)
         return 2
     return 0 if demo_succeeded(report) else 1
@@ -241,6 +259,24 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.set_defaults(run=_run_bench)
 
 
+def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    p = sub.add_parser(
+        "sim",
+        help="run a SITL-style fake robot that speaks a real protocol on loopback",
+        description="Run a fake robot process: a PX4-flavoured MAVLink autopilot (drone) or a Nav2 "
+        "robot over Zenoh (ground). It prints READY once serving and stops on SIGTERM or SIGINT.",
+    )
+    kinds = p.add_subparsers(dest="kind", required=True, metavar="KIND")
+    drone = kinds.add_parser("drone", help="fake PX4 autopilot over MAVLink (UDP)")
+    ground = kinds.add_parser("ground", help="fake Nav2 ground robot over Zenoh (TCP)")
+    from adapters import fake_autopilot, fake_ground
+
+    fake_autopilot.add_arguments(drone)
+    drone.set_defaults(run=fake_autopilot.run)
+    fake_ground.add_arguments(ground)
+    ground.set_defaults(run=fake_ground.run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="choral", description="CHORAL heterogeneous inspection missions")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -249,6 +285,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_daemon(sub)
     _add_ctl(sub)
     _add_bench(sub)
+    _add_sim(sub)
     return parser
 
 

@@ -19,11 +19,22 @@ class ConfigError(Exception):
     """A configuration or mission file is invalid."""
 
 
+#: Robot adapters: in-process simulation, PX4 drones through MAVSDK, Nav2 robots over Zenoh.
+ADAPTERS = ("sim", "mavsdk", "zenoh")
+
+
 @dataclass(frozen=True, slots=True)
 class RobotConfig:
+    """A robot: its planning model, the adapter that drives it and that adapter's settings.
+
+    ``link`` is the adapter's own validated settings (``MavsdkDroneConfig`` for ``mavsdk``,
+    ``ZenohGroundConfig`` for ``zenoh``, ``None`` for ``sim``); ``faults`` are for ``sim``.
+    """
+
     spec: RobotSpec
     adapter: str = "sim"
     faults: tuple[Fault, ...] = ()
+    link: Any = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,6 +120,32 @@ def parse_fault(text: str) -> Fault:
         raise ConfigError(f"fault {text!r}: {e}") from None
 
 
+def _adapter_link(adapter: str, name: str, raw: dict[str, Any], where: str, origin: Any) -> Any:
+    """The adapter's settings from the robot's ``[robots.<adapter>]`` table, validated."""
+    from adapters.errors import AdapterConfigError
+
+    others = [a for a in ADAPTERS if a != adapter and a in raw]
+    if others:
+        raise ConfigError(f"{where}.{others[0]} configures adapter {others[0]!r}, but adapter is {adapter!r}")
+    if adapter == "sim":
+        return None
+    table = raw.get(adapter, {})
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where}.{adapter} must be a table")
+    try:
+        if adapter == "mavsdk":
+            from adapters.mavsdk_drone import mavsdk_config_from_table
+
+            if "origin" not in table and origin is not None:
+                table = {**table, "origin": origin}
+            return mavsdk_config_from_table(name, table, f"{where}.mavsdk")
+        from adapters.zenoh_ground import zenoh_config_from_table
+
+        return zenoh_config_from_table(name, table, f"{where}.zenoh")
+    except AdapterConfigError as e:
+        raise ConfigError(str(e)) from None
+
+
 def daemon_config_from_dict(doc: dict[str, Any], source: str, base: Path) -> DaemonConfig:
     try:
         daemon = doc.get("daemon", {})
@@ -137,18 +174,24 @@ def daemon_config_from_dict(doc: dict[str, Any], source: str, base: Path) -> Dae
         for i, raw in enumerate(raw_robots):
             if not isinstance(raw, dict):
                 raise ConfigError(f"robots[{i}] must be a table")
-            planning = {k: v for k, v in raw.items() if k not in ("adapter", "faults")}
+            planning = {k: v for k, v in raw.items() if k not in ("adapter", "faults", *ADAPTERS)}
             try:
                 (spec,) = team_from_dict({"robots": [planning]}, f"robots[{i}]").robots
             except TeamError as e:
                 raise ConfigError(str(e).replace("robots[0]", f"robots[{i}]", 1)) from None
             adapter = raw.get("adapter", "sim")
-            if adapter != "sim":
-                raise ConfigError(f"robots[{i}].adapter must be 'sim' (built in so far), got {adapter!r}")
+            if adapter not in ADAPTERS:
+                raise ConfigError(f"robots[{i}].adapter must be one of {list(ADAPTERS)}, got {adapter!r}")
+            link = _adapter_link(adapter, spec.name, raw, f"robots[{i}]", daemon.get("origin"))
             faults_raw = raw.get("faults", [])
             if not isinstance(faults_raw, list) or not all(isinstance(f, str) for f in faults_raw):
                 raise ConfigError(f"robots[{i}].faults must be a list of 'KIND:SECONDS[:DURATION]' strings")
-            robots.append(RobotConfig(spec, adapter, tuple(parse_fault(f) for f in faults_raw)))
+            if faults_raw and adapter != "sim":
+                raise ConfigError(
+                    f"robots[{i}].faults: injected faults are for the 'sim' adapter; a fake robot "
+                    "process takes them as --fault"
+                )
+            robots.append(RobotConfig(spec, adapter, tuple(parse_fault(f) for f in faults_raw), link))
         names = [r.spec.name for r in robots]
         if len(set(names)) != len(names):
             raise ConfigError(f"robot names must be unique, got {names}")

@@ -22,11 +22,35 @@ from .service import Service
 log = structlog.get_logger("choral.daemon")
 
 
-def make_adapter(robot: RobotConfig, clock: Clock, default_start: tuple[float, float]) -> Robot:
-    if robot.adapter != "sim":
-        raise ValueError(f"robot {robot.spec.name}: unknown adapter {robot.adapter!r}")
-    spec = SimRobotSpec(name=robot.spec.name, start=robot.spec.start or default_start, speed=robot.spec.speed)
-    return SimulatedRobot(spec, clock, robot.faults)
+def make_adapters(
+    robots: Sequence[RobotConfig], clock: Clock, default_start: tuple[float, float]
+) -> list[Robot]:
+    """One adapter per robot; drones on one MAVSDK URL share its hub, ground robots with the
+    same Zenoh endpoints share one session. Nothing is connected here."""
+    hubs: dict[str, Any] = {}
+    sessions: dict[tuple[tuple[str, ...], tuple[str, ...]], Any] = {}
+    out: list[Robot] = []
+    for robot in robots:
+        if robot.adapter == "sim":
+            start = robot.spec.start or default_start
+            spec = SimRobotSpec(name=robot.spec.name, start=start, speed=robot.spec.speed)
+            out.append(SimulatedRobot(spec, clock, robot.faults))
+        elif robot.adapter == "mavsdk":
+            from adapters.mavsdk_drone import MavsdkDrone, MavsdkHub
+
+            link = robot.link
+            hub = hubs.setdefault(link.url, MavsdkHub(link.url))
+            out.append(MavsdkDrone(link, clock, hub))
+        elif robot.adapter == "zenoh":
+            from adapters.zenoh_ground import ZenohGroundRobot, ZenohSession
+
+            link = robot.link
+            key = (tuple(link.connect), tuple(link.listen))
+            session = sessions.setdefault(key, ZenohSession(connect=link.connect, listen=link.listen))
+            out.append(ZenohGroundRobot(link, clock, session))
+        else:
+            raise ValueError(f"robot {robot.spec.name}: unknown adapter {robot.adapter!r}")
+    return out
 
 
 class Daemon(Service):
@@ -47,7 +71,7 @@ class Daemon(Service):
         self.clock = clock or ScaledClock(config.time_scale)
         self.journal = Journal(config.state_dir / "journal.sqlite3")
         if adapters is None:
-            adapters = [make_adapter(r, self.clock, default_start) for r in config.robots]
+            adapters = make_adapters(config.robots, self.clock, default_start)
         self.fleet = Fleet([FleetMember(a, r.spec) for a, r in zip(adapters, config.robots, strict=True)])
         self.mission: MissionRunner | None = None
         self.planner = PlanWorker()

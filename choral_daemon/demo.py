@@ -14,13 +14,15 @@ from typing import Any, TextIO
 import numpy as np
 import structlog
 
+from adapters.sim import Fault
 from planners.grid import CellKind
 from planners.scenarios import scenario
 
-from .config import ConfigError, DaemonConfig, MissionSpec, RobotConfig, parse_fault
+from .config import ConfigError, DaemonConfig, MissionSpec, parse_fault
 from .daemon import Daemon
 from .journal import EventRecord
 from .phases import MissionPhase, ReplanPolicy
+from .sitl_fleet import sitl_fleet
 
 
 def parse_injection(text: str, robots: Sequence[str]) -> tuple[str, str]:
@@ -149,51 +151,58 @@ async def run_demo(
     injections: Sequence[str],
     out: Path,
     time_limit_s: float,
+    drones: str = "sim",
+    ground: str = "sim",
     stream: TextIO = sys.stdout,
 ) -> dict[str, Any]:
     sc = scenario(scenario_name)
     names = [r.name for r in sc.team.robots]
-    faults: dict[str, list[Any]] = {n: [] for n in names}
+    faults: dict[str, list[Fault]] = {n: [] for n in names}
     for text in injections:
         robot, fault = parse_injection(text, names)
         faults[robot].append(parse_fault(fault))
     depot = sc.grid.depot or (0.0, 0.0)
+    fleet = sitl_fleet(
+        sc.team.robots, faults, default_start=depot, time_scale=time_scale, drones=drones, ground=ground
+    )
     with tempfile.TemporaryDirectory(prefix="choral-demo-") as state:
-        config = DaemonConfig(
-            socket=Path(state) / "choral.sock",
-            state_dir=Path(state),
-            time_scale=time_scale,
-            robots=tuple(RobotConfig(r, "sim", tuple(faults[r.name])) for r in sc.team.robots),
-            policy=ReplanPolicy(lost_after_s=5.0, replan_time_limit_s=1.0),
-            source="choral demo",
-        )
-        daemon = Daemon(config, default_start=depot)
-        progress = Progress(0, stream)  # the total is known once the map is loaded
-        replans: list[tuple[float, dict[str, tuple[float, float]]]] = []
-        async with daemon:
-            spec = MissionSpec(
-                name=f"demo-{scenario_name}",
-                scenario=scenario_name,
-                safety_distance=sc.safety_distance,
-                time_limit_s=time_limit_s,
+        async with fleet as robot_configs:
+            config = DaemonConfig(
+                socket=Path(state) / "choral.sock",
+                state_dir=Path(state),
+                time_scale=time_scale,
+                robots=robot_configs,
+                policy=ReplanPolicy(lost_after_s=5.0, replan_time_limit_s=1.0),
+                source="choral demo",
             )
-            t0 = time.monotonic()
-            await daemon.submit(spec)
-            runner = daemon.running("demo")
+            daemon = Daemon(config, default_start=depot)
+            progress = Progress(0, stream)  # the total is known once the map is loaded
+            replans: list[tuple[float, dict[str, tuple[float, float]]]] = []
+            async with daemon:
+                spec = MissionSpec(
+                    name=f"demo-{scenario_name}",
+                    scenario=scenario_name,
+                    safety_distance=sc.safety_distance,
+                    time_limit_s=time_limit_s,
+                )
+                t0 = time.monotonic()
+                await daemon.submit(spec)
+                runner = daemon.running("demo")
 
-            def on_event(e: EventRecord) -> None:
-                if e.type == "plan" and e.data.get("seq", 1) > 1:
-                    replans.append((e.at_s, {n: r.position for n, r in runner.robots.items() if r.available}))
-                if e.type == "phase" and e.data["phase"] == "MAP":
-                    progress.total = int(e.data["targets"])
-                progress(e)
+                def on_event(e: EventRecord) -> None:
+                    if e.type == "plan" and e.data.get("seq", 1) > 1:
+                        at = {n: r.position for n, r in runner.robots.items() if r.available}
+                        replans.append((e.at_s, at))
+                    if e.type == "phase" and e.data["phase"] == "MAP":
+                        progress.total = int(e.data["targets"])
+                    progress(e)
 
-            daemon.subscribe(on_event)
-            await runner.finished.wait()
-            wall = time.monotonic() - t0
-            report = daemon.status()
-            plans = [doc for _, _, doc in daemon.journal.plans(runner.mission_id)]
-            tracks = {n: r.track for n, r in runner.robots.items()}
+                daemon.subscribe(on_event)
+                await runner.finished.wait()
+                wall = time.monotonic() - t0
+                report = daemon.status()
+                plans = [doc for _, _, doc in daemon.journal.plans(runner.mission_id)]
+                tracks = {n: r.track for n, r in runner.robots.items()}
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
         render_mission(report, plans, tracks, replans, scenario_name, out / "mission.png")

@@ -41,3 +41,52 @@ def test_normalised_mission_spec(tmp_path: Path) -> None:
     path = tmp_path / "mission.toml"
     path.write_text('name = "m"\nscenario = "orchard"\nsafety_scale = "normalised"\n')
     assert load_mission(path).safety_scale == "normalised"
+
+
+ZENOH_ROBOT = """
+[daemon]
+socket = "s.sock"
+state_dir = "state"
+
+[[robots]]
+name = "ugv1"
+platform = "ground"
+speed = 0.5
+adapter = "zenoh"
+{extra}
+"""
+
+
+def test_zenoh_robot_settings_are_validated_at_load(tmp_path: Path) -> None:
+    path = tmp_path / "choral.toml"
+    path.write_text(ZENOH_ROBOT.format(extra='zenoh = { connect = ["tcp/127.0.0.1:7447"], distro = "jazzy" }'))
+    (robot,) = load_daemon_config(path).robots
+    assert robot.adapter == "zenoh"
+    assert robot.link.namespace == "ugv1" and robot.link.connect == ("tcp/127.0.0.1:7447",)
+    assert robot.link.distro == "jazzy"
+
+
+@pytest.mark.parametrize(
+    ("extra", "message"),
+    [
+        ('zenoh = { connect = ["127.0.0.1:7447"] }', "robots[0].zenoh.connect"),
+        ('zenoh = { connect = ["tcp/127.0.0.1:7447"], distro = "kilted" }', "robots[0].zenoh.distro"),
+        ("zenoh = {}", "robots[0].zenoh.connect"),
+        ('zenoh = { connect = ["tcp/127.0.0.1:7447"] }\nfaults = ["stuck:5"]', "robots[0].faults"),
+        ('mavsdk = { url = "udpin://127.0.0.1:14540" }', "robots[0].mavsdk configures adapter 'mavsdk'"),
+        ('zenoh = "tcp/127.0.0.1:7447"', "robots[0].zenoh must be a table"),
+    ],
+)
+def test_bad_zenoh_robot_names_the_field(tmp_path: Path, extra: str, message: str) -> None:
+    path = tmp_path / "choral.toml"
+    path.write_text(ZENOH_ROBOT.format(extra=extra))
+    with pytest.raises(ConfigError) as err:
+        load_daemon_config(path)
+    assert str(path) in str(err.value) and message in str(err.value)
+
+
+def test_unknown_adapter_lists_the_known_ones(tmp_path: Path) -> None:
+    path = tmp_path / "choral.toml"
+    path.write_text(ZENOH_ROBOT.replace('adapter = "zenoh"', 'adapter = "ros1"').format(extra=""))
+    with pytest.raises(ConfigError, match=r"robots\[0\]\.adapter must be one of \['sim', 'mavsdk', 'zenoh'\]"):
+        load_daemon_config(path)

@@ -1,0 +1,113 @@
+"""A team of fake robot processes on loopback, and the daemon's robot configs that reach them.
+
+Drones can fly as PX4-style fake autopilots over MAVLink (all on one UDP port, one sysid
+each, reached through one MAVSDK instance), ground robots as Nav2-style fakes over Zenoh
+(each listening on its own TCP port; the daemon's one Zenoh session connects to all).
+Robots of the other kinds stay in-process simulations.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import socket
+from collections.abc import AsyncIterator, Mapping, Sequence
+from dataclasses import replace
+
+from adapters.sim import Fault
+from adapters.sitl import SitlProcess, free_port
+from planners.team import Platform, RobotSpec
+
+from .config import RobotConfig
+
+DRONE_LINKS = ("sim", "mavlink")
+GROUND_LINKS = ("sim", "zenoh")
+#: The planning frame's geodetic origin for the demo (PX4 SITL's default home).
+DEMO_ORIGIN = (47.397742, 8.545594, 488.0)
+DEMO_ALTITUDE_M = 3.0
+
+
+def _fault_args(faults: Sequence[Fault]) -> list[str]:
+    out: list[str] = []
+    for f in faults:
+        text = f"{f.kind.value}:{f.at_s:g}" + ("" if f.duration_s is None else f":{f.duration_s:g}")
+        out += ["--fault", text]
+    return out
+
+
+@contextlib.asynccontextmanager
+async def sitl_fleet(
+    robots: Sequence[RobotSpec],
+    faults: Mapping[str, Sequence[Fault]],
+    *,
+    default_start: tuple[float, float],
+    time_scale: float,
+    drones: str = "sim",
+    ground: str = "sim",
+) -> AsyncIterator[tuple[RobotConfig, ...]]:
+    """Start the fake processes the choice of links needs; yield the robots' configs; stop them."""
+    if drones not in DRONE_LINKS:
+        raise ValueError(f"drones must be one of {DRONE_LINKS}, got {drones!r}")
+    if ground not in GROUND_LINKS:
+        raise ValueError(f"ground must be one of {GROUND_LINKS}, got {ground!r}")
+    from adapters.geo import GeoOrigin, to_geodetic
+
+    origin = GeoOrigin(*DEMO_ORIGIN)
+    udp_port = free_port() if drones == "mavlink" else 0
+    processes: list[SitlProcess] = []
+    configs: list[RobotConfig] = []
+    zenoh_robots: list[tuple[int, RobotSpec, str]] = []
+    sysid = 0
+    for spec in robots:
+        start = spec.start or default_start
+        spec = replace(spec, start=start)
+        own = tuple(faults.get(spec.name, ()))
+        if spec.platform is Platform.AERIAL and drones == "mavlink":
+            from adapters.mavsdk_drone import MavsdkDroneConfig
+
+            sysid += 1
+            home = to_geodetic(origin, *start)
+            args = [
+                "--mavlink", f"udpout:127.0.0.1:{udp_port}",
+                "--sysid", str(sysid),
+                "--home", f"{home.lat:.9f},{home.lon:.9f},{home.alt:.3f}",
+                "--speed", f"{spec.speed:g}",
+                "--time-scale", f"{time_scale:g}",
+                *_fault_args(own),
+            ]  # fmt: skip
+            processes.append(SitlProcess("adapters.fake_autopilot", args))
+            link = MavsdkDroneConfig(
+                name=spec.name,
+                url=f"udpin://127.0.0.1:{udp_port}",
+                sysid=sysid,
+                origin=origin,
+                altitude_m=DEMO_ALTITUDE_M,
+            )
+            configs.append(RobotConfig(spec, "mavsdk", (), link))
+        elif spec.platform is Platform.GROUND and ground == "zenoh":
+            endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+            args = [
+                "--zenoh", endpoint,
+                "--namespace", spec.name,
+                "--start", f"{start[0]:g},{start[1]:g}",
+                "--speed", f"{spec.speed:g}",
+                "--time-scale", f"{time_scale:g}",
+                *_fault_args(own),
+            ]  # fmt: skip
+            processes.append(SitlProcess("adapters.fake_ground", args))
+            zenoh_robots.append((len(configs), spec, endpoint))
+            configs.append(RobotConfig(spec))  # replaced below, once every endpoint is known
+        else:
+            configs.append(RobotConfig(spec, "sim", own))
+    if zenoh_robots:
+        from adapters.zenoh_ground import ZenohGroundConfig
+
+        endpoints = tuple(e for _, _, e in zenoh_robots)
+        for i, spec, _ in zenoh_robots:
+            configs[i] = RobotConfig(spec, "zenoh", (), ZenohGroundConfig(spec.name, spec.name, endpoints))
+    try:
+        for p in processes:
+            await p.start()
+        yield tuple(configs)
+    finally:
+        for p in processes:
+            await p.stop()
