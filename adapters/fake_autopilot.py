@@ -553,13 +553,13 @@ class Autopilot:
         self.gcs: tuple[int, int] = (255, 190)
         # Sent in this order each period: health and home go out just before the heartbeat.
         self.intervals: dict[int, float] = {
-            MSG_SYS_STATUS: 0.5,
-            MSG_HOME_POSITION: 0.5,
-            MSG_HEARTBEAT: 0.5,
-            MSG_BATTERY_STATUS: 0.5,
-            MSG_EXTENDED_SYS_STATE: 0.5,
-            MSG_GLOBAL_POSITION_INT: 0.1,
-            MSG_MISSION_CURRENT: 0.5,
+            MSG_SYS_STATUS: 0.25,
+            MSG_HOME_POSITION: 0.25,
+            MSG_HEARTBEAT: 0.25,
+            MSG_BATTERY_STATUS: 0.25,
+            MSG_EXTENDED_SYS_STATE: 0.25,
+            MSG_GLOBAL_POSITION_INT: 0.05,
+            MSG_MISSION_CURRENT: 0.25,
         }
         self.next_send: dict[int, float] = {}
         self.silent = False
@@ -818,6 +818,10 @@ class Autopilot:
             return MAV_RESULT_DENIED
         v.armed = True
         return MAV_RESULT_ACCEPTED
+
+    def _on_ping(self, msg: Any) -> None:
+        if msg.target_system == 0:  # a ping request: answer it, addressed to who asked
+            self.mav.ping_send(msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent())
 
     def _on_mission_count(self, msg: Any) -> None:
         mission_type = getattr(msg, "mission_type", 0)

@@ -341,6 +341,7 @@ class MavsdkDrone:
         self._speed = 0.0
         self._flight: _Flight | None = None
         self._last_text = ""
+        self._position_known = asyncio.Event()
 
     # -- Robot protocol --------------------------------------------------------------------------
 
@@ -372,6 +373,16 @@ class MavsdkDrone:
                     f"no autopilot with system id {cfg.sysid} on {cfg.url} within {cfg.connect_timeout_s} s",
                 )
             self._start(system)
+            try:
+                async with asyncio.timeout(cfg.connect_timeout_s):
+                    await self._position_known.wait()
+            except TimeoutError:
+                raise CommandRejectedError(
+                    cfg.name,
+                    "connect",
+                    "TIMEOUT",
+                    f"no position from the vehicle within {cfg.connect_timeout_s} s",
+                ) from None
         except BaseException:
             await self._stop()
             await self._hub.release(cfg.sysid)
@@ -571,6 +582,7 @@ class MavsdkDrone:
             plugin.destroy()
         self._telemetry = self._mission = self._action = None
         self._flight = None
+        self._position_known.clear()
 
     async def _follow_stream(self, stream: AsyncIterator[Any], handler: Callable[[Any], None]) -> None:
         async with contextlib.aclosing(stream):  # type: ignore[type-var]
@@ -600,7 +612,10 @@ class MavsdkDrone:
     # telemetry
 
     def _on_position(self, p: Any) -> None:
+        if not (math.isfinite(p.latitude_deg) and math.isfinite(p.longitude_deg)):
+            return
         self._lat, self._lon = p.latitude_deg, p.longitude_deg
+        self._position_known.set()
         now = time.monotonic()
         # MAVSDK's health combines SYS_STATUS and HOME_POSITION, which arrive apart: a first
         # "not ok" is believed only once both have had time to arrive.

@@ -20,7 +20,9 @@ def test_the_origin_is_the_frame_origin() -> None:
     assert to_planning(ZURICH, ZURICH.lat, ZURICH.lon) == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
 
 
-@pytest.mark.parametrize("xyz", [(10.0, 0.0, 0.0), (0.0, 10.0, 0.0), (-35.5, 120.25, 12.0), (800.0, -650.0, 3.0)])
+@pytest.mark.parametrize(
+    "xyz", [(10.0, 0.0, 0.0), (0.0, 10.0, 0.0), (-35.5, 120.25, 12.0), (800.0, -650.0, 3.0)]
+)
 def test_planning_geodetic_round_trip(xyz: tuple[float, float, float]) -> None:
     p = to_geodetic(ZURICH, *xyz)
     assert to_planning(ZURICH, p.lat, p.lon, p.alt) == pytest.approx(xyz, abs=1e-6)
@@ -34,7 +36,9 @@ def test_east_is_longitude_and_north_is_latitude() -> None:
     assert (north.lat - ZURICH.lat) * 111_200 == pytest.approx(100.0, rel=0.01)
 
 
-@pytest.mark.parametrize("bad", [(91.0, 0.0, 0.0), (0.0, 181.0, 0.0), (math.nan, 0.0, 0.0), (0.0, 0.0, math.inf)])
+@pytest.mark.parametrize(
+    "bad", [(91.0, 0.0, 0.0), (0.0, 181.0, 0.0), (math.nan, 0.0, 0.0), (0.0, 0.0, math.inf)]
+)
 def test_origin_rejects_impossible_places(bad: tuple[float, float, float]) -> None:
     with pytest.raises(ValueError):
         GeoOrigin(*bad)
@@ -80,7 +84,9 @@ def test_config_defaults() -> None:
         "hold",
     )
     assert cfg.origin == GeoOrigin(47.0, 8.0, 0.0)
-    assert mavsdk_config_from_table("d1", {"origin": {"lat": 47.0, "lon": 8.0, "alt": 5}}, "r").origin.alt == 5.0
+    assert (
+        mavsdk_config_from_table("d1", {"origin": {"lat": 47.0, "lon": 8.0, "alt": 5}}, "r").origin.alt == 5.0
+    )
 
 
 @pytest.mark.parametrize(

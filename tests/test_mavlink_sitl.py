@@ -8,6 +8,7 @@ import math
 import time
 from collections.abc import AsyncIterator, Callable, Sequence
 from dataclasses import dataclass
+from typing import Any
 
 import pytest
 
@@ -37,7 +38,12 @@ WAIT_S = 10.0  # wall seconds any one wait may take at most
 
 SQUARE = Route(
     "square",
-    (Waypoint(20.0, 0.0, target=1), Waypoint(20.0, 20.0), Waypoint(0.0, 20.0, target=2), Waypoint(0.0, 5.0, 3)),
+    (
+        Waypoint(20.0, 0.0, target=1),
+        Waypoint(20.0, 20.0),
+        Waypoint(0.0, 20.0, target=2),
+        Waypoint(0.0, 5.0, 3),
+    ),
     hover_s=2.0,
 )
 
@@ -70,7 +76,9 @@ class Updates:
                 self._changed.clear()
                 await self._changed.wait()
 
-    async def telemetry(self, test: Callable[[Telemetry], bool] = lambda t: True, since: int = 0) -> Telemetry:
+    async def telemetry(
+        self, test: Callable[[Telemetry], bool] = lambda t: True, since: int = 0
+    ) -> Telemetry:
         u = await self.until(lambda u: isinstance(u, Telemetry) and test(u), since=since)
         assert isinstance(u, Telemetry)
         return u
@@ -111,9 +119,9 @@ class Sitl:
         assert proc.ready_line == f"READY sysid={sysid}"
         return proc
 
-    async def drone(self, name: str = "d1", sysid: int = 1, **config: object) -> tuple[MavsdkDrone, Updates]:
+    async def drone(self, name: str = "d1", sysid: int = 1, **config: Any) -> tuple[MavsdkDrone, Updates]:
         cfg = MavsdkDroneConfig(
-            name, origin=HOME, url=self.hub.url, sysid=sysid, connect_timeout_s=5.0, **config  # type: ignore[arg-type]
+            name, origin=HOME, url=self.hub.url, sysid=sysid, connect_timeout_s=5.0, **config
         )
         drone = MavsdkDrone(cfg, self.clock, self.hub)
         await drone.connect()
@@ -123,7 +131,7 @@ class Sitl:
         return drone, updates
 
     async def flying(
-        self, *fake_args: str, route: Route = SQUARE, **config: object
+        self, *fake_args: str, route: Route = SQUARE, **config: Any
     ) -> tuple[MavsdkDrone, Updates]:
         await self.fake(*fake_args)
         drone, updates = await self.drone(**config)
@@ -150,7 +158,7 @@ def targets(updates: Sequence[RobotUpdate]) -> list[int]:
 
 
 async def test_discovery_and_telemetry(sitl: Sitl) -> None:
-    await sitl.fake()
+    proc = await sitl.fake()
     drone, updates = await sitl.drone()
     assert isinstance(drone, Robot)
     t = await updates.telemetry()
@@ -159,14 +167,17 @@ async def test_discovery_and_telemetry(sitl: Sitl) -> None:
     assert 0.95 <= t.battery <= 1.0
     assert (t.armed, t.mode, t.healthy, t.moving) == (False, "posctl", True, False)
     assert t.at_s == pytest.approx(sitl.clock.now(), abs=SCALE * 1.0)
+    await proc.stop()
+    assert proc.returncode == 0
 
 
 async def test_position_is_in_the_planning_frame(sitl: Sitl) -> None:
     p = to_geodetic(HOME, 30.0, -20.0)
-    await sitl.fake(home=GeoOrigin(p.lat, p.lon, HOME.alt))
+    await sitl.fake("--fault", "battery_sag:0", home=GeoOrigin(p.lat, p.lon, HOME.alt))
     _, updates = await sitl.drone()
     t = await updates.telemetry()
     assert near(t, 30.0, -20.0, tol=0.2)
+    assert 0.5 <= t.battery <= 0.65  # a 40 % sag
 
 
 async def test_a_route_reports_each_target_once_in_order_then_completes(sitl: Sitl) -> None:
@@ -184,10 +195,16 @@ async def test_a_route_reports_each_target_once_in_order_then_completes(sitl: Si
     assert near(t, 0.0, 5.0) and t.armed and t.mode == "mission"
     flying = [u for u in updates.of(Telemetry) if isinstance(u, Telemetry) and u.moving]
     assert flying, "telemetry showed the drone moving"
+    # a second route from the air: no take-off, and nothing from the first route is reported again
+    mark = len(updates.seen)
+    await drone.follow(Route("again", (Waypoint(10.0, 5.0, target=9), Waypoint(10.0, 0.0, target=8))))
+    done = await updates.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed)), since=mark)
+    assert done == RouteCompleted("d1", "again", done.at_s)
+    assert targets(updates.seen[mark:]) == [9, 8]
 
 
 async def test_pause_holds_position_and_resume_finishes_the_route(sitl: Sitl) -> None:
-    route = Route("long", (Waypoint(60.0, 0.0, target=1), Waypoint(60.0, 40.0, target=2)), speed=3.0)
+    route = Route("long", (Waypoint(40.0, 0.0, target=1), Waypoint(40.0, 30.0, target=2)), speed=3.0)
     drone, updates = await sitl.flying(route=route)
     await updates.telemetry(lambda t: t.x > 5.0)
     await drone.pause()
@@ -226,22 +243,22 @@ async def test_rtl_at_the_end_of_the_route(sitl: Sitl) -> None:
 
 
 async def test_link_loss_is_reported_within_the_timeout_and_recovers(sitl: Sitl) -> None:
-    # silent from 2 s to 4.5 s of wall time after the fake starts
-    await sitl.fake("--fault", f"link_loss:{2.0 * SCALE}:{2.5 * SCALE}")
+    # silent from 1.5 s to 3 s of wall time after the fake starts
+    await sitl.fake("--fault", f"link_loss:{1.5 * SCALE}:{1.5 * SCALE}")
     started = time.monotonic()
     drone, updates = await sitl.drone(link_timeout_s=0.5)
     await updates.telemetry()
     lost = await updates.until(lambda u: isinstance(u, LinkChanged))
     lost_wall = time.monotonic()
     assert lost == LinkChanged("d1", lost.at_s, LinkState.LOST)
-    assert 2.0 + 0.5 - 0.2 <= lost_wall - started <= 2.0 + 0.5 + 1.0
+    assert 1.5 + 0.5 - 0.2 <= lost_wall - started <= 1.5 + 0.5 + 1.0
     before = [u for u in updates.seen[: updates.seen.index(lost)] if isinstance(u, Telemetry)]
     assert lost.at_s - before[-1].at_s <= (0.5 + 0.5) * SCALE
     with pytest.raises(CommandRejectedError) as err:
         await drone.follow(SQUARE)
     assert (err.value.command, err.value.code) == ("follow", "no_link")
     up = await updates.until(lambda u: isinstance(u, LinkChanged) and u.state is LinkState.UP)
-    assert time.monotonic() - started >= 4.5 - 0.2
+    assert time.monotonic() - started >= 3.0 - 0.2
     assert up.at_s > lost.at_s
     await updates.telemetry(since=updates.seen.index(up))
     assert drone.link_up
@@ -268,7 +285,7 @@ async def test_a_mission_the_vehicle_refuses_is_a_typed_rejection(sitl: Sitl) ->
 
 
 async def test_a_failed_leg_fails_the_route_and_the_drone_holds(sitl: Sitl) -> None:
-    drone, updates = await sitl.flying("--fault", "failed_leg:0")
+    _, updates = await sitl.flying("--fault", "failed_leg:0")
     failed = await updates.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed)))
     assert isinstance(failed, RouteFailed)
     assert (failed.route_id, failed.code) == ("square", "aborted")
@@ -301,7 +318,7 @@ async def test_two_drones_on_one_port(sitl: Sitl) -> None:
         u1.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed))),
         u2.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed))),
     )
-    assert done == [RouteCompleted("d1", "r1", done[0].at_s), RouteCompleted("d2", "r2", done[1].at_s)]
+    assert list(done) == [RouteCompleted("d1", "r1", done[0].at_s), RouteCompleted("d2", "r2", done[1].at_s)]
     assert targets(u1.seen) == [1] and targets(u2.seen) == [2, 3]
     assert all(u.robot == "d1" for u in u1.seen) and all(u.robot == "d2" for u in u2.seen)
     assert sitl.hub.is_open
