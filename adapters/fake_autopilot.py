@@ -151,6 +151,7 @@ class FaultKind(StrEnum):
     FLAT_BATTERY = "flat_battery"  # in flight, the battery drops to critical: the mission aborts, it lands
     BATTERY_SAG = "battery_sag"  # the battery drops by a large step
     ARMING_REFUSED = "arming_refused"  # ARM commands are denied, for DURATION or for good
+    STUCK = "stuck"  # stops where it is but keeps reporting, for DURATION or for good
 
 
 BATTERY_SAG_STEP = 0.4
@@ -319,6 +320,7 @@ class Vehicle:
     hold_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
     takeoff_to: float = DEFAULT_TAKEOFF_M
     rtl_phase: int = 0  # 0 fly home at altitude, 1 descend
+    stuck: bool = False
     on_reached: Callable[[int], None] = lambda seq: None
     on_text: Callable[[int, str], None] = lambda severity, text: None
     on_mission_current: Callable[[], None] = lambda: None
@@ -418,7 +420,7 @@ class Vehicle:
     def step(self, t: float, dt: float) -> None:
         """Advance ``dt`` mission seconds ending at mission time ``t``."""
         e0, n0, u0 = self.e, self.n, self.u
-        if self.armed:
+        if self.armed and not self.stuck:
             self._step_mode(t, dt)
         moved = math.dist((e0, n0, u0), (self.e, self.n, self.u))
         if dt > 0:
@@ -912,6 +914,7 @@ class Autopilot:
         t = self.t()
         v = self.vehicle
         self.silent = any(f.kind is FaultKind.LINK_LOSS and f.active(t) for f in self.faults)
+        v.stuck = any(f.kind is FaultKind.STUCK and f.active(t) for f in self.faults)
         for i, f in enumerate(self.faults):
             if i in self.fired or t < f.at_s:
                 continue

@@ -131,6 +131,8 @@ def _number(table: Mapping[str, Any], key: str, where: str) -> float | None:
 
 def _origin(value: object, where: str) -> GeoOrigin:
     expected = "[lat, lon] or [lat, lon, alt] in degrees and metres, or {lat, lon, alt}"
+    if isinstance(value, GeoOrigin):
+        return value
     if isinstance(value, Mapping):
         parts: list[object] = [value.get("lat"), value.get("lon"), value.get("alt", 0.0)]
         if set(value) - {"lat", "lon", "alt"}:

@@ -1,7 +1,11 @@
-"""The MAVSDK drone adapter against the fake PX4 autopilot process, over MAVLink on loopback."""
+"""The MAVSDK drone adapter against the fake PX4 autopilot process, over MAVLink on loopback.
+
+The first tests check the fake's own flight model in-process; the ``sitl`` ones run it as a process.
+"""
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import contextlib
 import math
@@ -14,6 +18,20 @@ import pytest
 
 from adapters.clock import ScaledClock
 from adapters.errors import CommandRejectedError, NotConnectedError
+from adapters.fake_autopilot import (
+    CMD_DO_CHANGE_SPEED,
+    CMD_NAV_TAKEOFF,
+    CMD_NAV_WAYPOINT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    MISSION_STATE_ACTIVE,
+    MISSION_STATE_COMPLETE,
+    AutopilotFault,
+    FaultKind,
+    MissionItem,
+    Px4Mode,
+    Vehicle,
+    parse_fault,
+)
 from adapters.geo import GeoOrigin, to_geodetic
 from adapters.mavsdk_drone import MavsdkDrone, MavsdkDroneConfig, MavsdkHub
 from adapters.protocol import Robot
@@ -29,8 +47,6 @@ from adapters.types import (
     Telemetry,
     Waypoint,
 )
-
-pytestmark = pytest.mark.sitl
 
 HOME = GeoOrigin(47.397742, 8.545594, 488.0)
 SCALE = 20.0  # mission seconds per wall second, in the fake and in the adapter's clock
@@ -157,6 +173,73 @@ def targets(updates: Sequence[RobotUpdate]) -> list[int]:
     return [u.target for u in updates if isinstance(u, TargetReached)]
 
 
+# -- the fake's flight model, in process -----------------------------------------------------------
+
+
+def item(
+    seq: int, command: int, x: float = 0.0, y: float = 0.0, z: float = 10.0, p1: float = 0.0, p2: float = 0.0
+) -> MissionItem:
+    p = to_geodetic(HOME, x, y) if (x, y) != (0.0, 0.0) else None
+    lat, lon = (round(p.lat * 1e7), round(p.lon * 1e7)) if p else (0, 0)
+    return MissionItem(seq, MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, command, 1, (p1, p2, 0.0, 0.0), lat, lon, z)
+
+
+def fly(vehicle: Vehicle, seconds: float, dt: float = 0.1, t0: float = 0.0) -> float:
+    t = t0
+    for _ in range(round(seconds / dt)):
+        t += dt
+        vehicle.step(t, dt)
+        if vehicle.mission_state == MISSION_STATE_COMPLETE:
+            break
+    return t
+
+
+def test_the_fake_flies_its_mission_at_the_mission_speed() -> None:
+    reached: list[int] = []
+    v = Vehicle(origin=HOME, cruise_speed=5.0, on_reached=reached.append)
+    v.load_mission(
+        [
+            item(0, CMD_NAV_TAKEOFF),
+            item(1, CMD_DO_CHANGE_SPEED, p1=1.0, p2=2.0),
+            item(2, CMD_NAV_WAYPOINT, 20.0, 0.0, p1=3.0),
+            item(3, CMD_NAV_WAYPOINT, 20.0, 10.0),
+        ]
+    )
+    v.armed = True
+    assert v.set_mode(Px4Mode.AUTO_MISSION) and v.mission_state == MISSION_STATE_ACTIVE
+    t = fly(v, 60.0)
+    assert reached == [0, 2, 3] and v.mission_state == MISSION_STATE_COMPLETE
+    assert (v.e, v.n, v.u) == pytest.approx((20.0, 10.0, 10.0), abs=0.01)
+    # 10 m up at 3 m/s, 30 m at 2 m/s, a 3 s hold
+    assert t == pytest.approx(10 / 3 + 30 / 2 + 3, abs=0.5)
+    assert v.battery < 1.0 and v.mode is Px4Mode.AUTO_MISSION
+
+
+def test_a_stuck_fake_stays_put_and_a_hold_holds() -> None:
+    v = Vehicle(origin=HOME, cruise_speed=5.0)
+    v.load_mission([item(0, CMD_NAV_WAYPOINT, 50.0, 0.0)])
+    v.armed, v.stuck = True, True
+    v.set_mode(Px4Mode.AUTO_MISSION)
+    fly(v, 5.0)
+    assert (v.e, v.n, v.u) == (0.0, 0.0, 0.0)
+    v.stuck = False
+    fly(v, 3.0)
+    assert v.e > 5.0
+    v.set_mode(Px4Mode.AUTO_LOITER)
+    here = (v.e, v.n, v.u)
+    fly(v, 5.0)
+    assert (v.e, v.n, v.u) == pytest.approx(here)
+
+
+def test_fault_syntax() -> None:
+    assert parse_fault("link_loss:20:5") == AutopilotFault(FaultKind.LINK_LOSS, 20.0, 5.0)
+    assert parse_fault("arming_refused:0") == AutopilotFault(FaultKind.ARMING_REFUSED, 0.0)
+    for bad in ("link_loss", "warp:1", "failed_leg:-1", "battery_sag:1:0", "stuck:x"):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse_fault(bad)
+
+
+@pytest.mark.sitl
 async def test_discovery_and_telemetry(sitl: Sitl) -> None:
     proc = await sitl.fake()
     drone, updates = await sitl.drone()
@@ -171,6 +254,7 @@ async def test_discovery_and_telemetry(sitl: Sitl) -> None:
     assert proc.returncode == 0
 
 
+@pytest.mark.sitl
 async def test_position_is_in_the_planning_frame(sitl: Sitl) -> None:
     p = to_geodetic(HOME, 30.0, -20.0)
     await sitl.fake("--fault", "battery_sag:0", home=GeoOrigin(p.lat, p.lon, HOME.alt))
@@ -180,6 +264,7 @@ async def test_position_is_in_the_planning_frame(sitl: Sitl) -> None:
     assert 0.5 <= t.battery <= 0.65  # a 40 % sag
 
 
+@pytest.mark.sitl
 async def test_a_route_reports_each_target_once_in_order_then_completes(sitl: Sitl) -> None:
     drone, updates = await sitl.flying()
     done = await updates.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed)))
@@ -203,6 +288,7 @@ async def test_a_route_reports_each_target_once_in_order_then_completes(sitl: Si
     assert targets(updates.seen[mark:]) == [9, 8]
 
 
+@pytest.mark.sitl
 async def test_pause_holds_position_and_resume_finishes_the_route(sitl: Sitl) -> None:
     route = Route("long", (Waypoint(40.0, 0.0, target=1), Waypoint(40.0, 30.0, target=2)), speed=3.0)
     drone, updates = await sitl.flying(route=route)
@@ -222,6 +308,7 @@ async def test_pause_holds_position_and_resume_finishes_the_route(sitl: Sitl) ->
     assert targets(updates.seen) == [1, 2]
 
 
+@pytest.mark.sitl
 async def test_return_home_lands_at_home(sitl: Sitl) -> None:
     route = Route("out", (Waypoint(40.0, 30.0, target=7),))
     drone, updates = await sitl.flying(route=route)
@@ -233,6 +320,7 @@ async def test_return_home_lands_at_home(sitl: Sitl) -> None:
     assert not updates.of(RouteFailed)
 
 
+@pytest.mark.sitl
 async def test_rtl_at_the_end_of_the_route(sitl: Sitl) -> None:
     route = Route("there-and-back", (Waypoint(30.0, 0.0, target=4),))
     _, updates = await sitl.flying(route=route, end="rtl")
@@ -242,6 +330,7 @@ async def test_rtl_at_the_end_of_the_route(sitl: Sitl) -> None:
     assert near(t, 0.0, 0.0, tol=0.5)
 
 
+@pytest.mark.sitl
 async def test_link_loss_is_reported_within_the_timeout_and_recovers(sitl: Sitl) -> None:
     # silent from 1.5 s to 3 s of wall time after the fake starts
     await sitl.fake("--fault", f"link_loss:{1.5 * SCALE}:{1.5 * SCALE}")
@@ -264,6 +353,7 @@ async def test_link_loss_is_reported_within_the_timeout_and_recovers(sitl: Sitl)
     assert drone.link_up
 
 
+@pytest.mark.sitl
 async def test_arming_refused_is_a_typed_rejection(sitl: Sitl) -> None:
     await sitl.fake("--fault", "arming_refused:0")
     drone, updates = await sitl.drone()
@@ -273,6 +363,7 @@ async def test_arming_refused_is_a_typed_rejection(sitl: Sitl) -> None:
     assert (err.value.robot, err.value.command, err.value.code) == ("d1", "follow", "COMMAND_DENIED")
 
 
+@pytest.mark.sitl
 async def test_a_mission_the_vehicle_refuses_is_a_typed_rejection(sitl: Sitl) -> None:
     await sitl.fake("--max-distance", "100")
     drone, updates = await sitl.drone()
@@ -284,6 +375,7 @@ async def test_a_mission_the_vehicle_refuses_is_a_typed_rejection(sitl: Sitl) ->
     assert not t.armed
 
 
+@pytest.mark.sitl
 async def test_a_failed_leg_fails_the_route_and_the_drone_holds(sitl: Sitl) -> None:
     _, updates = await sitl.flying("--fault", "failed_leg:0")
     failed = await updates.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed)))
@@ -294,6 +386,7 @@ async def test_a_failed_leg_fails_the_route_and_the_drone_holds(sitl: Sitl) -> N
     assert t.mode == "hold" and t.armed
 
 
+@pytest.mark.sitl
 async def test_a_flat_battery_fails_the_route_and_the_drone_lands(sitl: Sitl) -> None:
     drone, updates = await sitl.flying("--fault", "flat_battery:0")
     failed = await updates.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed)))
@@ -305,6 +398,7 @@ async def test_a_flat_battery_fails_the_route_and_the_drone_lands(sitl: Sitl) ->
     assert err.value.code == "COMMAND_DENIED"
 
 
+@pytest.mark.sitl
 async def test_two_drones_on_one_port(sitl: Sitl) -> None:
     east = to_geodetic(HOME, 25.0, 0.0)
     await asyncio.gather(sitl.fake(sysid=1), sitl.fake(sysid=2, home=GeoOrigin(east.lat, east.lon, HOME.alt)))
@@ -328,6 +422,7 @@ async def test_two_drones_on_one_port(sitl: Sitl) -> None:
     assert not sitl.hub.is_open
 
 
+@pytest.mark.sitl
 async def test_connect_times_out_without_a_vehicle(sitl: Sitl) -> None:
     cfg = MavsdkDroneConfig("ghost", origin=HOME, url=sitl.hub.url, sysid=9, connect_timeout_s=0.3)
     drone = MavsdkDrone(cfg, sitl.clock, sitl.hub)
