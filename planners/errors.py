@@ -21,3 +21,7 @@ class RoadmapError(PlanningError):
 
 class RoutingError(PlanningError):
     """The routing problem is malformed (not merely infeasible)."""
+
+
+class MappingError(PlanningError):
+    """A survey frame, voxel map or mapping parameter is invalid."""

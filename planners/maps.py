@@ -234,3 +234,35 @@ def load_map(path: str | Path, *, resolution: float | None = None) -> SemanticGr
             raise MapError(f"{p}: resolution must be positive, got {resolution}")
         return load_paper_map(p, resolution)
     raise MapError(f"{p}: unknown map format {suffix!r} (expected .yaml, .yml or .pgm)")
+
+
+def save_map(grid: SemanticGrid, directory: str | Path, *, name: str = "map") -> Path:
+    """Write ``grid`` as ``DIR/NAME.yaml`` + ``DIR/NAME.png`` with its class table; returns the YAML path.
+
+    The image holds each cell's class value, top row first (the map_server convention), so
+    :func:`load_map` reads back the same labels, resolution, origin, classes and depot.
+    """
+    from PIL import Image
+
+    out = Path(directory)
+    values = [c.value for c in grid.classes]
+    if len(set(values)) != len(values):
+        raise MapError(f"{grid.source}: class values must be unique to write the map, got {values}")
+    lut = np.array(values, dtype=np.uint8)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        image_path = out / f"{name}.png"
+        Image.fromarray(np.ascontiguousarray(np.flipud(lut[grid.labels]))).save(image_path)
+        doc: dict[str, Any] = {
+            "image": image_path.name,
+            "resolution": float(grid.resolution),
+            "origin": [float(grid.origin[0]), float(grid.origin[1]), 0.0],
+            "classes": [{"value": c.value, "name": c.name, "kind": c.kind.value} for c in grid.classes],
+        }
+        if grid.depot is not None:
+            doc["depot"] = [float(grid.depot[0]), float(grid.depot[1])]
+        yaml_path = out / f"{name}.yaml"
+        yaml_path.write_text(yaml.safe_dump(doc, sort_keys=False))
+    except OSError as e:
+        raise MapError(f"{out}: cannot write the map: {e.strerror or e}") from e
+    return yaml_path
