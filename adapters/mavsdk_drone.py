@@ -589,7 +589,10 @@ class MavsdkDrone:
     async def _follow_stream(self, stream: AsyncIterator[Any], handler: Callable[[Any], None]) -> None:
         async with contextlib.aclosing(stream):  # type: ignore[type-var]
             async for value in stream:
-                handler(value)
+                try:
+                    handler(value)
+                except Exception:  # one bad value must not end the stream
+                    log.exception("%s: could not handle %r", self.name, value)
 
     async def _watch_link(self) -> None:
         timeout = self._config.link_timeout_s
