@@ -59,7 +59,9 @@ class SitlProcess:
             stderr=asyncio.subprocess.PIPE,
         )
         assert self._proc.stdout is not None and self._proc.stderr is not None
-        self._tasks.append(asyncio.create_task(self._collect(self._proc.stderr), name=f"sitl-err:{self.module}"))
+        self._tasks.append(
+            asyncio.create_task(self._collect(self._proc.stderr), name=f"sitl-err:{self.module}")
+        )
         try:
             async with asyncio.timeout(self.ready_timeout_s):
                 while True:
@@ -81,7 +83,9 @@ class SitlProcess:
             await self.stop()
             raise
         # Keep reading stdout so the child never blocks on a full pipe.
-        self._tasks.append(asyncio.create_task(self._collect(self._proc.stdout), name=f"sitl-out:{self.module}"))
+        self._tasks.append(
+            asyncio.create_task(self._collect(self._proc.stdout), name=f"sitl-out:{self.module}")
+        )
 
     async def _collect(self, stream: asyncio.StreamReader) -> None:
         while raw := await stream.readline():

@@ -59,7 +59,9 @@ adapter = "zenoh"
 
 def test_zenoh_robot_settings_are_validated_at_load(tmp_path: Path) -> None:
     path = tmp_path / "choral.toml"
-    path.write_text(ZENOH_ROBOT.format(extra='zenoh = { connect = ["tcp/127.0.0.1:7447"], distro = "jazzy" }'))
+    path.write_text(
+        ZENOH_ROBOT.format(extra='zenoh = { connect = ["tcp/127.0.0.1:7447"], distro = "jazzy" }')
+    )
     (robot,) = load_daemon_config(path).robots
     assert robot.adapter == "zenoh"
     assert robot.link.namespace == "ugv1" and robot.link.connect == ("tcp/127.0.0.1:7447",)
@@ -88,5 +90,7 @@ def test_bad_zenoh_robot_names_the_field(tmp_path: Path, extra: str, message: st
 def test_unknown_adapter_lists_the_known_ones(tmp_path: Path) -> None:
     path = tmp_path / "choral.toml"
     path.write_text(ZENOH_ROBOT.replace('adapter = "zenoh"', 'adapter = "ros1"').format(extra=""))
-    with pytest.raises(ConfigError, match=r"robots\[0\]\.adapter must be one of \['sim', 'mavsdk', 'zenoh'\]"):
+    with pytest.raises(
+        ConfigError, match=r"robots\[0\]\.adapter must be one of \['sim', 'mavsdk', 'zenoh'\]"
+    ):
         load_daemon_config(path)
