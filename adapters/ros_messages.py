@@ -82,6 +82,20 @@ action_msgs/GoalInfo[] goals_canceling
 }
 
 
+_EXCHANGED = (
+    SEND_GOAL_REQUEST,
+    SEND_GOAL_RESPONSE,
+    GET_RESULT_REQUEST,
+    GET_RESULT_RESPONSE,
+    FEEDBACK_MESSAGE,
+    CANCEL_GOAL_REQUEST,
+    CANCEL_GOAL_RESPONSE,
+    GOAL_STATUS_ARRAY,
+    ODOMETRY,
+    BATTERY_STATE,
+)
+
+
 class GoalStatus(IntEnum):
     """action_msgs/msg/GoalStatus codes."""
 
@@ -236,6 +250,8 @@ def _build_typestore(distro: str) -> Typestore:
         parsed = get_types_from_msg(text, name.replace("/srv/", "/msg/"))
         types.update({k.replace("/msg/", "/srv/"): v for k, v in parsed.items()})
     store.register(types)
+    for name in _EXCHANGED:  # generate the (de)serialisers now rather than on the first message
+        store.get_msgdef(name)
     return store
 
 

@@ -433,6 +433,8 @@ class ZenohGroundRobot:
             return
         loop = asyncio.get_running_loop()
         self._first_odom = asyncio.Event()
+        # Building the typestore imports rosbags and takes a fraction of a second: not on the loop.
+        await loop.run_in_executor(None, codec, self._config.distro)
         await self._zenoh.acquire()
         self._acquired = True
         try:

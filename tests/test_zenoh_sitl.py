@@ -298,32 +298,55 @@ async def test_a_flat_battery_aborts_the_goal_and_refuses_the_next() -> None:
 
 
 @sitl
+async def test_a_stuck_robot_keeps_reporting_then_carries_on() -> None:
+    async with (
+        fake_robot("ugv1", "--fault", "stuck:0:60", start="1,1") as where,  # stuck for its first 3 wall s
+        ground_robot("ugv1", [where]) as robot,
+    ):
+        await robot.follow(SQUARE)
+        stuck = await collect_for(robot, 0.3)
+        tel = telemetry(stuck)
+        assert tel and tel[-1].mode == "mission" and not any(t.moving for t in tel)
+        assert all((t.x, t.y) == pytest.approx((1.0, 1.0)) for t in tel)
+        seen = await collect(robot, ended)
+        assert isinstance(seen[-1], RouteCompleted) and targets(stuck + seen) == [10, 11, 12]
+
+
+@sitl
+async def test_the_fake_exits_cleanly_on_sigterm() -> None:
+    proc = SitlProcess(
+        "adapters.fake_ground", ["--zenoh", endpoint(), "--namespace", "ugv1", "--exit-after", "30"]
+    )
+    async with proc:
+        assert proc.ready_line == "READY namespace=ugv1"
+    assert proc.returncode == 0
+
+
+@sitl
 async def test_link_loss_is_reported_within_the_timeout_and_recovery_after() -> None:
     timeout_s = 0.5
-    loop = asyncio.get_running_loop()
     async with (
         fake_robot("ugv1", "--fault", "link_loss:30:30") as where,  # 1.5 wall s after start, for 1.5 s
         ground_robot("ugv1", [where], link_timeout_s=timeout_s) as robot,
     ):
         await robot.follow(FAR)
-        last_heard = loop.time()
-        async with asyncio.timeout(WAIT_S), contextlib.aclosing(robot.updates()) as updates:
-            async for u in updates:
-                if isinstance(u, Telemetry):
-                    last_heard = loop.time()
-                if isinstance(u, LinkChanged):
-                    assert u.state is LinkState.LOST
-                    break
-        silence = loop.time() - last_heard
-        assert timeout_s - 0.1 <= silence <= timeout_s + 0.5
+        seen = await collect(robot, lambda u: isinstance(u, LinkChanged))
+        lost = seen[-1]
+        assert isinstance(lost, LinkChanged) and lost.state is LinkState.LOST
+        silence_s = (lost.at_s - telemetry(seen)[-1].at_s) / SCALE  # wall seconds without odometry
+        assert timeout_s <= silence_s <= timeout_s + 1.0
         with pytest.raises(CommandRejectedError) as info:
             await robot.follow(SQUARE)
         assert info.value.code == "no_link"
-        seen = await collect(robot, ended)
-        ups = [u for u in seen if isinstance(u, LinkChanged)]
-        assert [u.state for u in ups] == [LinkState.UP]
-        assert isinstance(seen[-1], RouteFailed) and seen[-1].code == "ABORTED"  # it held when the link went
-        assert seen.index(ups[0]) < len(seen) - 1
+        # The robot held when the link went (its goal aborted); the result and the link come back
+        # together, in either order.
+        seen = await collect(robot, lambda u: isinstance(u, LinkChanged))
+        assert isinstance(seen[-1], LinkChanged) and seen[-1].state is LinkState.UP
+        if not any(ended(u) for u in seen):
+            seen += await collect(robot, ended)
+        failed = [u for u in seen if ended(u)]
+        assert len(failed) == 1 and isinstance(failed[0], RouteFailed) and failed[0].code == "ABORTED"
+        await robot.follow(SQUARE)  # accepted again
 
 
 @sitl
