@@ -8,7 +8,9 @@ Per column (cell), by precedence:
    then free classes (ties: the class listed first). Only voxels whose fused label has at
    least ``min_confidence`` probability vote (a voxel seen once or twice by a noisy segmenter
    is not evidence enough); a column with occupied voxels but no confident one takes the most
-   probable class summed over them, but never a task class (a target needs evidence);
+   probable class summed over them, but never a task class. Task labels must reach the higher
+   ``min_task_confidence``: a spurious target sends a robot on a useless trip, and the default
+   (0.9) takes about three more agreeing views than disagreeing ones;
 3. a column with no occupied voxel was never seen to have ground: unknown, which the planner
    must treat as an obstacle.
 
@@ -42,10 +44,13 @@ class CollapseParams:
     ground_z: float = 0.0
     min_task_cells: int = 1
     min_confidence: float = 0.75
+    min_task_confidence: float = 0.9
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.min_confidence) and 0.0 <= self.min_confidence <= 1.0):
-            raise MappingError(f"min_confidence must lie in [0, 1], got {self.min_confidence}")
+        for name in ("min_confidence", "min_task_confidence"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 1.0):
+                raise MappingError(f"{name} must lie in [0, 1], got {v}")
         if not (math.isfinite(self.height_threshold) and self.height_threshold > 0):
             raise MappingError(
                 f"height_threshold must be a positive number of metres, got {self.height_threshold}"
@@ -72,9 +77,22 @@ class GridExtent:
     def of(cls, grid: SemanticGrid) -> GridExtent:
         return cls(grid.origin, grid.width, grid.height)
 
+    @classmethod
+    def around(cls, vmap: VoxelMap) -> GridExtent:
+        """The smallest extent holding every occupied voxel's column."""
+        keys = vmap.snapshot(occupied_only=True).keys
+        if keys.shape[0] == 0:
+            raise MappingError("the voxel map has no occupied voxel to make a grid of")
+        lo, hi = keys[:, :2].min(axis=0), keys[:, :2].max(axis=0)
+        res = vmap.resolution
+        return cls((float(lo[0] * res), float(lo[1] * res)), int(hi[0] - lo[0] + 1), int(hi[1] - lo[1] + 1))
+
 
 def _voxel_labels(
-    snap: VoxelSnapshot, n_classes: int, class_embeddings: npt.ArrayLike | None, min_confidence: float
+    snap: VoxelSnapshot,
+    n_classes: int,
+    class_embeddings: npt.ArrayLike | None,
+    min_confidence: npt.NDArray[np.float64],
 ) -> tuple[npt.NDArray[np.intp], npt.NDArray[np.bool_]]:
     """Each voxel's class and whether it is confident (embeddings: always)."""
     if snap.probabilities is not None:
@@ -83,7 +101,7 @@ def _voxel_labels(
                 f"the voxel map has {snap.probabilities.shape[1]} classes, the class table {n_classes}"
             )
         labels = np.asarray(np.argmax(snap.probabilities, axis=1), dtype=np.intp)
-        confident = snap.probabilities[np.arange(labels.size), labels] >= min_confidence
+        confident = snap.probabilities[np.arange(labels.size), labels] >= min_confidence[labels]
         return labels, np.asarray(confident)
     if snap.embeddings is not None:
         if class_embeddings is None:
@@ -117,7 +135,10 @@ def collapse(
         raise MappingError("the class table needs at least one obstacle class and one free class")
     obstacle = kinds.index(CellKind.OBSTACLE)
     snap = vmap.snapshot(occupied_only=True)
-    labels_v, confident = _voxel_labels(snap, len(classes), class_embeddings, params.min_confidence)
+    thresholds = np.array(
+        [params.min_task_confidence if k == CellKind.TASK else params.min_confidence for k in kinds]
+    )
+    labels_v, confident = _voxel_labels(snap, len(classes), class_embeddings, thresholds)
     res = vmap.resolution
     ox = round(extent.origin[0] / res)
     oy = round(extent.origin[1] / res)
