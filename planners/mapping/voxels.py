@@ -175,7 +175,15 @@ def _keys_of_codes(codes: IntArray) -> IntArray:
 
 
 def _crossings(
-    o: FloatArray, e: FloatArray, s: IntArray, f: IntArray, axis: int, strides: IntArray, *, rays: bool
+    o: FloatArray,
+    e: FloatArray,
+    s: IntArray,
+    f: IntArray,
+    axis: int,
+    dims: IntArray,
+    strides: IntArray,
+    *,
+    rays: bool,
 ) -> tuple[npt.NDArray[np.integer], IntArray | None] | None:
     """Flat indices of the voxels entered where the rays cross ``axis``' boundary planes, and their rays.
 
@@ -205,7 +213,8 @@ def _crossings(
         slope = ((e[rays_with, b] - o[b]) / da).astype(np.float32)
         coord = u * np.repeat(slope, n)
         coord += np.float32(o[b])
-        np.maximum(coord, 0.0, out=coord)
+        # Stay inside the box where rounding puts a coordinate a hair across its faces.
+        np.clip(coord, 0.0, float(dims[b] - 1), out=coord)
         flat += coord.astype(idx) * int(strides[b])
     return flat, (np.repeat(rays_with, n) if rays else None)
 
@@ -234,7 +243,7 @@ def trace_rays(origin: FloatArray, ends: FloatArray) -> tuple[IntArray, IntArray
     s = np.floor(o).astype(np.int64)
     f = np.floor(e).astype(np.int64)
     lo, dims, strides = _box(s, f)
-    parts = [c for a in range(3) if (c := _crossings(o - lo, e - lo, s - lo, f - lo, a, strides, rays=True))]
+    parts = [c for a in range(3) if (c := _crossings(o - lo, e - lo, s - lo, f - lo, a, dims, strides, rays=True))]
     if not parts:
         return np.empty((0, 3), dtype=np.int64), np.empty(0, dtype=np.int64)
     flat = np.concatenate([c[0] for c in parts]).astype(np.int64)
@@ -267,7 +276,7 @@ def _free_and_hit(
     if (f != s).any():
         pieces.append(np.array([(s - lo) @ strides], dtype=np.int64))
     for a in range(3):
-        c = _crossings(o - lo, e - lo, s - lo, f - lo, a, strides, rays=truncated)
+        c = _crossings(o - lo, e - lo, s - lo, f - lo, a, dims, strides, rays=truncated)
         if c is None:
             continue
         flat, rays = c
