@@ -130,7 +130,9 @@ def test_embeddings_are_a_running_mean_labelled_by_cosine_similarity() -> None:
     assert label_embeddings(snap.embeddings, text).tolist() == [1]  # type: ignore[arg-type]
 
 
-def nadir_frame(h: int = 4, w: int = 5, *, classes: int = 3, altitude: float = 2.0, **changes: object) -> Frame:
+def nadir_frame(
+    h: int = 4, w: int = 5, *, classes: int = 3, altitude: float = 2.0, **changes: object
+) -> Frame:
     probs = np.zeros((h, w, classes), dtype=np.float32)
     probs[..., 0] = 1.0
     fields: dict[str, object] = {
@@ -155,7 +157,7 @@ def test_frame_errors_name_the_field_and_expectation() -> None:
         nadir_frame(rgb=np.zeros((4, 5, 3)))
     with pytest.raises(FrameError, match="rotation must be orthonormal"):
         nadir_frame(pose=np.diag([2.0, 1.0, 1.0, 1.0]))
-    with pytest.raises(FrameError, match="intrinsics.fx must be a positive number"):
+    with pytest.raises(FrameError, match=r"intrinsics\.fx must be a positive number"):
         Intrinsics(0.0, 1.0, 0.0, 0.0)
 
 
@@ -191,7 +193,7 @@ def test_bad_frames_leave_the_map_unchanged() -> None:
 
 
 def test_parameters_validate_themselves() -> None:
-    with pytest.raises(MappingError, match="prob_hit must exceed 0.5"):
+    with pytest.raises(MappingError, match=r"prob_hit must exceed 0\.5"):
         OccupancyParams(prob_hit=0.4)
     with pytest.raises(MappingError, match=r"alpha must lie in \[0, 1\)"):
         SemanticParams(alpha=1.0)

@@ -214,7 +214,7 @@ class SurveyParams:
     gsd: float = 0.8
     side_overlap: float = 0.5
     forward_overlap: float = 0.7
-    depth_noise: float = 0.1
+    depth_noise: float = 0.0
     min_task_cells: int = 1
     alpha: float = 0.3
     max_frames: int = 20000

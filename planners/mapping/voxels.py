@@ -243,7 +243,9 @@ def trace_rays(origin: FloatArray, ends: FloatArray) -> tuple[IntArray, IntArray
     s = np.floor(o).astype(np.int64)
     f = np.floor(e).astype(np.int64)
     lo, dims, strides = _box(s, f)
-    parts = [c for a in range(3) if (c := _crossings(o - lo, e - lo, s - lo, f - lo, a, dims, strides, rays=True))]
+    parts = [
+        c for a in range(3) if (c := _crossings(o - lo, e - lo, s - lo, f - lo, a, dims, strides, rays=True))
+    ]
     if not parts:
         return np.empty((0, 3), dtype=np.int64), np.empty(0, dtype=np.int64)
     flat = np.concatenate([c[0] for c in parts]).astype(np.int64)
