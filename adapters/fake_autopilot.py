@@ -4,7 +4,10 @@ It speaks enough of PX4's dialect for a MAVSDK ground station to treat it as a r
 multicopter: PX4-flavoured heartbeats and custom modes, health, battery and position
 streams, the mission upload and download protocol, and the commands a ground station
 sends. It flies its mission kinematically in mission time (``--time-scale`` mission
-seconds per wall second) and can be told to misbehave at given mission times.
+seconds per wall second) and can be told to misbehave at given mission times, counted
+from the ground station's first message (as a simulated robot counts them from its
+``connect()``), so that they line up with the mission however long the ground station
+takes to start.
 
 Run it as ``choral sim drone --mavlink udpout:127.0.0.1:14540`` or
 ``python -m adapters.fake_autopilot --mavlink udpout:127.0.0.1:14540``. It prints
@@ -260,7 +263,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KIND:SECONDS[:DURATION]",
-        help="inject a fault SECONDS mission seconds after start; KIND one of "
+        help="inject a fault SECONDS mission seconds after the ground station's first message; KIND one of "
         + ", ".join(k.value for k in FaultKind),
     )
     parser.add_argument(
@@ -565,9 +568,16 @@ class Autopilot:
         }
         self.next_send: dict[int, float] = {}
         self.silent = False
+        self.contact0: float | None = None  # when the ground station was first heard
 
     def t(self) -> float:
         return (time.monotonic() - self.wall0) * self.scale
+
+    def fault_t(self) -> float:
+        """Mission seconds since the ground station's first message (-inf before it)."""
+        if self.contact0 is None:
+            return -math.inf
+        return (time.monotonic() - self.contact0) * self.scale
 
     def log(self, text: str) -> None:
         if self.args.verbose:
@@ -811,7 +821,7 @@ class Autopilot:
                 return MAV_RESULT_DENIED
             v.armed = False
             return MAV_RESULT_ACCEPTED
-        t = self.t()
+        t = self.fault_t()
         if any(f.kind is FaultKind.ARMING_REFUSED and f.active(t) for f in self.faults):
             self._send_text(MAV_SEVERITY_CRITICAL, "Arming denied: preflight checks failed")
             return MAV_RESULT_DENIED
@@ -911,7 +921,7 @@ class Autopilot:
 
     def tick(self) -> None:
         """Faults, retransmissions and streams due now."""
-        t = self.t()
+        t = self.fault_t()
         v = self.vehicle
         self.silent = any(f.kind is FaultKind.LINK_LOSS and f.active(t) for f in self.faults)
         v.stuck = any(f.kind is FaultKind.STUCK and f.active(t) for f in self.faults)
@@ -982,6 +992,8 @@ def run(args: argparse.Namespace) -> int:
                 msg = conn.recv_match(blocking=False)
                 if msg is None:
                     break
+                if ap.contact0 is None and msg.get_srcSystem() != args.sysid:
+                    ap.contact0 = time.monotonic()
                 if not ap.silent:
                     ap.handle(msg)
             dt = min((now - last_wall) * ap.scale, MAX_STEP_S)

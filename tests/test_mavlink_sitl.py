@@ -261,6 +261,8 @@ async def test_position_is_in_the_planning_frame(sitl: Sitl) -> None:
     _, updates = await sitl.drone()
     t = await updates.telemetry()
     assert near(t, 30.0, -20.0, tol=0.2)
+    # Faults count from the ground station's first message: the sag follows within moments.
+    t = await updates.telemetry(lambda t: t.battery < 0.95)
     assert 0.5 <= t.battery <= 0.65  # a 40 % sag
 
 
