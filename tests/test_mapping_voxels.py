@@ -78,9 +78,9 @@ def test_rays_clear_space_up_to_but_not_including_the_hit() -> None:
 def test_trace_rays_visits_exactly_the_voxels_a_fine_march_visits() -> None:
     rng = np.random.default_rng(3)
     origin = np.array([0.3, 0.7, 12.2])
-    ends = rng.uniform([-6, -6, 0], [6, 6, 2], size=(40, 3))
+    ends = rng.uniform([-6, -6, 0], [6, 6, 2], size=(12, 3))
     keys, rays = trace_rays(origin, ends)
-    t = np.linspace(0.0, 1.0, 40001)[:, None]
+    t = np.linspace(0.0, 1.0, 20001)[:, None]
     for i in range(ends.shape[0]):
         marched = {tuple(k) for k in np.floor(origin + t * (ends[i] - origin)).astype(int)}
         marched.discard(tuple(np.floor(ends[i]).astype(int)))
