@@ -14,7 +14,9 @@ from the robot's topics, all under the robot's namespace as the bridge maps them
 
 Robots that reach the same endpoints share one :class:`ZenohSession`: a Zenoh peer with
 scouting off that connects (and optionally listens) only where it is told. Zenoh calls back
-on its own threads; every callback hands its payload to the event loop and nothing else.
+on its own network threads; every callback hands its payload to the event loop and nothing
+else. (The callbacks are not "indirect": Zenoh would otherwise run each handler on a Python
+thread of its own, and an unclosed session would then keep the interpreter from exiting.)
 """
 
 from __future__ import annotations
@@ -287,7 +289,7 @@ class ZenohSession:
             with contextlib.suppress(RuntimeError):  # the loop has closed: nobody is listening
                 loop.call_soon_threadsafe(handler, data)
 
-        return self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample))
+        return self.session.declare_subscriber(key, zenoh.handlers.Callback(on_sample, indirect=False))
 
     async def undeclare(self, declared: Iterable[Any]) -> None:
         """Undeclare subscribers or queryables (off the event loop: undeclaring waits for callbacks)."""
@@ -334,13 +336,16 @@ class ZenohSession:
             with contextlib.suppress(RuntimeError):
                 loop.call_soon_threadsafe(settle, None)
 
-        self.session.get(
-            key,
-            zenoh.handlers.Callback(on_reply, on_final),
-            payload=payload,
-            timeout=timeout_s,
-            consolidation=zenoh.ConsolidationMode.NONE,
-        )
+        try:
+            self.session.get(
+                key,
+                zenoh.handlers.Callback(on_reply, on_final, indirect=False),
+                payload=payload,
+                timeout=timeout_s,
+                consolidation=zenoh.ConsolidationMode.NONE,  # deliver the reply as it comes
+            )
+        except zenoh.ZError as e:
+            raise ZenohQueryError(f"query {key} failed: {e}") from None
         try:
             async with asyncio.timeout(timeout_s + 1.0):
                 return await done
@@ -615,12 +620,12 @@ class ZenohGroundRobot:
         period = min(0.2, self._config.link_timeout_s / 5)
         while True:
             await asyncio.sleep(period)
-            if (
-                self._link is not LinkState.LOST
-                and loop.time() - self._last_odom > self._config.link_timeout_s
-            ):
+            limit = self._config.link_timeout_s
+            if self._link is None:  # the first message may take longer: it waits for routing
+                limit = max(limit, self._config.connect_timeout_s)
+            if self._link is not LinkState.LOST and loop.time() - self._last_odom > limit:
                 self._link = LinkState.LOST
-                log.warning("%s: link lost (no odometry for %.1f s)", self.name, self._config.link_timeout_s)
+                log.warning("%s: link lost (no odometry for %.1f s)", self.name, limit)
                 self._queue.put_nowait(LinkChanged(self.name, self._clock.now(), LinkState.LOST))
 
     async def _await_result(self, leg: _Leg) -> None:

@@ -284,7 +284,7 @@ async def test_a_failed_leg_is_a_route_failure_with_the_status_name() -> None:
 @sitl
 async def test_a_flat_battery_aborts_the_goal_and_refuses_the_next() -> None:
     async with (
-        fake_robot("ugv1", "--fault", "flat_battery:50") as where,
+        fake_robot("ugv1", "--fault", "flat_battery:60") as where,
         ground_robot("ugv1", [where]) as robot,
     ):
         await robot.follow(FAR)
@@ -326,7 +326,7 @@ async def test_the_fake_exits_cleanly_on_sigterm() -> None:
 async def test_link_loss_is_reported_within_the_timeout_and_recovery_after() -> None:
     timeout_s = 0.5
     async with (
-        fake_robot("ugv1", "--fault", "link_loss:30:30") as where,  # 1.5 wall s after start, for 1.5 s
+        fake_robot("ugv1", "--fault", "link_loss:50:30") as where,  # 2.5 wall s after start, for 1.5 s
         ground_robot("ugv1", [where], link_timeout_s=timeout_s) as robot,
     ):
         await robot.follow(FAR)
