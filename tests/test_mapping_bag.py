@@ -41,7 +41,7 @@ def survey_frames() -> list[Frame]:
     cam = SimulatedCamera(world, PinholeCamera.from_fov(40, 30, 60.0), seg, np.random.default_rng(0))
     return [
         cam.capture(x, y, 3.0, stamp_ns=i * 100_000_000)
-        for i, (x, y) in enumerate([(1.0, 1.0), (1.5, 1.2), (2.0, 1.0)])
+        for i, (x, y) in enumerate([(1.0, 1.0), (1.5, 1.2), (2.0, 1.0), (2.2, 1.4)])
     ]
 
 
@@ -114,7 +114,7 @@ def test_a_bag_round_trips_into_the_same_map(tmp_path: Path, capsys: pytest.Capt
     bag = tmp_path / "survey_bag"
     write_bag(bag, frames)
     read = list(read_bag(bag, parse_topics(TOPICS)))
-    assert len(read) == 3
+    assert len(read) == 4
     assert np.array_equal(read[0].rgb, frames[0].rgb)
     assert np.allclose(read[0].depth, frames[0].depth.astype(np.float32))
     assert np.allclose(read[0].pose, frames[0].pose)
@@ -126,7 +126,7 @@ def test_a_bag_round_trips_into_the_same_map(tmp_path: Path, capsys: pytest.Capt
     out = tmp_path / "map"
     args = ["map", "--bag", str(bag), "--topics", TOPICS, "--classes", str(tmp_path / "classes.yaml")]
     assert main([*args, "--out", str(out), "--resolution", "0.1", "--ground-z", "0.05"]) == 0
-    assert "3 frames fused" in capsys.readouterr().out
+    assert "4 frames fused" in capsys.readouterr().out
     got = load_map(out / "map.yaml")
     assert np.array_equal(got.labels, expected.labels)
     assert got.origin == pytest.approx(expected.origin)

@@ -10,7 +10,7 @@ Per column (cell), by precedence:
    is not evidence enough); a column with occupied voxels but no confident one takes the most
    probable class summed over them, but never a task class. Task labels must reach the higher
    ``min_task_confidence``: a spurious target sends a robot on a useless trip, and the default
-   (0.9) takes about three more agreeing views than disagreeing ones;
+   (0.97) takes about four more agreeing views than disagreeing ones;
 3. a column with no occupied voxel was never seen to have ground: unknown, which the planner
    must treat as an obstacle.
 
@@ -44,7 +44,7 @@ class CollapseParams:
     ground_z: float = 0.0
     min_task_cells: int = 1
     min_confidence: float = 0.75
-    min_task_confidence: float = 0.9
+    min_task_confidence: float = 0.97
 
     def __post_init__(self) -> None:
         for name in ("min_confidence", "min_task_confidence"):
