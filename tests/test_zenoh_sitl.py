@@ -313,6 +313,23 @@ async def test_a_stuck_robot_keeps_reporting_then_carries_on() -> None:
 
 
 @sitl
+async def test_a_robot_that_never_reports_is_lost_and_refuses_commands() -> None:
+    nobody = endpoint()
+    config = ZenohGroundConfig("ugv1", connect=(nobody,), link_timeout_s=0.3, connect_timeout_s=0.3)
+    robot = ZenohGroundRobot(config, ScaledClock(SCALE), ZenohSession([nobody]))
+    await robot.connect()  # returns: the robot may come up later
+    try:
+        assert robot.link is None
+        seen = await collect(robot, lambda u: isinstance(u, LinkChanged))
+        assert seen == [LinkChanged("ugv1", seen[0].at_s, LinkState.LOST)]
+        with pytest.raises(CommandRejectedError) as info:
+            await robot.return_home()
+        assert info.value.code == "no_link"
+    finally:
+        await robot.close()
+
+
+@sitl
 async def test_the_fake_exits_cleanly_on_sigterm() -> None:
     proc = SitlProcess(
         "adapters.fake_ground", ["--zenoh", endpoint(), "--namespace", "ugv1", "--exit-after", "30"]
