@@ -11,8 +11,9 @@ does, and serves under its namespace:
 
 It drives kinematically through the goal's poses at ``--speed`` metres per mission second,
 with ``--time-scale`` mission seconds per wall second, and drains its battery as
-:class:`adapters.sim.SimulatedRobot` does. Faults (``--fault KIND:SECONDS[:DURATION]``,
-SECONDS in mission time since start) follow the simulated robot:
+:class:`adapters.sim.SimulatedRobot` does. Faults (``--fault KIND:SECONDS[:DURATION]``)
+count SECONDS in mission time from when the ground station first subscribes to its
+odometry (as a simulated robot's count from ``connect()``), and follow the simulated robot:
 
 - ``link_loss``: silent (no topics, no replies) and holding; its goal is aborted, and a
   waiting get_result hears so when the link returns;
@@ -126,7 +127,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         action="append",
         default=[],
         metavar="KIND:SECONDS[:DURATION]",
-        help="inject a fault (repeatable)",
+        help="inject a fault (repeatable); SECONDS count from the ground station's first subscription",
     )
     parser.add_argument("--reject-goals", action="store_true", help="reject every goal")
     parser.add_argument("--exit-after", type=_positive, metavar="S", help="exit after S wall seconds")
@@ -173,6 +174,7 @@ class FakeNav2Robot:
         self.phase = [0] * len(self.faults)  # 0 pending, 1 active, 2 over
         self.lock = threading.Lock()
         self.t0 = 0.0
+        self.faults_t0: float | None = None  # mission time the ground station first listened
         self.session: Any = None
         self.codec: Nav2Codec | None = None
         self.keys = action_keys(self.namespace)
@@ -277,14 +279,14 @@ class FakeNav2Robot:
                 print(f"get_result reply failed: {e}", file=sys.stderr)
             q.drop()
 
-    def _apply_faults(self, now: float) -> None:
+    def _apply_faults(self, elapsed: float, now: float) -> None:
         s = self.state
         for i, f in enumerate(self.faults):
-            if self.phase[i] == 0 and now >= f.at_s:
+            if self.phase[i] == 0 and elapsed >= f.at_s:
                 if f.kind is FaultKind.FAILED_LEG and s.goal is None:
                     continue  # fails the next leg driven
                 self.phase[i] = 1
-                print(f"fault {f.kind.value} at {now:.1f} s", file=sys.stderr, flush=True)
+                print(f"fault {f.kind.value} at {elapsed:.1f} s", file=sys.stderr, flush=True)
                 if f.kind is FaultKind.LINK_LOSS:
                     s.link_up = False
                     if s.goal is not None:  # holds where it is, as a lost-link failsafe would
@@ -295,7 +297,7 @@ class FakeNav2Robot:
                     s.battery = 0.0
                 elif f.kind is FaultKind.FAILED_LEG and s.goal is not None:
                     self._finish(s.goal, GoalStatus.ABORTED, "a leg of the route failed")
-            if self.phase[i] == 1 and f.duration_s is not None and now >= f.at_s + f.duration_s:
+            if self.phase[i] == 1 and f.duration_s is not None and elapsed >= f.at_s + f.duration_s:
                 self.phase[i] = 2
                 if f.kind is FaultKind.LINK_LOSS:
                     s.link_up = True
@@ -341,7 +343,10 @@ class FakeNav2Robot:
 
     def _tick(self, dt: float, now: float) -> bool:
         with self.lock:
-            self._apply_faults(now)
+            if self.faults_t0 is None and self._pub["odom"].matching_status.matching:
+                self.faults_t0 = now
+            if self.faults_t0 is not None:
+                self._apply_faults(now - self.faults_t0, now)
             reached = self._move(dt)
             s = self.state
             s.battery = max(0.0, s.battery - dt * BATTERY_PER_S)

@@ -284,7 +284,7 @@ async def test_a_failed_leg_is_a_route_failure_with_the_status_name() -> None:
 @sitl
 async def test_a_flat_battery_aborts_the_goal_and_refuses_the_next() -> None:
     async with (
-        fake_robot("ugv1", "--fault", "flat_battery:60") as where,
+        fake_robot("ugv1", "--fault", "flat_battery:20") as where,
         ground_robot("ugv1", [where]) as robot,
     ):
         await robot.follow(FAR)
@@ -300,7 +300,7 @@ async def test_a_flat_battery_aborts_the_goal_and_refuses_the_next() -> None:
 @sitl
 async def test_a_stuck_robot_keeps_reporting_then_carries_on() -> None:
     async with (
-        fake_robot("ugv1", "--fault", "stuck:0:60", start="1,1") as where,  # stuck for its first 3 wall s
+        fake_robot("ugv1", "--fault", "stuck:0:30", start="1,1") as where,  # for 1.5 wall s from connect
         ground_robot("ugv1", [where]) as robot,
     ):
         await robot.follow(SQUARE)
@@ -343,7 +343,7 @@ async def test_the_fake_exits_cleanly_on_sigterm() -> None:
 async def test_link_loss_is_reported_within_the_timeout_and_recovery_after() -> None:
     timeout_s = 0.5
     async with (
-        fake_robot("ugv1", "--fault", "link_loss:50:30") as where,  # 2.5 wall s after start, for 1.5 s
+        fake_robot("ugv1", "--fault", "link_loss:20:30") as where,  # 1 wall s after connect, for 1.5 s
         ground_robot("ugv1", [where], link_timeout_s=timeout_s) as robot,
     ):
         await robot.follow(FAR)
