@@ -277,6 +277,19 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     ground.set_defaults(run=fake_ground.run)
 
 
+def _add_map(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from . import map_command
+
+    p = sub.add_parser(
+        "map",
+        help="build a planning map from a survey: a recorded ROS 2 bag or a simulated flight",
+        description="Fuse RGB-D frames with class probabilities into a voxel map and write the 2D "
+        "semantic grid (YAML + image + class table) that 'choral plan' loads.",
+    )
+    map_command.add_arguments(p)
+    p.set_defaults(run=map_command.run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="choral", description="CHORAL heterogeneous inspection missions")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -286,6 +299,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_ctl(sub)
     _add_bench(sub)
     _add_sim(sub)
+    _add_map(sub)
     return parser
 
 
