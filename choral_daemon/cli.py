@@ -133,6 +133,13 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         help="sim: in-process ground robots (default); zenoh: fake Nav2 robot processes over Zenoh "
         "on loopback TCP",
     )
+    p.add_argument(
+        "--survey",
+        choices=["simulated", "none"],
+        default="simulated",
+        help="simulated: the drone first surveys the scenario with a simulated RGB-D camera and the "
+        "mission plans on the map it makes (default); none: plan on the scenario's own map",
+    )
     p.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out)")
     p.set_defaults(run=_run_demo)
 
@@ -156,6 +163,7 @@ def _run_demo(args: argparse.Namespace) -> int:
                 time_limit_s=args.time_limit,
                 drones=args.drones,
                 ground=args.ground,
+                survey=args.survey,
             )
         )
     except (ConfigError, SitlError) as e:

@@ -48,9 +48,21 @@ class DaemonConfig:
     source: str = "<config>"
 
 
+#: How a mission gets its map: ``none`` takes the mission's map (or scenario) as surveyed;
+#: ``simulated`` flies the first drone over it with a simulated camera and maps what it sees.
+SURVEYS = ("none", "simulated")
+
+
 @dataclass(frozen=True, slots=True)
 class MissionSpec:
-    """What to inspect, where, with which robots and how to plan it."""
+    """What to inspect, where, with which robots and how to plan it.
+
+    With ``survey = "simulated"`` the map or scenario is the world the simulated camera sees:
+    the mission plans on the map the survey makes of it. ``survey_speed`` (m/s; None: the
+    drone's own) is the survey flight's, ``survey_altitude_m`` its height (None: where a
+    pixel of the camera covers 0.8 cells of the map), ``survey_noise`` the simulated segmenter's share of
+    confused pixels, ``survey_seed`` seeds its noise.
+    """
 
     name: str
     scenario: str | None = None
@@ -66,6 +78,11 @@ class MissionSpec:
     eps: float | None = None
     min_samples: int = 1
     standoff: float = 0.0
+    survey: str = "none"
+    survey_speed: float | None = None
+    survey_altitude_m: float | None = None
+    survey_noise: float = 0.1
+    survey_seed: int = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -83,6 +100,11 @@ class MissionSpec:
             "eps": self.eps,
             "min_samples": self.min_samples,
             "standoff": self.standoff,
+            "survey": self.survey,
+            "survey_speed": self.survey_speed,
+            "survey_altitude_m": self.survey_altitude_m,
+            "survey_noise": self.survey_noise,
+            "survey_seed": self.survey_seed,
         }
 
 
@@ -245,6 +267,21 @@ def mission_from_dict(doc: dict[str, Any], source: str, base: Path | None = None
         ):
             raise ConfigError("targets must be a list of [x, y] points in metres")
         eps = doc.get("eps")
+        survey = doc.get("survey", "none")
+        if survey not in SURVEYS:
+            raise ConfigError(f"survey must be one of {list(SURVEYS)}, got {survey!r}")
+        survey_speed = doc.get("survey_speed")
+        if survey_speed is not None:
+            survey_speed = _number(doc, "survey_speed", 0.0, "mission")
+        survey_altitude = doc.get("survey_altitude_m")
+        if survey_altitude is not None:
+            survey_altitude = _number(doc, "survey_altitude_m", 0.0, "mission")
+        noise = _number(doc, "survey_noise", 0.1, "mission", positive=False)
+        if noise >= 1.0:
+            raise ConfigError(f"mission.survey_noise must be below 1, got {noise!r}")
+        seed = doc.get("survey_seed", 0)
+        if isinstance(seed, bool) or not isinstance(seed, int):
+            raise ConfigError(f"mission.survey_seed must be an integer, got {seed!r}")
         return MissionSpec(
             name=name,
             scenario=scenario,
@@ -260,6 +297,11 @@ def mission_from_dict(doc: dict[str, Any], source: str, base: Path | None = None
             eps=None if eps is None else _number(doc, "eps", 0.0, "mission"),
             min_samples=int(_number(doc, "min_samples", 1, "mission")),
             standoff=_number(doc, "standoff", 0.0, "mission", positive=False),
+            survey=survey,
+            survey_speed=survey_speed,
+            survey_altitude_m=survey_altitude,
+            survey_noise=noise,
+            survey_seed=seed,
         )
     except ConfigError as e:
         raise ConfigError(f"{source}: {e}") from None

@@ -163,6 +163,7 @@ class Daemon(Service):
                 ],
                 "replans": [],
                 "phases": [],
+                "survey": None,
             }
         return self.mission.report()
 

@@ -24,6 +24,9 @@ from .journal import EventRecord
 from .phases import MissionPhase, ReplanPolicy
 from .sitl_fleet import sitl_fleet
 
+#: m/s: the demo's survey flight is faster than its inspection flights.
+DEMO_SURVEY_SPEED = 4.0
+
 
 def parse_injection(text: str, robots: Sequence[str]) -> tuple[str, str]:
     """``KIND:ROBOT:SECONDS[:DURATION]`` -> (robot, fault text for :func:`parse_fault`)."""
@@ -55,6 +58,17 @@ class Progress:
             line = f"target {d['target']:>3} inspected by {d['robot']}  [{self.done}/{self.total}]"
         elif e.type == "phase":
             line = f"phase {d['phase']}"
+        elif e.type == "survey_started":
+            line = (
+                f"survey: {d['robot']} flies {d['length_m']:.0f} m at {d['altitude_m']:.1f} m, "
+                f"a frame every {d['frame_spacing_m']:.1f} m"
+            )
+        elif e.type == "survey":
+            iou = ", ".join(f"{k} {v:.3f}" for k, v in d["iou"].items())
+            line = (
+                f"survey: {d['frames']} frames fused; IoU {iou}; targets {d['surveyed_targets']} found, "
+                f"{d['recovered']}/{d['true_targets']} true ones recovered, {d['spurious']} spurious"
+            )
         elif e.type == "plan":
             n = {r: len(t) for r, t in d["assignments"].items()}
             line = f"plan #{d['seq']} ({','.join(d['triggers'])}): {n}, solve {d['solve_ms']:.0f} ms"
@@ -153,6 +167,7 @@ async def run_demo(
     time_limit_s: float,
     drones: str = "sim",
     ground: str = "sim",
+    survey: str = "simulated",
     stream: TextIO = sys.stdout,
 ) -> dict[str, Any]:
     sc = scenario(scenario_name)
@@ -184,6 +199,8 @@ async def run_demo(
                     scenario=scenario_name,
                     safety_distance=sc.safety_distance,
                     time_limit_s=time_limit_s,
+                    survey=survey,
+                    survey_speed=DEMO_SURVEY_SPEED,
                 )
                 t0 = time.monotonic()
                 await daemon.submit(spec)

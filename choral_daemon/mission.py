@@ -12,6 +12,7 @@ import asyncio
 import math
 from collections.abc import Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,16 +33,17 @@ from adapters.types import (
 )
 from planners.costs import Method
 from planners.grid import SemanticGrid
-from planners.maps import load_map
+from planners.mapping import SurveyParams, SurveySession
+from planners.maps import load_map, save_map
 from planners.planning import Plan, RobotPlan, build_cost_model, solve_plan
 from planners.scenarios import scenario
 from planners.targets import Target, TargetKind, TargetParams, find_targets, inspection_point
-from planners.team import RobotSpec, Team
+from planners.team import Platform, RobotSpec, Team
 
 from .config import MissionSpec
 from .fleet import Fleet
 from .journal import EventRecord, Journal
-from .phases import MissionPhase, ReplanPolicy, ReplanTrigger, TriggerKind, check_transition
+from .phases import TRANSITIONS, MissionPhase, ReplanPolicy, ReplanTrigger, TriggerKind, check_transition
 from .service import Service
 
 log = structlog.get_logger("choral.mission")
@@ -50,6 +52,10 @@ P = MissionPhase
 
 class CommandError(Exception):
     """An operator command that cannot be carried out; nothing was changed."""
+
+
+class SurveyError(Exception):
+    """The survey could not be flown or was cut short; the mission fails with this reason."""
 
 
 @dataclass(slots=True)
@@ -94,13 +100,21 @@ class World:
     targets: tuple[Target, ...]
 
 
-def load_world(spec: MissionSpec) -> World:
-    """SURVEY and MAP until the mapping pipeline lands: load the mission's map and find targets."""
+def load_grid(spec: MissionSpec) -> SemanticGrid:
+    """The mission's map file or built-in scenario."""
     if spec.scenario is not None:
-        grid = scenario(spec.scenario).grid
-    else:
-        assert spec.map is not None
-        grid = load_map(spec.map, resolution=spec.resolution)
+        return scenario(spec.scenario).grid
+    assert spec.map is not None
+    return load_map(spec.map, resolution=spec.resolution)
+
+
+def load_world(spec: MissionSpec) -> World:
+    """The mission's map as given, and its targets."""
+    return world_on(load_grid(spec), spec)
+
+
+def world_on(grid: SemanticGrid, spec: MissionSpec) -> World:
+    """The targets the mission finds on ``grid``, and the operator's extra ones."""
     params = TargetParams(
         safety_distance=spec.safety_distance,
         eps=spec.eps,
@@ -118,6 +132,29 @@ def _new_target(grid: SemanticGrid, spec: MissionSpec, tid: int, xy: tuple[float
         grid, xy, standoff=spec.standoff, safety_distance=spec.safety_distance, search_radius=2.0
     )
     return Target(id=tid, xy=xy, inspect_xy=point, kind=TargetKind.TASK)
+
+
+@dataclass(slots=True)
+class CameraTrigger:
+    """A camera that shoots every ``spacing`` metres flown, the track known from position
+    reports: between two reports the shots lie on the straight line joining them."""
+
+    at: tuple[float, float]
+    spacing: float
+    to_next: float = 0.0  # metres still to fly before the next shot
+
+    def advance(self, x: float, y: float) -> list[tuple[float, float]]:
+        """The shots taken flying from the last reported position to ``(x, y)``."""
+        x0, y0 = self.at
+        step = math.hypot(x - x0, y - y0)
+        out: list[tuple[float, float]] = []
+        along = self.to_next
+        while along <= step:
+            f = along / step if step > 0 else 1.0
+            out.append((x0 + f * (x - x0), y0 + f * (y - y0)))
+            along += self.spacing
+        self.at, self.to_next = (x, y), along - step
+        return out
 
 
 @dataclass(frozen=True, slots=True)
@@ -245,7 +282,10 @@ class MissionRunner(Service):
             surveying = self.phase in (P.IDLE, P.SURVEY, P.MAP)
             if self.phase is P.IDLE:
                 self._enter(P.SURVEY)
-            self.world = await asyncio.to_thread(load_world, self.spec)
+            world = await self._map_world(surveying)
+            if world is None:  # aborted while surveying
+                return
+            self.world = world
             if surveying:
                 self._enter(P.MAP, targets=sum(t.kind is TargetKind.TASK for t in self.world.targets))
             self._restore_targets()
@@ -264,6 +304,122 @@ class MissionRunner(Service):
             log.exception("mission_failed", mission=self.spec.name)
             if not self.phase.terminal:
                 self._enter(P.FAILED, reason=repr(e))
+
+    # -- survey ----------------------------------------------------------------------------
+
+    def _survey_dir(self) -> Path:
+        return self.journal.path.parent / "surveys" / f"mission-{self.mission_id}"
+
+    async def _map_world(self, surveying: bool) -> World | None:
+        """The world to plan on: the mission's map, or the map a survey made of it.
+
+        A surveyed map is kept beside the journal, so a restarted daemon plans on the same
+        map; a survey cut short by a restart is flown again.
+        """
+        if self.spec.survey == "none":
+            return await asyncio.to_thread(load_world, self.spec)
+        saved = self._survey_dir() / "map.yaml"
+        if not surveying and saved.exists():
+            grid = await asyncio.to_thread(load_map, saved)
+        else:
+            surveyed = await self._survey()
+            if surveyed is None:
+                return None
+            grid = surveyed
+            await asyncio.to_thread(save_map, grid, saved.parent)
+        return await asyncio.to_thread(world_on, grid, self.spec)
+
+    async def _survey(self) -> SemanticGrid | None:
+        """Fly the first available drone over the coverage pattern, fusing a simulated frame
+        each time it has moved a frame spacing; None when the mission ends meanwhile."""
+        truth = await asyncio.to_thread(load_grid, self.spec)
+        drones = [r for r in self.robots.values() if r.spec.platform is Platform.AERIAL and r.available]
+        if not drones:
+            raise SurveyError("survey: the mission has no drone to survey with")
+        surveyor = drones[0]
+        name = surveyor.spec.name
+        params = SurveyParams(noise=self.spec.survey_noise)
+        if self.spec.survey_altitude_m is not None:
+            fx = params.camera().intrinsics.fx
+            params = replace(params, gsd=self.spec.survey_altitude_m / (truth.resolution * fx))
+        rng = np.random.default_rng(self.spec.survey_seed)
+        session = await asyncio.to_thread(SurveySession.over, truth, params, rng)
+        # The pattern reaches beyond the map's edges; the drone comes back to where it took
+        # off, on the map, for the inspection plan to start from.
+        home = Waypoint(*surveyor.position)
+        waypoints = (*(Waypoint(x, y) for x, y in session.plan.waypoints), home)
+        route = Route(f"{self.mission_id}.survey.{name}", waypoints, speed=self.spec.survey_speed)
+        spacing = session.plan.frame_spacing
+        shots: asyncio.Queue[tuple[float, float] | None] = asyncio.Queue()
+        ended = asyncio.Event()
+        failure: list[str] = []
+        trigger = CameraTrigger(surveyor.position, spacing)
+
+        def on_update(u: RobotUpdate) -> None:
+            if u.robot != name:
+                return
+            if isinstance(u, Telemetry):
+                for xy in trigger.advance(u.x, u.y):
+                    shots.put_nowait(xy)
+            elif isinstance(u, RouteCompleted | RouteFailed) and u.route_id == route.id:
+                if isinstance(u, RouteFailed):
+                    failure.append(f"the survey flight failed: {u.reason} ({u.code})")
+                ended.set()
+            elif isinstance(u, LinkChanged) and u.state is LinkState.LOST:
+                failure.append("the surveyor's link was lost")
+                ended.set()
+
+        async def fuse() -> None:
+            while (xy := await shots.get()) is not None:
+                await asyncio.to_thread(session.observe, *xy)
+
+        unsubscribe = self.fleet.subscribe(on_update)
+        fusing = self.spawn(fuse(), "survey-fusion")
+        try:
+            self._event(
+                "survey_started",
+                robot=name,
+                waypoints=len(waypoints),
+                length_m=round(session.plan.length, 1),
+                altitude_m=round(session.altitude, 2),
+                frame_spacing_m=round(spacing, 2),
+            )
+            surveyor.route = route  # an abort cancels it
+            await self.fleet.adapter(name).follow(route)
+            while not (ended.is_set() or self.phase.terminal):
+                await self.clock.sleep(0.5)
+                if self.now() - surveyor.last_seen > self.policy.lost_after_s:
+                    failure.append(f"no telemetry from the surveyor for {self.policy.lost_after_s:.0f} s")
+                    break
+                if surveyor.disabled:
+                    failure.append(f"the surveyor {name} was taken out of the mission")
+                    break
+        except AdapterError as e:
+            failure.append(f"the surveyor refused the survey flight: {e}")
+        finally:
+            unsubscribe()
+            surveyor.route = None
+            shots.put_nowait(None)
+        await fusing
+        if self.phase.terminal:
+            return None
+        if failure:
+            raise SurveyError(failure[0])
+        grid, stats = await asyncio.to_thread(session.result)
+        acc = stats.accuracy
+        self._event(
+            "survey",
+            robot=name,
+            frames=stats.frames,
+            rays=stats.rays,
+            voxel_blocks=stats.voxel_blocks,
+            iou={k: round(v, 4) for k, v in acc.iou.items()},
+            true_targets=acc.true_targets,
+            surveyed_targets=acc.surveyed_targets,
+            recovered=acc.recovered,
+            spurious=acc.spurious,
+        )
+        return grid
 
     def _restore_targets(self) -> None:
         assert self.world is not None
@@ -424,7 +580,11 @@ class MissionRunner(Service):
 
     def _on_update(self, update: RobotUpdate) -> None:
         state = self.robots.get(update.robot)
-        if state is None or self.phase.terminal or self.world is None:
+        if state is None or self.phase.terminal:
+            return
+        if self.world is None:  # surveying: keep track of where the robots are
+            if isinstance(update, Telemetry):
+                self._track(state, update)
             return
         if isinstance(update, Telemetry):
             self._on_telemetry(state, update)
@@ -441,7 +601,7 @@ class MissionRunner(Service):
         elif isinstance(update, LinkChanged) and update.state is LinkState.LOST:
             self._robot_lost(state, "the adapter reported link loss")
 
-    def _on_telemetry(self, state: RobotState, t: Telemetry) -> None:
+    def _track(self, state: RobotState, t: Telemetry) -> None:
         step = math.hypot(t.x - state.position[0], t.y - state.position[1])
         state.distance_m += step
         state.position = (t.x, t.y)
@@ -449,6 +609,9 @@ class MissionRunner(Service):
         state.last_seen = self.now()
         if not state.track or step > 0.05:
             state.track.append((t.x, t.y))
+
+    def _on_telemetry(self, state: RobotState, t: Telemetry) -> None:
+        self._track(state, t)
         if state.lost:
             state.lost = False
             state.route, state.remaining = None, []
@@ -558,6 +721,8 @@ class MissionRunner(Service):
         self._need_active("pause")
         if self.phase is P.PAUSED:
             raise CommandError("pause: the mission is already paused")
+        if P.PAUSED not in TRANSITIONS[self.phase]:
+            raise CommandError(f"pause: nothing to pause yet (phase {self.phase}); routes are not dispatched")
         self._enter(P.PAUSED)
         self._not_paused.clear()
         self._paused_at = self.now()
@@ -602,7 +767,8 @@ class MissionRunner(Service):
 
     def add_target(self, x: float, y: float) -> int:
         self._need_active("add-target")
-        assert self.world is not None
+        if self.world is None:
+            raise CommandError(f"add-target: the map is not made yet (phase {self.phase}); retry after MAP")
         grid = self.world.grid
         if not (math.isfinite(x) and math.isfinite(y)) or not bool(grid.cells_of((x, y))[2]):
             raise CommandError(f"add-target: ({x}, {y}) is outside the map")
@@ -717,4 +883,5 @@ class MissionRunner(Service):
             "phases": [
                 {"phase": e.data["phase"], "at_s": round(e.at_s, 3)} for e in events if e.type == "phase"
             ],
+            "survey": next(({"at_s": round(e.at_s, 3), **e.data} for e in events if e.type == "survey"), None),
         }

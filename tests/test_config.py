@@ -27,6 +27,9 @@ def test_example_config_and_mission_load() -> None:
         ('name = "m"\nscenario = "orchard"\nmethod = "fast"\n', "method must be"),
         ('name = "m"\nscenario = "orchard"\ntargets = [[1]]\n', "targets must be a list of [x, y]"),
         ('name = "m"\nscenario = "orchard"\ntime_limit_s = -1\n', "time_limit_s must be positive"),
+        ('name = "m"\nscenario = "orchard"\nsurvey = "lidar"\n', "survey must be one of ['none', 'simulated']"),
+        ('name = "m"\nscenario = "orchard"\nsurvey_noise = 1.5\n', "survey_noise must be below 1"),
+        ('name = "m"\nscenario = "orchard"\nsurvey_speed = 0\n', "survey_speed must be positive"),
     ],
 )
 def test_bad_mission_files_name_file_and_field(tmp_path: Path, text: str, message: str) -> None:
@@ -35,6 +38,14 @@ def test_bad_mission_files_name_file_and_field(tmp_path: Path, text: str, messag
     with pytest.raises(ConfigError) as err:
         load_mission(path)
     assert str(path) in str(err.value) and message in str(err.value)
+
+
+def test_survey_mission_spec_round_trips(tmp_path: Path) -> None:
+    path = tmp_path / "mission.toml"
+    path.write_text('name = "m"\nscenario = "orchard"\nsurvey = "simulated"\nsurvey_speed = 3\nsurvey_seed = 4\n')
+    spec = load_mission(path)
+    assert (spec.survey, spec.survey_speed, spec.survey_seed, spec.survey_noise) == ("simulated", 3.0, 4, 0.1)
+    assert mission_from_dict(spec.to_dict(), "round trip") == spec
 
 
 def test_normalised_mission_spec(tmp_path: Path) -> None:

@@ -12,7 +12,7 @@ def test_demo_inspects_every_target_and_writes_report(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
     args = ["demo", "--out", str(tmp_path), "--time-scale", "15", "--time-limit", "1"]
-    assert main([*args, "--inject", "link_loss:ugv1:45"]) == 0
+    assert main([*args, "--inject", "link_loss:ugv1:180"]) == 0
     out = capsys.readouterr().out
     assert "robot lost: ugv1" in out and "mission done" in out
     report = json.loads((tmp_path / "report.json").read_text())
@@ -23,6 +23,18 @@ def test_demo_inspects_every_target_and_writes_report(
     assert any("robot_lost" in r["trigger"] for r in report["replans"])
     assert [p["phase"] for p in report["phases"]][:3] == ["SURVEY", "MAP", "PLAN"]
     assert (tmp_path / "mission.png").stat().st_size > 10_000
+    # The mission planned on the map its simulated survey made of the orchard.
+    survey = report["survey"]
+    assert survey["robot"] == "uav1" and survey["frames"] > 50
+    assert survey["iou"]["obstacle"] >= 0.9 and survey["iou"]["free"] >= 0.9
+    assert survey["recovered"] == survey["true_targets"] == len(report["targets"]) and survey["spurious"] == 0
+
+
+def test_demo_without_survey_plans_on_the_scenario_map(tmp_path: Path) -> None:
+    args = ["demo", "--out", str(tmp_path), "--time-scale", "30", "--time-limit", "1", "--survey", "none"]
+    assert main(args) == 0
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["survey"] is None and {t["status"] for t in report["targets"]} == {"inspected"}
 
 
 @pytest.mark.parametrize(

@@ -8,9 +8,11 @@ from pathlib import Path
 
 import pytest
 
+from adapters.sim import SimulatedRobot
 from choral_daemon.config import DaemonConfig, MissionSpec, RobotConfig, parse_fault
 from choral_daemon.daemon import Daemon
 from choral_daemon.journal import EventRecord
+from choral_daemon.mission import CommandError
 from choral_daemon.phases import TRANSITIONS, MissionPhase, ReplanPolicy, TransitionError, check_transition
 from planners.scenarios import orchard_team
 
@@ -163,3 +165,66 @@ async def test_a_pause_does_not_make_robots_late(tmp_path: Path) -> None:
     assert report["outcome"] == "done"
     assert not [e for e in events if e.type in ("behind_schedule", "robot_lost")]
     assert {t["status"] for t in report["targets"]} == {"inspected"}  # type: ignore[attr-defined]
+
+
+def test_camera_trigger_shoots_every_spacing_along_the_reported_track() -> None:
+    from choral_daemon.mission import CameraTrigger
+
+    trigger = CameraTrigger((0.0, 0.0), spacing=1.0)
+    shots = trigger.advance(2.5, 0.0) + trigger.advance(2.5, 1.0) + trigger.advance(2.5, 1.2)
+    assert shots == [(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (2.5, 0.5)]
+    assert trigger.to_next == pytest.approx(0.3)
+    assert trigger.advance(2.5, 1.2) == []  # standing still takes no frames
+
+
+async def test_survey_maps_the_orchard_and_the_mission_plans_on_that_map(tmp_path: Path) -> None:
+    daemon = make_daemon(tmp_path, scale=40.0)
+    events: list[EventRecord] = []
+    async with daemon:
+        daemon.subscribe(events.append)
+        spec = MissionSpec(
+            name="s", scenario="orchard", time_limit_s=0.5, survey="simulated", survey_speed=4.0
+        )
+        await daemon.submit(spec)
+        runner = daemon.running("s")
+        await asyncio.sleep(0.3)
+        assert runner.phase is P.SURVEY
+        with pytest.raises(CommandError, match="pause: nothing to pause yet"):
+            await runner.pause()
+        with pytest.raises(CommandError, match="add-target: the map is not made yet"):
+            runner.add_target(10.0, 10.0)
+        await asyncio.wait_for(runner.finished.wait(), 60.0)
+        report = daemon.status()
+    assert report["outcome"] == "done"
+    (started,) = [e for e in events if e.type == "survey_started"]
+    (survey,) = [e for e in events if e.type == "survey"]
+    assert started.data["robot"] == survey.data["robot"] == "uav1"
+    assert survey.data["recovered"] == survey.data["true_targets"] and survey.data["spurious"] == 0
+    saved = tmp_path / "surveys" / f"mission-{runner.mission_id}" / "map.yaml"
+    from planners.maps import load_map
+
+    grid = load_map(saved)
+    assert (
+        grid.depot == DEPOT
+        and runner.world is not None
+        and runner.world.grid.labels.shape == grid.labels.shape
+    )
+    by = inspected_by(events)
+    assert len(by) == survey.data["surveyed_targets"] and all(len(v) == 1 for v in by.values())
+
+
+async def test_abort_during_the_survey_stops_the_surveyor(tmp_path: Path) -> None:
+    daemon = make_daemon(tmp_path, scale=20.0)
+    async with daemon:
+        await daemon.submit(MissionSpec(name="a", scenario="orchard", survey="simulated"))
+        runner = daemon.running("a")
+        await asyncio.sleep(0.5)
+        assert runner.phase is P.SURVEY
+        await runner.abort()
+        await asyncio.wait_for(runner.finished.wait(), 10.0)
+        drone = daemon.fleet.adapter("uav1")
+        assert isinstance(drone, SimulatedRobot)
+        at = drone.position
+        await asyncio.sleep(0.5)  # 10 mission seconds: a drone still flying would have moved
+        assert runner.phase is P.ABORTED and runner.world is None
+        assert drone.position == at

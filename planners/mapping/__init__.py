@@ -34,6 +34,7 @@ from .simulate import MapAccuracy as MapAccuracy
 from .simulate import SimulatedCamera as SimulatedCamera
 from .simulate import SimWorld as SimWorld
 from .simulate import SurveyParams as SurveyParams
+from .simulate import SurveySession as SurveySession
 from .simulate import SurveyStats as SurveyStats
 from .simulate import evaluate as evaluate
 from .simulate import simulate_survey as simulate_survey

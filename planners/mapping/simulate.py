@@ -22,7 +22,7 @@ import numpy.typing as npt
 from ..grid import CellKind, SemanticGrid
 from ..targets import TargetKind, TargetParams, find_targets
 from .collapse import CollapseParams, GridExtent, collapse, observed_columns
-from .coverage import coverage_path, frame_positions, rectangle
+from .coverage import CoveragePlan, coverage_path, frame_positions, rectangle
 from .errors import MappingError
 from .frames import Frame, PinholeCamera, nadir_pose
 from .segmenters import NoisySegmenter, Segmenter, confusion_matrix
@@ -326,6 +326,127 @@ class SurveyStats:
     accuracy: MapAccuracy
 
 
+class SurveySession:
+    """A simulated survey one frame at a time, for a drone that really flies the pattern.
+
+    :meth:`over` plans the coverage flight over the truth grid's rectangle; :meth:`observe`
+    takes a frame wherever the drone is and fuses it; :meth:`result` collapses the map so far
+    and scores it against the truth. Not thread-safe: one caller at a time.
+    """
+
+    def __init__(
+        self,
+        truth: SemanticGrid,
+        params: SurveyParams,
+        camera: SimulatedCamera,
+        plan: CoveragePlan,
+        vmap: VoxelMap,
+        ground_z: float,
+    ) -> None:
+        self.truth = truth
+        self.params = params
+        self.camera = camera
+        self.plan = plan
+        self.vmap = vmap
+        self.ground_z = ground_z
+        self.frames = 0
+        self.rays = 0
+
+    @classmethod
+    def over(cls, truth: SemanticGrid, params: SurveyParams, rng: np.random.Generator) -> SurveySession:
+        res = truth.resolution
+        # The ground sits mid-voxel: surfaces on voxel faces would split every cell's returns
+        # between two voxels.
+        ground = 0.5 * res
+        world = SimWorld.from_grid(
+            truth,
+            obstacle_height=params.obstacle_height * res,
+            task_height=params.task_height * res,
+            ground_z=ground,
+        )
+        cam = params.camera()
+        segmenter = NoisySegmenter(
+            palette=world.colours,
+            confusion=confusion_matrix(len(truth.classes), params.noise),
+            rng=rng,
+            confidence=params.confidence,
+        )
+        sim = SimulatedCamera(world, cam, segmenter, rng, depth_noise=params.depth_noise * res)
+        altitude = params.altitude(res)
+        if altitude <= world.max_height + res:
+            raise MappingError(
+                f"the camera altitude {altitude:.2f} m does not clear the obstacles "
+                f"({world.max_height:.2f} m); raise gsd or image_width"
+            )
+        x0, y0 = truth.origin
+        w, h = truth.size_m
+        plan = coverage_path(
+            rectangle(x0, y0, x0 + w, y0 + h),
+            cam,
+            altitude=altitude,
+            side_overlap=params.side_overlap,
+            forward_overlap=params.forward_overlap,
+            extend_edges=True,
+        )
+        vmap = VoxelMap(
+            res,
+            n_classes=len(truth.classes),
+            occupancy=OccupancyParams(),
+            semantics=SemanticParams(alpha=params.alpha),
+        )
+        return cls(truth, params, sim, plan, vmap, ground)
+
+    @property
+    def altitude(self) -> float:
+        return self.plan.altitude
+
+    def shots(self) -> FloatArray:
+        """Where to take frames along the planned pattern, (N, 2)."""
+        shots = frame_positions(self.plan.waypoints, self.plan.frame_spacing)
+        if shots.shape[0] > self.params.max_frames:
+            raise MappingError(
+                f"the survey needs {shots.shape[0]} frames, more than max_frames={self.params.max_frames}; "
+                "use a larger gsd or image, or less overlap"
+            )
+        return shots
+
+    def observe(self, x: float, y: float) -> None:
+        """A frame from ``(x, y)`` at the survey altitude, fused into the map."""
+        frame = self.camera.capture(x, y, self.altitude, stamp_ns=self.frames)
+        self.rays += self.vmap.integrate(frame).rays
+        self.frames += 1
+
+    def result(self) -> tuple[SemanticGrid, SurveyStats]:
+        """The surveyed grid (same extent as the truth) and how good it is."""
+        grid = self.truth
+        extent = GridExtent.of(grid)
+        surveyed = collapse(
+            self.vmap,
+            grid.classes,
+            extent,
+            params=CollapseParams(
+                height_threshold=self.params.height_threshold * grid.resolution,
+                ground_z=self.ground_z,
+                min_task_cells=self.params.min_task_cells,
+            ),
+            depot=grid.depot,
+            source=f"survey:{grid.source}",
+        )
+        acc = evaluate(grid, surveyed, observed=observed_columns(self.vmap, extent))
+        cam = self.camera.camera
+        stats = SurveyStats(
+            frames=self.frames,
+            rays=self.rays,
+            voxel_blocks=self.vmap.n_blocks,
+            voxel_bytes=self.vmap.nbytes,
+            altitude=self.altitude,
+            image_size=(cam.width, cam.height),
+            path_length=self.plan.length,
+            accuracy=acc,
+        )
+        return surveyed, stats
+
+
 def simulate_survey(
     grid: SemanticGrid,
     params: SurveyParams,
@@ -335,82 +456,13 @@ def simulate_survey(
 ) -> tuple[SemanticGrid, SurveyStats]:
     """Survey ``grid``'s world with a simulated drone and return the mapped grid and its stats.
 
-    The drone flies a lawn-mower pattern over the grid's rectangle; ``on_frame(i, n)`` is
-    called after each fused frame.
+    The drone flies a lawn-mower pattern over the grid's rectangle, taking the planned frames;
+    ``on_frame(i, n)`` is called after each fused frame.
     """
-    res = grid.resolution
-    # The ground sits mid-voxel: surfaces on voxel faces would split every cell's returns
-    # between two voxels.
-    ground = 0.5 * res
-    world = SimWorld.from_grid(
-        grid,
-        obstacle_height=params.obstacle_height * res,
-        task_height=params.task_height * res,
-        ground_z=ground,
-    )
-    cam = params.camera()
-    segmenter = NoisySegmenter(
-        palette=world.colours,
-        confusion=confusion_matrix(len(grid.classes), params.noise),
-        rng=rng,
-        confidence=params.confidence,
-    )
-    sim = SimulatedCamera(world, cam, segmenter, rng, depth_noise=params.depth_noise * res)
-    altitude = params.altitude(res)
-    if altitude <= world.max_height + res:
-        raise MappingError(
-            f"the camera altitude {altitude:.2f} m does not clear the obstacles ({world.max_height:.2f} m); "
-            "raise gsd or image_width"
-        )
-    x0, y0 = grid.origin
-    w, h = grid.size_m
-    plan = coverage_path(
-        rectangle(x0, y0, x0 + w, y0 + h),
-        cam,
-        altitude=altitude,
-        side_overlap=params.side_overlap,
-        forward_overlap=params.forward_overlap,
-        extend_edges=True,
-    )
-    shots = frame_positions(plan.waypoints, plan.frame_spacing)
-    if shots.shape[0] > params.max_frames:
-        raise MappingError(
-            f"the survey needs {shots.shape[0]} frames, more than max_frames={params.max_frames}; "
-            "use a larger gsd or image, or less overlap"
-        )
-    vmap = VoxelMap(
-        res,
-        n_classes=len(grid.classes),
-        occupancy=OccupancyParams(),
-        semantics=SemanticParams(alpha=params.alpha),
-    )
-    rays = 0
+    session = SurveySession.over(grid, params, rng)
+    shots = session.shots()
     for i, (sx, sy) in enumerate(shots):
-        frame = sim.capture(float(sx), float(sy), altitude, stamp_ns=i)
-        rays += vmap.integrate(frame).rays
+        session.observe(float(sx), float(sy))
         if on_frame is not None:
             on_frame(i + 1, shots.shape[0])
-    surveyed = collapse(
-        vmap,
-        grid.classes,
-        GridExtent.of(grid),
-        params=CollapseParams(
-            height_threshold=params.height_threshold * res,
-            ground_z=ground,
-            min_task_cells=params.min_task_cells,
-        ),
-        depot=grid.depot,
-        source=f"survey:{grid.source}",
-    )
-    acc = evaluate(grid, surveyed, observed=observed_columns(vmap, GridExtent.of(grid)))
-    stats = SurveyStats(
-        frames=int(shots.shape[0]),
-        rays=rays,
-        voxel_blocks=vmap.n_blocks,
-        voxel_bytes=vmap.nbytes,
-        altitude=altitude,
-        image_size=(cam.width, cam.height),
-        path_length=plan.length,
-        accuracy=acc,
-    )
-    return surveyed, stats
+    return session.result()
