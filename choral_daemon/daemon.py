@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
+from dataclasses import replace
 from typing import Any
 
 import structlog
@@ -39,6 +40,8 @@ def make_adapters(
             from adapters.mavsdk_drone import MavsdkDrone, MavsdkHub
 
             link = robot.link
+            if link.speed is None:  # fly at the speed the plan assumes
+                link = replace(link, speed=robot.spec.speed)
             hub = hubs.setdefault(link.url, MavsdkHub(link.url))
             out.append(MavsdkDrone(link, clock, hub))
         elif robot.adapter == "zenoh":
@@ -104,7 +107,12 @@ class Daemon(Service):
 
     def _publish(self, record: EventRecord) -> None:
         for sink in list(self._subscribers):
-            sink(record)
+            try:
+                sink(record)
+            except Exception:  # a broken subscriber (a closed stream) must not break the mission
+                log.exception("subscriber_dropped", event=record.type)
+                if sink in self._subscribers:
+                    self._subscribers.remove(sink)
 
     # -- missions --------------------------------------------------------------------------
 

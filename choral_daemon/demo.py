@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 import json
 import logging
 import sys
@@ -21,6 +22,7 @@ from planners.scenarios import scenario
 from .config import ConfigError, DaemonConfig, MissionSpec, parse_fault
 from .daemon import Daemon
 from .journal import EventRecord
+from .mission import MissionRunner
 from .phases import MissionPhase, ReplanPolicy
 from .sitl_fleet import sitl_fleet
 
@@ -168,8 +170,9 @@ async def run_demo(
     drones: str = "sim",
     ground: str = "sim",
     survey: str = "simulated",
-    stream: TextIO = sys.stdout,
+    stream: TextIO | None = None,
 ) -> dict[str, Any]:
+    stream = stream or sys.stdout
     sc = scenario(scenario_name)
     names = [r.name for r in sc.team.robots]
     faults: dict[str, list[Fault]] = {n: [] for n in names}
@@ -215,7 +218,7 @@ async def run_demo(
                     progress(e)
 
                 daemon.subscribe(on_event)
-                await runner.finished.wait()
+                await until_finished(runner)
                 wall = time.monotonic() - t0
                 report = daemon.status()
                 plans = [doc for _, _, doc in daemon.journal.plans(runner.mission_id)]
@@ -231,6 +234,19 @@ async def run_demo(
     )
     print(f"wrote {out / 'report.json'} and {out / 'mission.png'}", file=stream)
     return report
+
+
+async def until_finished(runner: MissionRunner) -> None:
+    """Wait for the mission to end; a crash of the mission is raised here instead of hanging."""
+    finished = asyncio.ensure_future(runner.finished.wait())
+    crashed = asyncio.ensure_future(runner.wait_crashed())
+    try:
+        await asyncio.wait({finished, crashed}, return_when=asyncio.FIRST_COMPLETED)
+    finally:
+        for task in (finished, crashed):
+            task.cancel()
+    if crashed.done() and not crashed.cancelled() and not finished.done():
+        raise RuntimeError(f"mission {runner.spec.name} crashed") from crashed.result()
 
 
 def demo_succeeded(report: dict[str, Any]) -> bool:

@@ -883,5 +883,8 @@ class MissionRunner(Service):
             "phases": [
                 {"phase": e.data["phase"], "at_s": round(e.at_s, 3)} for e in events if e.type == "phase"
             ],
-            "survey": next(({"at_s": round(e.at_s, 3), **e.data} for e in events if e.type == "survey"), None),
+            "survey": next(
+                ({"at_s": round(e.at_s, 3), **e.data} for e in events if e.type == "survey"),
+                None,
+            ),
         }

@@ -9,6 +9,14 @@ from choral_daemon.config import ConfigError, load_daemon_config, load_mission, 
 CONFIG = Path(__file__).resolve().parents[1] / "config"
 
 
+def test_field_config_loads_with_mavsdk_and_zenoh_robots() -> None:
+    config = load_daemon_config(CONFIG / "choral.field.toml")
+    drone, ugv1, ugv2 = config.robots
+    assert (drone.adapter, ugv1.adapter, ugv2.adapter) == ("mavsdk", "zenoh", "zenoh")
+    assert drone.link.url == "udpin://127.0.0.1:14540" and drone.link.origin.lat == 47.397742
+    assert ugv1.link.namespace == "ugv1" and ugv1.link.connect == ugv2.link.connect
+
+
 def test_example_config_and_mission_load() -> None:
     config = load_daemon_config(CONFIG / "choral.example.toml")
     assert [r.spec.name for r in config.robots] == ["uav1", "ugv1", "ugv2"]
@@ -27,7 +35,7 @@ def test_example_config_and_mission_load() -> None:
         ('name = "m"\nscenario = "orchard"\nmethod = "fast"\n', "method must be"),
         ('name = "m"\nscenario = "orchard"\ntargets = [[1]]\n', "targets must be a list of [x, y]"),
         ('name = "m"\nscenario = "orchard"\ntime_limit_s = -1\n', "time_limit_s must be positive"),
-        ('name = "m"\nscenario = "orchard"\nsurvey = "lidar"\n', "survey must be one of ['none', 'simulated']"),
+        ('name = "m"\nscenario = "orchard"\nsurvey = "lidar"\n', "survey must be one of"),
         ('name = "m"\nscenario = "orchard"\nsurvey_noise = 1.5\n', "survey_noise must be below 1"),
         ('name = "m"\nscenario = "orchard"\nsurvey_speed = 0\n', "survey_speed must be positive"),
     ],
@@ -42,7 +50,8 @@ def test_bad_mission_files_name_file_and_field(tmp_path: Path, text: str, messag
 
 def test_survey_mission_spec_round_trips(tmp_path: Path) -> None:
     path = tmp_path / "mission.toml"
-    path.write_text('name = "m"\nscenario = "orchard"\nsurvey = "simulated"\nsurvey_speed = 3\nsurvey_seed = 4\n')
+    text = 'name = "m"\nscenario = "orchard"\nsurvey = "simulated"\nsurvey_speed = 3\nsurvey_seed = 4\n'
+    path.write_text(text)
     spec = load_mission(path)
     assert (spec.survey, spec.survey_speed, spec.survey_seed, spec.survey_noise) == ("simulated", 3.0, 4, 0.1)
     assert mission_from_dict(spec.to_dict(), "round trip") == spec
