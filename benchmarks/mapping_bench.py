@@ -9,9 +9,12 @@
    pyoctomap is not installed (``pip install .[bench]``).
 2. Map accuracy of :func:`planners.mapping.simulate_survey` with its defaults (noise 0.1) on each
    of the paper's maps under ``../shared/maps/paper`` (skipped where absent): IoU per cell kind,
-   targets recovered within 0.5 m and spurious ones, against the issue's targets.
+   targets recovered within 0.5 m and spurious ones, against the issue's targets; and the
+   worst-case time of the (G,A) team's heterogeneous plan on the surveyed map against the plan
+   on the true map (the paper's parameters, the same solver time limit).
 
     python -m benchmarks.mapping_bench [--frames 40] [--maps orchard,forest,park,cave] [--no-survey]
+                                       [--plan-time-limit 10]
 """
 
 from __future__ import annotations
@@ -26,10 +29,13 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks import paper_data
+from planners.grid import SemanticGrid
 from planners.mapping.segmenters import NoisySegmenter, confusion_matrix
 from planners.mapping.simulate import SimulatedCamera, SimWorld, SurveyParams, simulate_survey
 from planners.mapping.voxels import OccupancyParams, VoxelMap
 from planners.maps import load_map
+from planners.planning import PlanParams, plan_mission
 from planners.scenarios import orchard_grid
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -134,11 +140,20 @@ def fusion_rows(
     return rows
 
 
-def survey_rows(maps: Sequence[str]) -> list[str]:
+def worst_time(grid: SemanticGrid, name: str, time_limit_s: float) -> float:
+    """Worst-case time of the (G,A) team's heterogeneous plan on ``grid`` with the paper's parameters."""
+    pmap = paper_data.MAPS[name]
+    team = paper_data.paper_team("ga", pmap)
+    params = PlanParams(safety_distance=pmap.safety_distance, time_limit_s=time_limit_s)
+    return plan_mission(grid, team, params).worst.time_s
+
+
+def survey_rows(maps: Sequence[str], plan_time_limit_s: float) -> list[str]:
     lines = []
     head = (
         f"{'map':8} {'cells':>11} {'frames':>6} {'s':>6} {'obstacle':>8} {'free':>6} {'terrain':>7} "
-        f"{'task':>6} {'targets':>9} {'recovered':>9} {'spurious':>8}  targets met"
+        f"{'task':>6} {'targets':>9} {'recovered':>9} {'spurious':>8} {'plan time':>9} {'true':>7} "
+        f"{'ratio':>6}  targets met"
     )
     lines.append(head)
     for name in maps:
@@ -148,17 +163,20 @@ def survey_rows(maps: Sequence[str]) -> list[str]:
             continue
         grid = load_map(path, resolution=PAPER_MAPS[name])
         start = time.perf_counter()
-        _, stats = simulate_survey(grid, SurveyParams(), np.random.default_rng(0))
+        surveyed, stats = simulate_survey(grid, SurveyParams(), np.random.default_rng(0))
         seconds = time.perf_counter() - start
         acc = stats.accuracy
+        on_survey = worst_time(surveyed, name, plan_time_limit_s)
+        on_truth = worst_time(grid, name, plan_time_limit_s)
+        ratio = on_survey / on_truth
         ok = all(acc.iou.get(k, 1.0) >= v for k, v in TARGETS.items())
-        ok = ok and acc.recovery >= 0.95 and acc.spurious_fraction < 0.05
+        ok = ok and acc.recovery >= 0.95 and acc.spurious_fraction < 0.05 and ratio <= 1.05
         lines.append(
             f"{name:8} {grid.width:>5}x{grid.height:<5} {stats.frames:>6} {seconds:>6.1f} "
             f"{acc.iou.get('obstacle', float('nan')):>8.3f} {acc.iou.get('free', float('nan')):>6.3f} "
             f"{acc.iou.get('terrain', float('nan')):>7.3f} {acc.iou.get('task', float('nan')):>6.3f} "
-            f"{acc.true_targets:>9} {100 * acc.recovery:>8.1f}% {100 * acc.spurious_fraction:>7.1f}%  "
-            f"{'yes' if ok else 'NO'}"
+            f"{acc.true_targets:>9} {100 * acc.recovery:>8.1f}% {100 * acc.spurious_fraction:>7.1f}% "
+            f"{on_survey:>9.1f} {on_truth:>7.1f} {ratio:>6.3f}  {'yes' if ok else 'NO'}"
         )
     return lines
 
@@ -168,6 +186,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument("--frames", type=int, default=40, help="clouds per set for the throughput table")
     ap.add_argument("--maps", default=",".join(PAPER_MAPS), help="paper maps to survey, comma-separated")
     ap.add_argument("--no-survey", action="store_true", help="only the throughput table")
+    ap.add_argument(
+        "--plan-time-limit", type=float, default=10.0, help="solver time limit of each plan, s (default 10)"
+    )
     args = ap.parse_args(argv)
     print(f"machine: {machine()}")
     rng = np.random.default_rng(0)
@@ -185,9 +206,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             return 2
         print(
             "\nsimulated survey, default noise 0.1 (targets: IoU obstacle, free >= 0.9, terrain >= 0.8; "
-            ">= 95% targets within 0.5 m; < 5% spurious)"
+            ">= 95% targets within 0.5 m; < 5% spurious; (G,A) het plan's worst-case time on the surveyed "
+            "map within 5% of the plan's on the true map)"
         )
-        for line in survey_rows(maps):
+        for line in survey_rows(maps, args.plan_time_limit):
             print(line)
     return 0
 
