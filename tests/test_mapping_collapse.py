@@ -129,3 +129,17 @@ def test_kinds_are_kept_in_the_written_class_table(tmp_path: Path) -> None:
     grid = collapse(m, CLASSES, GridExtent((0.0, 0.0), 1, 1))
     assert grid.kind_mask(CellKind.TASK).all()
     assert load_map(save_map(grid, tmp_path)).kind_mask(CellKind.TASK).all()
+
+
+def test_ground_seen_without_confidence_is_never_an_obstacle_speck() -> None:
+    """Flat ground seen leaning to obstacle, short of the confidence, collapses to the ground
+    class: only geometry (a return above the threshold) or a confident label makes an obstacle."""
+    classes = (CLASSES[OBSTACLE], CLASSES[FREE], CLASSES[ROUGH], CLASSES[TASK])  # obstacle first
+    m = VoxelMap(RES, n_classes=len(classes))
+    x, y = 0.5 * RES, 0.5 * RES
+    unsure = [[0.55, 0.45, 0.0, 0.0]]  # one view: obstacle rather than free, but unsure
+    m.integrate_points([x, y, 3.05], [[x, y, 0.05]], values=np.array(unsure))
+    for _ in range(4):  # confidently an obstacle lying on the ground
+        m.integrate_points([x + RES, y, 3.05], [[x + RES, y, 0.05]], values=np.eye(len(classes))[[0]])
+    grid = collapse(m, classes, GridExtent((0.0, 0.0), 2, 1), params=CollapseParams(height_threshold=0.5))
+    assert grid.labels[0].tolist() == [1, 0]  # free, obstacle

@@ -167,7 +167,10 @@ def collapse(
     second = np.zeros(h * w, dtype=np.int64)
     vote_other = vote & ~is_task_class[labels_v]
     np.maximum.at(second, cell[vote_other], code[vote_other])
-    # Columns seen but with no confident voxel: the most probable class over the column, never a task.
+    # Columns seen but with no confident voxel: the most probable ground class over the column.
+    # Not a task, and not an obstacle: flat ground seen a few times, with the noisy labels
+    # tied, must not become a speck of obstacle (anything standing there returns above the
+    # height threshold and is an obstacle by geometry).
     if snap.probabilities is not None:
         probs = snap.probabilities[inside][low]
     else:
@@ -175,7 +178,7 @@ def collapse(
     summed = np.stack(
         [np.bincount(cell[low], weights=probs[:, c], minlength=h * w) for c in range(n_cls)], axis=1
     )
-    summed[:, is_task_class] = -1.0
+    summed[:, is_task_class | (rank == _RANK[CellKind.OBSTACLE])] = -1.0
     fallback = np.argmax(summed, axis=1)
     seen = np.bincount(cell[low], minlength=h * w) > 0
     out = np.where(best > 0, 255 - (best % 256), np.where(seen, fallback, obstacle))
