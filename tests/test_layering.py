@@ -35,3 +35,18 @@ def test_package_imports_respect_the_layering(package: str) -> None:
         if imported_roots(f) & FORBIDDEN[package]
     }
     assert offenders == {}
+
+
+def test_every_package_is_installed() -> None:
+    """A subpackage missing from pyproject's package list works from the source tree and breaks
+    an installed daemon."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    listed = set(tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["packages"])
+    found = {
+        ".".join(init.parent.relative_to(root).parts)
+        for top in ("choral_daemon", "adapters", "planners", "benchmarks")
+        for init in (root / top).rglob("__init__.py")
+    }
+    assert found <= listed, f"not installed: {sorted(found - listed)}"
