@@ -31,6 +31,9 @@ from enum import Enum, StrEnum
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
+from .argtypes import positive as _positive
+from .sim import split_fault
+
 if TYPE_CHECKING:
     from .geo import GeoOrigin
 
@@ -180,16 +183,9 @@ class AutopilotFault:
 
 def parse_fault(text: str) -> AutopilotFault:
     """``KIND:SECONDS[:DURATION]``, e.g. ``link_loss:20:5`` or ``failed_leg:3``."""
-    parts = text.split(":")
-    kinds = [k.value for k in FaultKind]
-    if len(parts) not in (2, 3) or parts[0] not in kinds:
-        raise argparse.ArgumentTypeError(
-            f"fault {text!r}: expected KIND:SECONDS[:DURATION] with KIND one of {kinds}"
-        )
     try:
-        at_s = float(parts[1])
-        duration = float(parts[2]) if len(parts) == 3 else None
-        return AutopilotFault(FaultKind(parts[0]), at_s, duration)
+        kind, at_s, duration = split_fault(text, [k.value for k in FaultKind])
+        return AutopilotFault(FaultKind(kind), at_s, duration)
     except ValueError as e:
         raise argparse.ArgumentTypeError(f"fault {text!r}: {e}") from None
 
@@ -205,16 +201,6 @@ def _home(text: str) -> tuple[float, float, float]:
     if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
         raise argparse.ArgumentTypeError(f"home {text!r}: latitude or longitude out of range")
     return lat, lon, alt
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
 
 
 def _sysid(text: str) -> int:

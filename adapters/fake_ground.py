@@ -40,6 +40,7 @@ from dataclasses import dataclass, field
 from types import FrameType
 from typing import Any
 
+from .argtypes import positive as _positive
 from .ros_messages import (
     CancelCode,
     GoalStatus,
@@ -54,6 +55,7 @@ from .ros_messages import (
     ros_key,
 )
 from .sim import Fault, FaultKind
+from .sim import parse_fault as sim_fault
 
 PUBLISH_HZ = 20.0  # odometry, wall time
 FEEDBACK_EVERY = 2  # ticks between feedback messages (10 Hz)
@@ -66,16 +68,10 @@ KEEP_FINISHED = 16  # finished goals remembered for get_result and the status to
 
 def parse_fault(text: str) -> Fault:
     """``KIND:SECONDS[:DURATION]``, e.g. ``link_loss:20`` or ``stuck:10:5``."""
-    parts = text.split(":")
-    kinds = [k.value for k in FaultKind]
-    if len(parts) not in (2, 3) or parts[0] not in kinds:
-        raise argparse.ArgumentTypeError(
-            f"fault {text!r}: expected KIND:SECONDS[:DURATION] with KIND one of {kinds}"
-        )
     try:
-        return Fault(FaultKind(parts[0]), float(parts[1]), float(parts[2]) if len(parts) == 3 else None)
+        return sim_fault(text)
     except ValueError as e:
-        raise argparse.ArgumentTypeError(f"fault {text!r}: {e}") from None
+        raise argparse.ArgumentTypeError(str(e)) from None
 
 
 def _point(text: str) -> tuple[float, float]:
@@ -86,16 +82,6 @@ def _point(text: str) -> tuple[float, float]:
     if not (math.isfinite(x) and math.isfinite(y)):
         raise argparse.ArgumentTypeError(f"expected finite X,Y, got {text!r}")
     return x, y
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not (math.isfinite(value) and value > 0):
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
 
 
 def _endpoint(text: str) -> str:

@@ -53,6 +53,27 @@ class Fault:
             raise ValueError(f"fault duration must be positive, got {self.duration_s}")
 
 
+def split_fault(text: str, kinds: Sequence[str]) -> tuple[str, float, float | None]:
+    """``KIND:SECONDS[:DURATION]`` as (kind, seconds, duration or None), the one fault syntax of
+    configs, demo injections and fake robots; ``ValueError`` says what was expected."""
+    parts = text.split(":")
+    if len(parts) not in (2, 3) or parts[0] not in kinds:
+        raise ValueError(f"expected KIND:SECONDS[:DURATION] with KIND one of {list(kinds)}")
+    try:
+        return parts[0], float(parts[1]), float(parts[2]) if len(parts) == 3 else None
+    except ValueError:
+        raise ValueError("SECONDS and DURATION must be numbers") from None
+
+
+def parse_fault(text: str) -> Fault:
+    """A simulated robot's fault from ``KIND:SECONDS[:DURATION]``, e.g. ``stuck:10:5``."""
+    try:
+        kind, at_s, duration = split_fault(text, [k.value for k in FaultKind])
+        return Fault(FaultKind(kind), at_s, duration)
+    except ValueError as e:
+        raise ValueError(f"fault {text!r}: {e}") from None
+
+
 @dataclass(frozen=True, slots=True)
 class SimRobotSpec:
     name: str

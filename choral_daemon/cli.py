@@ -7,29 +7,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from adapters.argtypes import non_negative as _non_negative
+from adapters.argtypes import positive as _positive
 from planners.errors import PlanningError
 
 SCENARIOS = ("orchard",)  # planners.scenarios.SCENARIOS, without importing the planners here
-
-
-def _positive(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value > 0:
-        raise argparse.ArgumentTypeError(f"expected a positive number, got {text!r}")
-    return value
-
-
-def _non_negative(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
-    if not value >= 0:
-        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
-    return value
 
 
 def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

@@ -8,7 +8,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from adapters.sim import Fault, FaultKind
+from adapters.sim import Fault
+from adapters.sim import parse_fault as sim_fault
 from planners.errors import TeamError
 from planners.team import SAFETY_SCALES, RobotSpec, team_from_dict
 
@@ -130,16 +131,10 @@ def _number(doc: dict[str, Any], key: str, default: float, where: str, *, positi
 
 def parse_fault(text: str) -> Fault:
     """``KIND:SECONDS[:DURATION]``, e.g. ``link_loss:20`` or ``stuck:10:5``."""
-    parts = text.split(":")
-    kinds = [k.value for k in FaultKind]
-    if len(parts) not in (2, 3) or parts[0] not in kinds:
-        raise ConfigError(f"fault {text!r}: expected KIND:SECONDS[:DURATION] with KIND one of {kinds}")
     try:
-        at_s = float(parts[1])
-        duration = float(parts[2]) if len(parts) == 3 else None
-        return Fault(FaultKind(parts[0]), at_s, duration)
+        return sim_fault(text)
     except ValueError as e:
-        raise ConfigError(f"fault {text!r}: {e}") from None
+        raise ConfigError(str(e)) from None
 
 
 def _adapter_link(adapter: str, name: str, raw: dict[str, Any], where: str, origin: Any) -> Any:
