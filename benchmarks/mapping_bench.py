@@ -20,8 +20,6 @@
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -30,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks import paper_data
+from benchmarks.machine import machine_line
 from planners.grid import SemanticGrid
 from planners.mapping.segmenters import NoisySegmenter, confusion_matrix
 from planners.mapping.simulate import SimulatedCamera, SimWorld, SurveyParams, simulate_survey
@@ -45,19 +44,6 @@ PAPER_MAPS = {"orchard": 0.025, "forest": 0.0333, "park": 0.1, "cave": 0.3}
 TARGETS = {"obstacle": 0.9, "free": 0.9, "terrain": 0.8}
 
 Cloud = tuple[np.ndarray, np.ndarray]  # origin (3,), points (N, 3)
-
-
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = ", ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    return f"{model}, {os.cpu_count()} cores, load {load}, numpy {np.__version__}"
 
 
 def survey_clouds(n: int, rng: np.random.Generator) -> list[Cloud]:
@@ -190,7 +176,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         "--plan-time-limit", type=float, default=10.0, help="solver time limit of each plan, s (default 10)"
     )
     args = ap.parse_args(argv)
-    print(f"machine: {machine()}")
+    print(f"machine: {machine_line(('numpy', 'pyoctomap'))}")
     rng = np.random.default_rng(0)
     rows = fusion_rows("survey 0.1 m", survey_clouds(args.frames, rng), 0.1, None)
     rows += fusion_rows("scan 0.1 m, 8 m range", scan_clouds(max(1, args.frames // 4), rng), 0.1, 8.0)

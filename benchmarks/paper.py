@@ -28,14 +28,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import os
-import platform
 import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
-from importlib import metadata
 from pathlib import Path
 from typing import Any, Literal
 
@@ -50,6 +47,7 @@ from planners.planning import CostModel, build_cost_model, solve_plan
 from planners.routing import RoutingOptions, RoutingProblem, solve_routing
 from planners.targets import Target, TargetKind, TargetParams, find_targets
 
+from .machine import machine_info
 from .options import MAP_NAMES as MAP_NAMES
 from .options import TABLES as TABLES
 from .options import TEAM_KEYS as TEAM_KEYS
@@ -132,41 +130,6 @@ def run(args: argparse.Namespace) -> int:
 # --------------------------------------------------------------------------------------
 # Machine and statistics
 # --------------------------------------------------------------------------------------
-
-
-def machine_info() -> dict[str, Any]:
-    """CPU model, cores, platform and library versions of this machine."""
-    cpu = platform.processor() or "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    try:
-        usable = len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        usable = os.cpu_count() or 1
-    versions = {}
-    for pkg in ("numpy", "scipy", "ortools", "pyvrp"):
-        try:
-            versions[pkg] = metadata.version(pkg)
-        except metadata.PackageNotFoundError:  # pragma: no cover
-            versions[pkg] = "absent"
-    try:
-        load = [round(x, 2) for x in os.getloadavg()]
-    except OSError:  # pragma: no cover
-        load = []
-    return {
-        "cpu": cpu,
-        "cores": os.cpu_count() or 1,
-        "usable_cores": usable,
-        "platform": platform.platform(),
-        "python": platform.python_version(),
-        "versions": versions,
-        "load_average_at_start": load,
-    }
 
 
 def _stats(values: Sequence[float]) -> dict[str, Any]:

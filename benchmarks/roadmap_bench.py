@@ -22,8 +22,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -32,6 +30,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from benchmarks.machine import machine_line
 from planners.costs import Method
 from planners.maps import load_map
 from planners.planning import build_cost_model
@@ -45,24 +44,6 @@ TEAM = ROOT / "config" / "teams" / "paper-ga.toml"
 MAPS = {"orchard": (0.025, 0.4), "forest": (0.0333, 0.4), "park": (0.1, 0.4), "cave": (0.3, 0.6)}
 #: The benchmark issue's targets for the total, in ms on a 2-core machine.
 TARGET_MS = {"orchard": 30.0, "forest": 15.0, "park": 25.0, "cave": 150.0}
-
-
-def machine() -> str:
-    model = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    load = ", ".join(f"{x:.2f}" for x in os.getloadavg()) if hasattr(os, "getloadavg") else "n/a"
-    import scipy
-
-    return (
-        f"{model}, {os.cpu_count()} cores, load average {load}; Python {platform.python_version()}, "
-        f"numpy {np.__version__}, scipy {scipy.__version__}"
-    )
 
 
 def team_for(name: str) -> Team:
@@ -153,7 +134,7 @@ def main(argv: list[str] | None = None) -> int:
         "p95",
         "unserved",
     ]
-    print(f"# {machine()}")
+    print(f"# {machine_line()}")
     print(f"# (G,A) het cost model, median of {args.runs} runs; ratio: our distance-only paths / paper's")
     rows = [r for r in (bench(m, args.runs) for m in args.maps) if r is not None]
     if not rows:
