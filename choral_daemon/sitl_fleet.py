@@ -55,7 +55,13 @@ async def sitl_fleet(
     udp_port = free_port() if drones == "mavlink" else 0
     processes: list[SitlProcess] = []
     configs: list[RobotConfig] = []
-    zenoh_robots: list[tuple[int, RobotSpec, str]] = []
+    # One Zenoh session reaches every fake ground robot: each listens on its own port.
+    zenoh_ports = {
+        spec.name: free_port(socket.SOCK_STREAM)
+        for spec in robots
+        if spec.platform is Platform.GROUND and ground == "zenoh"
+    }
+    endpoints = tuple(f"tcp/127.0.0.1:{port}" for port in zenoh_ports.values())
     sysid = 0
     for spec in robots:
         start = spec.start or default_start
@@ -83,10 +89,11 @@ async def sitl_fleet(
                 altitude_m=DEMO_ALTITUDE_M,
             )
             configs.append(RobotConfig(spec, "mavsdk", (), link))
-        elif spec.platform is Platform.GROUND and ground == "zenoh":
-            endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+        elif spec.name in zenoh_ports:
+            from adapters.zenoh_ground import ZenohGroundConfig
+
             args = [
-                "--zenoh", endpoint,
+                "--zenoh", f"tcp/127.0.0.1:{zenoh_ports[spec.name]}",
                 "--namespace", spec.name,
                 "--start", f"{start[0]:g},{start[1]:g}",
                 "--speed", f"{spec.speed:g}",
@@ -94,16 +101,9 @@ async def sitl_fleet(
                 *_fault_args(own),
             ]  # fmt: skip
             processes.append(SitlProcess("adapters.fake_ground", args))
-            zenoh_robots.append((len(configs), spec, endpoint))
-            configs.append(RobotConfig(spec))  # replaced below, once every endpoint is known
+            configs.append(RobotConfig(spec, "zenoh", (), ZenohGroundConfig(spec.name, spec.name, endpoints)))
         else:
             configs.append(RobotConfig(spec, "sim", own))
-    if zenoh_robots:
-        from adapters.zenoh_ground import ZenohGroundConfig
-
-        endpoints = tuple(e for _, _, e in zenoh_robots)
-        for i, spec, _ in zenoh_robots:
-            configs[i] = RobotConfig(spec, "zenoh", (), ZenohGroundConfig(spec.name, spec.name, endpoints))
     try:
         for p in processes:
             await p.start()

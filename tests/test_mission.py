@@ -218,12 +218,13 @@ async def test_abort_during_the_survey_stops_the_surveyor(tmp_path: Path) -> Non
     async with daemon:
         await daemon.submit(MissionSpec(name="a", scenario="orchard", survey="simulated"))
         runner = daemon.running("a")
-        await asyncio.sleep(0.5)
-        assert runner.phase is P.SURVEY
-        await runner.abort()
-        await asyncio.wait_for(runner.finished.wait(), 10.0)
         drone = daemon.fleet.adapter("uav1")
         assert isinstance(drone, SimulatedRobot)
+        await asyncio.sleep(0.5)
+        assert runner.phase is P.SURVEY
+        assert drone.position != DEPOT  # flying its survey
+        await runner.abort()
+        await asyncio.wait_for(runner.finished.wait(), 10.0)
         at = drone.position
         await asyncio.sleep(0.5)  # 10 mission seconds: a drone still flying would have moved
         assert runner.phase is P.ABORTED and runner.world is None
