@@ -27,6 +27,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "or a built-in scenario name (orchard)",
     )
     src.add_argument("--bag", type=Path, metavar="PATH", help="a recorded ROS 2 bag (directory or .mcap)")
+    src.add_argument(
+        "--zenoh",
+        action="append",
+        metavar="ENDPOINT",
+        help="receive the survey live over Zenoh (zenoh-bridge-ros2dds), connecting to ENDPOINT "
+        "(e.g. tcp/127.0.0.1:7447; repeatable) for --duration seconds",
+    )
     parser.add_argument("--out", type=Path, required=True, help="output directory for map.yaml and map.png")
     parser.add_argument(
         "--resolution", type=_positive, help="metres per pixel of a .pgm MAP; voxel size of --bag"
@@ -37,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sim.add_argument(
         "--depth-noise", type=float, default=0.0, help="depth noise, 1 sigma in voxels (default 0)"
     )
-    bag = parser.add_argument_group("recorded bag")
+    bag = parser.add_argument_group("recorded bag or live survey")
     bag.add_argument(
         "--topics",
         help="ROLE=TOPIC pairs, comma-separated; roles color, depth, info, pose and probs "
@@ -57,12 +64,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     bag.add_argument("--max-range", type=_positive, help="ray length limit, m (default: none)")
     bag.add_argument("--max-dt", type=_positive, default=0.05, help="pairing tolerance, s (default 0.05)")
+    bag.add_argument(
+        "--duration", type=_positive, default=30.0, help="seconds to listen with --zenoh (default 30)"
+    )
 
 
 def run(args: argparse.Namespace) -> int:
     if args.simulate is not None:
         return _run_simulate(args)
-    return _run_bag(args)
+    return _run_messages(args)
 
 
 def _load_world(spec: str, resolution: float | None) -> object:
@@ -110,19 +120,21 @@ def _run_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-def _run_bag(args: argparse.Namespace) -> int:
+def _run_messages(args: argparse.Namespace) -> int:
+    """A map from a recorded bag or from a survey received live over Zenoh."""
     import yaml
 
     from planners.errors import MapError
-    from planners.mapping.bag import BagReport, parse_topics, read_bag
+    from planners.mapping.bag import MESSAGE_TYPES, BagReport, frames_from_messages, parse_topics, read_bag
     from planners.mapping.collapse import CollapseParams, GridExtent, collapse
     from planners.mapping.errors import MappingError
     from planners.mapping.segmenters import OnnxSegmenter, Segmenter
     from planners.mapping.voxels import OccupancyParams, VoxelMap
     from planners.maps import parse_classes, save_map
 
+    source = str(args.bag) if args.bag is not None else "zenoh " + ",".join(args.zenoh)
     if args.topics is None or args.classes is None:
-        raise MappingError("--bag needs --topics and --classes")
+        raise MappingError(f"--{'bag' if args.bag is not None else 'zenoh'} needs --topics and --classes")
     topics = parse_topics(args.topics)
     try:
         doc = yaml.safe_load(args.classes.read_text())
@@ -147,11 +159,25 @@ def _run_bag(args: argparse.Namespace) -> int:
         occupancy=OccupancyParams(max_range=args.max_range),
     )
     report: list[BagReport] = []
-    for frame in read_bag(args.bag, topics, segmenter=segmenter, max_dt=args.max_dt, report=report):
+    if args.bag is not None:
+        frames = read_bag(args.bag, topics, segmenter=segmenter, max_dt=args.max_dt, report=report)
+    else:
+        from adapters.zenoh_camera import SurveyStreamError, receive_survey
+
+        roles = {r: t for r, t in topics.items() if r != "probs" or segmenter is None}
+        print(f"listening on {source} for {args.duration:g} s ...", flush=True)
+        try:
+            messages = receive_survey(roles, MESSAGE_TYPES, connect=args.zenoh, duration_s=args.duration)
+        except SurveyStreamError as e:
+            raise MappingError(f"{source}: {e}") from None
+        frames = frames_from_messages(
+            messages, topics, segmenter=segmenter, max_dt=args.max_dt, report=report, source=source
+        )
+    for frame in frames:
         vmap.integrate(frame)
     if not report or report[0].frames == 0:
         raise MappingError(
-            f"{args.bag}: no frame could be paired (colour images skipped: "
+            f"{source}: no frame could be paired (colour images skipped: "
             f"{report[0].skipped if report else 0})"
         )
     grid = collapse(
@@ -159,12 +185,12 @@ def _run_bag(args: argparse.Namespace) -> int:
         classes,
         GridExtent.around(vmap),
         params=CollapseParams(height_threshold=args.height_threshold, ground_z=args.ground_z),
-        source=str(args.bag),
+        source=source,
     )
     path = save_map(grid, args.out)
     r = report[0]
     print(
-        f"{args.bag}: {r.frames} frames fused ({r.skipped} colour images without partners), "
+        f"{source}: {r.frames} frames fused ({r.skipped} colour images without partners), "
         f"{vmap.n_blocks} voxel blocks; grid {grid.width}x{grid.height} at {grid.resolution} m"
     )
     print(f"wrote {path}")

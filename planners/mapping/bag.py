@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import math
 import re
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,7 +25,8 @@ from .frames import Frame, Intrinsics, pose_matrix
 from .segmenters import Segmenter
 
 ROLES = ("color", "depth", "info", "pose", "probs")
-_TYPES = {
+#: The message type each role's topic carries.
+MESSAGE_TYPES = {
     "color": "sensor_msgs/msg/Image",
     "depth": "sensor_msgs/msg/Image",
     "probs": "sensor_msgs/msg/Image",
@@ -134,27 +135,46 @@ def read_bag(
         raise BagError(f"{bag}: cannot open the bag: {e}") from e
     try:
         by_topic = {c.topic: c for c in reader.connections}
-        msgs: dict[str, list[tuple[int, Any]]] = {}
+        msgs: dict[str, list[Any]] = {}
         for role in needed:
             topic = topics[role]
             conn = by_topic.get(topic)
             if conn is None:
                 raise BagError(f"{bag}: no topic {topic!r} ({role}); the bag has {sorted(by_topic)}")
-            if conn.msgtype != _TYPES[role]:
-                raise BagError(f"{bag}: topic {topic!r} ({role}) is {conn.msgtype}, expected {_TYPES[role]}")
-            items: list[tuple[int, Any]] = []
+            if conn.msgtype != MESSAGE_TYPES[role]:
+                raise BagError(
+                    f"{bag}: topic {topic!r} ({role}) is {conn.msgtype}, expected {MESSAGE_TYPES[role]}"
+                )
+            items: list[Any] = []
             for c, _, raw in reader.messages(connections=[conn]):
                 try:
-                    m = reader.deserialize(raw, c.msgtype)
+                    items.append(reader.deserialize(raw, c.msgtype))
                 except Exception as e:  # rosbags raises several types for corrupt data
                     raise BagError(f"{bag}: cannot decode a message on {topic!r}: {e}") from e
-                items.append((_stamp(m), m))
-            if not items:
-                raise BagError(f"{bag}: topic {topic!r} ({role}) has no messages")
-            items.sort(key=lambda x: x[0])
             msgs[role] = items
     finally:
         reader.close()
+    yield from frames_from_messages(
+        msgs, topics, segmenter=segmenter, max_dt=max_dt, report=report, source=str(bag)
+    )
+
+
+def frames_from_messages(
+    messages: Mapping[str, Sequence[Any]],
+    topics: Mapping[str, str],
+    *,
+    segmenter: Segmenter | None = None,
+    max_dt: float = 0.05,
+    report: list[BagReport] | None = None,
+    source: str = "<messages>",
+) -> Iterator[Frame]:
+    """Frames from decoded survey messages by role (from a bag, or received live), each colour
+    image paired with the other roles' messages nearest to it in time."""
+    needed = ["color", "depth", "info", "pose"] + ([] if segmenter is not None else ["probs"])
+    for role in needed:
+        if not messages.get(role):
+            raise BagError(f"{source}: topic {topics.get(role, '?')!r} ({role}) has no messages")
+    msgs = {r: sorted(((_stamp(m), m) for m in messages[r]), key=lambda x: x[0]) for r in needed}
     stamps = {r: np.array([t for t, _ in v], dtype=np.int64) for r, v in msgs.items()}
     tol = int(max_dt * 1e9)
     frames = skipped = 0
@@ -205,7 +225,7 @@ def read_bag(
                     )
             frame = Frame(rgb=rgb, depth=depth, intrinsics=intr, pose=pose, probabilities=probs, stamp_ns=t)
         except FrameError as e:
-            raise BagError(f"{bag}: the frame at {t} ns ({topics['color']}): {e}") from e
+            raise BagError(f"{source}: the frame at {t} ns ({topics['color']}): {e}") from e
         frames += 1
         yield frame
     if report is not None:
