@@ -12,11 +12,10 @@ from adapters.clock import Clock, ScaledClock
 from adapters.protocol import Robot
 from adapters.sim import SimRobotSpec, SimulatedRobot
 
-from .config import DaemonConfig, MissionSpec, RobotConfig, mission_from_dict
+from .config import DaemonConfig, RobotConfig, mission_from_dict
 from .fleet import Fleet, FleetMember
 from .journal import EventRecord, Journal
-from .mission import CommandError, MissionRunner
-from .phases import MissionPhase
+from .mission import CommandError, MissionPhase, MissionRunner, MissionSpec
 from .planning_worker import PlanWorker
 from .service import Service
 

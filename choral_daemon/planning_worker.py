@@ -9,7 +9,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 from planners.planning import Plan
 
-from .mission import PlanRequest, compute_plan
+from .mission.runner import PlanRequest, compute_plan
 from .service import Service
 
 

@@ -26,8 +26,7 @@ import pytest
 import pytest_asyncio
 import structlog
 
-from choral_daemon import ctl
-from choral_daemon.cli import build_parser, main
+from choral_daemon.cli import build_parser, ctl, main
 from choral_daemon.config import DaemonConfig, RobotConfig
 from choral_daemon.control import (
     MAX_LINE,
@@ -39,8 +38,8 @@ from choral_daemon.control import (
     user_groups,
 )
 from choral_daemon.daemon import Daemon
+from choral_daemon.mission import ReplanPolicy
 from choral_daemon.notify import Notifier, Watchdog, watchdog_interval_s
-from choral_daemon.phases import ReplanPolicy
 from choral_daemon.service import Supervisor
 from planners.scenarios import orchard_team
 

@@ -9,11 +9,18 @@ from pathlib import Path
 import pytest
 
 from adapters.sim import SimulatedRobot
-from choral_daemon.config import DaemonConfig, MissionSpec, RobotConfig, parse_fault
+from choral_daemon.config import DaemonConfig, RobotConfig, parse_fault
 from choral_daemon.daemon import Daemon
 from choral_daemon.journal import EventRecord
-from choral_daemon.mission import CommandError
-from choral_daemon.phases import TRANSITIONS, MissionPhase, ReplanPolicy, TransitionError, check_transition
+from choral_daemon.mission import (
+    TRANSITIONS,
+    CommandError,
+    MissionPhase,
+    MissionSpec,
+    ReplanPolicy,
+    TransitionError,
+    check_transition,
+)
 from planners.scenarios import orchard_team
 
 DEPOT = (1.5, 1.5)  # the built-in orchard's depot
@@ -168,7 +175,7 @@ async def test_a_pause_does_not_make_robots_late(tmp_path: Path) -> None:
 
 
 def test_camera_trigger_shoots_every_spacing_along_the_reported_track() -> None:
-    from choral_daemon.mission import CameraTrigger
+    from choral_daemon.mission.runner import CameraTrigger
 
     trigger = CameraTrigger((0.0, 0.0), spacing=1.0)
     shots = trigger.advance(2.5, 0.0) + trigger.advance(2.5, 1.0) + trigger.advance(2.5, 1.2)

@@ -14,7 +14,7 @@ from pathlib import Path
 import pytest
 
 from choral_daemon.cli import build_parser
-from choral_daemon.ctl import DEFAULT_SOCKET
+from choral_daemon.cli.ctl import DEFAULT_SOCKET
 
 SYSTEMD = Path(__file__).resolve().parents[1] / "systemd"
 UNIT = SYSTEMD / "choral.service"

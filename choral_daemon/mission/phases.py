@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from enum import StrEnum
 
 
@@ -84,15 +84,3 @@ class ReplanTrigger:
     at_s: float
     robot: str | None = None
     detail: str = ""
-
-
-@dataclass(frozen=True, slots=True)
-class ReplanPolicy:
-    """When the monitor asks for a replan: orchestration policy as data."""
-
-    lost_after_s: float = 10.0
-    battery_threshold: float = 0.2
-    behind_schedule_s: float = 30.0
-    behind_schedule_ratio: float = 0.5
-    replan_time_limit_s: float = 1.0
-    triggers: frozenset[TriggerKind] = field(default_factory=lambda: frozenset(TriggerKind))

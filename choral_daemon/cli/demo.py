@@ -19,12 +19,11 @@ from adapters.sim import Fault
 from planners.grid import CellKind
 from planners.scenarios import scenario
 
-from .config import ConfigError, DaemonConfig, MissionSpec, parse_fault
-from .daemon import Daemon
-from .journal import EventRecord
-from .mission import MissionRunner
-from .phases import MissionPhase, ReplanPolicy
-from .sitl_fleet import sitl_fleet
+from ..config import ConfigError, DaemonConfig, parse_fault
+from ..daemon import Daemon
+from ..journal import EventRecord
+from ..mission import MissionPhase, MissionRunner, MissionSpec, ReplanPolicy
+from ..sitl_fleet import sitl_fleet
 
 #: m/s: the demo's survey flight is faster than its inspection flights.
 DEMO_SURVEY_SPEED = 4.0

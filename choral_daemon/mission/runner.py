@@ -40,11 +40,12 @@ from planners.scenarios import scenario
 from planners.targets import Target, TargetKind, TargetParams, find_targets, inspection_point
 from planners.team import Platform, RobotSpec, Team
 
-from .config import MissionSpec
-from .fleet import Fleet
-from .journal import EventRecord, Journal
-from .phases import TRANSITIONS, MissionPhase, ReplanPolicy, ReplanTrigger, TriggerKind, check_transition
-from .service import Service
+from ..fleet import Fleet
+from ..journal import EventRecord, Journal
+from ..service import Service
+from .phases import TRANSITIONS, MissionPhase, ReplanTrigger, TriggerKind, check_transition
+from .policy import ReplanPolicy
+from .spec import MissionSpec
 
 log = structlog.get_logger("choral.mission")
 P = MissionPhase
@@ -520,7 +521,7 @@ class MissionRunner(Service):
         self.plans += 1
         seq = self.plans
         self._enter(P.DISPATCH)
-        from .plan_report import plan_document
+        from ..plan_report import plan_document
 
         assert self.world is not None
         self.journal.add_plan(

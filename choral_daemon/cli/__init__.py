@@ -71,7 +71,7 @@ def _run_plan(args: argparse.Namespace) -> int:
         standoff=args.standoff,
     )
     plan = plan_mission(grid, team, params)
-    from .plan_report import summary_table, write_plan
+    from ..plan_report import summary_table, write_plan
 
     json_path, png_path = write_plan(plan, grid, args.out)
     n_tasks = sum(1 for t in plan.targets if t.kind.value == "task")
@@ -131,7 +131,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
     from adapters.sitl import SitlError
 
-    from .config import ConfigError
+    from ..config import ConfigError
     from .demo import demo_succeeded, quiet_logs, run_demo
 
     quiet_logs()
@@ -155,7 +155,7 @@ def _run_demo(args: argparse.Namespace) -> int:
 
 
 def _add_daemon(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from . import run
+    from . import daemon as run
 
     p = sub.add_parser(
         "daemon",
@@ -268,7 +268,7 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
 
 
 def _add_map(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
-    from . import map_command
+    from . import map as map_command
 
     p = sub.add_parser(
         "map",

@@ -20,11 +20,11 @@ from typing import TYPE_CHECKING, TextIO
 
 import structlog
 
-from .notify import Notifier, Watchdog, watchdog_interval_s
+from ..notify import Notifier, Watchdog, watchdog_interval_s
 
 if TYPE_CHECKING:
-    from .config import DaemonConfig
-    from .daemon import Daemon
+    from ..config import DaemonConfig
+    from ..daemon import Daemon
 
 log = structlog.get_logger("choral.run")
 
@@ -73,9 +73,9 @@ def status_text(daemon: Daemon) -> str:
 
 async def serve(config: DaemonConfig, *, notifier: Notifier | None = None) -> int:
     """Run until SIGTERM/SIGINT (returns 0) or until a service crashes (returns 1)."""
-    from .control import ControlServer
-    from .daemon import Daemon
-    from .service import Supervisor
+    from ..control import ControlServer
+    from ..daemon import Daemon
+    from ..service import Supervisor
 
     notifier = notifier or Notifier.from_env()
     daemon = Daemon(config)
@@ -144,7 +144,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Carry out ``choral daemon``; returns the exit status."""
-    from .config import ConfigError, load_daemon_config
+    from ..config import ConfigError, load_daemon_config
 
     try:
         config = load_daemon_config(args.config)

@@ -198,6 +198,6 @@ def _run_messages(args: argparse.Namespace) -> int:
 
 
 if __name__ == "__main__":
-    from .cli import main
+    from choral_daemon.cli import main
 
     sys.exit(main(["map", *sys.argv[1:]]))
