@@ -92,12 +92,12 @@ def _adapter_link(adapter: str, name: str, raw: dict[str, Any], where: str, orig
         raise ConfigError(f"{where}.{adapter} must be a table")
     try:
         if adapter == "mavsdk":
-            from adapters.mavsdk_drone import mavsdk_config_from_table
+            from adapters.mavsdk_config import mavsdk_config_from_table
 
             if "origin" not in table and origin is not None:
                 table = {**table, "origin": origin}
             return mavsdk_config_from_table(name, table, f"{where}.mavsdk")
-        from adapters.zenoh_ground import zenoh_config_from_table
+        from adapters.zenoh_config import zenoh_config_from_table
 
         return zenoh_config_from_table(name, table, f"{where}.zenoh")
     except AdapterConfigError as e:

@@ -68,7 +68,7 @@ async def sitl_fleet(
         spec = replace(spec, start=start)
         own = tuple(faults.get(spec.name, ()))
         if spec.platform is Platform.AERIAL and drones == "mavlink":
-            from adapters.mavsdk_drone import MavsdkDroneConfig
+            from adapters.mavsdk_config import MavsdkDroneConfig
 
             sysid += 1
             home = to_geodetic(origin, *start)
@@ -90,7 +90,7 @@ async def sitl_fleet(
             )
             configs.append(RobotConfig(spec, "mavsdk", (), link))
         elif spec.name in zenoh_ports:
-            from adapters.zenoh_ground import ZenohGroundConfig
+            from adapters.zenoh_config import ZenohGroundConfig
 
             args = [
                 "--zenoh", f"tcp/127.0.0.1:{zenoh_ports[spec.name]}",

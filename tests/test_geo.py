@@ -9,7 +9,7 @@ import pytest
 
 from adapters.errors import AdapterConfigError
 from adapters.geo import GeoOrigin, to_geodetic, to_planning
-from adapters.mavsdk_drone import MavsdkDroneConfig, mavsdk_config_from_table
+from adapters.mavsdk_config import MavsdkDroneConfig, mavsdk_config_from_table
 
 ZURICH = GeoOrigin(47.397742, 8.545594, 488.0)
 

@@ -33,7 +33,8 @@ from adapters.fake_autopilot import (
     parse_fault,
 )
 from adapters.geo import GeoOrigin, to_geodetic
-from adapters.mavsdk_drone import MavsdkDrone, MavsdkDroneConfig, MavsdkHub
+from adapters.mavsdk_config import MavsdkDroneConfig
+from adapters.mavsdk_drone import MavsdkDrone, MavsdkHub
 from adapters.protocol import Robot
 from adapters.sitl import SitlProcess, free_port
 from adapters.types import (

@@ -33,13 +33,8 @@ from adapters.types import (
     Telemetry,
     Waypoint,
 )
-from adapters.zenoh_ground import (
-    ZenohGroundConfig,
-    ZenohGroundRobot,
-    ZenohSession,
-    shared_sessions,
-    zenoh_config_from_table,
-)
+from adapters.zenoh_config import ZenohGroundConfig, zenoh_config_from_table
+from adapters.zenoh_ground import ZenohGroundRobot, ZenohSession, shared_sessions
 from tests.test_ros_messages import (
     CancelGoalRequest,
     CancelGoalResponse,
