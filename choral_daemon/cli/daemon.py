@@ -16,7 +16,7 @@ import logging
 import signal
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
+from typing import TYPE_CHECKING, Literal, TextIO
 
 import structlog
 
@@ -32,20 +32,82 @@ LEVELS = ("debug", "info", "warning", "error")
 CLEAN, CRASHED, CONFIG_ERROR = 0, 1, 2
 
 
-def configure_logging(level: str = "info", stream: TextIO | None = None) -> None:
-    """structlog to JSON lines, one per event, on ``stream`` (stdout by default)."""
+#: The root handler :func:`configure_logging` installs (and replaces when called again).
+HANDLER_NAME = "choral"
+
+#: Run on every line, structlog's and the stdlib's alike, before it is rendered.
+_SHARED_PROCESSORS: tuple[structlog.typing.Processor, ...] = (
+    structlog.contextvars.merge_contextvars,
+    structlog.stdlib.add_log_level,
+    structlog.stdlib.add_logger_name,
+    structlog.processors.TimeStamper(fmt="iso", utc=True),
+)
+
+
+class _StandardStream:
+    """``sys.stdout`` or ``sys.stderr`` as it is when a line is written (tests swap them)."""
+
+    def __init__(self, name: Literal["stdout", "stderr"]) -> None:
+        self.name = name
+
+    def write(self, text: str) -> int:
+        stream: TextIO = getattr(sys, self.name)
+        return stream.write(text)
+
+    def flush(self) -> None:
+        stream: TextIO = getattr(sys, self.name)
+        stream.flush()
+
+
+def configure_logging(level: str = "info", stream: TextIO | Literal["stdout", "stderr"] = "stdout") -> None:
+    """Every log line of the process as one JSON object on ``stream``: structlog's and the stdlib's.
+
+    structlog goes through stdlib logging (an event becomes a record of the stdlib logger of
+    the same name), and one root handler renders every record with the same processors,
+    whether it came from the daemon's structlog calls (key-value pairs) or from an adapter's
+    ``logging`` call (%-style arguments, ``extra`` fields): ``event``, ``level``, ``logger``,
+    ``timestamp``, the fields, and tracebacks as structured ``exception`` lists. ``level``
+    is the root logger's (and the handler's), so it filters both kinds. ``"stdout"`` and
+    ``"stderr"`` mean the standard stream current at each line. Calling this again replaces
+    the handler it installed before instead of adding a second one.
+    """
+    threshold = logging.getLevelNamesMapping()[level.upper()]
     structlog.configure(
         processors=[
-            structlog.contextvars.merge_contextvars,
-            structlog.processors.add_log_level,
-            structlog.processors.TimeStamper(fmt="iso", utc=True),
-            structlog.processors.dict_tracebacks,
-            structlog.processors.JSONRenderer(),
+            structlog.stdlib.filter_by_level,
+            *_SHARED_PROCESSORS,
+            structlog.stdlib.PositionalArgumentsFormatter(),
+            structlog.stdlib.ProcessorFormatter.wrap_for_formatter,
         ],
-        wrapper_class=structlog.make_filtering_bound_logger(logging.getLevelNamesMapping()[level.upper()]),
-        logger_factory=structlog.PrintLoggerFactory(file=stream or sys.stdout),
+        wrapper_class=structlog.stdlib.BoundLogger,
+        logger_factory=structlog.stdlib.LoggerFactory(),
         cache_logger_on_first_use=False,
     )
+    handler = logging.StreamHandler(_StandardStream(stream) if isinstance(stream, str) else stream)
+    handler.set_name(HANDLER_NAME)
+    handler.setLevel(threshold)
+    handler.setFormatter(
+        structlog.stdlib.ProcessorFormatter(
+            foreign_pre_chain=[*_SHARED_PROCESSORS, structlog.stdlib.ExtraAdder()],
+            processors=[
+                structlog.stdlib.ProcessorFormatter.remove_processors_meta,
+                structlog.processors.dict_tracebacks,
+                structlog.processors.JSONRenderer(),
+            ],
+        )
+    )
+    root = logging.getLogger()
+    remove_logging_handler()
+    root.addHandler(handler)
+    root.setLevel(threshold)
+
+
+def remove_logging_handler() -> None:
+    """Take away the root handler :func:`configure_logging` installed, if any (tests call this)."""
+    root = logging.getLogger()
+    for h in [h for h in root.handlers if h.get_name() == HANDLER_NAME]:
+        root.removeHandler(h)
+        h.close()
 
 
 def with_overrides(

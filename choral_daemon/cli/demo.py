@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import logging
 import sys
 import tempfile
 import time
@@ -13,7 +12,6 @@ from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
-import structlog
 
 from adapters.sim import Fault
 from planners.grid import CellKind
@@ -24,6 +22,7 @@ from ..daemon import Daemon
 from ..journal import EventRecord
 from ..mission import MissionPhase, MissionRunner, MissionSpec, ReplanPolicy
 from ..sitl_fleet import sitl_fleet
+from .daemon import configure_logging
 
 #: m/s: the demo's survey flight is faster than its inspection flights.
 DEMO_SURVEY_SPEED = 4.0
@@ -152,11 +151,8 @@ def render_mission(
 
 
 def quiet_logs() -> None:
-    """The demo prints its own progress; the daemon's log lines would only repeat it."""
-    structlog.configure(
-        wrapper_class=structlog.make_filtering_bound_logger(logging.WARNING),
-        logger_factory=structlog.PrintLoggerFactory(sys.stderr),
-    )
+    """The demo prints its own progress; of the log only warnings and worse, on stderr, as JSON lines."""
+    configure_logging("warning", "stderr")
 
 
 async def run_demo(
