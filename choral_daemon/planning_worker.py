@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import asyncio
+import ctypes
 import multiprocessing
+import os
 import signal
+import sys
 from concurrent.futures import ProcessPoolExecutor
 
 from planners.planning import Plan
@@ -12,10 +15,33 @@ from planners.planning import Plan
 from .mission.runner import PlanRequest, compute_plan
 from .service import Service
 
+#: linux/prctl.h: the signal the kernel sends this process when its parent thread exits.
+PR_SET_PDEATHSIG = 1
 
-def _ignore_interrupts() -> None:
-    """Ctrl-C in a terminal reaches the whole process group: the daemon stops its worker itself."""
+
+def _die_with_parent() -> None:
+    """Ask the Linux kernel to SIGKILL this process when its parent dies, even by ``kill -9``."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0) != 0:
+        errno = ctypes.get_errno()
+        raise OSError(errno, f"prctl(PR_SET_PDEATHSIG) failed: {os.strerror(errno)}")
+
+
+def _init_worker(parent_pid: int) -> None:
+    """The worker's initializer: it dies with the daemon, and leaves Ctrl-C to the daemon.
+
+    Without it, a daemon killed with SIGKILL leaves its worker behind, waiting for work on a
+    call queue whose write end it holds itself, and with it the resource tracker, which
+    exits only once no process holds its pipe. The kernel's death signal is tied to the
+    thread that spawned the worker: spawn it from one that lives as long as the daemon (the
+    event loop's). A daemon that died before the ``prctl`` call is seen in ``getppid()``.
+    Ctrl-C in a terminal reaches the whole process group: the daemon stops its worker itself.
+    """
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    if sys.platform == "linux":
+        _die_with_parent()
+    if os.getppid() != parent_pid:
+        os._exit(1)  # orphaned already: nobody will send work or stop us
 
 
 def _warm_up() -> None:
@@ -35,8 +61,12 @@ class PlanWorker(Service):
 
     async def on_start(self) -> None:
         self._pool = ProcessPoolExecutor(
-            max_workers=1, mp_context=multiprocessing.get_context("spawn"), initializer=_ignore_interrupts
+            max_workers=1,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(os.getpid(),),
         )
+        # The first submit spawns the worker, from this (the event loop's) thread: see _init_worker.
         await asyncio.get_running_loop().run_in_executor(self._pool, _warm_up)
 
     async def on_stop(self) -> None:

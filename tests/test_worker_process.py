@@ -1,0 +1,126 @@
+"""The planning worker, and the resource tracker with it, die when the daemon is SIGKILLed."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG and /proc are Linux's")
+
+#: A stand-in for the daemon: starts a PlanWorker as the daemon does, prints its children's
+#: pids, then waits to be killed (and gives up by itself after a minute).
+PARENT = """\
+import asyncio, glob, os
+from choral_daemon.planning_worker import PlanWorker
+
+async def main():
+    worker = PlanWorker()
+    await worker.start()
+    children = set()
+    for path in glob.glob(f"/proc/{os.getpid()}/task/*/children"):
+        with open(path) as f:
+            children.update(int(pid) for pid in f.read().split())
+    print("CHILDREN", *sorted(children), flush=True)
+    await asyncio.sleep(60)
+
+if __name__ == "__main__":  # the spawned worker imports this file too
+    asyncio.run(main())
+"""
+
+
+def start_time(pid: int) -> str | None:
+    """The process's start time in clock ticks (tells it from a later one with the same pid);
+    None once it is gone or a zombie."""
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+    except (FileNotFoundError, ProcessLookupError):
+        return None
+    fields = stat[stat.rindex(")") + 2 :].split()  # after "pid (comm) "
+    return None if fields[0] in ("Z", "X") else fields[19]
+
+
+def cmdline(pid: int) -> str:
+    return Path(f"/proc/{pid}/cmdline").read_bytes().replace(b"\0", b" ").decode()
+
+
+def wait_for_line(path: Path, prefix: str, timeout_s: float, proc: subprocess.Popen[bytes]) -> str:
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline and proc.poll() is None:
+        for line in path.read_text().splitlines():
+            if line.startswith(prefix):
+                return line
+        time.sleep(0.05)
+    raise AssertionError(f"no {prefix!r} line from the parent in {timeout_s} s (exit {proc.poll()})")
+
+
+@pytest.mark.timeout(120)
+def test_worker_and_resource_tracker_die_with_a_sigkilled_parent(tmp_path: Path) -> None:
+    if not Path(f"/proc/{os.getpid()}/task/{os.getpid()}/children").exists():
+        pytest.skip("this kernel does not list /proc/<pid>/task/<tid>/children")
+    script, out = tmp_path / "parent.py", tmp_path / "parent.out"
+    script.write_text(PARENT)
+    with out.open("wb") as f:
+        parent = subprocess.Popen([sys.executable, str(script)], stdout=f, stderr=subprocess.STDOUT, cwd=ROOT)
+    children: dict[int, str | None] = {}
+    try:
+        line = wait_for_line(out, "CHILDREN", 60, parent)
+        children = {pid: start_time(pid) for pid in map(int, line.split()[1:])}
+        commands = [cmdline(pid) for pid in children]
+        assert any("spawn_main" in c for c in commands), commands
+        assert any("resource_tracker" in c for c in commands), commands
+        parent.send_signal(signal.SIGKILL)
+        parent.wait(10)
+        deadline = time.monotonic() + 10
+        alive = dict(children)
+        while alive and time.monotonic() < deadline:
+            alive = {pid: t for pid, t in alive.items() if start_time(pid) == t}
+            time.sleep(0.05)
+        assert not alive, f"still running 10 s after the parent's SIGKILL: {alive}"
+    finally:
+        if parent.poll() is None:
+            parent.kill()
+            parent.wait(10)
+        for pid, t in children.items():  # whatever this test started must not outlive it
+            if t is not None and start_time(pid) == t:
+                os.kill(pid, signal.SIGKILL)
+
+
+CHECK = """\
+import ctypes, os, sys
+from choral_daemon.planning_worker import _init_worker
+_init_worker(int(sys.argv[1]))
+sig = ctypes.c_int()
+assert ctypes.CDLL(None).prctl(2, ctypes.byref(sig), 0, 0, 0) == 0  # PR_GET_PDEATHSIG
+print(sig.value)
+"""
+
+
+def test_the_initializer_sets_the_death_signal() -> None:
+    out = subprocess.run(
+        [sys.executable, "-c", CHECK, str(os.getpid())], capture_output=True, text=True, cwd=ROOT, timeout=60
+    )
+    assert out.returncode == 0, out.stderr
+    assert int(out.stdout) == signal.SIGKILL
+
+
+def test_a_worker_whose_parent_died_before_the_initializer_exits() -> None:
+    """The parent pid it was given is not its parent's any more: it was orphaned already."""
+    gone = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", CHECK, gone.stdout.strip()],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        timeout=60,
+    )
+    assert (out.returncode, out.stdout) == (1, "")
