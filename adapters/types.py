@@ -81,9 +81,12 @@ class RouteFailed:
 
 @dataclass(frozen=True, slots=True)
 class LinkChanged:
+    """The link to the robot went down or came back; ``reason`` says why, when known."""
+
     robot: str
     at_s: float
     state: LinkState
+    reason: str = ""
 
 
 RobotUpdate = Telemetry | TargetReached | RouteCompleted | RouteFailed | LinkChanged

@@ -39,7 +39,7 @@ import structlog
 from .config import ConfigError, load_mission, mission_from_dict
 from .daemon import Daemon
 from .journal import EventRecord
-from .mission import CommandError
+from .mission import CommandError, Outcome
 from .service import Service
 
 log = structlog.get_logger("choral.control")
@@ -234,53 +234,64 @@ async def _submit(d: Daemon, a: dict[str, Any]) -> Reply:
     return {"mission_id": mission_id, "mission": spec.name}
 
 
+class RobotsRefused(Exception):
+    """A command the mission took but some robots refused; the reply names them."""
+
+    def __init__(self, command: str, outcome: Outcome) -> None:
+        refused = "; ".join(f"{robot} refused: {error}" for robot, error in sorted(outcome.refused.items()))
+        tail = " and is still moving" if command == "pause" and len(outcome.refused) == 1 else ""
+        tail = " and are still moving" if command == "pause" and len(outcome.refused) > 1 else tail
+        super().__init__(f"{command}: {refused}{tail} (mission phase {outcome.phase})")
+        self.outcome = outcome
+
+
+def _answer_of(command: str, outcome: Outcome) -> Reply:
+    if outcome.refused:
+        raise RobotsRefused(command, outcome)
+    return {"phase": outcome.phase.value}
+
+
 async def _pause(d: Daemon, a: dict[str, Any]) -> Reply:
-    runner = d.running("pause")
-    await runner.pause()
-    return {"phase": runner.phase.value}
+    return _answer_of("pause", await d.running("pause").pause())
 
 
 async def _resume(d: Daemon, a: dict[str, Any]) -> Reply:
-    runner = d.running("resume")
-    await runner.resume_mission()
-    return {"phase": runner.phase.value}
+    return _answer_of("resume", await d.running("resume").resume_mission())
 
 
 async def _abort(d: Daemon, a: dict[str, Any]) -> Reply:
-    runner = d.running("abort")
-    await runner.abort()
-    return {"phase": runner.phase.value}
+    return _answer_of("abort", await d.running("abort").abort())
 
 
 async def _replan(d: Daemon, a: dict[str, Any]) -> Reply:
-    runner = d.running("replan")
-    runner.replan()
-    return {"phase": runner.phase.value}
+    return _answer_of("replan", await d.running("replan").replan())
 
 
 async def _add_target(d: Daemon, a: dict[str, Any]) -> Reply:
-    tid = d.running("add-target").add_target(float(a["x"]), float(a["y"]))
+    tid = await d.running("add-target").add_target(float(a["x"]), float(a["y"]))
     return {"target": tid}
 
 
 async def _remove_target(d: Daemon, a: dict[str, Any]) -> Reply:
-    d.running("remove-target").remove_target(a["id"])
-    return {"target": a["id"]}
+    return {
+        "target": a["id"],
+        **_answer_of("remove-target", await d.running("remove-target").remove_target(a["id"])),
+    }
 
 
 async def _disable_robot(d: Daemon, a: dict[str, Any]) -> Reply:
-    await d.running("disable-robot").set_robot_enabled(a["name"], False)
-    return {"robot": a["name"]}
+    outcome = await d.running("disable-robot").set_robot_enabled(a["name"], False)
+    return {"robot": a["name"], **_answer_of("disable-robot", outcome)}
 
 
 async def _enable_robot(d: Daemon, a: dict[str, Any]) -> Reply:
-    await d.running("enable-robot").set_robot_enabled(a["name"], True)
-    return {"robot": a["name"]}
+    outcome = await d.running("enable-robot").set_robot_enabled(a["name"], True)
+    return {"robot": a["name"], **_answer_of("enable-robot", outcome)}
 
 
 async def _return_home(d: Daemon, a: dict[str, Any]) -> Reply:
-    names = await d.running("return-home").return_home(a["name"])
-    return {"robots": names}
+    outcome = await d.running("return-home").return_home(a["name"])
+    return {"robots": list(outcome.robots), **_answer_of("return-home", outcome)}
 
 
 async def _events(d: Daemon, a: dict[str, Any]) -> Reply:
@@ -534,6 +545,15 @@ class ControlServer(Service):
             follow = None
             reply = {"ok": False, "error": str(e)}
             log.info("operator_command_refused", error=str(e))
+        except RobotsRefused as e:  # carried out, but not by every robot: say who refused
+            follow = None
+            reply = {
+                "ok": False,
+                "error": str(e),
+                "refused": e.outcome.refused,
+                "phase": e.outcome.phase.value,
+            }
+            log.warning("operator_command_refused_by_robots", error=str(e))
         except Exception as e:  # a bug in a command must not take the daemon down
             log.exception("control_command_failed", request=line[:200].decode(errors="replace"))
             follow = None

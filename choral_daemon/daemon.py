@@ -74,7 +74,8 @@ class Daemon(Service):
         self.journal = Journal(config.state_dir / "journal.sqlite3")
         if adapters is None:
             adapters = make_adapters(config.robots, self.clock, default_start)
-        self.fleet = Fleet([FleetMember(a, r.spec) for a, r in zip(adapters, config.robots, strict=True)])
+        members = [FleetMember(a, r.spec) for a, r in zip(adapters, config.robots, strict=True)]
+        self.fleet = Fleet(members, reconnect_s=config.policy.reconnect_s)
         self.mission: MissionRunner | None = None
         self.planner = PlanWorker()
         self._subscribers: list[Callable[[EventRecord], None]] = []
@@ -86,10 +87,11 @@ class Daemon(Service):
         await self.planner.start()
         await self.fleet.start()
         latest = self.journal.latest_mission()
-        if latest is not None and MissionPhase(latest.phase).active:
+        if latest is not None and not MissionPhase(latest.phase).terminal:
+            # A mission that was acknowledged, even one that had not started, goes on.
             spec = mission_from_dict(latest.spec, f"journal mission {latest.id}")
             log.info("mission_resuming", mission=spec.name, phase=latest.phase, at_s=latest.at_s)
-            await self._start_mission(latest.id, spec, resume=True, offset=latest.at_s)
+            await self._start_mission(latest.id, spec, offset=latest.at_s)
 
     async def on_stop(self) -> None:
         if self.mission is not None:
@@ -115,9 +117,7 @@ class Daemon(Service):
 
     # -- missions --------------------------------------------------------------------------
 
-    async def _start_mission(
-        self, mission_id: int, spec: MissionSpec, *, resume: bool, offset: float
-    ) -> None:
+    async def _start_mission(self, mission_id: int, spec: MissionSpec, *, offset: float) -> None:
         runner = MissionRunner(
             mission_id=mission_id,
             spec=spec,
@@ -127,16 +127,10 @@ class Daemon(Service):
             policy=self.config.policy,
             publish=self._publish,
             planner=self.planner.compute,
-            resume=resume,
             time_offset=offset,
         )
         await runner.start()
         self.mission = runner
-        self.spawn(self._forward_crash(runner), f"mission:{mission_id}")
-
-    async def _forward_crash(self, runner: MissionRunner) -> None:
-        exc = await runner.wait_crashed()
-        raise RuntimeError(f"mission {runner.spec.name} crashed") from exc
 
     async def submit(self, spec: MissionSpec) -> int:
         """Start a new mission; refused while another is running."""
@@ -148,7 +142,7 @@ class Daemon(Service):
         if self.mission is not None:
             await self.mission.stop()
         mission_id = self.journal.create_mission(spec.name, spec.to_dict(), MissionPhase.IDLE.value)
-        await self._start_mission(mission_id, spec, resume=False, offset=0.0)
+        await self._start_mission(mission_id, spec, offset=0.0)
         return mission_id
 
     def running(self, command: str) -> MissionRunner:

@@ -1,4 +1,11 @@
-"""The fleet: every robot adapter, connected, read and restarted with a rate limit."""
+"""The fleet: every robot adapter, connected in the background, read, and restarted with a rate limit.
+
+Starting the fleet connects nobody in the foreground: each robot gets a task that connects
+it, reads its updates, and connects it again when it cannot be reached (every
+``reconnect_s`` seconds, for ever) or when its adapter crashed (with a rate limit, then it
+gives up loudly). A robot that cannot be reached is reported with ``LinkChanged(LOST)``
+and a reason, so the mission plans without it until it appears.
+"""
 
 from __future__ import annotations
 
@@ -11,7 +18,7 @@ from dataclasses import dataclass
 import structlog
 
 from adapters.protocol import Robot
-from adapters.types import RobotUpdate, Telemetry
+from adapters.types import LinkChanged, LinkState, RobotUpdate, Telemetry
 from planners.team import RobotSpec
 
 from .service import Service
@@ -35,7 +42,7 @@ class FleetMember:
 
 
 class Fleet(Service):
-    """Owns the robot adapters; forwards every update to ``sink`` and keeps the last telemetry."""
+    """Owns the robot adapters; forwards every update to its subscribers and keeps the last telemetry."""
 
     name = "fleet"
 
@@ -44,11 +51,14 @@ class Fleet(Service):
         members: Sequence[FleetMember],
         *,
         restart: RestartPolicy = RestartPolicy(),
+        reconnect_s: float = 5.0,
     ) -> None:
         super().__init__()
         self.members = {m.spec.name: m for m in members}
         self.restart = restart
+        self.reconnect_s = reconnect_s
         self.last: dict[str, Telemetry] = {}
+        self.connected: set[str] = set()
         self.gave_up: set[str] = set()
         self._sinks: list[Callable[[RobotUpdate], None]] = []
 
@@ -61,9 +71,8 @@ class Fleet(Service):
         return self.members[name].adapter
 
     async def on_start(self) -> None:
-        for name, m in self.members.items():
-            await m.adapter.connect()
-            self.spawn(self._read(name), f"read:{name}")
+        for name in self.members:
+            self.spawn(self._serve(name), f"robot:{name}")
 
     async def on_stop(self) -> None:
         for m in reversed(list(self.members.values())):
@@ -71,6 +80,7 @@ class Fleet(Service):
                 await m.adapter.close()
             except Exception as e:
                 log.error("adapter_close_failed", robot=m.spec.name, error=repr(e))
+        self.connected.clear()
 
     def _deliver(self, update: RobotUpdate) -> None:
         if isinstance(update, Telemetry):
@@ -78,10 +88,32 @@ class Fleet(Service):
         for sink in list(self._sinks):
             sink(update)
 
-    async def _read(self, name: str) -> None:
+    async def _connect(self, name: str) -> None:
+        """Connect ``name``, trying again every ``reconnect_s`` seconds until it answers."""
+        adapter = self.members[name].adapter
+        reported = False
+        while True:
+            try:
+                await adapter.connect()
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:
+                if not reported:  # say so once per outage, not on every attempt
+                    reported = True
+                    log.warning("robot_unreachable", robot=name, error=str(e), retry_s=self.reconnect_s)
+                    self._deliver(LinkChanged(name, 0.0, LinkState.LOST, f"cannot be reached: {e}"))
+                await asyncio.sleep(self.reconnect_s)
+                continue
+            self.connected.add(name)
+            if reported:
+                log.info("robot_reached", robot=name)
+            return
+
+    async def _serve(self, name: str) -> None:
         adapter = self.members[name].adapter
         crashes: deque[float] = deque()
         while True:
+            await self._connect(name)
             try:
                 async for update in adapter.updates():
                     self._deliver(update)
@@ -89,6 +121,7 @@ class Fleet(Service):
             except asyncio.CancelledError:
                 raise
             except Exception as e:
+                self.connected.discard(name)
                 now = time.monotonic()
                 crashes.append(now)
                 while crashes and crashes[0] < now - self.restart.window_s:
@@ -96,11 +129,11 @@ class Fleet(Service):
                 if len(crashes) > self.restart.max_restarts:
                     log.error("adapter_gave_up", robot=name, restarts=len(crashes) - 1, error=repr(e))
                     self.gave_up.add(name)
+                    self._deliver(LinkChanged(name, 0.0, LinkState.LOST, f"its adapter kept failing: {e!r}"))
                     return
                 log.warning("adapter_crashed", robot=name, error=repr(e), restart=len(crashes))
                 await asyncio.sleep(self.restart.backoff_s * len(crashes))
                 try:
                     await adapter.close()
-                    await adapter.connect()
                 except Exception as e2:
-                    log.error("adapter_restart_failed", robot=name, error=repr(e2))
+                    log.error("adapter_close_failed", robot=name, error=repr(e2))

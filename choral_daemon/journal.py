@@ -1,17 +1,22 @@
-"""The mission journal: SQLite in WAL mode under the state directory.
+"""The mission journal: SQLite in WAL mode with full synchronisation, under the state directory.
 
-Every change that matters for resuming (phase, target status, plans, events) is committed
-as it happens, so a daemon killed at any moment restarts where it was.
+Each mission is a row of ``missions`` and a sequence of ``events``: the facts its state is
+folded from, each written with the notices it led to in one transaction, before anything is
+done about it. A daemon killed at any moment (or a power cut: every commit is synced) resumes
+from exactly what was written.
 """
 
 from __future__ import annotations
 
 import json
 import sqlite3
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
+
+#: The layout this code reads and writes (``PRAGMA user_version``).
+SCHEMA_VERSION = 2
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS missions (
@@ -22,36 +27,20 @@ CREATE TABLE IF NOT EXISTS missions (
     outcome TEXT,
     at_s REAL NOT NULL DEFAULT 0
 );
-CREATE TABLE IF NOT EXISTS targets (
-    mission_id INTEGER NOT NULL REFERENCES missions(id),
-    target INTEGER NOT NULL,
-    x REAL NOT NULL,
-    y REAL NOT NULL,
-    status TEXT NOT NULL,
-    robot TEXT,
-    at_s REAL,
-    reason TEXT,
-    PRIMARY KEY (mission_id, target)
-);
-CREATE TABLE IF NOT EXISTS plans (
-    id INTEGER PRIMARY KEY,
-    mission_id INTEGER NOT NULL REFERENCES missions(id),
-    at_s REAL NOT NULL,
-    trigger TEXT NOT NULL,
-    doc TEXT NOT NULL
-);
 CREATE TABLE IF NOT EXISTS events (
     id INTEGER PRIMARY KEY,
     mission_id INTEGER NOT NULL REFERENCES missions(id),
     at_s REAL NOT NULL,
     type TEXT NOT NULL,
+    fact INTEGER NOT NULL,
     data TEXT NOT NULL
 );
+CREATE INDEX IF NOT EXISTS events_by_mission ON events (mission_id, id);
 """
 
 
 class JournalError(Exception):
-    """The journal cannot be opened or is inconsistent."""
+    """The journal cannot be opened, read or written."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,22 +54,14 @@ class MissionRecord:
 
 
 @dataclass(frozen=True, slots=True)
-class TargetRecord:
-    target: int
-    x: float
-    y: float
-    status: str
-    robot: str | None
-    at_s: float | None
-    reason: str | None
-
-
-@dataclass(frozen=True, slots=True)
 class EventRecord:
+    """One journal row: a fact (``fact`` True) or a notice."""
+
     id: int
     at_s: float
     type: str
     data: dict[str, Any]
+    fact: bool = False
 
     def as_dict(self) -> dict[str, Any]:
         return {"type": self.type, "at_s": round(self.at_s, 3), **self.data}
@@ -98,9 +79,18 @@ class Journal:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             db = sqlite3.connect(self.path, isolation_level=None, check_same_thread=False)
             db.execute("PRAGMA journal_mode=WAL")
-            db.execute("PRAGMA synchronous=NORMAL")
+            db.execute("PRAGMA synchronous=FULL")
             db.execute("PRAGMA foreign_keys=ON")
+            version = db.execute("PRAGMA user_version").fetchone()[0]
+            has_tables = db.execute("SELECT count(*) FROM sqlite_master WHERE type = 'table'").fetchone()[0]
+            if has_tables and version != SCHEMA_VERSION:
+                db.close()
+                raise JournalError(
+                    f"{self.path}: journal layout {version}, this daemon reads layout {SCHEMA_VERSION}; "
+                    "move the old journal aside to start afresh"
+                )
             db.executescript(SCHEMA)
+            db.execute(f"PRAGMA user_version = {SCHEMA_VERSION}")
         except (OSError, sqlite3.Error) as e:
             raise JournalError(f"{self.path}: cannot open the journal: {e}") from e
         self._db = db
@@ -142,85 +132,48 @@ class Journal:
         ).fetchone()
         return None if row is None else self._mission(row)
 
-    def set_phase(self, mission_id: int, phase: str, at_s: float, outcome: str | None = None) -> None:
-        self.db.execute(
-            "UPDATE missions SET phase = ?, at_s = MAX(at_s, ?), outcome = COALESCE(?, outcome) WHERE id = ?",
-            (phase, at_s, outcome, mission_id),
-        )
+    # -- events --------------------------------------------------------------------------
 
-    def touch(self, mission_id: int, at_s: float) -> None:
-        """Record how far mission time has gone, so a restart continues from there."""
-        self.db.execute("UPDATE missions SET at_s = MAX(at_s, ?) WHERE id = ?", (at_s, mission_id))
-
-    # -- targets -------------------------------------------------------------------------
-
-    def put_targets(self, mission_id: int, targets: Iterable[tuple[int, float, float]]) -> None:
-        """Add targets as pending; existing ones keep their status."""
+    def append(
+        self,
+        mission_id: int,
+        at_s: float,
+        fact: tuple[str, Mapping[str, Any]] | None,
+        notices: Iterable[tuple[str, Mapping[str, Any]]] = (),
+        *,
+        phase: str | None = None,
+        outcome: str | None = None,
+    ) -> list[EventRecord]:
+        """Write a fact and its notices, and the mission's new phase, in one synced transaction."""
+        rows = ([(fact[0], fact[1], True)] if fact is not None else []) + [(k, d, False) for k, d in notices]
         db = self.db
-        db.execute("BEGIN")
+        out: list[EventRecord] = []
         try:
-            db.executemany(
-                "INSERT OR IGNORE INTO targets (mission_id, target, x, y, status) "
-                "VALUES (?, ?, ?, ?, 'pending')",
-                [(mission_id, t, x, y) for t, x, y in targets],
-            )
-        except BaseException:
-            db.execute("ROLLBACK")
-            raise
-        db.execute("COMMIT")
+            db.execute("BEGIN IMMEDIATE")
+            try:
+                for kind, data, is_fact in rows:
+                    cur = db.execute(
+                        "INSERT INTO events (mission_id, at_s, type, fact, data) VALUES (?, ?, ?, ?, ?)",
+                        (mission_id, at_s, kind, int(is_fact), json.dumps(data)),
+                    )
+                    assert cur.lastrowid is not None
+                    out.append(EventRecord(cur.lastrowid, at_s, kind, dict(data), is_fact))
+                db.execute(
+                    "UPDATE missions SET at_s = MAX(at_s, ?), phase = COALESCE(?, phase), "
+                    "outcome = COALESCE(?, outcome) WHERE id = ?",
+                    (at_s, phase, outcome, mission_id),
+                )
+            except BaseException:
+                db.execute("ROLLBACK")
+                raise
+            db.execute("COMMIT")
+        except sqlite3.Error as e:
+            raise JournalError(f"{self.path}: cannot write the journal: {e}") from e
+        return out
 
-    def mark_inspected(self, mission_id: int, target: int, robot: str, at_s: float) -> bool:
-        """Mark a pending target inspected; False if it was not pending (already done or removed)."""
-        cur = self.db.execute(
-            "UPDATE targets SET status = 'inspected', robot = ?, at_s = ?, reason = NULL "
-            "WHERE mission_id = ? AND target = ? AND status IN ('pending', 'unserved')",
-            (robot, at_s, mission_id, target),
-        )
-        return cur.rowcount == 1
-
-    def set_status(self, mission_id: int, target: int, status: str, reason: str | None = None) -> None:
-        self.db.execute(
-            "UPDATE targets SET status = ?, reason = ? "
-            "WHERE mission_id = ? AND target = ? AND status != 'inspected'",
-            (status, reason, mission_id, target),
-        )
-
-    def targets(self, mission_id: int) -> list[TargetRecord]:
-        rows = self.db.execute(
-            "SELECT target, x, y, status, robot, at_s, reason FROM targets "
-            "WHERE mission_id = ? ORDER BY target",
-            (mission_id,),
-        ).fetchall()
-        return [TargetRecord(*row) for row in rows]
-
-    # -- plans and events ----------------------------------------------------------------
-
-    def add_plan(self, mission_id: int, at_s: float, trigger: str, doc: dict[str, Any]) -> int:
-        cur = self.db.execute(
-            "INSERT INTO plans (mission_id, at_s, trigger, doc) VALUES (?, ?, ?, ?)",
-            (mission_id, at_s, trigger, json.dumps(doc)),
-        )
-        assert cur.lastrowid is not None
-        return cur.lastrowid
-
-    def plans(self, mission_id: int) -> list[tuple[float, str, dict[str, Any]]]:
-        rows = self.db.execute(
-            "SELECT at_s, trigger, doc FROM plans WHERE mission_id = ? ORDER BY id", (mission_id,)
-        ).fetchall()
-        return [(r[0], r[1], json.loads(r[2])) for r in rows]
-
-    def add_event(self, mission_id: int, at_s: float, type_: str, data: dict[str, Any]) -> EventRecord:
-        cur = self.db.execute(
-            "INSERT INTO events (mission_id, at_s, type, data) VALUES (?, ?, ?, ?)",
-            (mission_id, at_s, type_, json.dumps(data)),
-        )
-        assert cur.lastrowid is not None
-        self.touch(mission_id, at_s)
-        return EventRecord(cur.lastrowid, at_s, type_, data)
-
-    def events(self, mission_id: int, after: int = 0) -> list[EventRecord]:
-        rows = self.db.execute(
-            "SELECT id, at_s, type, data FROM events WHERE mission_id = ? AND id > ? ORDER BY id",
-            (mission_id, after),
-        ).fetchall()
-        return [EventRecord(r[0], r[1], r[2], json.loads(r[3])) for r in rows]
+    def events(self, mission_id: int, after: int = 0, *, facts_only: bool = False) -> list[EventRecord]:
+        query = "SELECT id, at_s, type, data, fact FROM events WHERE mission_id = ? AND id > ?"
+        if facts_only:
+            query += " AND fact = 1"
+        rows = self.db.execute(query + " ORDER BY id", (mission_id, after)).fetchall()
+        return [EventRecord(r[0], r[1], r[2], json.loads(r[3]), bool(r[4])) for r in rows]

@@ -12,7 +12,7 @@ from concurrent.futures import ProcessPoolExecutor
 
 from planners.planning import Plan
 
-from .mission.runner import PlanRequest, compute_plan
+from .mission.planning import PlanRequest, compute_plan
 from .service import Service
 
 #: linux/prctl.h: the signal the kernel sends this process when its parent thread exits.

@@ -105,5 +105,5 @@ def check_kill_and_resume(base: Path) -> None:
     assert sorted(ids) == sorted(set(ids)), "a target was inspected twice"
     resumed = [e for e in events["events"] if e["type"] == "plan" and "resumed" in e["triggers"]]
     assert resumed, "the restarted daemon replanned from the journal"
-    sent_again = {t for ts in resumed[0]["assignments"].values() for t in ts} & done_before
+    sent_again = {t for r in resumed[0]["routes"].values() for t in r["targets"]} & done_before
     assert not sent_again, f"targets {sorted(sent_again)} were sent again"

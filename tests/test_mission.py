@@ -98,7 +98,7 @@ async def test_full_mission_inspects_every_target_once(tmp_path: Path) -> None:
         ("link_loss:50", "robot_lost"),
         ("failed_leg:50", "leg_failed"),
         ("flat_battery:50", "leg_failed"),
-        ("stuck:50", "behind_schedule"),
+        ("stuck:50", "stalled"),
     ],
 )
 async def test_fault_ends_with_every_target_inspected_once_by_the_others(
@@ -139,7 +139,7 @@ async def test_restart_resumes_without_losing_or_repeating_a_target(tmp_path: Pa
     second = make_daemon(tmp_path)
     async with second:
         runner = second.running("test")
-        assert runner.resume
+        assert runner.resumed
         await asyncio.wait_for(runner.finished.wait(), 60)
         report = second.status()
         all_events = second.journal.events(runner.mission_id)
@@ -149,7 +149,7 @@ async def test_restart_resumes_without_losing_or_repeating_a_target(tmp_path: Pa
     assert all(len(v) == 1 for v in by.values()), "no target inspected twice across the restart"
     resumed = [e for e in all_events if e.type == "plan" and "resumed" in e.data["triggers"]]
     assert resumed
-    reassigned = {t for targets in resumed[0].data["assignments"].values() for t in targets}
+    reassigned = {t for route in resumed[0].data["routes"].values() for t in route["targets"]}
     assert reassigned and not reassigned & done_before, "an inspected target was sent again"
 
 
@@ -175,7 +175,7 @@ async def test_a_pause_does_not_make_robots_late(tmp_path: Path) -> None:
 
 
 def test_camera_trigger_shoots_every_spacing_along_the_reported_track() -> None:
-    from choral_daemon.mission.runner import CameraTrigger
+    from choral_daemon.mission.survey import CameraTrigger
 
     trigger = CameraTrigger((0.0, 0.0), spacing=1.0)
     shots = trigger.advance(2.5, 0.0) + trigger.advance(2.5, 1.0) + trigger.advance(2.5, 1.2)
@@ -199,7 +199,7 @@ async def test_survey_maps_the_orchard_and_the_mission_plans_on_that_map(tmp_pat
         with pytest.raises(CommandError, match="pause: nothing to pause yet"):
             await runner.pause()
         with pytest.raises(CommandError, match="add-target: the map is not made yet"):
-            runner.add_target(10.0, 10.0)
+            await runner.add_target(10.0, 10.0)
         await asyncio.wait_for(runner.finished.wait(), 60.0)
         report = daemon.status()
     assert report["outcome"] == "done"

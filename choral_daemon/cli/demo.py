@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import sys
 import tempfile
 import time
@@ -14,6 +15,7 @@ from typing import Any, TextIO
 import numpy as np
 
 from adapters.sim import Fault
+from adapters.types import RobotUpdate, Telemetry
 from planners.grid import CellKind
 from planners.scenarios import scenario
 
@@ -43,6 +45,10 @@ def parse_injection(text: str, robots: Sequence[str]) -> tuple[str, str]:
     return robot, fault
 
 
+#: Events about one robot that the progress lines show.
+_ROBOT_EVENTS = ("robot_lost", "robot_found", "leg_failed", "battery_low", "behind_schedule", "stalled")
+
+
 class Progress:
     """One terminal line per event that matters, plus a running count."""
 
@@ -70,9 +76,16 @@ class Progress:
                 f"{d['recovered']}/{d['true_targets']} true ones recovered, {d['spurious']} spurious"
             )
         elif e.type == "plan":
-            n = {r: len(t) for r, t in d["assignments"].items()}
+            n = {r: len(route["targets"]) for r, route in d["routes"].items()}
             line = f"plan #{d['seq']} ({','.join(d['triggers'])}): {n}, solve {d['solve_ms']:.0f} ms"
-        elif e.type in ("robot_lost", "robot_found", "leg_failed", "battery_low", "behind_schedule"):
+        elif e.type in (
+            "robot_lost",
+            "robot_found",
+            "leg_failed",
+            "battery_low",
+            "behind_schedule",
+            "stalled",
+        ):
             line = f"{e.type.replace('_', ' ')}: {d.get('robot')} {d.get('reason', '')}".rstrip()
         else:
             return
@@ -114,7 +127,7 @@ def render_mission(
     for i, name in enumerate(names):
         c = colours(i % 10)
         if plans:
-            planned = next((r for r in plans[0]["robots"] if r["name"] == name), None)
+            planned = plans[0]["routes"].get(name)
             if planned and planned["path"]:
                 p = np.array(planned["path"])
                 ax.plot(p[:, 0], p[:, 1], "--", color=c, lw=1.0, alpha=0.6)
@@ -204,10 +217,20 @@ async def run_demo(
                 await daemon.submit(spec)
                 runner = daemon.running("demo")
 
+                tracks: dict[str, list[tuple[float, float]]] = {}
+
+                def on_update(u: RobotUpdate) -> None:
+                    if isinstance(u, Telemetry):
+                        track = tracks.setdefault(u.robot, [])
+                        if not track or math.dist(track[-1], (u.x, u.y)) > 0.05:
+                            track.append((u.x, u.y))
+
+                daemon.fleet.subscribe(on_update)
+
                 def on_event(e: EventRecord) -> None:
                     if e.type == "plan" and e.data.get("seq", 1) > 1:
-                        at = {n: r.position for n, r in runner.robots.items() if r.available}
-                        replans.append((e.at_s, at))
+                        starts = {n: (float(x), float(y)) for n, (x, y) in e.data["starts"].items()}
+                        replans.append((e.at_s, starts))
                     if e.type == "phase" and e.data["phase"] == "MAP":
                         progress.total = int(e.data["targets"])
                     progress(e)
@@ -216,8 +239,7 @@ async def run_demo(
                 await until_finished(runner)
                 wall = time.monotonic() - t0
                 report = daemon.status()
-                plans = [doc for _, _, doc in daemon.journal.plans(runner.mission_id)]
-                tracks = {n: r.track for n, r in runner.robots.items()}
+                plans = [e.data for e in daemon.journal.events(runner.mission_id) if e.type == "plan"]
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
         render_mission(report, plans, tracks, replans, scenario_name, out / "mission.png")

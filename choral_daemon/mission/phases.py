@@ -1,8 +1,7 @@
-"""The mission state machine as an explicit transition table, and replan triggers as data."""
+"""The mission state machine as an explicit transition table."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from enum import StrEnum
 
 
@@ -33,11 +32,11 @@ _ACTIVE = (P.SURVEY, P.MAP, P.PLAN, P.DISPATCH, P.MONITOR, P.REPLAN, P.PAUSED)
 
 #: phase -> the phases it may move to.
 TRANSITIONS: dict[MissionPhase, frozenset[MissionPhase]] = {
-    P.IDLE: frozenset({P.SURVEY}),
+    P.IDLE: frozenset({P.SURVEY, P.FAILED}),
     P.SURVEY: frozenset({P.MAP, P.ABORTED, P.FAILED}),
     P.MAP: frozenset({P.PLAN, P.ABORTED, P.FAILED}),
     P.PLAN: frozenset({P.DISPATCH, P.DONE, P.ABORTED, P.FAILED}),
-    P.DISPATCH: frozenset({P.MONITOR, P.REPLAN, P.PAUSED, P.ABORTED, P.FAILED}),
+    P.DISPATCH: frozenset({P.MONITOR, P.REPLAN, P.PAUSED, P.DONE, P.ABORTED, P.FAILED}),
     P.MONITOR: frozenset({P.REPLAN, P.PAUSED, P.DONE, P.ABORTED, P.FAILED}),
     P.REPLAN: frozenset({P.DISPATCH, P.DONE, P.PAUSED, P.ABORTED, P.FAILED}),
     P.PAUSED: frozenset({P.MONITOR, P.REPLAN, P.ABORTED, P.FAILED}),
@@ -60,27 +59,3 @@ class TransitionError(Exception):
 def check_transition(current: MissionPhase, wanted: MissionPhase) -> None:
     if wanted not in TRANSITIONS[current]:
         raise TransitionError(current, wanted)
-
-
-class TriggerKind(StrEnum):
-    """Why a replan was asked for."""
-
-    ROBOT_LOST = "robot_lost"
-    ROBOT_FOUND = "robot_found"
-    LEG_FAILED = "leg_failed"
-    BATTERY_LOW = "battery_low"
-    TARGET_ADDED = "target_added"
-    TARGET_REMOVED = "target_removed"
-    ROBOT_DISABLED = "robot_disabled"
-    ROBOT_ENABLED = "robot_enabled"
-    BEHIND_SCHEDULE = "behind_schedule"
-    OPERATOR = "operator"
-    RESUMED = "resumed"
-
-
-@dataclass(frozen=True, slots=True)
-class ReplanTrigger:
-    kind: TriggerKind
-    at_s: float
-    robot: str | None = None
-    detail: str = ""

@@ -1,0 +1,430 @@
+"""What the mission journals: facts that the fold reads, and notices that it does not.
+
+A *fact* is something that happened to the mission: a robot reported, reached a target or
+gave up its route, the operator asked for something, the monitor decided a robot is late,
+a plan was made, a robot accepted or refused a command. The mission's state is the fold of
+its facts (:func:`choral_daemon.mission.fold.replay`), so a fact is journaled before anything
+is done about it.
+
+A *notice* is what the fold concluded, written beside the fact that caused it for the
+operator's event stream (a phase change, a target inspected, a target that cannot be
+served); replaying the journal ignores notices.
+
+Every fact is a frozen dataclass with a ``kind`` (its journal type) and ``at_s`` (mission
+seconds); :func:`encode` and :func:`decode` turn it into a journal row's ``data`` and back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from functools import cache
+from typing import Any, ClassVar
+
+from pydantic import TypeAdapter, ValidationError
+
+Point = tuple[float, float]
+
+
+class EventDecodeError(ValueError):
+    """A journal row that is not a well-formed fact."""
+
+
+# -- the mission's life --------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Started:
+    """The mission started with these robots."""
+
+    kind: ClassVar[str] = "started"
+    at_s: float
+    robots: tuple[str, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Restarted:
+    """The daemon restarted and resumed the mission from its journal."""
+
+    kind: ClassVar[str] = "restarted"
+    at_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class SurveyStarted:
+    """The surveyor was given the coverage pattern to fly as route ``route_id``."""
+
+    kind: ClassVar[str] = "survey_started"
+    at_s: float
+    robot: str
+    route_id: str
+    waypoints: tuple[Point, ...]
+    speed: float | None
+    length_m: float
+    altitude_m: float
+    frame_spacing_m: float
+
+
+@dataclass(frozen=True, slots=True)
+class Surveyed:
+    """The survey flight ended and its frames were fused into a map."""
+
+    kind: ClassVar[str] = "survey"
+    at_s: float
+    robot: str
+    frames: int
+    rays: int
+    voxel_blocks: int
+    iou: Mapping[str, float]
+    true_targets: int
+    surveyed_targets: int
+    recovered: int
+    spurious: int
+
+
+@dataclass(frozen=True, slots=True)
+class TargetSpec:
+    """A target as the map shows it: ``inspect_xy`` None when no safe point reaches it."""
+
+    id: int
+    xy: Point
+    inspect_xy: Point | None
+    kind: str = "task"
+
+
+@dataclass(frozen=True, slots=True)
+class Mapped:
+    """The map to plan on is made; these are its targets (ids are positions)."""
+
+    kind: ClassVar[str] = "mapped"
+    at_s: float
+    targets: tuple[TargetSpec, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class MissionFailed:
+    kind: ClassVar[str] = "failed"
+    at_s: float
+    reason: str
+
+
+# -- what robots report ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class Reported:
+    """A robot's position (planning frame) and state of charge."""
+
+    kind: ClassVar[str] = "report"
+    at_s: float
+    robot: str
+    x: float
+    y: float
+    battery: float
+    moving: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Reached:
+    """A robot reports a target of route ``route_id`` reached."""
+
+    kind: ClassVar[str] = "reached"
+    at_s: float
+    robot: str
+    route_id: str
+    target: int
+
+
+@dataclass(frozen=True, slots=True)
+class RouteDone:
+    kind: ClassVar[str] = "route_done"
+    at_s: float
+    robot: str
+    route_id: str
+
+
+@dataclass(frozen=True, slots=True)
+class LegFailed:
+    """The robot gave up route ``route_id``: a failed leg, a flat battery, an aborted goal."""
+
+    kind: ClassVar[str] = "leg_failed"
+    at_s: float
+    robot: str
+    route_id: str
+    reason: str
+    code: str = "failed"
+
+
+@dataclass(frozen=True, slots=True)
+class RobotLost:
+    """The robot cannot be heard: link loss, silence, or never reachable."""
+
+    kind: ClassVar[str] = "robot_lost"
+    at_s: float
+    robot: str
+    reason: str
+
+
+# -- what the monitor decides ----------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class BatteryLow:
+    kind: ClassVar[str] = "battery_low"
+    at_s: float
+    robot: str
+    battery: float
+    threshold: float
+
+
+@dataclass(frozen=True, slots=True)
+class BehindSchedule:
+    kind: ClassVar[str] = "behind_schedule"
+    at_s: float
+    robot: str
+    target: int
+    late_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class Stalled:
+    """A robot following a route has not moved for ``still_s`` seconds."""
+
+    kind: ClassVar[str] = "stalled"
+    at_s: float
+    robot: str
+    still_s: float
+
+
+# -- plans and commands ----------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class PlannedRoute:
+    """One robot's part of a plan: its path from where it was planned, and when each target is
+    due, in seconds after the robot accepts the route."""
+
+    route_id: str
+    path: tuple[Point, ...]
+    targets: tuple[int, ...]
+    reached_at: tuple[int, ...]  # index into ``path`` of each target's inspection point
+    eta_s: tuple[float, ...]
+
+
+@dataclass(frozen=True, slots=True)
+class Planned:
+    """Plan number ``seq``, computed from the state at ``requested_at_s``.
+
+    ``starts`` is where each robot was planned from: its last report before the request.
+    Robots of the team without a route get no work.
+    """
+
+    kind: ClassVar[str] = "plan"
+    at_s: float
+    seq: int
+    requested_at_s: float
+    triggers: tuple[str, ...]
+    starts: Mapping[str, Point]
+    routes: Mapping[str, PlannedRoute]
+    unserved: Mapping[int, str] = field(default_factory=dict)
+    solve_ms: float = 0.0
+    plan_ms: float = 0.0
+    warm_start: bool = False
+
+
+@dataclass(frozen=True, slots=True)
+class Acked:
+    """A robot accepted ``command`` (follow, hold, pause, resume, return_home)."""
+
+    kind: ClassVar[str] = "acked"
+    at_s: float
+    robot: str
+    command: str
+    route_id: str | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class Refused:
+    """A robot refused ``command``, or could not be reached to carry it out."""
+
+    kind: ClassVar[str] = "refused"
+    at_s: float
+    robot: str
+    command: str
+    error: str
+    route_id: str | None = None
+
+
+# -- what the operator asks ------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class PauseRequested:
+    kind: ClassVar[str] = "pause"
+    at_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class ResumeRequested:
+    kind: ClassVar[str] = "resume"
+    at_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class AbortRequested:
+    kind: ClassVar[str] = "abort"
+    at_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class ReplanRequested:
+    kind: ClassVar[str] = "replan"
+    at_s: float
+
+
+@dataclass(frozen=True, slots=True)
+class TargetAdded:
+    kind: ClassVar[str] = "target_added"
+    at_s: float
+    target: int
+    xy: Point
+    inspect_xy: Point
+
+
+@dataclass(frozen=True, slots=True)
+class TargetRemoved:
+    kind: ClassVar[str] = "target_removed"
+    at_s: float
+    target: int
+
+
+@dataclass(frozen=True, slots=True)
+class RobotDisabled:
+    kind: ClassVar[str] = "robot_disabled"
+    at_s: float
+    robot: str
+
+
+@dataclass(frozen=True, slots=True)
+class RobotEnabled:
+    kind: ClassVar[str] = "robot_enabled"
+    at_s: float
+    robot: str
+
+
+@dataclass(frozen=True, slots=True)
+class SentHome:
+    kind: ClassVar[str] = "return_home"
+    at_s: float
+    robots: tuple[str, ...]
+
+
+Fact = (
+    Started
+    | Restarted
+    | SurveyStarted
+    | Surveyed
+    | Mapped
+    | MissionFailed
+    | Reported
+    | Reached
+    | RouteDone
+    | LegFailed
+    | RobotLost
+    | BatteryLow
+    | BehindSchedule
+    | Stalled
+    | Planned
+    | Acked
+    | Refused
+    | PauseRequested
+    | ResumeRequested
+    | AbortRequested
+    | ReplanRequested
+    | TargetAdded
+    | TargetRemoved
+    | RobotDisabled
+    | RobotEnabled
+    | SentHome
+)
+
+FACTS: dict[str, type[Fact]] = {
+    cls.kind: cls
+    for cls in (
+        Started,
+        Restarted,
+        SurveyStarted,
+        Surveyed,
+        Mapped,
+        MissionFailed,
+        Reported,
+        Reached,
+        RouteDone,
+        LegFailed,
+        RobotLost,
+        BatteryLow,
+        BehindSchedule,
+        Stalled,
+        Planned,
+        Acked,
+        Refused,
+        PauseRequested,
+        ResumeRequested,
+        AbortRequested,
+        ReplanRequested,
+        TargetAdded,
+        TargetRemoved,
+        RobotDisabled,
+        RobotEnabled,
+        SentHome,
+    )
+}
+
+
+@dataclass(frozen=True, slots=True)
+class Notice:
+    """A conclusion of the fold for the operator: journaled, not folded."""
+
+    kind: str
+    data: Mapping[str, Any]
+
+
+#: Notice kinds; none of them is a fact kind.
+NOTICES = frozenset(
+    {"phase", "target_inspected", "target_unserved", "robot_found", "plan_superseded", "note"}
+)
+assert not NOTICES & set(FACTS)
+
+
+def encode(fact: Fact) -> dict[str, Any]:
+    """A fact's journal ``data``: its fields but ``at_s``, as JSON-ready values."""
+    return {f.name: _plain(getattr(fact, f.name)) for f in dataclasses.fields(fact) if f.name != "at_s"}
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, Mapping):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    return value
+
+
+@cache
+def _adapter(kind: str) -> TypeAdapter[Any]:
+    return TypeAdapter(FACTS[kind])
+
+
+def decode(kind: str, at_s: float, data: Mapping[str, Any]) -> Fact:
+    """The fact of a journal row; :class:`EventDecodeError` names what is wrong with it."""
+    if kind not in FACTS:
+        raise EventDecodeError(f"unknown fact kind {kind!r}")
+    try:
+        fact: Fact = _adapter(kind).validate_python({**data, "at_s": at_s})
+    except ValidationError as e:
+        first = e.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise EventDecodeError(f"{kind} event: {where}: {first['msg']}") from None
+    return fact

@@ -1,0 +1,643 @@
+"""The mission as a fold: ``apply(state, fact)`` gives the next state, the commands it implies
+and the notices it concludes. Pure and total: no I/O, no clock, no asyncio; a fact that
+does not fit the state (a late report for a replaced route, a plan made for a state that
+has moved on) changes nothing. A restart replays the journal through the same function.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, replace
+from typing import Any
+
+from adapters.types import Route, Waypoint
+
+from . import events as ev
+from .commands import Command, Follow, Hold, Pause, Resume, ReturnHome
+from .events import Fact, Notice
+from .phases import MissionPhase, check_transition
+from .state import (
+    Link,
+    MissionState,
+    PlanSummary,
+    RobotState,
+    RouteState,
+    SurveyState,
+    TargetState,
+    TargetStatus,
+    Trigger,
+)
+
+P = MissionPhase
+T = TargetStatus
+
+#: A robot that stays within this many metres of where it was is standing still.
+STILL_RADIUS_M = 0.25
+
+_PLANNING = (P.PLAN, P.DISPATCH, P.MONITOR, P.REPLAN)
+
+
+@dataclass(frozen=True, slots=True)
+class Step:
+    state: MissionState
+    commands: tuple[Command, ...] = ()
+    notices: tuple[Notice, ...] = ()
+
+
+def replay(facts: Iterable[Fact], state: MissionState | None = None) -> MissionState:
+    """The state after ``facts``; the commands they implied were carried out when they happened."""
+    state = state or MissionState()
+    for fact in facts:
+        state = apply(state, fact).state
+    return state
+
+
+def apply(state: MissionState, fact: Fact) -> Step:
+    change = _Change(replace(state, at_s=max(state.at_s, fact.at_s)))
+    if state.phase.terminal:
+        if isinstance(fact, ev.Reported):  # keep where the robots are for the report
+            _reported(change, fact, quiet=True)
+        return change.step()
+    _HANDLERS[type(fact)](change, fact)
+    _settle(change)
+    return change.step()
+
+
+# -- queries the runner asks -----------------------------------------------------------------
+
+
+def wants_plan(state: MissionState) -> bool:
+    """A plan should be made now: something asked for one, and every robot has been heard
+    from since the last start (or was given up as lost)."""
+    return (
+        state.phase in (P.PLAN, P.REPLAN)
+        and bool(state.triggers)
+        and all(r.link is not Link.UNKNOWN for r in state.robots.values())
+    )
+
+
+def plannable(state: MissionState) -> tuple[list[str], list[int]]:
+    """The robots a plan may use and the targets it is to visit."""
+    robots = [n for n, r in state.robots.items() if r.available]
+    reserved = state.reserved()
+    return robots, [t for t in state.open_targets() if t not in reserved]
+
+
+def refusal(state: MissionState, fact: Fact) -> str | None:
+    """Why the operator's request cannot be taken now, or None; a refused request changes nothing."""
+    cmd = {
+        ev.PauseRequested: "pause",
+        ev.ResumeRequested: "resume",
+        ev.AbortRequested: "abort",
+        ev.ReplanRequested: "replan",
+        ev.TargetAdded: "add-target",
+        ev.TargetRemoved: "remove-target",
+        ev.RobotDisabled: "disable-robot",
+        ev.RobotEnabled: "enable-robot",
+        ev.SentHome: "return-home",
+    }.get(type(fact), type(fact).__name__)
+    phase = state.phase
+    if phase.terminal or phase is P.IDLE:
+        return f"{cmd}: no mission is running (phase {phase})"
+    match fact:
+        case ev.PauseRequested():
+            if phase is P.PAUSED:
+                return "pause: the mission is already paused"
+            if phase not in (P.DISPATCH, P.MONITOR, P.REPLAN):
+                return f"pause: nothing to pause yet (phase {phase}); routes are not dispatched"
+        case ev.ResumeRequested():
+            if phase is not P.PAUSED:
+                return f"resume: the mission is not paused (phase {phase})"
+        case ev.ReplanRequested() | ev.TargetAdded():
+            if not state.mapped:
+                return f"{cmd}: the map is not made yet (phase {phase}); retry after MAP"
+            if isinstance(fact, ev.TargetAdded) and fact.target in state.targets:
+                return f"add-target: target {fact.target} exists"
+        case ev.TargetRemoved(target=tid):
+            if tid not in state.targets or state.targets[tid].kind != "task":
+                return f"remove-target: no target {tid}"
+            if not state.targets[tid].open:
+                return f"remove-target: target {tid} is already {state.targets[tid].status}"
+        case ev.RobotDisabled(robot=name) | ev.RobotEnabled(robot=name):
+            if name not in state.robots:
+                return f"{cmd}: unknown robot {name!r}; robots: {sorted(state.robots)}"
+            r = state.robots[name]
+            if isinstance(fact, ev.RobotDisabled) and r.disabled:
+                return f"disable-robot: {name} is already disabled"
+            if isinstance(fact, ev.RobotEnabled) and not (r.disabled or r.fault or r.sent_home):
+                return f"enable-robot: {name} is already enabled"
+        case ev.SentHome(robots=names):
+            unknown = [n for n in names if n not in state.robots]
+            if unknown or not names:
+                name = unknown[0] if unknown else ""
+                return f"return-home: unknown robot {name!r}; robots: {sorted(state.robots)}"
+    return None
+
+
+def planned_route(route: ev.PlannedRoute, open_targets: set[int]) -> Route:
+    """The route to send for a plan's robot: its path, each open target marked where it is reached."""
+    marks = {v: t for v, t in zip(route.reached_at, route.targets, strict=True) if t in open_targets}
+    return Route(route.route_id, tuple(Waypoint(x, y, marks.get(i)) for i, (x, y) in enumerate(route.path)))
+
+
+# -- the fold's working copy -----------------------------------------------------------------
+
+
+class _Change:
+    """The state being built by one ``apply``, with the commands and notices it collects."""
+
+    def __init__(self, state: MissionState) -> None:
+        self.s = state
+        self.commands: list[Command] = []
+        self.notices: list[Notice] = []
+
+    def step(self) -> Step:
+        return Step(self.s, tuple(self.commands), tuple(self.notices))
+
+    def set(self, **kw: Any) -> None:
+        self.s = replace(self.s, **kw)
+
+    def robot(self, name: str, **kw: Any) -> RobotState:
+        r = replace(self.s.robots[name], **kw)
+        self.s = replace(self.s, robots={**self.s.robots, name: r})
+        return r
+
+    def target(self, tid: int, **kw: Any) -> None:
+        self.s = replace(self.s, targets={**self.s.targets, tid: replace(self.s.targets[tid], **kw)})
+
+    def notice(self, kind: str, **data: Any) -> None:
+        self.notices.append(Notice(kind, data))
+
+    def command(self, command: Command) -> None:
+        self.commands.append(command)
+
+    def trigger(self, kind: str, robot: str | None = None, detail: str = "") -> None:
+        if not self.s.mapped or not (self.s.phase.active):
+            return
+        if any(t.kind == kind and t.robot == robot for t in self.s.triggers):
+            return
+        self.set(triggers=(*self.s.triggers, Trigger(kind, robot, detail)), epoch=self.s.epoch + 1)
+
+    def enter(self, phase: MissionPhase, **data: Any) -> None:
+        if phase is self.s.phase:
+            return
+        check_transition(self.s.phase, phase)
+        self.set(phase=phase, phases=(*self.s.phases, (phase, self.s.at_s)))
+        self.notice("phase", phase=phase.value, **data)
+
+    def drop_target(self, tid: int) -> None:
+        """No robot has ``tid`` ahead any more (it was inspected or removed)."""
+        for name, r in self.s.robots.items():
+            if r.route is not None and tid in r.route.targets:
+                route = r.route
+                self.robot(
+                    name,
+                    route=replace(
+                        route,
+                        targets=tuple(t for t in route.targets if t != tid),
+                        due={t: d for t, d in route.due.items() if t != tid},
+                    ),
+                )
+
+    def stop(self, name: str, release: str, *, home: bool = False) -> None:
+        """Take ``name`` out of work: command it to hold (or go home), keeping its targets
+        reserved until it answers. A survey route ends the survey."""
+        r = self.s.robots[name]
+        self.command(ReturnHome(name) if home else Hold(name))
+        route = r.route
+        if route is None:
+            return
+        if route.survey:
+            self._survey_failed(
+                f"the surveyor {name} was taken out of the survey ({release.replace('_', ' ')})"
+            )
+            self.robot(name, route=None)
+        elif not route.stopping:
+            self.robot(name, route=replace(route, stopping=True, release=release))
+
+    def release(self, name: str) -> None:
+        """The robot answered: its reserved targets go back to the pool."""
+        route = self.s.robots[name].route
+        if route is None or not route.stopping:
+            return
+        self.robot(name, route=None, paused=False)
+        if route.targets:
+            self.trigger(route.release, name)
+
+    def drop_route(self, name: str, trigger: str, detail: str = "") -> None:
+        """The robot's route is over without it being stopped (lost, failed)."""
+        route = self.s.robots[name].route
+        if route is None:
+            return
+        self.robot(name, route=None, paused=False)
+        if route.survey:
+            return
+        if route.targets:
+            self.trigger(route.release if route.stopping else trigger, name, detail)
+
+    def _survey_failed(self, reason: str) -> None:
+        survey = self.s.survey
+        if survey is not None and survey.status == "flying":
+            self.set(survey=replace(survey, status="failed", reason=reason))
+
+
+# -- handlers ----------------------------------------------------------------------------------
+
+
+def _started(c: _Change, f: ev.Started) -> None:
+    if c.s.phase is not P.IDLE:
+        return
+    c.set(robots={n: RobotState(n) for n in f.robots}, waiting_since=f.at_s)
+    c.enter(P.SURVEY)
+
+
+def _restarted(c: _Change, f: ev.Restarted) -> None:
+    c.set(restarts=c.s.restarts + 1, waiting_since=f.at_s)
+    for name, r in c.s.robots.items():
+        route = r.route
+        if route is not None and route.stopping:  # not known to have stopped: ask again
+            c.command(ReturnHome(name) if r.sent_home else Hold(name))
+        else:
+            route = None
+        c.robot(name, link=Link.UNKNOWN, fresh=False, paused=False, pause_refused=None, route=route)
+    if c.s.survey is not None and c.s.survey.status == "flying":
+        c.set(survey=None)  # flown again
+    if c.s.phase in (P.DISPATCH, P.MONITOR):
+        c.enter(P.REPLAN, triggers=["resumed"])
+    c.trigger("resumed", detail="daemon restarted")
+
+
+def _survey_started(c: _Change, f: ev.SurveyStarted) -> None:
+    if c.s.phase is not P.SURVEY or f.robot not in c.s.robots or c.s.survey is not None:
+        return
+    r = c.s.robots[f.robot]
+    route = RouteState(f.route_id, f.waypoints, (), survey=True)
+    c.robot(f.robot, route=route, routes=r.routes | {f.route_id})
+    c.set(survey=SurveyState(f.robot, f.route_id))
+    waypoints = tuple(Waypoint(x, y) for x, y in f.waypoints)
+    c.command(Follow(f.robot, Route(f.route_id, waypoints, speed=f.speed)))
+
+
+def _surveyed(c: _Change, f: ev.Surveyed) -> None:
+    if c.s.phase is P.SURVEY:
+        c.set(surveyed=True, survey_stats={"at_s": f.at_s, **ev.encode(f)})
+
+
+def _mapped(c: _Change, f: ev.Mapped) -> None:
+    if c.s.mapped or c.s.phase is not P.SURVEY:
+        return
+    targets = {t.id: TargetState(t.id, t.xy, t.inspect_xy, t.kind) for t in f.targets}
+    for name, r in c.s.robots.items():
+        if r.route is not None and r.route.survey:
+            c.robot(name, route=None)
+    c.set(targets=targets, mapped=True, waiting_since=f.at_s)
+    c.enter(P.MAP, targets=sum(t.kind == "task" for t in f.targets))
+    c.enter(P.PLAN)
+    c.trigger("initial", detail="first plan")
+
+
+def _failed(c: _Change, f: ev.MissionFailed) -> None:
+    for name, r in c.s.robots.items():
+        if r.route is not None:
+            c.command(Hold(name))
+            c.robot(name, route=None)
+    c.set(failure=f.reason)
+    c.enter(P.FAILED, reason=f.reason)
+
+
+def _reported(c: _Change, f: ev.Reported, *, quiet: bool = False) -> None:
+    if f.robot not in c.s.robots:
+        return
+    r = c.s.robots[f.robot]
+    here = (f.x, f.y)
+    step = 0.0 if r.position is None else math.dist(r.position, here)
+    moved = r.anchor is None or math.dist(r.anchor, here) > STILL_RADIUS_M
+    found = r.link is Link.LOST
+    c.robot(
+        f.robot,
+        link=Link.UP,
+        lost_reason="",
+        position=here,
+        reported_at=f.at_s,
+        battery=f.battery,
+        moving=f.moving,
+        fresh=True,
+        distance_m=r.distance_m + step,
+        anchor=here if moved else r.anchor,
+        still_since=f.at_s if moved else r.still_since,
+    )
+    if found and not quiet:
+        c.notice("robot_found", robot=f.robot)
+        c.trigger("robot_found", f.robot)
+
+
+def _reached(c: _Change, f: ev.Reached) -> None:
+    r = c.s.robots.get(f.robot)
+    t = c.s.targets.get(f.target)
+    if r is None or t is None or f.route_id not in r.routes or not t.open:
+        return
+    c.target(f.target, status=T.INSPECTED, by=f.robot, at_s=f.at_s, reason=None)
+    c.robot(f.robot, inspected=r.inspected + 1)
+    c.drop_target(f.target)
+    c.notice("target_inspected", target=f.target, robot=f.robot)
+
+
+def _current(c: _Change, robot: str, route_id: str | None) -> RouteState | None:
+    r = c.s.robots.get(robot)
+    if r is None or r.route is None or r.route.route_id != route_id:
+        return None
+    return r.route
+
+
+def _route_done(c: _Change, f: ev.RouteDone) -> None:
+    route = _current(c, f.robot, f.route_id)
+    if route is None:
+        return
+    if route.survey and c.s.survey is not None:
+        c.set(survey=replace(c.s.survey, status="flown"))
+    left = len(route.targets)
+    c.drop_route(f.robot, "route_done", f"{left} target(s) not reported reached")
+
+
+def _leg_failed(c: _Change, f: ev.LegFailed) -> None:
+    route = _current(c, f.robot, f.route_id)
+    if route is None:
+        return
+    why = f"{f.reason} ({f.code})"
+    if route.survey:
+        c._survey_failed(f"the survey flight failed: {why}")
+    r = c.s.robots[f.robot]
+    if r.fault is None and not route.stopping:
+        c.robot(f.robot, fault=why)
+    c.drop_route(f.robot, "leg_failed", why)
+
+
+def _robot_lost(c: _Change, f: ev.RobotLost) -> None:
+    r = c.s.robots.get(f.robot)
+    if r is None or r.link is Link.LOST:
+        return
+    if r.route is not None and r.route.survey:
+        c._survey_failed(f"the surveyor's link was lost: {f.reason}")
+    c.robot(f.robot, link=Link.LOST, lost_reason=f.reason, paused=False)
+    c.drop_route(f.robot, "robot_lost", f.reason)
+
+
+def _battery_low(c: _Change, f: ev.BatteryLow) -> None:
+    r = c.s.robots.get(f.robot)
+    if r is None or r.fault is not None or r.sent_home:
+        return
+    c.robot(f.robot, fault=f"battery {f.battery:.0%} under {f.threshold:.0%}")
+    c.stop(f.robot, "battery_low", home=True)
+
+
+def _fault(c: _Change, robot: str, why: str, release: str) -> None:
+    r = c.s.robots.get(robot)
+    if r is None or r.fault is not None or r.route is None or r.route.stopping:
+        return
+    c.robot(robot, fault=why)
+    c.stop(robot, release)
+
+
+def _behind(c: _Change, f: ev.BehindSchedule) -> None:
+    _fault(c, f.robot, f"{f.late_s:.0f} s late for target {f.target}", "behind_schedule")
+
+
+def _stalled(c: _Change, f: ev.Stalled) -> None:
+    _fault(c, f.robot, f"no progress for {f.still_s:.0f} s", "stalled")
+
+
+def _planned(c: _Change, f: ev.Planned) -> None:
+    s = c.s
+    if s.phase not in (P.PLAN, P.REPLAN) or f.seq != s.plan_seq + 1:
+        return
+    robots, visit = plannable(s)
+    open_now = set(visit)
+    seen: list[int] = [t for pr in f.routes.values() for t in pr.targets]
+    if not set(f.routes) <= set(robots) or len(seen) != len(set(seen)) or not set(seen) <= set(s.targets):
+        return  # made for another state: the runner asks again
+    for name in robots:
+        r = c.s.robots[name]
+        pr = f.routes.get(name)
+        todo = tuple(t for t in pr.targets if t in open_now) if pr is not None else ()
+        if pr is None or not todo:
+            if r.route is not None:
+                c.command(Hold(name))
+            c.robot(name, route=None, paused=False)
+            continue
+        eta = {t: e for t, e in zip(pr.targets, pr.eta_s, strict=True) if t in open_now}
+        c.robot(
+            name,
+            route=RouteState(pr.route_id, pr.path, todo, eta),
+            routes=r.routes | {pr.route_id},
+            paused=False,
+            pause_refused=None,
+        )
+        c.command(Follow(name, planned_route(pr, open_now)))
+        for t in todo:
+            if c.s.targets[t].status is T.UNSERVED:
+                c.target(t, status=T.PENDING, reason=None)
+    for tid, why in f.unserved.items():
+        target = c.s.targets.get(tid)
+        if target is not None and target.open and target.status is not T.UNSERVED:
+            c.target(tid, status=T.UNSERVED, reason=why)
+            c.notice("target_unserved", target=tid, reason=why)
+    summary = PlanSummary(
+        f.seq,
+        f.at_s,
+        f.triggers,
+        f.solve_ms,
+        f.warm_start,
+        f.starts,
+        {n: pr.route_id for n, pr in f.routes.items()},
+    )
+    c.set(triggers=(), plans=(*c.s.plans, summary))
+    c.enter(P.DISPATCH)
+
+
+def _acked(c: _Change, f: ev.Acked) -> None:
+    r = c.s.robots.get(f.robot)
+    if r is None:
+        return
+    match f.command:
+        case "follow":
+            route = _current(c, f.robot, f.route_id)
+            if route is None or route.accepted:
+                return
+            due = {t: f.at_s + e for t, e in route.eta_s.items() if t in route.targets}
+            c.robot(
+                f.robot,
+                route=replace(route, accepted=True, accepted_at=f.at_s, due=due),
+                still_since=f.at_s,
+                anchor=r.position,
+            )
+            if c.s.phase is P.PAUSED and not route.survey:
+                c.command(Pause(f.robot))
+        case "hold" | "return_home":
+            c.release(f.robot)
+        case "pause":
+            c.robot(f.robot, paused=True, pause_refused=None)
+        case "resume":
+            c.robot(f.robot, paused=False, still_since=f.at_s)
+
+
+def _refused(c: _Change, f: ev.Refused) -> None:
+    r = c.s.robots.get(f.robot)
+    if r is None:
+        return
+    match f.command:
+        case "follow":
+            route = _current(c, f.robot, f.route_id)
+            if route is None or route.accepted:
+                return
+            if route.survey:
+                c._survey_failed(f"the surveyor refused the survey flight: {f.error}")
+                c.robot(f.robot, route=None)
+                return
+            if r.fault is None:
+                c.robot(f.robot, fault=f"refused its route: {f.error}")
+            c.stop(f.robot, "leg_failed")
+        case "hold" | "return_home":
+            if r.route is not None and r.route.stopping:
+                c.notice("note", robot=f.robot, text=f"{f.robot} did not confirm it stopped: {f.error}")
+            c.release(f.robot)
+        case "pause":
+            c.robot(f.robot, pause_refused=f.error)
+        case "resume":
+            c.notice("note", robot=f.robot, text=f"{f.robot} did not resume: {f.error}")
+
+
+def _pause(c: _Change, f: ev.PauseRequested) -> None:
+    if c.s.phase not in (P.DISPATCH, P.MONITOR, P.REPLAN):
+        return
+    c.set(paused_at=f.at_s)
+    c.enter(P.PAUSED)
+    for name, r in c.s.robots.items():
+        if r.following and r.link is Link.UP:
+            c.command(Pause(name))
+
+
+def _resume(c: _Change, f: ev.ResumeRequested) -> None:
+    if c.s.phase is not P.PAUSED:
+        return
+    paused_for = f.at_s - (c.s.paused_at if c.s.paused_at is not None else f.at_s)
+    for name, r in c.s.robots.items():
+        route = r.route
+        if route is not None and route.accepted:  # the schedule waits for the pause
+            route = replace(
+                route,
+                accepted_at=route.accepted_at + paused_for,
+                due={t: d + paused_for for t, d in route.due.items()},
+            )
+        if r.paused:
+            c.command(Resume(name))
+        c.robot(name, route=route, still_since=f.at_s, pause_refused=None)
+    c.set(paused_at=None)
+    c.enter(P.REPLAN if c.s.triggers else P.MONITOR)
+
+
+def _abort(c: _Change, f: ev.AbortRequested) -> None:
+    for name, r in c.s.robots.items():
+        if r.route is not None:
+            c.command(Hold(name))
+            c.robot(name, route=None)
+    c._survey_failed("the mission was aborted")
+    c.enter(P.ABORTED)
+
+
+def _replan(c: _Change, f: ev.ReplanRequested) -> None:
+    c.trigger("operator", detail="operator request")
+
+
+def _target_added(c: _Change, f: ev.TargetAdded) -> None:
+    if not c.s.mapped or f.target in c.s.targets:
+        return
+    c.set(targets={**c.s.targets, f.target: TargetState(f.target, f.xy, f.inspect_xy)})
+    c.trigger("target_added", detail=str(f.target))
+
+
+def _target_removed(c: _Change, f: ev.TargetRemoved) -> None:
+    t = c.s.targets.get(f.target)
+    if t is None or not t.open:
+        return
+    c.target(f.target, status=T.REMOVED, reason="removed by the operator")
+    c.drop_target(f.target)
+    c.trigger("target_removed", detail=str(f.target))
+
+
+def _disabled(c: _Change, f: ev.RobotDisabled) -> None:
+    r = c.s.robots.get(f.robot)
+    if r is None or r.disabled:
+        return
+    c.robot(f.robot, disabled=True)
+    if r.route is not None:
+        c.stop(f.robot, "robot_disabled")
+
+
+def _enabled(c: _Change, f: ev.RobotEnabled) -> None:
+    if f.robot not in c.s.robots:
+        return
+    c.robot(f.robot, disabled=False, sent_home=False, fault=None, pause_refused=None)
+    c.trigger("robot_enabled", f.robot)
+
+
+def _sent_home(c: _Change, f: ev.SentHome) -> None:
+    for name in f.robots:
+        if name in c.s.robots:
+            c.robot(name, sent_home=True)
+            c.stop(name, "robot_disabled", home=True)
+
+
+_HANDLERS: dict[type, Any] = {
+    ev.Started: _started,
+    ev.Restarted: _restarted,
+    ev.SurveyStarted: _survey_started,
+    ev.Surveyed: _surveyed,
+    ev.Mapped: _mapped,
+    ev.MissionFailed: _failed,
+    ev.Reported: _reported,
+    ev.Reached: _reached,
+    ev.RouteDone: _route_done,
+    ev.LegFailed: _leg_failed,
+    ev.RobotLost: _robot_lost,
+    ev.BatteryLow: _battery_low,
+    ev.BehindSchedule: _behind,
+    ev.Stalled: _stalled,
+    ev.Planned: _planned,
+    ev.Acked: _acked,
+    ev.Refused: _refused,
+    ev.PauseRequested: _pause,
+    ev.ResumeRequested: _resume,
+    ev.AbortRequested: _abort,
+    ev.ReplanRequested: _replan,
+    ev.TargetAdded: _target_added,
+    ev.TargetRemoved: _target_removed,
+    ev.RobotDisabled: _disabled,
+    ev.RobotEnabled: _enabled,
+    ev.SentHome: _sent_home,
+}
+assert set(_HANDLERS) == set(ev.FACTS.values())
+
+
+def _settle(c: _Change) -> None:
+    """The phase that follows from the state: replan when asked, monitor once every route is
+    accepted, done once nothing is left to inspect."""
+    s = c.s
+    if s.phase not in _PLANNING:
+        return
+    routes = [r.route for r in s.robots.values() if r.route is not None]
+    if s.phase in (P.DISPATCH, P.MONITOR) and not s.triggers:
+        assigned = s.assigned()
+        stray = [t for t in s.open_targets() if s.targets[t].status is T.PENDING and t not in assigned]
+        if stray:  # cannot happen by construction; if it does, plan them rather than wait for ever
+            c.trigger("unassigned", detail=",".join(map(str, stray)))
+    s = c.s
+    if s.phase in (P.DISPATCH, P.MONITOR) and s.triggers:
+        c.enter(P.REPLAN, triggers=[t.kind for t in s.triggers])
+    elif s.phase is P.DISPATCH and all(r.accepted for r in routes):
+        c.enter(P.MONITOR)
+    s = c.s
+    pending = any(t.kind == "task" and t.status is T.PENDING for t in s.targets.values())
+    if s.mapped and not s.triggers and not pending and not any(r.targets for r in routes):
+        unserved = sorted(t.id for t in s.targets.values() if t.open)
+        c.enter(P.DONE, unserved=unserved)

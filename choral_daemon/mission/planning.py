@@ -1,0 +1,177 @@
+"""From the mission's state to a plan request, and from the plan to the fact that journals it.
+
+:func:`compute_plan` runs in the planning worker process; the rest is pure and runs on the
+event loop in microseconds.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from adapters.types import Route
+from planners.costs import Method
+from planners.grid import SemanticGrid
+from planners.planning import Plan, build_cost_model, solve_plan
+from planners.roadmap import segments_clear
+from planners.team import RobotSpec, Team
+
+from . import events as ev
+from .fold import plannable
+from .spec import MissionSpec
+from .state import MissionState
+from .world import World
+
+
+@dataclass(frozen=True, slots=True)
+class PlanRequest:
+    """What the planning worker needs, and when and why it was asked (``epoch``: the state's
+    trigger count then; a result for an older epoch is stale)."""
+
+    world: World
+    team: Team
+    starts: tuple[tuple[float, float], ...]
+    visit: tuple[int, ...]
+    warm_start: Mapping[str, Sequence[int]] | None
+    method: Method
+    safety_distance: float
+    time_limit_s: float
+    epoch: int = 0
+    requested_at_s: float = 0.0
+    triggers: tuple[str, ...] = ()
+
+
+def compute_plan(req: PlanRequest) -> Plan:
+    model = build_cost_model(
+        req.world.grid,
+        req.team,
+        req.world.targets,
+        method=req.method,
+        safety_distance=req.safety_distance,
+        starts=req.starts,
+    )
+    return solve_plan(model, time_limit_s=req.time_limit_s, visit=req.visit, warm_start=req.warm_start)
+
+
+def plan_request(
+    state: MissionState,
+    world: World,
+    spec: MissionSpec,
+    specs: Mapping[str, RobotSpec],
+    *,
+    time_limit_s: float,
+    now: float,
+) -> PlanRequest | None:
+    """The request for the next plan; None when there is nothing for a solver to do (no
+    target to visit, or no robot to visit it): :func:`trivial_plan` answers then."""
+    names, visit = plannable(state)
+    if not names or not visit:
+        return None
+    robots = [state.robots[n] for n in names]
+    starts = tuple(r.position for r in robots if r.position is not None)
+    assert len(starts) == len(robots), "available robots have reported"
+    warm = {r.name: [t for t in r.route.targets if t in visit] for r in robots if r.route is not None}
+    team = Team(
+        robots=tuple(replace(specs[n], start=s) for n, s in zip(names, starts, strict=True)),
+        safety_weight=spec.safety_weight,
+        safety_scale=spec.safety_scale,
+    )
+    return PlanRequest(
+        world=world,
+        team=team,
+        starts=starts,
+        visit=tuple(visit),
+        warm_start=warm if any(warm.values()) else None,
+        method=Method(spec.method),
+        safety_distance=spec.safety_distance,
+        time_limit_s=time_limit_s,
+        epoch=state.epoch,
+        requested_at_s=now,
+        triggers=tuple(t.kind for t in state.triggers),
+    )
+
+
+def trivial_plan(state: MissionState, *, now: float) -> ev.Planned:
+    """The plan when no solver is needed: nothing to visit, or nobody to visit it."""
+    names, visit = plannable(state)
+    unserved = {t: "no robot is available" for t in visit} if not names else {}
+    return ev.Planned(
+        now,
+        state.plan_seq + 1,
+        now,
+        tuple(t.kind for t in state.triggers),
+        {n: p for n in names if (p := state.robots[n].position) is not None},
+        {},
+        unserved,
+    )
+
+
+def route_id(mission_id: int, seq: int, robot: str) -> str:
+    """Unique across restarts: plan numbers continue from the journal."""
+    return f"{mission_id}.{seq}.{robot}"
+
+
+def plan_fact(plan: Plan, request: PlanRequest, *, mission_id: int, seq: int, now: float) -> ev.Planned:
+    """The plan as the fact to journal: per robot its route id, path, targets and when each is due."""
+    routes: dict[str, ev.PlannedRoute] = {}
+    for pr in plan.robots:
+        if not pr.targets:
+            continue
+        path = np.asarray(pr.path, dtype=float).reshape(-1, 2)
+        along = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(path, axis=0).T))])
+        routes[pr.robot.name] = ev.PlannedRoute(
+            route_id=route_id(mission_id, seq, pr.robot.name),
+            path=tuple((round(float(x), 4), round(float(y), 4)) for x, y in path),
+            targets=tuple(pr.targets),
+            reached_at=tuple(pr.reached_at),
+            eta_s=tuple(round(float(along[v]) / pr.robot.speed, 3) for v in pr.reached_at),
+        )
+    unserved = {u.id: u.reason for u in plan.unserved}
+    served = {t for r in routes.values() for t in r.targets}
+    for t in request.visit:
+        if t not in served and t not in unserved:
+            unserved[t] = "the planner left it out"
+    return ev.Planned(
+        at_s=now,
+        seq=seq,
+        requested_at_s=request.requested_at_s,
+        triggers=request.triggers,
+        starts={r.name: s for r, s in zip(request.team.robots, request.starts, strict=True)},
+        routes=routes,
+        unserved=unserved,
+        solve_ms=round(plan.timings_ms.get("solve", 0.0), 1),
+        plan_ms=round(sum(plan.timings_ms.values()), 1),
+        warm_start=request.warm_start is not None,
+    )
+
+
+def route_from_here(
+    route: Route, here: tuple[float, float] | None, grid: SemanticGrid, safety_distance: float
+) -> Route:
+    """The route to send a robot now at ``here``.
+
+    A plan's path starts where the robot was planned from. If it has moved since (it kept
+    driving its old route while the plan was made) and the straight way from where it is now
+    to the path's second point keeps the safety distance, it goes there directly; otherwise
+    it first goes back to where it was planned from.
+    """
+    if len(route.waypoints) < 2 or here is None:
+        return route
+    first, second = route.waypoints[0], route.waypoints[1]
+    if first.target is not None:
+        return route
+    if math.dist(here, (first.x, first.y)) < 1e-3 or _clear(
+        grid, here, (second.x, second.y), safety_distance
+    ):
+        return replace(route, waypoints=route.waypoints[1:])
+    return route
+
+
+def _clear(grid: SemanticGrid, a: tuple[float, float], b: tuple[float, float], safety: float) -> bool:
+    if safety <= 0:
+        safety = grid.resolution * 0.5
+    inside = bool(grid.cells_of(a)[2]) and bool(grid.cells_of(b)[2])
+    return inside and bool(segments_clear(grid, np.array([a]), np.array([b]), safety)[0])
