@@ -2,15 +2,32 @@
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import KW_ONLY, dataclass
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
-from .errors import AdapterConfigError
+from pydantic import BeforeValidator, ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic.json_schema import SkipJsonSchema
+
+from .errors import AdapterConfigError, table_error
 from .geo import GeoOrigin
 
 DEFAULT_URL = "udpin://127.0.0.1:14540"
+ORIGIN_FORMS = "[lat, lon] or [lat, lon, alt] in degrees and metres, or {lat, lon, alt}"
+
+
+def _origin_fields(value: object) -> object:
+    """``[lat, lon]`` and ``[lat, lon, alt]`` as ``{lat, lon, alt}``; anything else as it is."""
+    if isinstance(value, list | tuple) and len(value) in (2, 3):
+        return dict(zip(("lat", "lon", "alt"), value, strict=False))
+    return value
+
+
+#: The planning frame's origin as a TOML value: ``[lat, lon]``, ``[lat, lon, alt]`` or a table.
+Origin = Annotated[GeoOrigin, BeforeValidator(_origin_fields), Field(description=ORIGIN_FORMS)]
 
 
 @dataclass(frozen=True, slots=True)
@@ -22,11 +39,16 @@ class MavsdkDroneConfig:
     ``link_timeout_s`` is wall seconds without any message from the vehicle before the link
     counts as lost. ``end`` is what the vehicle does after the route: hold there or return
     to launch.
+
+    Its fields' annotations are the schema of a ``[robots.mavsdk]`` table; the name is the
+    robot's.
     """
 
-    name: str
+    __pydantic_config__ = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    name: SkipJsonSchema[str]
     _: KW_ONLY
-    origin: GeoOrigin
+    origin: Origin
     url: str = DEFAULT_URL
     sysid: int = 1
     altitude_m: float = 10.0
@@ -65,33 +87,13 @@ def _positive(where: str, field: str, value: object) -> None:
         raise AdapterConfigError(where, field, f"a positive number, got {value!r}")
 
 
-def _number(table: Mapping[str, Any], key: str, where: str) -> float | None:
-    value = table.get(key)
-    if value is None:
-        return None
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        raise AdapterConfigError(where, key, f"a number, got {value!r}")
-    return float(value)
+MAVSDK_SCHEMA = TypeAdapter(MavsdkDroneConfig)
 
 
-def _origin(value: object, where: str) -> GeoOrigin:
-    expected = "[lat, lon] or [lat, lon, alt] in degrees and metres, or {lat, lon, alt}"
-    if isinstance(value, GeoOrigin):
-        return value
-    if isinstance(value, Mapping):
-        parts: list[object] = [value.get("lat"), value.get("lon"), value.get("alt", 0.0)]
-        if set(value) - {"lat", "lon", "alt"}:
-            raise AdapterConfigError(where, "origin", f"{expected}, got {value!r}")
-    elif isinstance(value, list | tuple) and len(value) in (2, 3):
-        parts = [*value, 0.0] if len(value) == 2 else list(value)
-    else:
-        raise AdapterConfigError(where, "origin", f"{expected}, got {value!r}")
-    if not all(isinstance(p, int | float) and not isinstance(p, bool) for p in parts):
-        raise AdapterConfigError(where, "origin", f"{expected}, got {value!r}")
-    try:
-        return GeoOrigin(*(float(p) for p in parts))  # type: ignore[arg-type]
-    except ValueError as e:
-        raise AdapterConfigError(where, "origin", f"{expected}: {e}") from None
+def _plain(value: object) -> object:
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return dataclasses.asdict(value)  # a GeoOrigin given as the origin
+    return str(value)  # TOML dates and times: refused as what they are not
 
 
 def mavsdk_config_from_table(name: str, table: Mapping[str, Any], where: str) -> MavsdkDroneConfig:
@@ -100,28 +102,13 @@ def mavsdk_config_from_table(name: str, table: Mapping[str, Any], where: str) ->
     ``{url = "udpin://127.0.0.1:14540", sysid = 1, origin = [47.3977, 8.5456, 488.0],
     altitude_m = 10, speed = 5, hover_s = 2, link_timeout_s = 3, end = "hold"}``.
 
-    Only ``origin`` is required. Keys it does not know are left to the caller. Raises
-    :class:`~adapters.errors.AdapterConfigError` naming ``where.KEY`` on a bad value.
+    Only ``origin`` is required; unknown keys and wrong types are refused. Raises
+    :class:`~adapters.errors.AdapterConfigError` naming ``where.KEY`` and what was expected for
+    the first problem, caused by the ``ValidationError`` that lists them all.
     """
-    if "origin" not in table:
-        raise AdapterConfigError(where, "origin", "[lat, lon, alt]: the planning frame's origin is required")
-    kwargs: dict[str, Any] = {"origin": _origin(table["origin"], where)}
-    if "url" in table:
-        if not isinstance(table["url"], str):
-            raise AdapterConfigError(where, "url", f"a MAVSDK URL like {DEFAULT_URL!r}, got {table['url']!r}")
-        kwargs["url"] = table["url"]
-    if "sysid" in table:
-        sysid = table["sysid"]
-        if isinstance(sysid, bool) or not isinstance(sysid, int):
-            raise AdapterConfigError(where, "sysid", f"an integer in 1..254, got {sysid!r}")
-        kwargs["sysid"] = sysid
-    for key in ("altitude_m", "speed", "hover_s", "link_timeout_s", "connect_timeout_s"):
-        value = _number(table, key, where)
-        if value is not None:
-            kwargs[key] = value
-    if "end" in table:
-        kwargs["end"] = table["end"]
+    if "name" in table:
+        raise AdapterConfigError(where, "name", "no name here: the drone is named by its [[robots]] table")
     try:
-        return MavsdkDroneConfig(name, **kwargs)
-    except AdapterConfigError as e:
-        raise AdapterConfigError(where, e.field, e.expected) from None
+        return MAVSDK_SCHEMA.validate_json(json.dumps({**table, "name": name}, default=_plain), strict=True)
+    except ValidationError as e:
+        raise table_error(where, e, MAVSDK_SCHEMA) from e

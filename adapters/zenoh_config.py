@@ -2,19 +2,29 @@
 
 from __future__ import annotations
 
+import json
 import math
 from collections.abc import Mapping
 from dataclasses import KW_ONLY, dataclass
-from typing import Any
+from typing import Annotated, Any, TypeGuard
 
-from .errors import AdapterConfigError
+from pydantic import ConfigDict, Field, TypeAdapter, ValidationError
+from pydantic.json_schema import SkipJsonSchema
+
+from .errors import AdapterConfigError, table_error
 from .ros_messages import DISTROS
+
+ENDPOINT = "a Zenoh endpoint like 'tcp/127.0.0.1:7447'"
 
 
 def check_endpoint(endpoint: object) -> str:
-    if not isinstance(endpoint, str) or "/" not in endpoint or not endpoint.split("/", 1)[1]:
-        raise ValueError(f"expected a Zenoh endpoint like 'tcp/127.0.0.1:7447', got {endpoint!r}")
+    if not _is_endpoint(endpoint):
+        raise ValueError(f"expected {ENDPOINT}, got {endpoint!r}")
     return endpoint
+
+
+def _is_endpoint(endpoint: object) -> TypeGuard[str]:
+    return isinstance(endpoint, str) and "/" in endpoint and bool(endpoint.split("/", 1)[1])
 
 
 @dataclass(frozen=True, slots=True)
@@ -25,10 +35,15 @@ class ZenohGroundConfig:
     are Zenoh endpoints (``tcp/HOST:PORT``); the robot's bridge usually listens and the
     ground station connects to it. ``link_timeout_s`` and ``goal_timeout_s`` are wall
     seconds; ``home`` (planning frame) defaults to the first position the robot reports.
+
+    Its fields' annotations are the schema of a ``[robots.zenoh]`` table; the name is the
+    robot's.
     """
 
-    name: str
-    namespace: str = ""
+    __pydantic_config__ = ConfigDict(extra="forbid", allow_inf_nan=False)
+
+    name: SkipJsonSchema[str]
+    namespace: Annotated[str, Field(min_length=1)] = ""
     connect: tuple[str, ...] = ()
     _: KW_ONLY
     listen: tuple[str, ...] = ()
@@ -43,18 +58,27 @@ class ZenohGroundConfig:
     result_poll_s: float = 30.0  # wall seconds one get_result query waits before it is re-sent
 
     def __post_init__(self) -> None:
+        """The robot's own checks; each names its field (``AdapterConfigError``)."""
+
+        def bad(field: str, expected: str) -> AdapterConfigError:
+            return AdapterConfigError(self.name or "robot", field, expected)
+
         if not self.name:
-            raise ValueError("a robot needs a name")
+            raise bad("name", "a robot name")
         if not self.namespace:
             object.__setattr__(self, "namespace", self.name)
-        object.__setattr__(self, "connect", tuple(check_endpoint(e) for e in self.connect))
-        object.__setattr__(self, "listen", tuple(check_endpoint(e) for e in self.listen))
+        for key in ("connect", "listen"):
+            endpoints = tuple(getattr(self, key))
+            for i, e in enumerate(endpoints):
+                if not _is_endpoint(e):
+                    raise bad(f"{key}[{i}]", f"{ENDPOINT}, got {e!r}")
+            object.__setattr__(self, key, endpoints)
         if not (self.connect or self.listen):
-            raise ValueError(f"{self.name}: give at least one Zenoh endpoint to connect to or listen on")
+            raise bad("connect", "at least one Zenoh endpoint to connect to (or listen on, in listen)")
         if self.distro not in DISTROS:
-            raise ValueError(f"{self.name}: distro must be one of {list(DISTROS)}, got {self.distro!r}")
+            raise bad("distro", f"one of {list(DISTROS)}, got {self.distro!r}")
         if not self.frame_id:
-            raise ValueError(f"{self.name}: frame_id must not be empty")
+            raise bad("frame_id", "a non-empty frame name")
         for label in (
             "link_timeout_s",
             "goal_timeout_s",
@@ -64,99 +88,25 @@ class ZenohGroundConfig:
         ):
             value = getattr(self, label)
             if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{self.name}: {label} must be a positive number of seconds, got {value}")
+                raise bad(label, f"a positive number of seconds, got {value}")
         if self.home is not None and not all(math.isfinite(v) for v in self.home):
-            raise ValueError(f"{self.name}: home must be finite, got {self.home}")
+            raise bad("home", f"[x, y] in metres, finite, got {self.home}")
 
 
-_TABLE_KEYS = frozenset(
-    {
-        "namespace",
-        "connect",
-        "listen",
-        "distro",
-        "frame_id",
-        "link_timeout_s",
-        "goal_timeout_s",
-        "connect_timeout_s",
-        "home",
-        "behavior_tree",
-    }
-)
+ZENOH_SCHEMA = TypeAdapter(ZenohGroundConfig)
 
 
 def zenoh_config_from_table(name: str, table: Mapping[str, Any], where: str) -> ZenohGroundConfig:
     """A robot's Zenoh settings from a TOML table, e.g.
     ``{namespace = "ugv1", connect = ["tcp/127.0.0.1:7447"], distro = "humble"}``.
 
-    Raises :class:`~adapters.errors.AdapterConfigError` naming ``where.field`` and what was
-    expected.
+    Unknown keys and wrong types are refused. Raises
+    :class:`~adapters.errors.AdapterConfigError` naming ``where.KEY`` and what was expected for
+    the first problem, caused by the ``ValidationError`` that lists them all.
     """
-
-    def bad(key: str, expected: str, got: object) -> AdapterConfigError:
-        return AdapterConfigError(where, key, f"{expected}, got {got!r}")
-
-    unknown = sorted(set(table) - _TABLE_KEYS)
-    if unknown:
-        raise AdapterConfigError(where, unknown[0], f"one of the settings {sorted(_TABLE_KEYS)}")
-
-    def text(key: str, default: str) -> str:
-        value = table.get(key, default)
-        if not isinstance(value, str) or not value:
-            raise bad(key, "a non-empty string", value)
-        return value
-
-    def endpoints(key: str) -> tuple[str, ...]:
-        value = table.get(key, [])
-        if not isinstance(value, list | tuple):
-            raise bad(key, "a list of Zenoh endpoints like 'tcp/127.0.0.1:7447'", value)
-        try:
-            return tuple(check_endpoint(e) for e in value)
-        except ValueError:
-            raise bad(key, "a list of Zenoh endpoints like 'tcp/127.0.0.1:7447'", value) from None
-
-    def seconds(key: str, default: float) -> float:
-        value = table.get(key, default)
-        if (
-            isinstance(value, bool)
-            or not isinstance(value, int | float)
-            or not (math.isfinite(value) and value > 0)
-        ):
-            raise bad(key, "a positive number of seconds", value)
-        return float(value)
-
-    namespace = text("namespace", name)
-    connect, listen = endpoints("connect"), endpoints("listen")
-    if not (connect or listen):
-        raise bad("connect", "at least one Zenoh endpoint (in connect or listen)", table.get("connect"))
-    distro = text("distro", "humble")
-    if distro not in DISTROS:
-        raise bad("distro", f"one of {list(DISTROS)}", distro)
-    behavior_tree = table.get("behavior_tree", "")
-    if not isinstance(behavior_tree, str):
-        raise bad("behavior_tree", "a behaviour tree file or ID (a string)", behavior_tree)
-    home_raw = table.get("home")
-    home: tuple[float, float] | None = None
-    if home_raw is not None:
-        if (
-            not isinstance(home_raw, list | tuple)
-            or len(home_raw) != 2
-            or not all(
-                isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v) for v in home_raw
-            )
-        ):
-            raise bad("home", "[x, y] in metres", home_raw)
-        home = (float(home_raw[0]), float(home_raw[1]))
-    return ZenohGroundConfig(
-        name,
-        namespace,
-        connect,
-        listen=listen,
-        distro=distro,
-        frame_id=text("frame_id", "map"),
-        link_timeout_s=seconds("link_timeout_s", 3.0),
-        goal_timeout_s=seconds("goal_timeout_s", 5.0),
-        connect_timeout_s=seconds("connect_timeout_s", 5.0),
-        home=home,
-        behavior_tree=behavior_tree,
-    )
+    if "name" in table:
+        raise AdapterConfigError(where, "name", "no name here: the robot is named by its [[robots]] table")
+    try:
+        return ZENOH_SCHEMA.validate_json(json.dumps({**table, "name": name}, default=str), strict=True)
+    except ValidationError as e:
+        raise table_error(where, e, ZENOH_SCHEMA) from e

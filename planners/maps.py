@@ -3,15 +3,18 @@
 from __future__ import annotations
 
 import re
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
 import numpy.typing as npt
 import yaml
+from pydantic import AfterValidator, Field, TypeAdapter
 
 from .errors import MapError
 from .grid import CellKind, GridClass, SemanticGrid, make_grid
+from .schema import FILE_CONFIG, Problem, report, validate
 
 #: The paper's pixel codes (``../shared/maps/README.md``): value -> class.
 PAPER_CLASSES: tuple[GridClass, ...] = (
@@ -136,48 +139,75 @@ def load_paper_map(path: Path, resolution: float) -> SemanticGrid:
     return make_grid(labels, classes, resolution=resolution, depot=depot, source=str(path))
 
 
-def _field(doc: dict[str, Any], key: str, source: str) -> Any:
-    if key not in doc:
-        raise MapError(f"{source}: missing field {key!r}")
-    return doc[key]
+class _Invalid(ValueError):
+    """A class table entry's ``field`` is not what was ``expected`` (reported at that key)."""
+
+    def __init__(self, field: str, expected: str) -> None:
+        super().__init__(f"{field}: expected {expected}")
+        self.field = field
+        self.expected = expected
 
 
-def _number(value: Any, what: str, source: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
-        raise MapError(f"{source}: field {what!r} must be a number, got {value!r}")
-    return float(value)
+def _class_entry(entry: GridClass) -> GridClass:
+    if not 0 <= entry.value <= 255:
+        raise _Invalid("value", f"a pixel value in 0..255, got {entry.value}")
+    if not entry.name:
+        raise _Invalid("name", "a non-empty string")
+    return entry
 
 
-def _point(value: Any, what: str, source: str, size: tuple[int, ...] = (2,)) -> list[float]:
-    if not isinstance(value, list | tuple) or len(value) not in size:
-        raise MapError(f"{source}: field {what!r} must be a list of {size[0]} numbers, got {value!r}")
-    return [_number(v, what, source) for v in value]
+#: A class table: ``{value, name, kind}`` entries, a pixel value each.
+ClassTable = Annotated[
+    tuple[Annotated[GridClass, AfterValidator(_class_entry)], ...],
+    Field(min_length=1, description="a non-empty list of {value, name, kind}"),
+]
+
+
+@dataclass(frozen=True, slots=True)
+class MapFile:
+    """A map YAML: map_server's ``image``, ``resolution`` and ``origin``, a class table, a depot.
+
+    The image holds class values, read as they are: map_server's ``mode``, ``negate``,
+    ``occupied_thresh`` and ``free_thresh`` are accepted (map_server files carry them) and
+    change nothing.
+    """
+
+    __pydantic_config__ = FILE_CONFIG
+
+    image: Annotated[str, Field(min_length=1, description="an image file name, relative to the YAML")]
+    resolution: Annotated[float, Field(gt=0, description="a positive number of metres per pixel")]
+    classes: ClassTable
+    origin: Annotated[
+        tuple[float, ...], Field(min_length=2, max_length=3, description="[x, y] or [x, y, yaw] in metres")
+    ] = (0.0, 0.0, 0.0)
+    depot: Annotated[tuple[float, float] | None, Field(description="[x, y] in metres")] = None
+    mode: Literal["trinary", "scale", "raw"] = "raw"
+    negate: Literal[0, 1] = 0
+    occupied_thresh: Annotated[float, Field(ge=0, le=1)] = 0.65
+    free_thresh: Annotated[float, Field(ge=0, le=1)] = 0.196
+
+
+MAP_SCHEMA = TypeAdapter(MapFile)
+CLASS_TABLE_SCHEMA: TypeAdapter[tuple[GridClass, ...]] = TypeAdapter(ClassTable)
+
+
+def _unique_values(classes: tuple[GridClass, ...], problems: list[Problem]) -> None:
+    first: dict[int, int] = {}
+    for i, c in enumerate(classes):
+        j = first.setdefault(c.value, i)
+        if j != i:
+            problems.append(Problem(("classes", i, "value"), f"{c.value} is classes[{j}]'s value already"))
 
 
 def parse_classes(raw: Any, source: str) -> tuple[GridClass, ...]:
-    if not isinstance(raw, list) or not raw:
-        raise MapError(f"{source}: field 'classes' must be a non-empty list of {{value, name, kind}}")
-    kinds = {k.value: k for k in CellKind}
-    out: list[GridClass] = []
-    seen: set[int] = set()
-    for i, entry in enumerate(raw):
-        where = f"classes[{i}]"
-        if not isinstance(entry, dict):
-            raise MapError(f"{source}: {where} must be a mapping with value, name and kind")
-        value = entry.get("value")
-        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255:
-            raise MapError(f"{source}: {where}.value must be an integer 0..255, got {value!r}")
-        if value in seen:
-            raise MapError(f"{source}: {where}.value {value} appears twice in the class table")
-        seen.add(value)
-        name = entry.get("name")
-        if not isinstance(name, str) or not name:
-            raise MapError(f"{source}: {where}.name must be a non-empty string, got {name!r}")
-        kind = entry.get("kind")
-        if kind not in kinds:
-            raise MapError(f"{source}: {where}.kind must be one of {sorted(kinds)}, got {kind!r}")
-        out.append(GridClass(value, name, kinds[kind]))
-    return tuple(out)
+    """A class table (the ``classes`` list of a map YAML) read through the map schema."""
+    problems: list[Problem] = []
+    classes = validate(CLASS_TABLE_SCHEMA, raw, problems, prefix=("classes",), table="a mapping")
+    if classes is not None:
+        _unique_values(classes, problems)
+    if classes is None or problems:
+        raise MapError(report(source, problems))
+    return classes
 
 
 def load_yaml_map(path: Path) -> SemanticGrid:
@@ -189,33 +219,25 @@ def load_yaml_map(path: Path) -> SemanticGrid:
         raise MapError(f"{source}: cannot read the map file: {e.strerror or e}") from e
     except yaml.YAMLError as e:
         raise MapError(f"{source}: not valid YAML: {e}") from e
-    if not isinstance(doc, dict):
-        raise MapError(f"{source}: expected a mapping with image, resolution, origin and classes")
-    image_name = _field(doc, "image", source)
-    if not isinstance(image_name, str) or not image_name:
-        raise MapError(f"{source}: field 'image' must be a file name, got {image_name!r}")
-    resolution = _number(_field(doc, "resolution", source), "resolution", source)
-    if resolution <= 0:
-        raise MapError(f"{source}: field 'resolution' must be positive, got {resolution}")
-    origin = _point(doc.get("origin", [0.0, 0.0, 0.0]), "origin", source, size=(3, 2))
-    if len(origin) == 3 and origin[2] != 0.0:
-        raise MapError(f"{source}: field 'origin' yaw must be 0 (rotated maps are not supported)")
-    classes = parse_classes(_field(doc, "classes", source), source)
-    depot_raw = doc.get("depot")
-    depot = None
-    if depot_raw is not None:
-        dx, dy = _point(depot_raw, "depot", source)
-        depot = (dx, dy)
+    problems: list[Problem] = []
+    spec = validate(MAP_SCHEMA, doc, problems, table="a mapping")
+    if spec is not None:
+        _unique_values(spec.classes, problems)
+        if len(spec.origin) == 3 and spec.origin[2] != 0.0:
+            problems.append(Problem(("origin",), "expected yaw 0: rotated maps are not supported"))
+    if spec is None or problems:
+        raise MapError(report(source, problems))
     try:
-        image = read_image((path.parent / image_name).resolve())
+        image = read_image((path.parent / spec.image).resolve())
     except MapError as e:
-        raise MapError(f"{source}: field 'image' {image_name!r}: {e}") from e
-    labels, merged = labels_from_values(image, classes, f"{source} (image {image_name})")
+        raise MapError(f"{source}: image: {e}") from e
+    labels, merged = labels_from_values(image, spec.classes, f"{source} (image {spec.image})")
+    origin = (spec.origin[0], spec.origin[1])
     grid = make_grid(
-        labels, merged, resolution=resolution, origin=(origin[0], origin[1]), depot=depot, source=source
+        labels, merged, resolution=spec.resolution, origin=origin, depot=spec.depot, source=source
     )
-    if depot is not None and not grid.cells_of(depot)[2]:
-        raise MapError(f"{source}: field 'depot' {list(depot)} lies outside the map")
+    if spec.depot is not None and not grid.cells_of(spec.depot)[2]:
+        raise MapError(f"{source}: depot: {list(spec.depot)} lies outside the map")
     return grid
 
 

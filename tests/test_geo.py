@@ -53,7 +53,6 @@ speed = 4.5
 hover_s = 2
 link_timeout_s = 1.5
 end = "rtl"
-kind = "drone"   # the daemon's, not the adapter's
 """
 
 
@@ -96,7 +95,11 @@ def test_config_defaults() -> None:
         ({"origin": [47.0]}, "origin"),
         ({"origin": "47,8"}, "origin"),
         ({"origin": [95.0, 8.0, 0.0]}, "origin"),
-        ({"origin": {"lat": 47.0, "lon": 8.0, "height": 1.0}}, "origin"),
+        ({"origin": {"lat": 47.0, "lon": 8.0, "height": 1.0}}, "origin.height"),
+        ({"origin": [47.0, 8.0], "sysid": 1.0}, "sysid"),
+        ({"origin": [47.0, 8.0], "altitude_m": "10"}, "altitude_m"),
+        ({"origin": [47.0, 8.0], "altitde_m": 10}, "altitde_m"),
+        ({"origin": [47.0, 8.0], "name": "d2"}, "name"),
         ({"origin": [47.0, 8.0], "sysid": 0}, "sysid"),
         ({"origin": [47.0, 8.0], "sysid": "1"}, "sysid"),
         ({"origin": [47.0, 8.0], "sysid": True}, "sysid"),

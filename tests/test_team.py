@@ -27,24 +27,24 @@ def test_shipped_paper_teams_load() -> None:
     ("text", "message"),
     [
         ("safety_weight = 3.0\n", "at least one [[robots]]"),
-        ('[[robots]]\nname = "a"\nplatform = "boat"\nspeed = 1\n', "robots[0].platform must be one of"),
-        ('[[robots]]\nname = "a"\nplatform = "aerial"\n', "robots[0].speed is missing"),
-        ('[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = -1\n', "speed must be a positive"),
-        ('[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\nwings = 2\n', "unknown field(s) ['wings']"),
+        ('[[robots]]\nname = "a"\nplatform = "boat"\nspeed = 1\n', "robots[0].platform: expected one of 'aerial', 'ground', got 'boat'"),
+        ('[[robots]]\nname = "a"\nplatform = "aerial"\n', "robots[0].speed: missing; expected a positive number of m/s"),
+        ('[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = -1\n', "robots[0].speed: expected a positive number of m/s, got -1"),
+        ('[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\nwings = 2\n', "robots[0].wings: unknown key; valid keys: capacity, collision, name"),
         (
             '[[robots]]\nname = "a"\nplatform = "ground"\nspeed = 1\nterrain_rates = { rough = -0.1 }\n',
-            "terrain_rates.rough must be >= 0",
+            "robots[0].terrain_rates.rough: expected a number >= 0, got -0.1",
         ),
         (
             '[[robots]]\nname = "a"\nplatform = "ground"\nspeed = 1\n[[robots]]\nname = "a"\n'
             'platform = "ground"\nspeed = 1\n',
             "robot names must be unique",
         ),
-        ('[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\nstart = [1]\n', "start must be [x, y]"),
+        ('[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\nstart = [1]\n', "robots[0].start: expected [x, y] in metres, got [1]"),
         ("[[robots]\n", "not valid TOML"),
         (
             'safety_scale = "big"\n[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\n',
-            "safety_scale must be",
+            "safety_scale: expected one of 'absolute', 'normalised', got 'big'",
         ),
     ],
 )

@@ -144,14 +144,16 @@ def test_config_from_a_table() -> None:
     ("table", "field", "expected"),
     [
         ({}, "connect", "at least one Zenoh endpoint"),
-        ({"connect": "tcp/127.0.0.1:7447"}, "connect", "a list of Zenoh endpoints"),
-        ({"connect": ["127.0.0.1:7447"]}, "connect", "a list of Zenoh endpoints"),
+        ({"connect": "tcp/127.0.0.1:7447"}, "connect", "an array, got 'tcp/127.0.0.1:7447'"),
+        ({"connect": ["127.0.0.1:7447"]}, "connect[0]", "a Zenoh endpoint like 'tcp/127.0.0.1:7447'"),
         ({"connect": ["tcp/127.0.0.1:1"], "distro": "kilted"}, "distro", "one of ['humble', 'jazzy']"),
         ({"connect": ["tcp/127.0.0.1:1"], "namespace": ""}, "namespace", "a non-empty string"),
         ({"connect": ["tcp/127.0.0.1:1"], "link_timeout_s": 0}, "link_timeout_s", "a positive number"),
-        ({"connect": ["tcp/127.0.0.1:1"], "goal_timeout_s": True}, "goal_timeout_s", "a positive number"),
-        ({"connect": ["tcp/127.0.0.1:1"], "home": [1]}, "home", "[x, y]"),
-        ({"connect": ["tcp/127.0.0.1:1"], "conect": []}, "conect", "one of the settings"),
+        ({"connect": ["tcp/127.0.0.1:1"], "goal_timeout_s": True}, "goal_timeout_s", "a number, got True"),
+        ({"connect": ["tcp/127.0.0.1:1"], "goal_timeout_s": "5"}, "goal_timeout_s", "a number, got '5'"),
+        ({"connect": ["tcp/127.0.0.1:1"], "home": [1]}, "home", "more items, got [1]"),
+        ({"connect": ["tcp/127.0.0.1:1"], "conect": []}, "conect", "a known key; did you mean 'connect'?"),
+        ({"connect": ["tcp/127.0.0.1:1"], "name": "b"}, "name", "no name here"),
     ],
 )
 def test_config_errors_name_the_field_and_what_was_expected(

@@ -3,6 +3,13 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Annotated
+
+from pydantic import Field
+
+from planners.schema import FILE_CONFIG
+
+Seconds = Annotated[float, Field(gt=0, description="a positive number of seconds")]
 
 
 @dataclass(frozen=True, slots=True)
@@ -18,13 +25,17 @@ class ReplanPolicy:
     after a restart) before it plans without it. ``replan_time_limit_s``: the solver's limit
     for replans. ``reconnect_s``: wall seconds between attempts to reach a robot that could
     not be connected.
+
+    Its fields' annotations are the schema of the daemon config's ``[policy]`` table.
     """
 
-    lost_after_s: float = 10.0
-    battery_threshold: float = 0.2
-    behind_schedule_s: float = 30.0
-    behind_schedule_ratio: float = 0.5
-    stall_after_s: float = 20.0
-    first_report_s: float = 15.0
-    replan_time_limit_s: float = 1.0
-    reconnect_s: float = 5.0
+    __pydantic_config__ = FILE_CONFIG
+
+    lost_after_s: Seconds = 10.0
+    battery_threshold: Annotated[float, Field(ge=0, le=1, description="a state of charge in 0..1")] = 0.2
+    behind_schedule_s: Seconds = 30.0
+    behind_schedule_ratio: Annotated[float, Field(ge=0)] = 0.5
+    stall_after_s: Seconds = 20.0
+    first_report_s: Annotated[float, Field(ge=0)] = 15.0
+    replan_time_limit_s: Seconds = 1.0
+    reconnect_s: Seconds = 5.0

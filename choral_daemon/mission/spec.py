@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any
+
+from pydantic import AliasChoices, Field
+
+from planners.schema import FILE_CONFIG, one_of
+from planners.team import SAFETY_SCALES
 
 #: How a mission gets its map: ``none`` takes the mission's map (or scenario) as surveyed;
 #: ``simulated`` flies the first drone over it with a simulated camera and maps what it sees.
 SURVEYS = ("none", "simulated")
+METHODS = ("het", "hom")
+
+Positive = Annotated[float, Field(gt=0)]
+NonNegative = Annotated[float, Field(ge=0)]
 
 
 @dataclass(frozen=True, slots=True)
@@ -19,27 +28,39 @@ class MissionSpec:
     drone's own) is the survey flight's, ``survey_altitude_m`` its height (None: where a
     pixel of the camera covers 0.8 cells of the map), ``survey_noise`` the simulated segmenter's share of
     confused pixels, ``survey_seed`` seeds its noise.
+
+    Its fields' annotations are the schema of a mission file and of an inline mission; the
+    file's ``targets`` are ``extra_targets`` (which :meth:`to_dict` writes, and which is read
+    back too).
     """
 
-    name: str
-    scenario: str | None = None
-    map: str | None = None
-    resolution: float | None = None
-    safety_distance: float = 0.4
-    method: str = "het"
-    time_limit_s: float = 2.0
-    safety_weight: float = 3.0
-    safety_scale: str = "absolute"
+    __pydantic_config__ = FILE_CONFIG
+
+    name: Annotated[str, Field(min_length=1)]
+    scenario: Annotated[str, Field(min_length=1)] | None = None
+    map: Annotated[str, Field(min_length=1, description="a map file (.yaml or .pgm)")] | None = None
+    resolution: Positive | None = None
+    safety_distance: NonNegative = 0.4
+    method: Annotated[str, one_of(METHODS)] = "het"
+    time_limit_s: Positive = 2.0
+    safety_weight: NonNegative = 3.0
+    safety_scale: Annotated[str, one_of(SAFETY_SCALES)] = "absolute"
     robots: tuple[str, ...] = ()
-    extra_targets: tuple[tuple[float, float], ...] = ()
-    eps: float | None = None
-    min_samples: int = 1
-    standoff: float = 0.0
-    survey: str = "none"
-    survey_speed: float | None = None
-    survey_altitude_m: float | None = None
-    survey_noise: float = 0.1
-    survey_seed: int = 0
+    extra_targets: Annotated[
+        tuple[tuple[float, float], ...],
+        Field(
+            validation_alias=AliasChoices("targets", "extra_targets"),
+            description="a list of [x, y] points in metres",
+        ),
+    ] = ()
+    eps: Positive | None = None
+    min_samples: Annotated[int, Field(gt=0)] = 1
+    standoff: NonNegative = 0.0
+    survey: Annotated[str, one_of(SURVEYS)] = "none"
+    survey_speed: Positive | None = None
+    survey_altitude_m: Positive | None = None
+    survey_noise: Annotated[float, Field(ge=0, lt=1)] = 0.1
+    survey_seed: Annotated[int, Field(ge=0)] = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {
