@@ -434,8 +434,10 @@ async def test_mission_commands_over_the_socket(live: Live, short_dir: Path, qui
         # A new follower gets the mission's events so far first.
         async with connect(path) as f:
             await f.ok({"cmd": "events", "follow": True})
-            replay = [await f.line() for _ in range(3)]
-            assert [(e or {}).get("phase") for e in replay] == ["SURVEY", "MAP", "PLAN"]
+            replay = [await f.line() for _ in range(len(events))]
+            assert [e["id"] for e in replay if e] == ids
+            phases = [e["phase"] for e in replay if e and e["type"] == "phase"]
+            assert phases[:3] == ["SURVEY", "MAP", "PLAN"]
     await asyncio.sleep(0.1)
     # The first follower saw both missions live, one event per line.
     assert all({"id", "type", "at_s"} <= set(e) for e in followed)
@@ -502,7 +504,7 @@ async def test_ctl_against_a_live_server(
         code, _, err = await asyncio.to_thread(run_ctl, "--socket", sock, "remove-target", "999")
         assert code == 1 and "no target 999" in err
         code, out, _ = await asyncio.to_thread(run_ctl, "--socket", sock, "status")
-        assert code == 0 and "mission 'cli'" in out and "inspected" in out and "disabled" in out
+        assert code == 0 and "mission 'cli'" in out and "inspected" in out and "sent home" in out
 
         # Through main(), as the console script runs it.
         capsys.readouterr()

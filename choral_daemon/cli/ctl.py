@@ -161,14 +161,16 @@ def format_status(report: Mapping[str, Any]) -> str:
         removed_text = f", {removed} removed" if removed else ""
         extra = f" ({others}{removed_text})" if others or removed else ""
         lines.append(f"targets {counts.get('inspected', 0)}/{total} inspected{extra}")
-    rows = [["robot", "platform", "state", "inspected", "battery"]]
+    rows = [["robot", "platform", "state", "moving", "inspected", "battery"]]
     for r in report.get("robots") or []:
         battery = r.get("battery")
+        moving = r.get("moving")
         rows.append(
             [
                 str(r.get("name")),
                 str(r.get("platform", "")),
                 str(r.get("final_state", "")),
+                "-" if moving is None else ("yes" if moving else "no"),
                 str(r.get("targets_inspected", "-")),
                 "-" if battery is None else f"{battery:.0%}",
             ]

@@ -98,6 +98,8 @@ def refusal(state: MissionState, fact: Fact) -> str | None:
         ev.SentHome: "return-home",
     }.get(type(fact), type(fact).__name__)
     phase = state.phase
+    if isinstance(fact, ev.ResumeRequested) and phase is not P.PAUSED:
+        return f"resume: the mission is not paused (phase {phase})"
     if phase.terminal or phase is P.IDLE:
         return f"{cmd}: no mission is running (phase {phase})"
     match fact:
@@ -106,9 +108,6 @@ def refusal(state: MissionState, fact: Fact) -> str | None:
                 return "pause: the mission is already paused"
             if phase not in (P.DISPATCH, P.MONITOR, P.REPLAN):
                 return f"pause: nothing to pause yet (phase {phase}); routes are not dispatched"
-        case ev.ResumeRequested():
-            if phase is not P.PAUSED:
-                return f"resume: the mission is not paused (phase {phase})"
         case ev.ReplanRequested() | ev.TargetAdded():
             if not state.mapped:
                 return f"{cmd}: the map is not made yet (phase {phase}); retry after MAP"
