@@ -21,6 +21,25 @@ odometry (as a simulated robot's count from ``connect()``), and follow the simul
 - ``stuck``: stops moving but keeps reporting;
 - ``flat_battery``: the battery empties; the goal is aborted and new goals are rejected.
 
+The action server behaves as Nav2's (nav2_util::SimpleActionServer behind bt_navigator, on
+rclcpp_action and rcl_action):
+
+- a goal that arrives while another runs preempts it: the new goal is accepted and replied
+  to first, and the old one is aborted (with an empty result) on the next tick, as Nav2's
+  behaviour tree picks the pending goal up. Over the bridge the two replies may cross, so
+  ``--preempt-result before`` answers the old goal's waiting get_result first and replies
+  to the new send_goal a moment later (``after``, the default, is Nav2's own order);
+- a cancel names one goal with a zero stamp (ERROR_NONE while it runs, ERROR_GOAL_TERMINATED
+  once it has ended, ERROR_UNKNOWN_GOAL_ID for a goal never seen or long forgotten), or every
+  goal accepted at or before a non-zero stamp, or every goal with a zero id and stamp. Its
+  reply goes out before the goal's CANCELED result, as the result waits for the tree to halt.
+  ``--cancel-code N`` answers a cancel of a running goal with N, and makes the robot agree:
+  1 (ERROR_REJECTED) keeps driving; 2 (ERROR_UNKNOWN_GOAL_ID) forgets the goal as a restarted
+  Nav2 would (it stops, and a waiting get_result goes unanswered, so the next one hears
+  UNKNOWN); 3 (ERROR_GOAL_TERMINATED) aborts the goal just before the cancel is read;
+- get_result answers at once for a goal that has ended, UNKNOWN for one it does not know,
+  and otherwise when the goal ends.
+
 It prints ``READY namespace=NS`` once serving and exits 0 on SIGTERM or SIGINT. Run it as
 ``python -m adapters.fake_ground`` or ``choral sim ground``. Zenoh and rosbags are imported
 when it runs, so building the CLI's parser stays cheap.
@@ -64,6 +83,7 @@ STATUS_EVERY = 10
 BATTERY_PER_M = 1.0 / 3000.0
 BATTERY_PER_S = 1.0 / 20000.0
 KEEP_FINISHED = 16  # finished goals remembered for get_result and the status topic
+PREEMPT_GAP_S = 0.1  # wall seconds between the two replies of a preemption
 
 
 def parse_fault(text: str) -> Fault:
@@ -116,6 +136,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="inject a fault (repeatable); SECONDS count from the ground station's first subscription",
     )
     parser.add_argument("--reject-goals", action="store_true", help="reject every goal")
+    parser.add_argument(
+        "--preempt-result",
+        choices=["before", "after"],
+        default="after",
+        help="answer a preempted goal's waiting get_result before or after replying to the goal"
+        " that preempts it (default after, Nav2's order)",
+    )
+    parser.add_argument(
+        "--cancel-code",
+        type=int,
+        choices=[1, 2, 3],
+        metavar="N",
+        help="answer cancels of a running goal with CancelGoal return code N (1 rejected: it drives"
+        " on; 2 unknown goal: it forgets the goal; 3 goal terminated: it aborts the goal first)",
+    )
     parser.add_argument("--exit-after", type=_positive, metavar="S", help="exit after S wall seconds")
 
 
@@ -142,6 +177,9 @@ class _State:
     dead: bool = False
     fail_next_leg: bool = False
     goal: _Goal | None = None
+    pending: _Goal | None = None  # accepted, taking over from ``goal`` at ``preempt_at``
+    preempt_at: float = 0.0  # monotonic
+    deferred: list[tuple[float, Any, bytes]] = field(default_factory=list)  # (when, query, reply)
     finished: dict[bytes, _Goal] = field(default_factory=dict)
     waiting: dict[bytes, list[Any]] = field(default_factory=dict)  # goal id -> get_result queries
 
@@ -178,7 +216,8 @@ class FakeNav2Robot:
     def _on_send_goal(self, query: Any) -> None:
         codec = self._codec()
         with self.lock:
-            if not self.state.link_up:
+            s = self.state
+            if not s.link_up:
                 query.drop()
                 return
             try:
@@ -187,49 +226,91 @@ class FakeNav2Robot:
                 query.reply_err(f"malformed send_goal request: {e}".encode())
                 query.drop()
                 return
-            accepted = not (self.args.reject_goals or self.state.dead or not goal.poses)
-            if accepted:
-                current = self.state.goal
-                if current is not None:  # Nav2 aborts the goal a new one preempts
-                    self._finish(current, GoalStatus.ABORTED, "preempted by a new goal")
-                self.state.goal = _Goal(goal.goal_id, goal.poses, self.now())
+            accepted = not (self.args.reject_goals or s.dead or not goal.poses)
             reply = codec.encode_send_goal_response(accepted, self.now())
-        query.reply(self.keys.send_goal, reply)
-        query.drop()
+            new = _Goal(goal.goal_id, goal.poses, self.now())
+            if not accepted or (s.goal is None and s.pending is None):
+                if accepted:
+                    s.goal = new
+                query.reply(self.keys.send_goal, reply)
+                query.drop()
+            elif self.args.preempt_result == "after":  # Nav2: reply, then abort the old goal on the next tick
+                if s.pending is not None:  # the pending slot is taken: Nav2 aborts the goal in it
+                    self._finish(s.pending, GoalStatus.ABORTED)
+                s.pending, s.preempt_at = new, time.monotonic() + PREEMPT_GAP_S
+                query.reply(self.keys.send_goal, reply)
+                query.drop()
+            else:  # the old goal's result overtakes the reply, as the bridge may deliver them
+                self._take_over(new)
+                s.deferred.append((time.monotonic() + PREEMPT_GAP_S, query, reply))
         if accepted:
             self._publish_status()
+
+    def _take_over(self, goal: _Goal) -> None:
+        """``goal`` preempts the current one, which Nav2 aborts with an empty result (lock held)."""
+        s = self.state
+        for old in (s.goal, s.pending):
+            if old is not None and old is not goal:
+                self._finish(old, GoalStatus.ABORTED)
+        s.goal, s.pending = goal, None
+
+    def _forget(self, goal: _Goal) -> None:
+        """Drop ``goal`` without ending it, as a restarted Nav2 would (lock held)."""
+        s = self.state
+        if s.goal is goal:
+            s.goal = None
+        if s.pending is goal:
+            s.pending = None
+        s.vx = s.vy = 0.0
+        for q in s.waiting.pop(goal.goal_id, []):
+            q.drop()  # unanswered: the ground station asks again and hears UNKNOWN
 
     def _on_cancel_goal(self, query: Any) -> None:
         codec = self._codec()
         with self.lock:
-            if not self.state.link_up:
+            s = self.state
+            if not s.link_up:
                 query.drop()
                 return
             goal_id, stamp = codec.decode_cancel_request(_payload(query))
-            goal = self.state.goal
-            everything = goal_id == bytes(16) and stamp == 0.0
-            if goal is not None and (everything or goal.goal_id == goal_id):
-                self._finish(goal, GoalStatus.CANCELED, "canceled")
-                reply = codec.encode_cancel_response(CancelCode.NONE, [goal.goal_id])
-            elif goal_id in self.state.finished:
-                reply = codec.encode_cancel_response(CancelCode.GOAL_TERMINATED)
-            elif everything:
-                reply = codec.encode_cancel_response(CancelCode.NONE)
-            else:
-                reply = codec.encode_cancel_response(CancelCode.UNKNOWN_GOAL_ID)
-        query.reply(self.keys.cancel_goal, reply)
-        query.drop()
+            running = [g for g in (s.goal, s.pending) if g is not None]
+            canceling: list[_Goal] = []
+            if goal_id != bytes(16) and stamp == 0.0:  # exactly this goal
+                goal = next((g for g in running if g.goal_id == goal_id), None)
+                if goal is None:
+                    known = goal_id in s.finished
+                    code = CancelCode.GOAL_TERMINATED if known else CancelCode.UNKNOWN_GOAL_ID
+                elif self.args.cancel_code == CancelCode.REJECTED:
+                    code = CancelCode.REJECTED
+                elif self.args.cancel_code == CancelCode.UNKNOWN_GOAL_ID:
+                    self._forget(goal)
+                    code = CancelCode.UNKNOWN_GOAL_ID
+                elif self.args.cancel_code == CancelCode.GOAL_TERMINATED:
+                    self._finish(goal, GoalStatus.ABORTED, "the goal ended before the cancel arrived")
+                    code = CancelCode.GOAL_TERMINATED
+                else:
+                    code, canceling = CancelCode.NONE, [goal]
+            else:  # every goal accepted at or before the stamp (all of them for a zero stamp)
+                limit = math.inf if stamp == 0.0 else stamp
+                canceling = [g for g in running if g.started_s <= limit or g.goal_id == goal_id]
+                code = CancelCode.NONE
+            reply = codec.encode_cancel_response(code, [g.goal_id for g in canceling])
+            query.reply(self.keys.cancel_goal, reply)
+            query.drop()
+            for g in canceling:  # the result follows the reply, once the tree has halted
+                self._finish(g, GoalStatus.CANCELED, "canceled")
         self._publish_status()
 
     def _on_get_result(self, query: Any) -> None:
         codec = self._codec()
         with self.lock:
             goal_id = codec.decode_get_result_request(_payload(query))
+            running = {g.goal_id for g in (self.state.goal, self.state.pending) if g is not None}
             if self.state.link_up and (done := self.state.finished.get(goal_id)) is not None:
                 reply = codec.encode_get_result_response(
                     NavResult(GoalStatus(done.status), 0, done.error_msg)
                 )
-            elif self.state.link_up and (self.state.goal is None or self.state.goal.goal_id != goal_id):
+            elif self.state.link_up and goal_id not in running:
                 reply = codec.encode_get_result_response(NavResult(GoalStatus.UNKNOWN))
             else:  # answered when the goal ends (or the link returns)
                 self.state.waiting.setdefault(goal_id, []).append(query)
@@ -244,6 +325,8 @@ class FakeNav2Robot:
         goal.status, goal.error_msg = status, why
         if self.state.goal is goal:
             self.state.goal = None
+        if self.state.pending is goal:
+            self.state.pending = None
         self.state.vx = self.state.vy = 0.0
         self.state.finished[goal.goal_id] = goal
         while len(self.state.finished) > KEEP_FINISHED:
@@ -327,8 +410,22 @@ class FakeNav2Robot:
             self._finish(goal, GoalStatus.SUCCEEDED)
         return reached
 
+    def _preempt(self) -> None:
+        """Carry out a preemption whose moment has come (lock held)."""
+        s = self.state
+        wall = time.monotonic()
+        if s.pending is not None and wall >= s.preempt_at:
+            self._take_over(s.pending)
+        due = [d for d in s.deferred if d[0] <= wall]
+        s.deferred = [d for d in s.deferred if d[0] > wall]
+        for _, query, reply in due:
+            if s.link_up:  # a reply due while the link is down is lost
+                query.reply(self.keys.send_goal, reply)
+            query.drop()
+
     def _tick(self, dt: float, now: float) -> bool:
         with self.lock:
+            self._preempt()
             if self.faults_t0 is None and self._pub["odom"].matching_status.matching:
                 self.faults_t0 = now
             if self.faults_t0 is not None:
@@ -381,8 +478,7 @@ class FakeNav2Robot:
     def _publish_status(self) -> None:
         with self.lock:
             goals = [*self.state.finished.values()]
-            if self.state.goal is not None:
-                goals.append(self.state.goal)
+            goals += [g for g in (self.state.goal, self.state.pending) if g is not None]
             entries = [GoalStatusEntry(g.goal_id, GoalStatus(g.status), g.started_s) for g in goals]
             self._put("status", self._codec().encode_status(entries))
 
@@ -424,9 +520,12 @@ class FakeNav2Robot:
         self._declared, self._pub = [], {}
         with self.lock:
             waiting, self.state.waiting = self.state.waiting, {}
+            deferred, self.state.deferred = self.state.deferred, []
         for queries in waiting.values():
             for q in queries:
                 q.drop()
+        for _, q, _ in deferred:
+            q.drop()
         if self.session is not None:
             self.session.close()
             self.session = None

@@ -9,7 +9,9 @@ from the robot's topics, all under the robot's namespace as the bridge maps them
   ``NS/battery_state`` (sensor_msgs/BatteryState) when the robot publishes it;
 - per-target progress from the action's feedback (``number_of_poses_remaining``);
 - the route's outcome from ``get_result``: SUCCEEDED completes it, ABORTED (or a CANCELED
-  we did not ask for) fails it with the status name as the code;
+  we did not ask for) fails it with the status name as the code. How the outcomes of replaced
+  and cancelled goals are told apart, whatever order the replies come in, is set out in
+  :class:`ZenohGroundRobot`;
 - the link from odometry: no message for ``link_timeout_s`` wall seconds is a lost link.
 
 Robots that reach the same endpoints share one :class:`ZenohSession`: a Zenoh peer with
@@ -26,7 +28,7 @@ import contextlib
 import logging
 import math
 import uuid
-from collections.abc import AsyncIterator, Callable, Coroutine, Iterable, Sequence
+from collections.abc import AsyncIterator, Callable, Coroutine, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -215,20 +217,13 @@ def shared_sessions(configs: Iterable[ZenohGroundConfig]) -> dict[str, ZenohSess
 
 
 @dataclass(eq=False, slots=True)
-class _Leg:
-    """One NavigateThroughPoses goal sent for a route (a resumed route sends another)."""
-
-    goal_id: bytes
-    waypoints: tuple[Waypoint, ...]
-    passed: int = 0  # waypoints of this goal reached so far
-    cancel_requested: bool = False
-
-
-@dataclass(eq=False, slots=True)
 class _Run:
+    """A route being followed; ``leg`` is the goal the robot was last seen to accept for it."""
+
     route: Route
     leg: _Leg | None = None
     paused: bool = False
+    over: bool = False  # completed or failed, and reported so
     reported: set[int] = field(default_factory=set)
 
     def remaining(self) -> tuple[Waypoint, ...]:
@@ -237,8 +232,45 @@ class _Run:
         return self.leg.waypoints[self.leg.passed :]
 
 
+@dataclass(eq=False, slots=True)
+class _Leg:
+    """One NavigateThroughPoses goal sent for a run (a resumed run sends another)."""
+
+    goal_id: bytes
+    run: _Run
+    waypoints: tuple[Waypoint, ...]
+    passed: int = 0  # waypoints of this goal reached so far
+    accepted: bool = False
+    early: int = 0  # waypoints passed by feedback that came before the goal's accept reply
+    cancel_requested: bool = False
+    ended: bool = False  # its outcome has been taken
+    held: tuple[GoalStatus, str] | None = None  # an outcome waiting for a command in flight
+
+
 class ZenohGroundRobot:
-    """A Nav2 ground robot over Zenoh, behind the :class:`~adapters.protocol.Robot` interface."""
+    """A Nav2 ground robot over Zenoh, behind the :class:`~adapters.protocol.Robot` interface.
+
+    Goals, outcomes and orderings. A route is one goal (and one more per resume). A new route
+    replaces the goal the robot is following: Nav2 accepts the new goal, replies, and only then
+    (on its next behaviour-tree tick) aborts the old one. Over the bridge the old goal's
+    ``get_result`` reply and the new goal's ``send_goal`` reply are separate queries and may
+    arrive in either order, and feedback may overtake either. So:
+
+    - while a command that may change what an outcome means is in flight (a ``send_goal`` that
+      replaces the current goal, a ``cancel_goal``), the current goal's outcome is held, and
+      judged once the command's reply says whether the goal is still the one followed;
+    - every goal's progress and success are reported under the route it was sent for, whenever
+      they come (a target passed is a target passed; a goal that succeeded just before its
+      replacement reached the robot completes its own route);
+    - a failure is reported only for the route being followed. A goal that was replaced or
+      cancelled ends (ABORTED for a preemption, CANCELED for a cancel) without a report: the
+      daemon replaced or cancelled it itself, and a ``RouteFailed`` would read as a fault;
+    - a cancel answered ERROR_UNKNOWN_GOAL_ID or ERROR_GOAL_TERMINATED finds the goal already
+      over: ``pause()`` and ``cancel()`` succeed, and the goal's own result, when it comes,
+      still says how it ended (SUCCEEDED completes the route, ABORTED fails a paused route,
+      CANCELED or UNKNOWN leaves it paused for ``resume()``). ERROR_REJECTED raises
+      :class:`CommandRejectedError` with that code and the robot carries on.
+    """
 
     def __init__(self, config: ZenohGroundConfig, clock: Clock, session: ZenohSession) -> None:
         self._config = config
@@ -261,6 +293,8 @@ class ZenohGroundRobot:
         self._home = config.home
         self._next_telemetry = -math.inf
         self._run: _Run | None = None
+        self._legs: dict[bytes, _Leg] = {}  # goals sent whose outcome may still come
+        self._in_flight = 0  # commands in flight that hold the current goal's outcome
 
     # -- Robot protocol ------------------------------------------------------------------
 
@@ -315,6 +349,7 @@ class ZenohGroundRobot:
         for task in tasks:
             with contextlib.suppress(asyncio.CancelledError):
                 await task
+        self._legs.clear()
         declared, self._declared = self._declared, []
         await self._zenoh.undeclare(declared)
         if self._acquired:
@@ -331,21 +366,25 @@ class ZenohGroundRobot:
             yield update
 
     async def follow(self, route: Route) -> None:
+        """Send ``route`` as a goal; it replaces (preempts) the goal the robot is following."""
         self._command("follow")
         if not route.waypoints:
             raise CommandRejectedError(self.name, "follow", "empty", "the route has no waypoints")
         run = _Run(route)
-        run.leg = await self._send_goal(route.waypoints, "follow")
-        self._run = run  # a goal this replaces is preempted (Nav2 aborts it); its result is ignored
+        with self._holding():
+            leg = await self._send_goal(run, route.waypoints, "follow")
+            self._install(leg)
 
     async def pause(self) -> None:
+        """Cancel the goal and keep what is left of the route for :meth:`resume`."""
         self._command("pause")
         run = self._run
         if run is None or run.paused:
             return
-        if run.leg is not None:
-            await self._cancel_goal(run.leg, "pause")
-        run.paused = True
+        with self._holding():
+            if run.leg is not None:
+                await self._cancel_goal(run.leg, "pause")
+            run.paused = True
 
     async def resume(self) -> None:
         self._command("resume")
@@ -356,18 +395,31 @@ class ZenohGroundRobot:
         if not remaining:
             self._complete(run)
             return
-        run.leg = await self._send_goal(remaining, "resume")
-        run.paused = False
+        with self._holding():
+            leg = await self._send_goal(run, remaining, "resume")
+            run.paused = False
+            self._install(leg)
 
     async def cancel(self) -> None:
+        """Cancel the goal and forget the route: nothing more is reported for it but targets it
+        had reached and its success, if the goal turns out to have ended so before the cancel.
+
+        Goals sent earlier whose end has not been heard are cancelled too, in the background:
+        one may still be driving the robot (Nav2 keeps the old goal when it turns a preemption
+        down, and a goal whose accept reply was lost may have reached it).
+        """
         self._command("cancel")
-        run, self._run = self._run, None
-        if run is not None and run.leg is not None and not run.paused:
-            try:
-                await self._cancel_goal(run.leg, "cancel")
-            except BaseException:
-                self._run = run
-                raise
+        run = self._run
+        for leg in list(self._legs.values()):
+            if leg.accepted and not leg.ended and (run is None or leg is not run.leg):
+                self._spawn(self._cancel_quietly(leg.goal_id), f"cancel:{leg.goal_id.hex()[:8]}")
+        if run is None:
+            return
+        with self._holding():
+            if run.leg is not None and not run.paused:
+                await self._cancel_goal(run.leg, "cancel")  # refused: the route goes on
+            if self._run is run:
+                self._run = None
 
     async def return_home(self) -> None:
         self._command("return_home")
@@ -387,6 +439,21 @@ class ZenohGroundRobot:
         if self._link is not LinkState.UP:
             raise CommandRejectedError(self.name, command, "no_link", "no odometry from the robot")
 
+    @contextlib.contextmanager
+    def _holding(self) -> Iterator[None]:
+        """Hold the current goal's outcome until the command in this block has been answered."""
+        self._in_flight += 1
+        try:
+            yield
+        finally:
+            self._in_flight -= 1
+            if self._in_flight == 0:
+                for leg in [leg for leg in self._legs.values() if leg.held is not None]:
+                    assert leg.held is not None
+                    status, message = leg.held
+                    leg.held = None
+                    self._settle(leg, status, message)
+
     def _poses(self, waypoints: Sequence[Waypoint]) -> tuple[Pose2D, ...]:
         """The waypoints as poses heading along the path (from the robot's position)."""
         here = self._pose
@@ -399,40 +466,62 @@ class ZenohGroundRobot:
             x, y = w.x, w.y
         return tuple(poses)
 
-    async def _send_goal(self, waypoints: tuple[Waypoint, ...], command: str) -> _Leg:
+    async def _send_goal(self, run: _Run, waypoints: tuple[Waypoint, ...], command: str) -> _Leg:
+        """Send a goal for ``run``; returns its leg once the robot has accepted it."""
         c = codec(self._config.distro)
-        goal_id = uuid.uuid4().bytes
+        leg = _Leg(uuid.uuid4().bytes, run, waypoints)
         goal = NavGoal(
-            goal_id=goal_id,
+            goal_id=leg.goal_id,
             poses=self._poses(waypoints),
             frame_id=self._config.frame_id,
             behavior_tree=self._config.behavior_tree,
             stamp_s=self._clock.now(),
         )
+        self._legs[leg.goal_id] = leg  # its feedback may come before the reply
         try:
-            reply = await self._zenoh.query(
-                self._keys.send_goal, c.encode_send_goal_request(goal), self._config.goal_timeout_s
-            )
-        except ZenohQueryError as e:
-            raise CommandRejectedError(self.name, command, "error", str(e)) from None
-        if reply is None:
-            raise CommandRejectedError(
-                self.name, command, "timeout", f"no reply to send_goal within {self._config.goal_timeout_s} s"
-            )
-        if not c.decode_send_goal_response(reply):
-            raise CommandRejectedError(self.name, command, "rejected", "the robot rejected the goal")
-        leg = _Leg(goal_id, waypoints)
-        self._spawn(self._await_result(leg), f"result:{goal_id.hex()[:8]}")
+            try:
+                reply = await self._zenoh.query(
+                    self._keys.send_goal, c.encode_send_goal_request(goal), self._config.goal_timeout_s
+                )
+            except ZenohQueryError as e:
+                raise CommandRejectedError(self.name, command, "error", str(e)) from None
+            if reply is None:
+                # The goal may have reached the robot and be driving it unseen: cancel it.
+                self._spawn(self._cancel_quietly(leg.goal_id), f"cancel:{leg.goal_id.hex()[:8]}")
+                raise CommandRejectedError(
+                    self.name,
+                    command,
+                    "timeout",
+                    f"no reply to send_goal within {self._config.goal_timeout_s} s",
+                )
+            if not c.decode_send_goal_response(reply):
+                raise CommandRejectedError(self.name, command, "rejected", "the robot rejected the goal")
+        except BaseException:
+            self._legs.pop(leg.goal_id, None)
+            raise
         return leg
 
+    def _install(self, leg: _Leg) -> None:
+        """``leg`` was accepted: it is now the goal its run follows, in place of any other."""
+        run = leg.run
+        leg.accepted = True
+        if self._run is not None and self._run.leg is not None and self._run.leg is not leg:
+            log.debug(
+                "%s: goal %s replaces %s", self.name, leg.goal_id.hex()[:8], self._run.leg.goal_id.hex()[:8]
+            )
+        self._run = run
+        run.leg = leg
+        self._spawn(self._await_result(leg), f"result:{leg.goal_id.hex()[:8]}")
+        if leg.early:
+            self._advance(run, leg, leg.early)
+
     async def _cancel_goal(self, leg: _Leg, command: str) -> None:
+        """Cancel ``leg``'s goal (only that goal: a zero stamp); returns when it is over or ending."""
         c = codec(self._config.distro)
         leg.cancel_requested = True
         try:
             reply = await self._zenoh.query(
-                self._keys.cancel_goal,
-                c.encode_cancel_request(leg.goal_id, self._clock.now()),
-                self._config.goal_timeout_s,
+                self._keys.cancel_goal, c.encode_cancel_request(leg.goal_id), self._config.goal_timeout_s
             )
         except ZenohQueryError as e:
             leg.cancel_requested = False
@@ -446,10 +535,39 @@ class ZenohGroundRobot:
                 f"no reply to cancel_goal within {self._config.goal_timeout_s} s",
             )
         response = c.decode_cancel_response(reply)
-        if response.code not in (CancelCode.NONE, CancelCode.GOAL_TERMINATED):
-            leg.cancel_requested = False
-            raise CommandRejectedError(
-                self.name, command, response.code.name.lower(), "the robot refused to cancel"
+        if response.code is CancelCode.NONE and leg.goal_id in response.goals_canceling:
+            return
+        if response.code in (CancelCode.UNKNOWN_GOAL_ID, CancelCode.GOAL_TERMINATED):
+            log.info(
+                "%s: %s found goal %s already over (%s)",
+                self.name,
+                command,
+                leg.goal_id.hex()[:8],
+                response.code.name,
+            )
+            return
+        # ERROR_REJECTED, or ERROR_NONE without this goal among those canceling (an rclcpp
+        # older than the rule that makes that a rejection): the goal goes on.
+        leg.cancel_requested = False
+        raise CommandRejectedError(
+            self.name, command, "ERROR_REJECTED", "the robot refused to cancel the goal"
+        )
+
+    async def _cancel_quietly(self, goal_id: bytes) -> None:
+        c = codec(self._config.distro)
+        try:
+            reply = await self._zenoh.query(
+                self._keys.cancel_goal, c.encode_cancel_request(goal_id), self._config.goal_timeout_s
+            )
+        except ZenohQueryError as e:
+            log.warning("%s: cancelling goal %s failed: %s", self.name, goal_id.hex()[:8], e)
+            return
+        if reply is not None:
+            log.info(
+                "%s: goal %s no longer followed: its cancel was answered %s",
+                self.name,
+                goal_id.hex()[:8],
+                c.decode_cancel_response(reply).code.name,
             )
 
     # -- background ----------------------------------------------------------------------
@@ -477,12 +595,20 @@ class ZenohGroundRobot:
                 log.warning("%s: link lost (no odometry for %.1f s)", self.name, limit)
                 self._queue.put_nowait(LinkChanged(self.name, self._clock.now(), LinkState.LOST))
 
+    def _is_current(self, leg: _Leg) -> bool:
+        return self._run is leg.run and leg.run.leg is leg
+
     async def _await_result(self, leg: _Leg) -> None:
-        """Ask for the goal's result until it comes (get_result answers only when the goal ends)."""
+        """Ask for the goal's result until it comes (get_result answers only when the goal ends).
+
+        A goal no longer followed (replaced or cancelled) is still asked: Nav2 ends it at once,
+        and how it ended may be a success to report, or (when Nav2 turned the preemption down
+        and aborted the new goal instead) the old goal may drive on and succeed.
+        """
         c = codec(self._config.distro)
         loop = asyncio.get_running_loop()
         request = c.encode_get_result_request(leg.goal_id)
-        while self._run is not None and self._run.leg is leg:
+        while not leg.ended and leg.held is None:
             started = loop.time()
             try:
                 reply = await self._zenoh.query(self._keys.get_result, request, self._config.result_poll_s)
@@ -556,19 +682,21 @@ class ZenohGroundRobot:
             self._battery = min(1.0, max(0.0, percentage))
 
     def _on_feedback(self, data: bytes) -> None:
-        run = self._run
-        if not self._connected or run is None or run.leg is None:
+        if not self._connected:
             return
         try:
             feedback = codec(self._config.distro).decode_feedback(data)
         except Exception as e:
             log.warning("%s: malformed feedback: %s", self.name, e)
             return
-        leg = run.leg
-        if feedback.goal_id != leg.goal_id:
+        leg = self._legs.get(feedback.goal_id)
+        if leg is None or leg.ended:
             return
         passed = len(leg.waypoints) - max(0, feedback.number_of_poses_remaining)
-        self._advance(run, leg, passed)
+        if not leg.accepted:  # feedback overtook the accept reply: count it once accepted
+            leg.early = max(leg.early, passed)
+            return
+        self._advance(leg.run, leg, passed)
 
     def _advance(self, run: _Run, leg: _Leg, passed: int) -> None:
         """Report the targets among ``leg``'s first ``passed`` waypoints, each once, in order."""
@@ -585,18 +713,37 @@ class ZenohGroundRobot:
     def _complete(self, run: _Run) -> None:
         if self._run is run:
             self._run = None
-        self._emit(RouteCompleted(self.name, run.route.id, self._clock.now()))
+        if not run.over:
+            run.over = True
+            self._emit(RouteCompleted(self.name, run.route.id, self._clock.now()))
 
     def _on_result(self, leg: _Leg, status: GoalStatus, message: str) -> None:
-        run = self._run
-        if run is None or run.leg is not leg:
-            return  # a goal we replaced or forgot
+        if leg.ended or leg.held is not None:
+            return
+        if self._in_flight and self._is_current(leg):
+            leg.held = (status, message)  # judged once the command in flight is answered
+            return
+        self._settle(leg, status, message)
+
+    def _settle(self, leg: _Leg, status: GoalStatus, message: str) -> None:
+        """Take ``leg``'s outcome (see the class docstring for what is reported)."""
+        leg.ended = True
+        self._legs.pop(leg.goal_id, None)
+        run = leg.run
+        current = self._is_current(leg)
         if status is GoalStatus.SUCCEEDED:
             self._advance(run, leg, len(leg.waypoints))
-            self._complete(run)
-        elif status is GoalStatus.CANCELED and leg.cancel_requested:
-            return  # paused (the run keeps its remaining waypoints) or cancelled
-        else:
-            self._run = None
-            reason = message or f"the robot ended the route with status {status.name}"
-            self._emit(RouteFailed(self.name, run.route.id, self._clock.now(), reason, status.name))
+            if current or self._run is not run:  # a replaced leg of the same run: its successor ends it
+                self._complete(run)
+            return
+        if not current:
+            log.debug(
+                "%s: goal %s, no longer followed, ended %s", self.name, leg.goal_id.hex()[:8], status.name
+            )
+            return
+        if leg.cancel_requested and status in (GoalStatus.CANCELED, GoalStatus.UNKNOWN):
+            return  # paused: the run keeps its remaining waypoints
+        self._run = None
+        run.over = True
+        reason = message or f"the robot ended the route with status {status.name}"
+        self._emit(RouteFailed(self.name, run.route.id, self._clock.now(), reason, status.name))
