@@ -1,20 +1,31 @@
-"""Daemon configuration and mission files (TOML), validated with errors naming file and field."""
+"""Daemon configuration and mission files (TOML), read through one schema.
+
+A daemon config is a ``[daemon]`` table (:class:`DaemonSection`), a ``[policy]`` table (the
+fields of :class:`~choral_daemon.mission.policy.ReplanPolicy`) and ``[[robots]]`` tables
+(:class:`RobotTable`: a team robot's planning fields, its adapter and that adapter's table,
+``[robots.mavsdk]`` or ``[robots.zenoh]``). A mission file's keys are the fields of
+:class:`~choral_daemon.mission.spec.MissionSpec`. Every problem of a file is reported at once,
+one line each naming the file and the key path (see :mod:`planners.schema`).
+"""
 
 from __future__ import annotations
 
-import math
 import tomllib
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
+from pydantic import AfterValidator, Field, TypeAdapter
+
+from adapters.mavsdk_config import MavsdkDroneConfig, Origin
 from adapters.sim import Fault
 from adapters.sim import parse_fault as sim_fault
-from planners.errors import TeamError
-from planners.team import SAFETY_SCALES, RobotSpec, team_from_dict
+from adapters.zenoh_config import ZenohGroundConfig
+from planners.schema import FILE_CONFIG, Problem, report, shown, validate
+from planners.team import RobotSpec
 
 from .mission.policy import ReplanPolicy
-from .mission.spec import SURVEYS, MissionSpec
+from .mission.spec import MissionSpec
 
 
 class ConfigError(Exception):
@@ -23,6 +34,8 @@ class ConfigError(Exception):
 
 #: Robot adapters: in-process simulation, PX4 drones through MAVSDK, Nav2 robots over Zenoh.
 ADAPTERS = ("sim", "mavsdk", "zenoh")
+#: The adapters that take a table of their own, ``[robots.<adapter>]``.
+LINKS = ("mavsdk", "zenoh")
 
 
 @dataclass(frozen=True, slots=True)
@@ -50,6 +63,63 @@ class DaemonConfig:
     source: str = "<config>"
 
 
+def parse_fault(text: str) -> Fault:
+    """``KIND:SECONDS[:DURATION]``, e.g. ``link_loss:20`` or ``stuck:10:5``."""
+    try:
+        return sim_fault(text)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
+
+
+def _fault_text(text: str) -> str:
+    sim_fault(text)  # its ValueError says what was expected
+    return text
+
+
+@dataclass(frozen=True, slots=True)
+class DaemonSection:
+    """The ``[daemon]`` table; ``origin`` is the drones' planning-frame origin when they give none."""
+
+    __pydantic_config__ = FILE_CONFIG
+
+    socket: Path = Path("/run/choral/choral.sock")
+    state_dir: Path = Path("/var/lib/choral")
+    group: Annotated[str, Field(min_length=1, description="a group name")] | None = None
+    time_scale: Annotated[float, Field(gt=0)] = 1.0
+    origin: Origin | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class RobotTable(RobotSpec):
+    """A ``[[robots]]`` table: a team robot's planning fields, its adapter and the adapter's table."""
+
+    adapter: Literal["sim", "mavsdk", "zenoh"] = "sim"
+    faults: Annotated[
+        tuple[Annotated[str, AfterValidator(_fault_text)], ...],
+        Field(description="a list of 'KIND:SECONDS[:DURATION]' strings"),
+    ] = ()
+    mavsdk: MavsdkDroneConfig | None = None
+    zenoh: ZenohGroundConfig | None = None
+
+
+@dataclass(frozen=True, slots=True, kw_only=True)
+class DaemonFile:
+    """A daemon configuration file."""
+
+    __pydantic_config__ = FILE_CONFIG
+
+    daemon: DaemonSection = field(default_factory=DaemonSection)
+    policy: ReplanPolicy = field(default_factory=ReplanPolicy)
+    robots: Annotated[
+        tuple[RobotTable, ...], Field(min_length=1, description="at least one [[robots]] table")
+    ]
+
+
+DAEMON_SCHEMA = TypeAdapter(DaemonFile)
+MISSION_SCHEMA = TypeAdapter(MissionSpec)
+_ORIGIN_SCHEMA = TypeAdapter(Origin)
+
+
 def _read_toml(path: Path) -> dict[str, Any]:
     try:
         return tomllib.loads(path.read_text())
@@ -59,109 +129,86 @@ def _read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: not valid TOML: {e}") from e
 
 
-def _number(doc: dict[str, Any], key: str, default: float, where: str, *, positive: bool = True) -> float:
-    value = doc.get(key, default)
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise ConfigError(f"{where}.{key} must be a number, got {value!r}")
-    if positive and not value > 0:
-        raise ConfigError(f"{where}.{key} must be positive, got {value!r}")
-    if not positive and value < 0:
-        raise ConfigError(f"{where}.{key} must be >= 0, got {value!r}")
-    return float(value)
+def _adapter_tables(doc: dict[str, Any], problems: list[Problem]) -> dict[str, Any]:
+    """``doc`` with each robot's adapter table named after its robot.
+
+    A robot whose adapter takes a table gets an empty one if it has none; a drone's table
+    without an origin takes ``[daemon] origin`` (if that is valid: else it is reported there);
+    a table for an adapter the robot does not use is refused.
+    """
+    robots, daemon = doc.get("robots"), doc.get("daemon")
+    if not isinstance(robots, list):
+        return doc
+    raw_origin = daemon.get("origin") if isinstance(daemon, dict) else None
+    origin = None if raw_origin is None else validate(_ORIGIN_SCHEMA, raw_origin, [])
+    out: list[Any] = []
+    for i, robot in enumerate(robots):
+        if not isinstance(robot, dict):
+            out.append(robot)
+            continue
+        robot = dict(robot)
+        adapter, name = robot.get("adapter", "sim"), robot.get("name")
+        if adapter in LINKS:
+            robot.setdefault(adapter, {})
+        for key in LINKS:
+            table = robot.get(key)
+            if not isinstance(table, dict):
+                continue
+            if adapter in ADAPTERS and key != adapter:
+                problems.append(
+                    Problem(("robots", i, key), f"configures adapter {key!r}, but adapter is {adapter!r}")
+                )
+                del robot[key]
+                continue
+            if "name" in table:
+                problems.append(
+                    Problem(("robots", i, key, "name"), "unknown key: the robot's name is its adapter's")
+                )
+            table = {**table, "name": name if isinstance(name, str) and name else "?"}
+            if key == "mavsdk" and origin is not None:
+                table.setdefault("origin", [origin.lat, origin.lon, origin.alt])
+            robot[key] = table
+        out.append(robot)
+    return {**doc, "robots": out}
 
 
-def parse_fault(text: str) -> Fault:
-    """``KIND:SECONDS[:DURATION]``, e.g. ``link_loss:20`` or ``stuck:10:5``."""
-    try:
-        return sim_fault(text)
-    except ValueError as e:
-        raise ConfigError(str(e)) from None
-
-
-def _adapter_link(adapter: str, name: str, raw: dict[str, Any], where: str, origin: Any) -> Any:
-    """The adapter's settings from the robot's ``[robots.<adapter>]`` table, validated."""
-    from adapters.errors import AdapterConfigError
-
-    others = [a for a in ADAPTERS if a != adapter and a in raw]
-    if others:
-        raise ConfigError(f"{where}.{others[0]} configures adapter {others[0]!r}, but adapter is {adapter!r}")
-    if adapter == "sim":
-        return None
-    table = raw.get(adapter, {})
-    if not isinstance(table, dict):
-        raise ConfigError(f"{where}.{adapter} must be a table")
-    try:
-        if adapter == "mavsdk":
-            from adapters.mavsdk_config import mavsdk_config_from_table
-
-            if "origin" not in table and origin is not None:
-                table = {**table, "origin": origin}
-            return mavsdk_config_from_table(name, table, f"{where}.mavsdk")
-        from adapters.zenoh_config import zenoh_config_from_table
-
-        return zenoh_config_from_table(name, table, f"{where}.zenoh")
-    except AdapterConfigError as e:
-        raise ConfigError(str(e)) from None
+def _robot_config(i: int, table: RobotTable, problems: list[Problem]) -> RobotConfig:
+    if table.faults and table.adapter != "sim":
+        problems.append(
+            Problem(
+                ("robots", i, "faults"),
+                "injected faults are for the 'sim' adapter; a fake robot process takes them as --fault",
+            )
+        )
+    spec = RobotSpec(**{f.name: getattr(table, f.name) for f in fields(RobotSpec)})
+    link = {"sim": None, "mavsdk": table.mavsdk, "zenoh": table.zenoh}[table.adapter]
+    return RobotConfig(spec, table.adapter, tuple(sim_fault(f) for f in table.faults), link)
 
 
 def daemon_config_from_dict(doc: dict[str, Any], source: str, base: Path) -> DaemonConfig:
-    try:
-        daemon = doc.get("daemon", {})
-        if not isinstance(daemon, dict):
-            raise ConfigError("[daemon] must be a table")
-        socket = Path(daemon.get("socket", "/run/choral/choral.sock"))
-        state_dir = Path(daemon.get("state_dir", "/var/lib/choral"))
-        group = daemon.get("group")
-        if group is not None and not isinstance(group, str):
-            raise ConfigError("daemon.group must be a group name")
-        time_scale = _number(daemon, "time_scale", 1.0, "daemon")
-        pol = doc.get("policy", {})
-        if not isinstance(pol, dict):
-            raise ConfigError("[policy] must be a table")
-        policy = ReplanPolicy(
-            lost_after_s=_number(pol, "lost_after_s", 10.0, "policy"),
-            battery_threshold=_number(pol, "battery_threshold", 0.2, "policy", positive=False),
-            behind_schedule_s=_number(pol, "behind_schedule_s", 30.0, "policy"),
-            behind_schedule_ratio=_number(pol, "behind_schedule_ratio", 0.5, "policy", positive=False),
-            replan_time_limit_s=_number(pol, "replan_time_limit_s", 1.0, "policy"),
-        )
-        raw_robots = doc.get("robots", [])
-        if not isinstance(raw_robots, list) or not raw_robots:
-            raise ConfigError("expected at least one [[robots]] table")
-        robots = []
-        for i, raw in enumerate(raw_robots):
-            if not isinstance(raw, dict):
-                raise ConfigError(f"robots[{i}] must be a table")
-            planning = {k: v for k, v in raw.items() if k not in ("adapter", "faults", *ADAPTERS)}
-            try:
-                (spec,) = team_from_dict({"robots": [planning]}, f"robots[{i}]").robots
-            except TeamError as e:
-                raise ConfigError(str(e).replace("robots[0]", f"robots[{i}]", 1)) from None
-            adapter = raw.get("adapter", "sim")
-            if adapter not in ADAPTERS:
-                raise ConfigError(f"robots[{i}].adapter must be one of {list(ADAPTERS)}, got {adapter!r}")
-            link = _adapter_link(adapter, spec.name, raw, f"robots[{i}]", daemon.get("origin"))
-            faults_raw = raw.get("faults", [])
-            if not isinstance(faults_raw, list) or not all(isinstance(f, str) for f in faults_raw):
-                raise ConfigError(f"robots[{i}].faults must be a list of 'KIND:SECONDS[:DURATION]' strings")
-            if faults_raw and adapter != "sim":
-                raise ConfigError(
-                    f"robots[{i}].faults: injected faults are for the 'sim' adapter; a fake robot "
-                    "process takes them as --fault"
-                )
-            robots.append(RobotConfig(spec, adapter, tuple(parse_fault(f) for f in faults_raw), link))
-        names = [r.spec.name for r in robots]
-        if len(set(names)) != len(names):
-            raise ConfigError(f"robot names must be unique, got {names}")
-    except ConfigError as e:
-        raise ConfigError(f"{source}: {e}") from None
+    """The configuration a parsed daemon config describes; relative paths are from ``base``.
+
+    :class:`ConfigError` lists every problem, one a line.
+    """
+    problems: list[Problem] = []
+    parsed = validate(DAEMON_SCHEMA, _adapter_tables(doc, problems), problems)
+    if parsed is None:
+        raise ConfigError(report(source, problems))
+    robots = tuple(_robot_config(i, r, problems) for i, r in enumerate(parsed.robots))
+    first: dict[str, int] = {}
+    for i, r in enumerate(parsed.robots):
+        if (j := first.setdefault(r.name, i)) != i:
+            problems.append(Problem(("robots", i, "name"), f"{r.name!r} is robots[{j}]'s name already"))
+    if problems:
+        raise ConfigError(report(source, problems))
+    daemon = parsed.daemon
     return DaemonConfig(
-        socket=socket if socket.is_absolute() else base / socket,
-        state_dir=state_dir if state_dir.is_absolute() else base / state_dir,
-        group=group,
-        time_scale=time_scale,
-        robots=tuple(robots),
-        policy=policy,
+        socket=base / daemon.socket,  # an absolute path stays as it is
+        state_dir=base / daemon.state_dir,
+        group=daemon.group,
+        time_scale=daemon.time_scale,
+        robots=robots,
+        policy=parsed.policy,
         source=source,
     )
 
@@ -171,76 +218,23 @@ def load_daemon_config(path: Path) -> DaemonConfig:
 
 
 def mission_from_dict(doc: dict[str, Any], source: str, base: Path | None = None) -> MissionSpec:
-    try:
-        name = doc.get("name")
-        if not isinstance(name, str) or not name:
-            raise ConfigError("name must be a non-empty string")
-        scenario, map_path = doc.get("scenario"), doc.get("map")
-        if (scenario is None) == (map_path is None):
-            raise ConfigError("give exactly one of scenario (a built-in name) or map (a file)")
-        if scenario is not None and not isinstance(scenario, str):
-            raise ConfigError("scenario must be a name")
-        if map_path is not None:
-            if not isinstance(map_path, str):
-                raise ConfigError("map must be a file path")
-            if base is not None and not Path(map_path).is_absolute():
-                map_path = str(base / map_path)
-        resolution = doc.get("resolution")
-        if resolution is not None:
-            resolution = _number(doc, "resolution", 0.0, "mission")
-        method = doc.get("method", "het")
-        if method not in ("het", "hom"):
-            raise ConfigError(f"method must be 'het' or 'hom', got {method!r}")
-        safety_scale = doc.get("safety_scale", "absolute")
-        if safety_scale not in SAFETY_SCALES:
-            raise ConfigError(f"safety_scale must be one of {list(SAFETY_SCALES)}, got {safety_scale!r}")
-        robots = doc.get("robots", [])
-        if not isinstance(robots, list) or not all(isinstance(r, str) for r in robots):
-            raise ConfigError("robots must be a list of robot names")
-        extra = doc.get("targets", [])
-        if not isinstance(extra, list) or not all(
-            isinstance(t, list) and len(t) == 2 and all(isinstance(v, int | float) for v in t) for t in extra
-        ):
-            raise ConfigError("targets must be a list of [x, y] points in metres")
-        eps = doc.get("eps")
-        survey = doc.get("survey", "none")
-        if survey not in SURVEYS:
-            raise ConfigError(f"survey must be one of {list(SURVEYS)}, got {survey!r}")
-        survey_speed = doc.get("survey_speed")
-        if survey_speed is not None:
-            survey_speed = _number(doc, "survey_speed", 0.0, "mission")
-        survey_altitude = doc.get("survey_altitude_m")
-        if survey_altitude is not None:
-            survey_altitude = _number(doc, "survey_altitude_m", 0.0, "mission")
-        noise = _number(doc, "survey_noise", 0.1, "mission", positive=False)
-        if noise >= 1.0:
-            raise ConfigError(f"mission.survey_noise must be below 1, got {noise!r}")
-        seed = doc.get("survey_seed", 0)
-        if isinstance(seed, bool) or not isinstance(seed, int):
-            raise ConfigError(f"mission.survey_seed must be an integer, got {seed!r}")
-        return MissionSpec(
-            name=name,
-            scenario=scenario,
-            map=map_path,
-            resolution=resolution,
-            safety_distance=_number(doc, "safety_distance", 0.4, "mission", positive=False),
-            method=method,
-            time_limit_s=_number(doc, "time_limit_s", 2.0, "mission"),
-            safety_weight=_number(doc, "safety_weight", 3.0, "mission", positive=False),
-            safety_scale=safety_scale,
-            robots=tuple(robots),
-            extra_targets=tuple((float(x), float(y)) for x, y in extra),
-            eps=None if eps is None else _number(doc, "eps", 0.0, "mission"),
-            min_samples=int(_number(doc, "min_samples", 1, "mission")),
-            standoff=_number(doc, "standoff", 0.0, "mission", positive=False),
-            survey=survey,
-            survey_speed=survey_speed,
-            survey_altitude_m=survey_altitude,
-            survey_noise=noise,
-            survey_seed=seed,
-        )
-    except ConfigError as e:
-        raise ConfigError(f"{source}: {e}") from None
+    """The mission a parsed mission file (or inline mission) describes; a relative ``map`` is
+    taken from ``base``. :class:`ConfigError` lists every problem, one a line."""
+    from planners.scenarios import SCENARIOS
+
+    problems: list[Problem] = []
+    spec = validate(MISSION_SCHEMA, doc, problems)
+    if spec is not None:
+        if (spec.scenario is None) == (spec.map is None):
+            problems.append(Problem((), "give exactly one of scenario (a built-in name) or map (a file)"))
+        elif spec.scenario is not None and spec.scenario not in SCENARIOS:
+            expected = ", ".join(map(repr, SCENARIOS))
+            problems.append(Problem(("scenario",), f"expected one of {expected}, got {shown(spec.scenario)}"))
+    if spec is None or problems:
+        raise ConfigError(report(source, problems))
+    if base is not None and spec.map is not None:
+        spec = replace(spec, map=str(base / spec.map))
+    return spec
 
 
 def load_mission(path: Path) -> MissionSpec:

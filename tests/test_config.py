@@ -29,15 +29,36 @@ def test_example_config_and_mission_load() -> None:
 @pytest.mark.parametrize(
     ("text", "message"),
     [
-        ('scenario = "orchard"\n', "name must be"),
+        ('scenario = "orchard"\n', "name: missing; expected a non-empty string"),
         ('name = "m"\n', "exactly one of scenario"),
-        ('name = "m"\nscenario = "orchard"\nsafety_scale = "big"\n', "safety_scale must be one of"),
-        ('name = "m"\nscenario = "orchard"\nmethod = "fast"\n', "method must be"),
-        ('name = "m"\nscenario = "orchard"\ntargets = [[1]]\n', "targets must be a list of [x, y]"),
-        ('name = "m"\nscenario = "orchard"\ntime_limit_s = -1\n', "time_limit_s must be positive"),
-        ('name = "m"\nscenario = "orchard"\nsurvey = "lidar"\n', "survey must be one of"),
-        ('name = "m"\nscenario = "orchard"\nsurvey_noise = 1.5\n', "survey_noise must be below 1"),
-        ('name = "m"\nscenario = "orchard"\nsurvey_speed = 0\n', "survey_speed must be positive"),
+        (
+            'name = "m"\nscenario = "orchard"\nsafety_scale = "big"\n',
+            "safety_scale: expected one of 'absolute', 'normalised', got 'big'",
+        ),
+        (
+            'name = "m"\nscenario = "orchard"\nmethod = "fast"\n',
+            "method: expected one of 'het', 'hom', got 'fast'",
+        ),
+        (
+            'name = "m"\nscenario = "orchard"\ntargets = [[1]]\n',
+            "targets[0]: expected [x, y] in metres, got [1]",
+        ),
+        (
+            'name = "m"\nscenario = "orchard"\ntime_limit_s = -1\n',
+            "time_limit_s: expected a positive number of seconds, got -1",
+        ),
+        (
+            'name = "m"\nscenario = "orchard"\nsurvey = "lidar"\n',
+            "survey: expected one of 'none', 'simulated', got 'lidar'",
+        ),
+        (
+            'name = "m"\nscenario = "orchard"\nsurvey_noise = 1.5\n',
+            "survey_noise: expected a number >= 0 and < 1, got 1.5",
+        ),
+        (
+            'name = "m"\nscenario = "orchard"\nsurvey_speed = 0\n',
+            "survey_speed: expected a number > 0, got 0",
+        ),
     ],
 )
 def test_bad_mission_files_name_file_and_field(tmp_path: Path, text: str, message: str) -> None:
@@ -95,8 +116,11 @@ def test_zenoh_robot_settings_are_validated_at_load(tmp_path: Path) -> None:
         ('zenoh = { connect = ["tcp/127.0.0.1:7447"], distro = "kilted" }', "robots[0].zenoh.distro"),
         ("zenoh = {}", "robots[0].zenoh.connect"),
         ('zenoh = { connect = ["tcp/127.0.0.1:7447"] }\nfaults = ["stuck:5"]', "robots[0].faults"),
-        ('mavsdk = { url = "udpin://127.0.0.1:14540" }', "robots[0].mavsdk configures adapter 'mavsdk'"),
-        ('zenoh = "tcp/127.0.0.1:7447"', "robots[0].zenoh must be a table"),
+        (
+            'mavsdk = { url = "udpin://127.0.0.1:14540" }',
+            "robots[0].mavsdk: configures adapter 'mavsdk', but adapter is 'zenoh'",
+        ),
+        ('zenoh = "tcp/127.0.0.1:7447"', "robots[0].zenoh: expected a table, got 'tcp/127.0.0.1:7447'"),
     ],
 )
 def test_bad_zenoh_robot_names_the_field(tmp_path: Path, extra: str, message: str) -> None:
@@ -111,6 +135,6 @@ def test_unknown_adapter_lists_the_known_ones(tmp_path: Path) -> None:
     path = tmp_path / "choral.toml"
     path.write_text(ZENOH_ROBOT.replace('adapter = "zenoh"', 'adapter = "ros1"').format(extra=""))
     with pytest.raises(
-        ConfigError, match=r"robots\[0\]\.adapter must be one of \['sim', 'mavsdk', 'zenoh'\]"
+        ConfigError, match=r"robots\[0\]\.adapter: expected one of 'sim', 'mavsdk', 'zenoh', got 'ros1'"
     ):
         load_daemon_config(path)

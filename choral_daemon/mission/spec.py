@@ -42,12 +42,12 @@ class MissionSpec:
     resolution: Positive | None = None
     safety_distance: NonNegative = 0.4
     method: Annotated[str, one_of(METHODS)] = "het"
-    time_limit_s: Positive = 2.0
+    time_limit_s: Annotated[float, Field(gt=0, description="a positive number of seconds")] = 2.0
     safety_weight: NonNegative = 3.0
     safety_scale: Annotated[str, one_of(SAFETY_SCALES)] = "absolute"
     robots: tuple[str, ...] = ()
     extra_targets: Annotated[
-        tuple[tuple[float, float], ...],
+        tuple[Annotated[tuple[float, float], Field(description="[x, y] in metres")], ...],
         Field(
             validation_alias=AliasChoices("targets", "extra_targets"),
             description="a list of [x, y] points in metres",
