@@ -65,11 +65,23 @@ def test_distance_field_is_exact_euclidean() -> None:
     ("body", "message"),
     [
         ("resolution: 0.1\n" + CLASS_TABLE, "image: missing; expected an image file name"),
-        ("image: IMAGE\n" + CLASS_TABLE, "resolution: missing; expected a positive number of metres per pixel"),
-        ("image: IMAGE\nresolution: -1\n" + CLASS_TABLE, "resolution: expected a positive number of metres per pixel, got -1"),
-        ("image: IMAGE\nresolution: abc\n" + CLASS_TABLE, "resolution: expected a positive number of metres per pixel, got 'abc'"),
+        (
+            "image: IMAGE\n" + CLASS_TABLE,
+            "resolution: missing; expected a positive number of metres per pixel",
+        ),
+        (
+            "image: IMAGE\nresolution: -1\n" + CLASS_TABLE,
+            "resolution: expected a positive number of metres per pixel, got -1",
+        ),
+        (
+            "image: IMAGE\nresolution: abc\n" + CLASS_TABLE,
+            "resolution: expected a positive number of metres per pixel, got 'abc'",
+        ),
         ("image: IMAGE\nresolution: 0.1\norigin: [0, 0, 1.0]\n" + CLASS_TABLE, "origin: expected yaw 0"),
-        ("image: IMAGE\nresolution: 0.1\n", "classes: missing; expected a non-empty list of {value, name, kind}"),
+        (
+            "image: IMAGE\nresolution: 0.1\n",
+            "classes: missing; expected a non-empty list of {value, name, kind}",
+        ),
         (
             "image: IMAGE\nresolution: 0.1\nclasses:\n  - {value: 0, name: obstacle, kind: wall}\n",
             "classes[0].kind: expected one of 'free', 'obstacle', 'task', 'terrain', got 'wall'",

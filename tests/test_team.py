@@ -27,10 +27,22 @@ def test_shipped_paper_teams_load() -> None:
     ("text", "message"),
     [
         ("safety_weight = 3.0\n", "at least one [[robots]]"),
-        ('[[robots]]\nname = "a"\nplatform = "boat"\nspeed = 1\n', "robots[0].platform: expected one of 'aerial', 'ground', got 'boat'"),
-        ('[[robots]]\nname = "a"\nplatform = "aerial"\n', "robots[0].speed: missing; expected a positive number of m/s"),
-        ('[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = -1\n', "robots[0].speed: expected a positive number of m/s, got -1"),
-        ('[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\nwings = 2\n', "robots[0].wings: unknown key; valid keys: capacity, collision, name"),
+        (
+            '[[robots]]\nname = "a"\nplatform = "boat"\nspeed = 1\n',
+            "robots[0].platform: expected one of 'aerial', 'ground', got 'boat'",
+        ),
+        (
+            '[[robots]]\nname = "a"\nplatform = "aerial"\n',
+            "robots[0].speed: missing; expected a positive number of m/s",
+        ),
+        (
+            '[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = -1\n',
+            "robots[0].speed: expected a positive number of m/s, got -1",
+        ),
+        (
+            '[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\nwings = 2\n',
+            "robots[0].wings: unknown key; valid keys: capacity, collision, name",
+        ),
         (
             '[[robots]]\nname = "a"\nplatform = "ground"\nspeed = 1\nterrain_rates = { rough = -0.1 }\n',
             "robots[0].terrain_rates.rough: expected a number >= 0, got -0.1",
@@ -40,7 +52,10 @@ def test_shipped_paper_teams_load() -> None:
             'platform = "ground"\nspeed = 1\n',
             "robot names must be unique",
         ),
-        ('[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\nstart = [1]\n', "robots[0].start: expected [x, y] in metres, got [1]"),
+        (
+            '[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\nstart = [1]\n',
+            "robots[0].start: expected [x, y] in metres, got [1]",
+        ),
         ("[[robots]\n", "not valid TOML"),
         (
             'safety_scale = "big"\n[[robots]]\nname = "a"\nplatform = "aerial"\nspeed = 1\n',
