@@ -94,7 +94,12 @@ def validate(
     mapping ("a table" in TOML, "a mapping" in YAML).
     """
     try:
-        return schema.validate_json(json.dumps(doc, default=str), strict=True)
+        text = json.dumps(doc, default=str)
+    except (TypeError, ValueError) as e:  # e.g. a YAML mapping keyed by lists or dates
+        problems.append(Problem(prefix, f"expected plain keys and values: {e}"))
+        return None
+    try:
+        return schema.validate_json(text, strict=True)
     except ValidationError as e:
         problems.extend(problems_of(e, schema, prefix=prefix, table=table))
         return None
