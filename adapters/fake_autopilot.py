@@ -13,6 +13,16 @@ Run it as ``choral sim drone --mavlink udpout:127.0.0.1:14540`` or
 ``python -m adapters.fake_autopilot --mavlink udpout:127.0.0.1:14540``. It prints
 ``READY sysid=N`` once it is sending heartbeats and exits 0 on SIGTERM or SIGINT.
 
+Two options stand for the rest of a real vehicle. ``--gps-fix-after S``: for S wall seconds
+after start the estimator has no global position, so, as PX4, it sends no GLOBAL_POSITION_INT
+and no HOME_POSITION and reports its GPS and pre-arm checks failing. ``--companion``: another
+component of the same system (191, an onboard computer) talks on the same link, as a
+companion computer or smart peripheral does, and keeps talking while the autopilot is
+silent. It is built to mislead a ground station that does not check component ids: its
+heartbeat claims a custom mode (AUTO.LAND) and armed, and it sends a position 300 m away, an
+almost flat battery, an in-air state, unhealthy sensors, a completed MISSION_CURRENT sized
+like the autopilot's mission, MISSION_ITEM_REACHED for every item, and a battery warning.
+
 Only light modules are imported at the top: the CLI imports this module to build its
 parser, so pymavlink and pymap3d are imported when the autopilot runs.
 """
@@ -31,6 +41,7 @@ from enum import Enum, StrEnum
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
+from .argtypes import non_negative as _non_negative
 from .argtypes import positive as _positive
 from .sim import split_fault
 
@@ -104,6 +115,14 @@ MSG_BATTERY_STATUS = 147
 MSG_AUTOPILOT_VERSION = 148
 MSG_HOME_POSITION = 242
 MSG_EXTENDED_SYS_STATE = 245
+
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAV_SENSOR_GPS = 32
+MAV_SYS_STATUS_PREARM_CHECK = 0x10000000
+COMPANION_EVERY_S = 0.25  # wall seconds between the companion's bursts
+COMPANION_OFFSET_M = 300.0  # where its misleading position is, east and north of home
 
 # Sensors reported present, enabled and healthy: gyro, accelerometer, magnetometer,
 # barometer, GPS, motor outputs, AHRS, battery, and the pre-arm check bit.
@@ -260,6 +279,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="missions with a point farther than M metres from home are denied (default 1000)",
     )
     parser.add_argument("--exit-after", type=_positive, metavar="S", help="exit after S wall seconds")
+    parser.add_argument(
+        "--gps-fix-after",
+        type=_non_negative,
+        default=0.0,
+        metavar="S",
+        help="no global position (no GLOBAL_POSITION_INT or HOME_POSITION) for S wall seconds after start",
+    )
+    parser.add_argument(
+        "--companion",
+        action="store_true",
+        help="a misleading companion computer (component 191 of this system) talks on the same link",
+    )
     parser.add_argument("--verbose", action="store_true", help="log messages it does not handle to stderr")
 
 
@@ -555,6 +586,19 @@ class Autopilot:
         self.next_send: dict[int, float] = {}
         self.silent = False
         self.contact0: float | None = None  # when the ground station was first heard
+        # Another component of this system on the same link, with its own sequence numbers.
+        self.companion: Any = (
+            type(conn.mav)(conn, srcSystem=args.sysid, srcComponent=MAV_COMP_ID_ONBOARD_COMPUTER)
+            if args.companion
+            else None
+        )
+        self.companion_next = 0.0
+        self.companion_reached = 0
+
+    def has_fix(self) -> bool:
+        """Whether the estimator has a global position yet (``--gps-fix-after``)."""
+        fix_after: float = self.args.gps_fix_after
+        return time.monotonic() - self.wall0 >= fix_after
 
     def t(self) -> float:
         return (time.monotonic() - self.wall0) * self.scale
@@ -577,6 +621,8 @@ class Autopilot:
     def send_stream(self, msg_id: int) -> None:
         if self.silent:
             return
+        if msg_id in (MSG_GLOBAL_POSITION_INT, MSG_HOME_POSITION) and not self.has_fix():
+            return  # PX4 publishes neither before its estimator has a global position
         v = self.vehicle
         if msg_id == MSG_HEARTBEAT:
             base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
@@ -589,10 +635,13 @@ class Autopilot:
             state = MAV_STATE_ACTIVE if v.armed else MAV_STATE_STANDBY
             self.mav.heartbeat_send(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, state)
         elif msg_id == MSG_SYS_STATUS:
+            health = HEALTHY_SENSORS
+            if not self.has_fix():
+                health &= ~(MAV_SENSOR_GPS | MAV_SYS_STATUS_PREARM_CHECK)
             self.mav.sys_status_send(
                 HEALTHY_SENSORS,
                 HEALTHY_SENSORS,
-                HEALTHY_SENSORS,
+                health,
                 200,
                 int(self._voltage() * 1000),
                 1000 if v.armed else 100,
@@ -669,6 +718,37 @@ class Autopilot:
                 0,
                 1000 + self.args.sysid,
             )
+
+    def send_companion(self) -> None:
+        """The companion's burst: everything a careless ground station would take for the
+        autopilot's, and get wrong."""
+        c, v = self.companion, self.vehicle
+        if c is None or time.monotonic() < self.companion_next:
+            return
+        self.companion_next = time.monotonic() + COMPANION_EVERY_S
+        from .geo import to_geodetic
+
+        land = Px4Mode.AUTO_LAND.custom_mode
+        c.heartbeat_send(
+            MAV_TYPE_ONBOARD_CONTROLLER,
+            MAV_AUTOPILOT_INVALID,
+            MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_SAFETY_ARMED,
+            land,
+            MAV_STATE_ACTIVE,
+        )
+        p = to_geodetic(self.origin, COMPANION_OFFSET_M, COMPANION_OFFSET_M, 50.0)
+        c.global_position_int_send(
+            self._boot_ms(), round(p.lat * 1e7), round(p.lon * 1e7), round(p.alt * 1000), 50000, 800, 0, 0, 0
+        )
+        c.battery_status_send(0, 1, 1, 2500, [3300] * 4 + [65535] * 6, 2000, -1, -1, 3)
+        c.sys_status_send(HEALTHY_SENSORS, HEALTHY_SENSORS, 0, 900, 13200, 2000, 3, 0, 0, 0, 0, 0, 0)
+        c.extended_sys_state_send(0, MAV_LANDED_STATE_IN_AIR)
+        total = len(v.items)
+        c.mission_current_send(total, total, MISSION_STATE_COMPLETE, 0)
+        if total:
+            c.mission_item_reached_send(self.companion_reached % total)
+            self.companion_reached += 1
+        c.statustext_send(MAV_SEVERITY_CRITICAL, b"Battery critical: landing")
 
     def _voltage(self) -> float:
         return 14.0 + 2.8 * self.vehicle.battery
@@ -940,6 +1020,7 @@ class Autopilot:
             if now >= self.next_send.get(msg_id, 0.0):
                 self.send_stream(msg_id)
                 self.next_send[msg_id] = now + interval
+        self.send_companion()  # a device of its own: not silenced with the autopilot
 
 
 def run(args: argparse.Namespace) -> int:

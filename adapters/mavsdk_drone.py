@@ -7,11 +7,23 @@ into a raw MAVLink mission (take-off when on the ground, the route's points at a
 altitude and speed, hovers at targets, then hold or return to launch), flies it, and
 reports telemetry, per-target progress, the route's outcome and link changes.
 
-Progress comes from the vehicle's own MISSION_ITEM_REACHED and MISSION_CURRENT messages,
-read in the order they arrive, and is mapped back to the route's waypoints through the
-mission sequence numbers of the upload. A mission counts as aborted when the vehicle
-leaves mission mode on its own before finishing (PX4 holds on a failed item, lands on a
-critical battery).
+Everything the drone reports comes from its autopilot's own messages (its system id,
+component 1), read from MAVSDK's MavlinkDirect stream in the order they arrive: position
+and velocity (GLOBAL_POSITION_INT), armed state and flight mode (HEARTBEAT), battery
+(BATTERY_STATUS, else SYS_STATUS), health (SYS_STATUS sensors, pre-arm check and a known
+home, as MAVSDK's health_all_ok), in-air (EXTENDED_SYS_STATE) and the link (any message).
+MAVSDK's telemetry plugin is not used: it takes these messages from every component of the
+system, so a companion computer's or a smart battery's would move, drain or land the drone
+in its reports. Other vehicles on the same URL have other system ids and are never heard.
+
+Progress comes from the vehicle's MISSION_ITEM_REACHED and MISSION_CURRENT messages and is
+mapped back to the route's waypoints through the mission sequence numbers of the upload. A
+mission counts as aborted when the vehicle leaves mission mode on its own before finishing
+(PX4 holds on a failed item, lands on a critical battery).
+
+A ``connect()`` that fails (no vehicle with the system id within ``connect_timeout_s``:
+NO_SYSTEM; a vehicle but no position yet, as PX4 before its GPS fix: TIMEOUT) leaves the
+drone as it was before, so it can be called again until the vehicle is there.
 """
 
 from __future__ import annotations
@@ -57,11 +69,36 @@ _MISSION_STATE_ACTIVE = 3
 _MISSION_STATE_COMPLETE = 5
 _SEVERITY_WARNING = 4
 _PX4_AUTO, _PX4_AUTO_MISSION = 4, 4
+_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
+_MODE_FLAG_SAFETY_ARMED = 128
+_LANDED_ON_GROUND, _LANDED_IN_AIR, _LANDED_TAKEOFF, _LANDED_LANDING = 1, 2, 3, 4
+# SYS_STATUS sensor bits MAVSDK's health_all_ok looks at
+_SENSOR_GYRO, _SENSOR_ACCEL, _SENSOR_MAG, _SENSOR_GPS, _PREARM_CHECK = 1, 2, 4, 32, 0x10000000
+# PX4 custom modes (px4_custom_mode.h) by the names MAVSDK's FlightMode gives them
+_PX4_MAIN_MODES = {
+    1: "manual",
+    2: "altctl",
+    3: "posctl",
+    5: "acro",
+    6: "offboard",
+    7: "stabilized",
+    8: "rattitude",
+}
+_PX4_AUTO_MODES = {
+    1: "ready",
+    2: "takeoff",
+    3: "hold",
+    4: "mission",
+    5: "return_to_launch",
+    6: "land",
+    8: "follow_me",
+}
 
 _ACCEPTANCE_M = 0.5
 _TELEMETRY_PERIOD_S = 0.2  # wall seconds between Telemetry updates at most
 _MOVING_M_S = 0.2
-_HEALTH_SETTLE_S = 1.5  # wall seconds after connect before a vehicle reported not healthy is believed
+_HEALTH_SETTLE_S = 2.5  # wall seconds after connect before a vehicle reported not healthy is believed
+# (PX4 streams HOME_POSITION at 0.5 Hz: a health without home is not believed before it had time)
 _LOW_BATTERY = 0.15  # an abort with less charge than this is put down to the battery
 
 
@@ -209,24 +246,30 @@ class MavsdkDrone:
         self._tasks: list[asyncio.Task[None]] = []
         self._plugins: list[Any] = []
         self._connected = False
-        self._telemetry: Any = None
         self._mission: Any = None
         self._action: Any = None
+        self._position_known = asyncio.Event()
+        self._reset()
+
+    def _reset(self) -> None:
+        """Forget what an earlier connection (or attempt) heard from the vehicle."""
         self._link_up = True
-        self._last_heard = 0.0
+        self._last_heard = time.monotonic()
         self._last_report = -math.inf
         self._lat = math.nan
         self._lon = math.nan
-        self._battery = math.nan
+        self._batteries: dict[int, float] = {}  # BATTERY_STATUS id -> charge, 0..1
+        self._sys_battery = math.nan  # SYS_STATUS's, for a vehicle that sends no BATTERY_STATUS
         self._armed = False
         self._mode = ""
-        self._healthy: bool | None = None  # None until first heard
-        self._health_settles_at = 0.0
+        self._sensors_ok: bool | None = None  # None until the first SYS_STATUS
+        self._home_known = False
+        self._health_settles_at = self._last_heard + _HEALTH_SETTLE_S
         self._in_air = False
         self._speed = 0.0
         self._flight: _Flight | None = None
         self._last_text = ""
-        self._position_known = asyncio.Event()
+        self._position_known.clear()
 
     # -- Robot protocol --------------------------------------------------------------------------
 
@@ -243,7 +286,12 @@ class MavsdkDrone:
         return self._link_up
 
     async def connect(self) -> None:
-        """Find the vehicle on the hub's URL and start following its streams."""
+        """Find the vehicle on the hub's URL and start following its messages.
+
+        Raises :class:`CommandRejectedError` (NO_SYSTEM, or TIMEOUT for a vehicle that reports
+        no position) after ``connect_timeout_s``, having let go of the hub; call it again, on
+        the same drone, until the vehicle is there.
+        """
         if self._connected:
             return
         cfg = self._config
@@ -426,30 +474,14 @@ class MavsdkDrone:
         from mavsdk.asyncio.plugins.action import ActionAsync
         from mavsdk.asyncio.plugins.mavlink_direct import MavlinkDirectAsync
         from mavsdk.asyncio.plugins.mission_raw import MissionRawAsync
-        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-        self._telemetry = telemetry = TelemetryAsync(system)
+        self._reset()
         self._mission = MissionRawAsync(system)
         self._action = ActionAsync(system)
         direct = MavlinkDirectAsync(system)
-        self._plugins = [telemetry, self._mission, self._action, direct]
-        self._link_up = True
-        self._last_heard = time.monotonic()
-        self._health_settles_at = self._last_heard + _HEALTH_SETTLE_S
-        streams: list[tuple[str, AsyncIterator[Any], Callable[[Any], None]]] = [
-            ("position", telemetry.subscribe_position(), self._on_position),
-            ("battery", telemetry.subscribe_battery(), self._on_battery),
-            ("armed", telemetry.subscribe_armed(), self._on_armed),
-            ("mode", telemetry.subscribe_flight_mode(), self._on_flight_mode),
-            ("health", telemetry.subscribe_health_all_ok(), self._on_health),
-            ("in_air", telemetry.subscribe_in_air(), self._on_in_air),
-            ("velocity", telemetry.subscribe_velocity_ned(), self._on_velocity),
-            ("mavlink", direct.subscribe_message(""), self._on_mavlink),
-        ]
-        for label, stream, handler in streams:
-            self._tasks.append(
-                asyncio.create_task(self._follow_stream(stream, handler), name=f"{self.name}:{label}")
-            )
+        self._plugins = [self._mission, self._action, direct]
+        stream = self._follow_stream(direct.subscribe_message(""), self._on_mavlink)
+        self._tasks.append(asyncio.create_task(stream, name=f"{self.name}:mavlink"))
         self._tasks.append(asyncio.create_task(self._watch_link(), name=f"{self.name}:link"))
 
     async def _stop(self) -> None:
@@ -465,7 +497,7 @@ class MavsdkDrone:
         plugins, self._plugins = self._plugins, []
         for plugin in plugins:
             plugin.destroy()
-        self._telemetry = self._mission = self._action = None
+        self._mission = self._action = None
         self._flight = None
         self._position_known.clear()
 
@@ -482,7 +514,7 @@ class MavsdkDrone:
         period = min(0.1, timeout / 4)
         while True:
             await asyncio.sleep(period)
-            if self._link_up and time.monotonic() - self._last_heard > timeout:
+            if self._connected and self._link_up and time.monotonic() - self._last_heard > timeout:
                 self._link_up = False
                 log.warning("%s: link lost (nothing heard for %.1f s)", self.name, timeout)
                 self._emit(LinkChanged(self.name, self._clock.now(), LinkState.LOST))
@@ -497,21 +529,47 @@ class MavsdkDrone:
             log.warning("%s: link up again", self.name)
             self._emit(LinkChanged(self.name, self._clock.now(), LinkState.UP))
 
-    # telemetry
+    # the autopilot's messages, in the order it sent them
 
-    def _on_position(self, p: Any) -> None:
-        if not (math.isfinite(p.latitude_deg) and math.isfinite(p.longitude_deg)):
+    def _on_mavlink(self, msg: Any) -> None:
+        if msg.system_id != self._config.sysid or msg.component_id != AUTOPILOT_COMPONENT:
+            return  # another vehicle, or another component of this one (camera, companion, ...)
+        self._heard()
+        handler = self._handlers.get(msg.message_name)
+        if handler is None:
             return
-        self._lat, self._lon = p.latitude_deg, p.longitude_deg
+        try:
+            fields = json.loads(msg.fields_json)
+        except ValueError:
+            log.warning("%s: unreadable %s: %r", self.name, msg.message_name, msg.fields_json)
+            return
+        handler(self, fields)
+
+    def _on_global_position(self, f: Mapping[str, Any]) -> None:
+        lat, lon = float(f.get("lat", 0)) * 1e-7, float(f.get("lon", 0)) * 1e-7
+        if not (math.isfinite(lat) and math.isfinite(lon)):
+            return
+        self._lat, self._lon = lat, lon
+        self._speed = math.hypot(float(f.get("vx", 0)), float(f.get("vy", 0)), float(f.get("vz", 0))) / 100.0
         self._position_known.set()
         now = time.monotonic()
-        # MAVSDK's health combines SYS_STATUS and HOME_POSITION, which arrive apart: a first
-        # "not ok" is believed only once both have had time to arrive.
-        settled = self._healthy or (self._healthy is not None and now >= self._health_settles_at)
+        # Health combines SYS_STATUS and HOME_POSITION, which arrive apart: a first "not ok"
+        # is believed only once both have had time to arrive.
+        healthy = self._healthy
+        settled = healthy or (self._sensors_ok is not None and now >= self._health_settles_at)
         known = not math.isnan(self._battery) and self._mode != "" and settled
         if known and self._link_up and now - self._last_report >= _TELEMETRY_PERIOD_S:
             self._last_report = now
             self._emit(self._telemetry_update())
+
+    @property
+    def _battery(self) -> float:
+        """The lowest charge among the batteries the autopilot reports (SYS_STATUS's if none)."""
+        return min(self._batteries.values()) if self._batteries else self._sys_battery
+
+    @property
+    def _healthy(self) -> bool:
+        return bool(self._sensors_ok) and self._home_known
 
     def _telemetry_update(self) -> Telemetry:
         x, y, _ = to_planning(self._config.origin, self._lat, self._lon)
@@ -524,57 +582,81 @@ class MavsdkDrone:
             moving=self._speed > _MOVING_M_S,
             armed=self._armed,
             mode=self._mode,
-            healthy=bool(self._healthy),
+            healthy=self._healthy,
         )
 
-    def _on_battery(self, b: Any) -> None:
-        if math.isfinite(b.remaining_percent):
-            self._battery = min(1.0, max(0.0, b.remaining_percent / 100.0))
+    def _on_battery_status(self, f: Mapping[str, Any]) -> None:
+        remaining = int(f.get("battery_remaining", -1))
+        if remaining >= 0:
+            self._batteries[int(f.get("id", 0))] = min(1.0, remaining / 100.0)
 
-    def _on_armed(self, armed: bool) -> None:
-        self._armed = bool(armed)
+    def _on_sys_status(self, f: Mapping[str, Any]) -> None:
+        remaining = int(f.get("battery_remaining", -1))
+        if remaining >= 0:
+            self._sys_battery = min(1.0, remaining / 100.0)
+        present = int(f.get("onboard_control_sensors_present", 0))
+        health = int(f.get("onboard_control_sensors_health", 0))
 
-    def _on_flight_mode(self, mode: Any) -> None:
-        self._mode = str(getattr(mode, "name", mode)).lower()
+        def ok(bit: int) -> bool:  # a sensor the vehicle does not have cannot fail
+            return not present & bit or bool(health & bit)
 
-    def _on_health(self, ok: bool) -> None:
-        self._healthy = bool(ok)
+        self._sensors_ok = (
+            ok(_SENSOR_GYRO)
+            and bool(health & _SENSOR_ACCEL)  # PX4 up to 1.15 does not set it present
+            and ok(_SENSOR_MAG)
+            and bool(present & _SENSOR_GPS and health & _SENSOR_GPS)  # global (and so local) position
+            and bool(health & _PREARM_CHECK)
+        )
 
-    def _on_in_air(self, in_air: bool) -> None:
-        self._in_air = bool(in_air)
+    def _on_home_position(self, f: Mapping[str, Any]) -> None:
+        self._home_known = True
 
-    def _on_velocity(self, v: Any) -> None:
-        self._speed = math.hypot(v.north_m_s, v.east_m_s, v.down_m_s)
+    def _on_extended_sys_state(self, f: Mapping[str, Any]) -> None:
+        landed = int(f.get("landed_state", 0))
+        if landed in (_LANDED_IN_AIR, _LANDED_TAKEOFF, _LANDED_LANDING):
+            self._in_air = True
+        elif landed == _LANDED_ON_GROUND:
+            self._in_air = False
 
-    # mission progress, in the order the vehicle sent it
+    def _on_heartbeat_message(self, f: Mapping[str, Any]) -> None:
+        base, custom = int(f.get("base_mode", 0)), int(f.get("custom_mode", 0))
+        self._armed = bool(base & _MODE_FLAG_SAFETY_ARMED)
+        if base & _MODE_FLAG_CUSTOM_MODE_ENABLED:
+            self._mode = _px4_mode_name(custom)
+        flight = self._flight
+        if flight is not None and not flight.done:
+            self._on_heartbeat(flight, custom)
 
-    def _on_mavlink(self, msg: Any) -> None:
-        if msg.system_id != self._config.sysid or msg.component_id != AUTOPILOT_COMPONENT:
-            return
-        self._heard()
-        kind = msg.message_name
-        if kind not in ("HEARTBEAT", "MISSION_CURRENT", "MISSION_ITEM_REACHED", "STATUSTEXT"):
-            return
-        try:
-            fields = json.loads(msg.fields_json)
-        except ValueError:
-            log.warning("%s: unreadable %s: %r", self.name, kind, msg.fields_json)
-            return
-        if kind == "STATUSTEXT":
-            if int(fields.get("severity", 7)) <= _SEVERITY_WARNING:
-                self._last_text = str(fields.get("text", "")).rstrip("\x00")
-            return
+    def _on_statustext(self, f: Mapping[str, Any]) -> None:
+        if int(f.get("severity", 7)) <= _SEVERITY_WARNING:
+            self._last_text = str(f.get("text", "")).rstrip("\x00")
+
+    # mission progress
+
+    def _on_mission_item_reached(self, f: Mapping[str, Any]) -> None:
         flight = self._flight
         if flight is None or flight.done:
             return
-        if kind == "HEARTBEAT":
-            self._on_heartbeat(flight, int(fields.get("custom_mode", 0)))
-        elif kind == "MISSION_ITEM_REACHED":
-            seq = int(fields.get("seq", -1))
-            if seq in flight.seqs:
-                self._pass(flight, flight.seqs.index(seq) + 1)
-        else:
-            self._on_mission_current(flight, fields)
+        seq = int(f.get("seq", -1))
+        if seq in flight.seqs:
+            self._pass(flight, flight.seqs.index(seq) + 1)
+
+    def _on_mission_current_message(self, f: Mapping[str, Any]) -> None:
+        flight = self._flight
+        if flight is not None and not flight.done:
+            self._on_mission_current(flight, f)
+
+    _handlers: Mapping[str, Callable[[MavsdkDrone, Mapping[str, Any]], None]] = {
+        "GLOBAL_POSITION_INT": _on_global_position,
+        "HEARTBEAT": _on_heartbeat_message,
+        "SYS_STATUS": _on_sys_status,
+        "BATTERY_STATUS": _on_battery_status,
+        "HOME_POSITION": _on_home_position,
+        "EXTENDED_SYS_STATE": _on_extended_sys_state,
+        "STATUSTEXT": _on_statustext,
+        "MISSION_ITEM_REACHED": _on_mission_item_reached,
+        "MISSION_CURRENT": _on_mission_current_message,
+    }
 
     def _on_heartbeat(self, flight: _Flight, custom_mode: int) -> None:
         main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
@@ -618,6 +700,14 @@ class MavsdkDrone:
         reason = self._last_text or f"the vehicle left mission mode ({self._mode or 'unknown'})"
         log.warning("%s: route %s failed: %s", self.name, flight.route.id, reason)
         self._emit(RouteFailed(self.name, flight.route.id, self._clock.now(), reason, code))
+
+
+def _px4_mode_name(custom_mode: int) -> str:
+    """A PX4 custom mode by the name MAVSDK's FlightMode gives it (``unknown`` if it has none)."""
+    main, sub = (custom_mode >> 16) & 0xFF, (custom_mode >> 24) & 0xFF
+    if main == _PX4_AUTO:
+        return _PX4_AUTO_MODES.get(sub, "unknown")
+    return _PX4_MAIN_MODES.get(main, "unknown")
 
 
 def _origin_of(error: Any) -> str:
