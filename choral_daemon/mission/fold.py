@@ -15,7 +15,7 @@ from adapters.types import Route, Waypoint
 
 from . import events as ev
 from .commands import Command, Follow, Hold, Pause, Resume, ReturnHome
-from .events import Fact, Notice
+from .events import Fact, Notice, Point
 from .phases import MissionPhase, check_transition
 from .state import (
     Link,
@@ -82,6 +82,27 @@ def plannable(state: MissionState) -> tuple[list[str], list[int]]:
     robots = [n for n, r in state.robots.items() if r.available]
     reserved = state.reserved()
     return robots, [t for t in state.open_targets() if t not in reserved]
+
+
+@dataclass(frozen=True, slots=True)
+class PlanInputs:
+    """What the next plan starts from: each usable robot's last reported position, the targets
+    to visit, and each robot's current order of them (to warm-start the solver)."""
+
+    starts: dict[str, Point]
+    visit: tuple[int, ...]
+    warm: dict[str, list[int]]
+
+
+def plan_inputs(state: MissionState) -> PlanInputs:
+    names, visit = plannable(state)
+    starts = {n: p for n in names if (p := state.robots[n].position) is not None}
+    warm = {}
+    for n in names:
+        route = state.robots[n].route
+        if route is not None:
+            warm[n] = [t for t in route.targets if t in visit]
+    return PlanInputs(starts, tuple(visit), warm)
 
 
 def refusal(state: MissionState, fact: Fact) -> str | None:

@@ -20,7 +20,7 @@ from planners.roadmap import segments_clear
 from planners.team import RobotSpec, Team
 
 from . import events as ev
-from .fold import plannable
+from .fold import plan_inputs
 from .spec import MissionSpec
 from .state import MissionState
 from .world import World
@@ -67,24 +67,20 @@ def plan_request(
 ) -> PlanRequest | None:
     """The request for the next plan; None when there is nothing for a solver to do (no
     target to visit, or no robot to visit it): :func:`trivial_plan` answers then."""
-    names, visit = plannable(state)
-    if not names or not visit:
+    inputs = plan_inputs(state)
+    if not inputs.starts or not inputs.visit:
         return None
-    robots = [state.robots[n] for n in names]
-    starts = tuple(r.position for r in robots if r.position is not None)
-    assert len(starts) == len(robots), "available robots have reported"
-    warm = {r.name: [t for t in r.route.targets if t in visit] for r in robots if r.route is not None}
     team = Team(
-        robots=tuple(replace(specs[n], start=s) for n, s in zip(names, starts, strict=True)),
+        robots=tuple(replace(specs[n], start=s) for n, s in inputs.starts.items()),
         safety_weight=spec.safety_weight,
         safety_scale=spec.safety_scale,
     )
     return PlanRequest(
         world=world,
         team=team,
-        starts=starts,
-        visit=tuple(visit),
-        warm_start=warm if any(warm.values()) else None,
+        starts=tuple(inputs.starts.values()),
+        visit=inputs.visit,
+        warm_start=inputs.warm if any(inputs.warm.values()) else None,
         method=Method(spec.method),
         safety_distance=spec.safety_distance,
         time_limit_s=time_limit_s,
@@ -96,16 +92,10 @@ def plan_request(
 
 def trivial_plan(state: MissionState, *, now: float) -> ev.Planned:
     """The plan when no solver is needed: nothing to visit, or nobody to visit it."""
-    names, visit = plannable(state)
-    unserved = {t: "no robot is available" for t in visit} if not names else {}
+    inputs = plan_inputs(state)
+    unserved = {t: "no robot is available" for t in inputs.visit} if not inputs.starts else {}
     return ev.Planned(
-        now,
-        state.plan_seq + 1,
-        now,
-        tuple(t.kind for t in state.triggers),
-        {n: p for n in names if (p := state.robots[n].position) is not None},
-        {},
-        unserved,
+        now, state.plan_seq + 1, now, tuple(t.kind for t in state.triggers), inputs.starts, {}, unserved
     )
 
 
