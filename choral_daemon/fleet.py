@@ -59,6 +59,7 @@ class Fleet(Service):
         self.reconnect_s = reconnect_s
         self.last: dict[str, Telemetry] = {}
         self.connected: set[str] = set()
+        self.unreachable: dict[str, str] = {}  # robot -> why it cannot be reached now
         self.gave_up: set[str] = set()
         self._sinks: list[Callable[[RobotUpdate], None]] = []
 
@@ -100,11 +101,13 @@ class Fleet(Service):
             except Exception as e:
                 if not reported:  # say so once per outage, not on every attempt
                     reported = True
+                    why = self.unreachable[name] = f"cannot be reached: {e}"
                     log.warning("robot_unreachable", robot=name, error=str(e), retry_s=self.reconnect_s)
-                    self._deliver(LinkChanged(name, 0.0, LinkState.LOST, f"cannot be reached: {e}"))
+                    self._deliver(LinkChanged(name, 0.0, LinkState.LOST, why))
                 await asyncio.sleep(self.reconnect_s)
                 continue
             self.connected.add(name)
+            self.unreachable.pop(name, None)
             if reported:
                 log.info("robot_reached", robot=name)
             return

@@ -325,6 +325,9 @@ class MissionRunner(Service):
                 self.step(ev.Restarted(self.now()))
             else:
                 self.step(ev.Started(self.now(), tuple(self._specs)))
+            for name, why in list(self.fleet.unreachable.items()):  # known before the mission was
+                if name in self._specs:
+                    self.step(ev.RobotLost(self.now(), name, why))
             if self.ended():
                 return
             self.spawn(self._watch(), "watch")
