@@ -16,7 +16,7 @@ daemon's ``events``) each trial checks:
   the daemon last started (``robots planned from elsewhere`` counts the exceptions);
 
 and measures the restart-to-resume time: wall seconds from starting the second daemon to
-its first plan (the one triggered by ``resumed``).
+its first plan (for a mission acknowledged before the kill that was not over yet).
 
     python -m benchmarks.restart_trials [--trials 20] [--seed 1] [--time-scale 10]
 """
@@ -80,10 +80,10 @@ class Trial:
         )
 
 
-def request(path: Path, timeout_s: float = 10.0, **req: Any) -> dict[str, Any]:
+def request(sock_path: Path, timeout_s: float = 10.0, **req: Any) -> dict[str, Any]:
     with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
         s.settimeout(timeout_s)
-        s.connect(str(path))
+        s.connect(str(sock_path))
         s.sendall((json.dumps(req) + "\n").encode())
         data = b""
         while not data.endswith(b"\n"):
@@ -262,12 +262,16 @@ async def run_trial(seed: int, *, scale: float, expected_s: float, base: Path) -
         await asyncio.to_thread(wait_socket, sock, 60.0)
         if not trial.submitted_before_kill:
             assert request(sock, cmd="submit", path=str(mission))["ok"]
-        report: dict[str, Any] = {}
+        report: dict[str, Any] = request(sock, cmd="status")["report"]
+        plans_before = len(report["replans"])  # the second daemon plans a second or more after it starts
         end = time.monotonic() + 240.0
         while time.monotonic() < end:
             report = request(sock, cmd="status")["report"]
-            resumed = any("resumed" in r["trigger"] for r in report["replans"])
-            if trial.resume_s is None and resumed:
+            if (
+                trial.submitted_before_kill
+                and trial.resume_s is None
+                and len(report["replans"]) > plans_before
+            ):
                 trial.resume_s = time.monotonic() - t_restart
             if report["outcome"] != "running":
                 break
@@ -330,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--time-scale", type=float, default=10.0)
     parser.add_argument(
-        "--expected-s", type=float, default=14.0, help="wall seconds of a whole mission, the kill window"
+        "--expected-s", type=float, default=12.0, help="wall seconds of a whole mission, the kill window"
     )
     args = parser.parse_args(argv)
     print(machine_line())

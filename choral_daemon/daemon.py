@@ -87,10 +87,12 @@ class Daemon(Service):
         await self.planner.start()
         await self.fleet.start()
         latest = self.journal.latest_mission()
-        if latest is not None and not MissionPhase(latest.phase).terminal:
-            # A mission that was acknowledged, even one that had not started, goes on.
+        if latest is not None:
+            # A mission that was acknowledged, even one that had not started, goes on; one
+            # that has ended is there for status and events.
             spec = mission_from_dict(latest.spec, f"journal mission {latest.id}")
-            log.info("mission_resuming", mission=spec.name, phase=latest.phase, at_s=latest.at_s)
+            if not MissionPhase(latest.phase).terminal:
+                log.info("mission_resuming", mission=spec.name, phase=latest.phase, at_s=latest.at_s)
             await self._start_mission(latest.id, spec, offset=latest.at_s)
 
     async def on_stop(self) -> None:

@@ -10,10 +10,14 @@ import signal
 import sys
 from concurrent.futures import ProcessPoolExecutor
 
+import structlog
+
 from planners.planning import Plan
 
 from .mission.planning import PlanRequest, compute_plan
 from .service import Service
+
+log = structlog.get_logger("choral.planner")
 
 #: linux/prctl.h: the signal the kernel sends this process when its parent thread exits.
 PR_SET_PDEATHSIG = 1
@@ -50,6 +54,11 @@ def _warm_up() -> None:
     import planners.routing  # noqa: F401
 
 
+def _report_warm_up(future: asyncio.Future[None]) -> None:
+    if not future.cancelled() and future.exception() is not None:
+        log.error("planning_worker_warm_up_failed", error=repr(future.exception()))
+
+
 class PlanWorker(Service):
     """A one-process pool that computes plans; started and stopped with the daemon."""
 
@@ -58,6 +67,7 @@ class PlanWorker(Service):
     def __init__(self) -> None:
         super().__init__()
         self._pool: ProcessPoolExecutor | None = None
+        self._warming: asyncio.Future[None] | None = None
 
     async def on_start(self) -> None:
         self._pool = ProcessPoolExecutor(
@@ -67,9 +77,14 @@ class PlanWorker(Service):
             initargs=(os.getpid(),),
         )
         # The first submit spawns the worker, from this (the event loop's) thread: see _init_worker.
-        await asyncio.get_running_loop().run_in_executor(self._pool, _warm_up)
+        # The daemon does not wait for the imports: the first plan queues behind them.
+        self._warming = asyncio.get_running_loop().run_in_executor(self._pool, _warm_up)
+        self._warming.add_done_callback(_report_warm_up)
 
     async def on_stop(self) -> None:
+        warming, self._warming = self._warming, None
+        if warming is not None and not warming.done():
+            warming.cancel()
         pool, self._pool = self._pool, None
         if pool is not None:
             await asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True)

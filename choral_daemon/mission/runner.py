@@ -320,8 +320,10 @@ class MissionRunner(Service):
 
     async def _main(self) -> None:
         try:
+            if self.resumed and self.ended():  # over before the restart: nothing to do
+                self.finished.set()
+                return
             if self.resumed:
-                log.info("mission_resuming", mission=self.spec.name, phase=self.state.phase.value)
                 self.step(ev.Restarted(self.now()))
             else:
                 self.step(ev.Started(self.now(), tuple(self._specs)))
