@@ -251,7 +251,8 @@ class MissionRunner(Service):
             if robot is None or robot.link is Link.LOST:
                 continue
             if robot.position != (t.x, t.y) or robot.battery != t.battery or not robot.fresh:
-                self.step(ev.Reported(self.now(), name, t.x, t.y, t.battery, t.moving))
+                heard = self._heard.get(name, self.now())  # when it said so, not now
+                self.step(ev.Reported(heard, name, t.x, t.y, t.battery, t.moving))
 
     # -- commands to robots ----------------------------------------------------------------
 
