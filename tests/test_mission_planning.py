@@ -32,22 +32,29 @@ WALLED = [
 
 def test_a_robot_that_moved_goes_straight_on_when_the_way_is_clear() -> None:
     grid = grid_from_rows(WALLED)
-    route = Route("1.2.ugv1", (Waypoint(2.5, 2.5), Waypoint(3.5, 4.5), Waypoint(8.5, 4.5, target=3)))
-    # Planned at (2.5, 2.5); meanwhile it drove to (2.5, 3.5): (3.5, 4.5) is in plain sight.
+    route = Route(
+        "1.2.ugv1",
+        (Waypoint(2.5, 2.5), Waypoint(3.5, 4.5), Waypoint(8.5, 4.5, target=3), Waypoint(9.5, 2.5, target=4)),
+    )
+    # Planned at (2.5, 2.5); meanwhile it drove to (2.5, 3.5): (3.5, 4.5) is in plain sight,
+    # the first target behind the wall's end is not.
     sent = route_from_here(route, (2.5, 3.5), grid, 0.3)
     assert sent.waypoints == route.waypoints[1:]
+    # Further on, at (5.5, 4.5) past the wall's end, it heads for the first target directly,
+    # but never past it.
+    assert route_from_here(route, (5.5, 4.5), grid, 0.3).waypoints == route.waypoints[2:]
     # Still where it was planned from: the plan's own first leg.
     assert route_from_here(route, (2.5, 2.5), grid, 0.3).waypoints == route.waypoints[1:]
 
 
 def test_a_robot_that_moved_behind_a_wall_first_goes_back_to_where_it_was_planned_from() -> None:
     grid = grid_from_rows(WALLED)
-    route = Route("1.2.ugv1", (Waypoint(4.2, 1.5), Waypoint(4.2, 4.5), Waypoint(8.5, 4.5, target=3)))
-    # It slipped past the wall's end to the east side: the straight way back north-west crosses it.
+    route = Route("1.2.ugv1", (Waypoint(4.2, 1.5), Waypoint(3.0, 2.5), Waypoint(2.0, 3.5, target=3)))
+    # It slipped past the wall's end to the east side: every straight way on crosses the wall.
     here = (6.5, 1.5)
     sent = route_from_here(route, here, grid, 0.3)
-    assert sent.waypoints == route.waypoints, "the unchecked shortcut through the wall is not taken"
-    # A route without a start to skip, or a robot with no position, is sent as planned.
+    assert sent.waypoints == route.waypoints, "no unchecked shortcut through the wall"
+    # A robot with no known position is sent the route as planned.
     assert route_from_here(route, None, grid, 0.3) == route
 
 

@@ -143,25 +143,35 @@ def route_from_here(
 ) -> Route:
     """The route to send a robot now at ``here``.
 
-    A plan's path starts where the robot was planned from. If it has moved since (it kept
-    driving its old route while the plan was made) and the straight way from where it is now
-    to the path's second point keeps the safety distance, it goes there directly; otherwise
-    it first goes back to where it was planned from.
+    A plan's path starts where the robot was planned from. If the robot has moved since (it
+    kept driving its old route while the plan was made), it joins the path at the furthest
+    point up to the first target that it can reach in a straight line keeping the safety
+    distance; if it can reach none, it first goes back to where it was planned from.
     """
-    if len(route.waypoints) < 2 or here is None:
+    points = route.waypoints
+    if len(points) < 2 or here is None:
         return route
-    first, second = route.waypoints[0], route.waypoints[1]
-    if first.target is not None:
+    first_target = next((i for i, w in enumerate(points) if w.target is not None), len(points) - 1)
+    if first_target == 0:
         return route
-    if math.dist(here, (first.x, first.y)) < 1e-3 or _clear(
-        grid, here, (second.x, second.y), safety_distance
-    ):
-        return replace(route, waypoints=route.waypoints[1:])
-    return route
+    if math.dist(here, (points[0].x, points[0].y)) < 1e-3:
+        return replace(route, waypoints=points[1:])
+    ahead = points[1 : first_target + 1]
+    clear = _clear(grid, here, [(w.x, w.y) for w in ahead], safety_distance)
+    reachable = [i for i, ok in enumerate(clear, start=1) if ok]
+    if not reachable:
+        return route
+    return replace(route, waypoints=points[max(reachable) :])
 
 
-def _clear(grid: SemanticGrid, a: tuple[float, float], b: tuple[float, float], safety: float) -> bool:
+def _clear(
+    grid: SemanticGrid, a: tuple[float, float], bs: Sequence[tuple[float, float]], safety: float
+) -> list[bool]:
+    """Whether the straight way from ``a`` to each of ``bs`` stays on the map and keeps ``safety``."""
     if safety <= 0:
         safety = grid.resolution * 0.5
-    inside = bool(grid.cells_of(a)[2]) and bool(grid.cells_of(b)[2])
-    return inside and bool(segments_clear(grid, np.array([a]), np.array([b]), safety)[0])
+    ends = np.asarray(bs, dtype=float).reshape(-1, 2)
+    starts = np.repeat(np.asarray([a], dtype=float), len(ends), axis=0)
+    inside = grid.cells_of(ends)[2] & bool(grid.cells_of(a)[2])
+    ok = segments_clear(grid, starts, ends, safety)
+    return [bool(v) for v in inside & ok]
