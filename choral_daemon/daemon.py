@@ -161,7 +161,7 @@ class Daemon(Service):
                 "outcome": None,
                 "targets": [],
                 "robots": [
-                    {"name": n, "platform": m.spec.platform.value, "final_state": "idle"}
+                    {"name": n, "platform": m.spec.platform.value, "final_state": self._robot_state(n)}
                     for n, m in self.fleet.members.items()
                 ],
                 "replans": [],
@@ -169,6 +169,11 @@ class Daemon(Service):
                 "survey": None,
             }
         return self.mission.report()
+
+    def _robot_state(self, name: str) -> str:
+        if name in self.fleet.unreachable:
+            return self.fleet.unreachable[name]
+        return "idle" if name in self.fleet.connected else "connecting"
 
     def events(self, after: int = 0) -> list[EventRecord]:
         if self.mission is None:

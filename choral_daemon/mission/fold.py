@@ -659,5 +659,8 @@ def _settle(c: _Change) -> None:
     s = c.s
     pending = any(t.kind == "task" and t.status is T.PENDING for t in s.targets.values())
     if s.mapped and not s.triggers and not pending and not any(r.targets for r in routes):
+        for name, r in s.robots.items():  # what is left of a route only leads past its last target
+            if r.route is not None:
+                c.robot(name, route=None)
         unserved = sorted(t.id for t in s.targets.values() if t.open)
         c.enter(P.DONE, unserved=unserved)
