@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-import re
+import io
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -13,6 +13,7 @@ import yaml
 from pydantic import AfterValidator, Field, TypeAdapter
 
 from .errors import MapError
+from .files import MAX_IMAGE_FILE, FileProblem, read_bytes, read_text
 from .grid import CellKind, GridClass, SemanticGrid, make_grid
 from .schema import FILE_CONFIG, Problem, report, validate
 
@@ -25,65 +26,66 @@ PAPER_CLASSES: tuple[GridClass, ...] = (
     GridClass(200, "task", CellKind.TASK),
 )
 
-_PNM_TOKEN = re.compile(rb"(#[^\n]*\n)|(\S+)")
+#: Largest map image, in pixels (a 10 km x 10 km map at 1 m; Pillow's own limit is larger).
+MAX_MAP_PIXELS = 100_000_000
+
+
+def _decode_image(path: Path, data: bytes, *, pgm: bool) -> npt.NDArray[np.uint8]:
+    """An 8-bit single-channel image from its file's bytes, top row first."""
+    from PIL import Image, UnidentifiedImageError
+
+    if pgm and data[:2] not in (b"P2", b"P5"):
+        raise MapError(f"{path}: not a PGM image (expected magic P2 or P5, got {data[:2]!r})")
+    width = height = 0
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            width, height = im.size
+            if width * height > MAX_MAP_PIXELS:
+                raise MapError(
+                    f"{path}: {width}x{height} pixels, more than the {MAX_MAP_PIXELS:,} a map may have"
+                )
+            if im.mode not in ("L", "P"):
+                raise MapError(f"{path}: expected an 8-bit single-channel image, got mode {im.mode}")
+            image = np.asarray(im, dtype=np.uint8).copy()
+    except MapError:
+        raise
+    except (UnidentifiedImageError, Image.DecompressionBombError) as e:
+        raise MapError(f"{path}: cannot read the image: {e}") from e
+    except (OSError, ValueError, SyntaxError, EOFError) as e:  # Pillow's truncated or malformed data
+        if "truncated" in str(e) or "not enough image data" in str(e):
+            raise MapError(
+                f"{path}: expected {width * height} pixels ({width}x{height}), the file has fewer"
+            ) from e
+        raise MapError(f"{path}: cannot read the image: {e}") from e
+    if image.shape != (height, width):
+        raise MapError(f"{path}: expected {width}x{height} pixels, got an array of shape {image.shape}")
+    return image
+
+
+def _image_bytes(path: Path) -> bytes:
+    try:
+        return read_bytes(path, limit=MAX_IMAGE_FILE)
+    except FileProblem as e:
+        if not path.exists():
+            raise MapError(f"{path}: image file not found") from None
+        raise MapError(str(e)) from None
 
 
 def read_pgm(path: Path) -> npt.NDArray[np.uint8]:
-    """Read an 8-bit ASCII (P2) or binary (P5) PGM image, top row first."""
+    """Read an 8-bit ASCII (P2) or binary (P5) PGM image, top row first (through Pillow; a
+    ``maxval`` under 255 is scaled to 0..255, as PGM defines it)."""
     try:
-        data = path.read_bytes()
-    except OSError as e:
-        raise MapError(f"{path}: cannot read the image: {e.strerror or e}") from e
-    magic = data[:2]
-    if magic not in (b"P2", b"P5"):
-        raise MapError(f"{path}: not a PGM image (expected magic P2 or P5, got {magic!r})")
-    header: list[int] = []
-    pos = 2
-    while len(header) < 3:
-        m = _PNM_TOKEN.search(data, pos)
-        if m is None:
-            raise MapError(f"{path}: truncated PGM header")
-        pos = m.end()
-        if m.group(2) is not None:
-            try:
-                header.append(int(m.group(2)))
-            except ValueError:
-                raise MapError(f"{path}: bad PGM header field {m.group(2)!r}") from None
-    width, height, maxval = header
-    if width <= 0 or height <= 0 or not 0 < maxval < 256:
-        raise MapError(f"{path}: expected an 8-bit PGM, got {width}x{height} with maxval {maxval}")
-    n = width * height
-    if magic == b"P5":
-        if len(data) < pos + 1 + n:
-            raise MapError(f"{path}: expected {n} pixels, the file is shorter")
-        return np.frombuffer(data, dtype=np.uint8, count=n, offset=pos + 1).reshape(height, width).copy()
-    body = re.sub(rb"#[^\n]*", b"", data[pos:])
-    try:
-        values = np.array(body.split(), dtype=np.int64)
-    except ValueError:
-        raise MapError(f"{path}: non-numeric pixel value in the PGM body") from None
-    if values.size != n:
-        raise MapError(f"{path}: expected {n} pixels ({width}x{height}), found {values.size}")
-    if values.min() < 0 or values.max() > maxval:
-        raise MapError(f"{path}: pixel values must lie in 0..{maxval}")
-    return values.astype(np.uint8).reshape(height, width)
+        data = read_bytes(path, limit=MAX_IMAGE_FILE)
+    except FileProblem as e:
+        raise MapError(str(e)) from None
+    return _decode_image(path, data, pgm=True)
 
 
 def read_image(path: Path) -> npt.NDArray[np.uint8]:
     """Read an 8-bit single-channel image (PGM, PNG, ...), top row first."""
     if path.suffix.lower() == ".pgm":
         return read_pgm(path)
-    from PIL import Image, UnidentifiedImageError
-
-    try:
-        with Image.open(path) as im:
-            if im.mode not in ("L", "P"):
-                raise MapError(f"{path}: expected an 8-bit single-channel image, got mode {im.mode}")
-            return np.asarray(im, dtype=np.uint8).copy()
-    except FileNotFoundError:
-        raise MapError(f"{path}: image file not found") from None
-    except (UnidentifiedImageError, OSError) as e:
-        raise MapError(f"{path}: cannot read the image: {e}") from e
+    return _decode_image(path, _image_bytes(path), pgm=False)
 
 
 def labels_from_values(
@@ -210,15 +212,30 @@ def parse_classes(raw: Any, source: str) -> tuple[GridClass, ...]:
     return classes
 
 
+class _PlainLoader(yaml.SafeLoader):
+    """PyYAML's safe loader without anchors and aliases: a map file has no use for them, and a
+    few nested aliases expand to billions of values."""
+
+    def compose_node(self, parent: Any, index: Any) -> Any:
+        if self.check_event(yaml.AliasEvent):
+            event = self.peek_event()
+            raise yaml.composer.ComposerError(
+                None, None, "aliases (*name) are not allowed in a map file", event.start_mark
+            )
+        return super().compose_node(parent, index)
+
+
 def load_yaml_map(path: Path) -> SemanticGrid:
     """A ROS map_server-style YAML whose image holds class values, with a class table."""
     source = str(path)
     try:
-        doc = yaml.safe_load(path.read_text())
-    except OSError as e:
-        raise MapError(f"{source}: cannot read the map file: {e.strerror or e}") from e
+        doc = yaml.load(read_text(path), Loader=_PlainLoader)
+    except FileProblem as e:
+        raise MapError(str(e).replace(": cannot read:", ": cannot read the map file:")) from None
     except yaml.YAMLError as e:
         raise MapError(f"{source}: not valid YAML: {e}") from e
+    except RecursionError:
+        raise MapError(f"{source}: nested too deeply") from None
     problems: list[Problem] = []
     spec = validate(MAP_SCHEMA, doc, problems, table="a mapping")
     if spec is not None:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import numpy.typing as npt
+from scipy.spatial.transform import Rotation
 
 from .errors import FrameError
 
@@ -91,14 +92,9 @@ def quaternion_matrix(quaternion_xyzw: Sequence[float]) -> FloatArray:
     n = float(np.linalg.norm(q))
     if abs(n - 1.0) > 1e-3:
         raise FrameError(f"quaternion must have unit norm, got norm {n:.6g}")
-    x, y, z, w = q / n
-    return np.array(
-        [
-            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
-        ]
-    )
+    # scalar_first=False: SciPy's default order is ROS's, (x, y, z, w)
+    matrix: FloatArray = Rotation.from_quat(q / n).as_matrix()
+    return matrix
 
 
 def pose_matrix(position: Sequence[float], quaternion_xyzw: Sequence[float]) -> FloatArray:
