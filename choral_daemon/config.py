@@ -15,12 +15,13 @@ from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
-from pydantic import AfterValidator, Field, TypeAdapter
+from pydantic import AfterValidator, BeforeValidator, Field, TypeAdapter
 
 from adapters.mavsdk_config import MavsdkDroneConfig, Origin
 from adapters.sim import Fault
 from adapters.sim import parse_fault as sim_fault
 from adapters.zenoh_config import ZenohGroundConfig
+from planners.files import FileProblem, read_text
 from planners.schema import FILE_CONFIG, Problem, report, shown, validate
 from planners.team import RobotSpec
 
@@ -76,16 +77,26 @@ def _fault_text(text: str) -> str:
     return text
 
 
+def _usable_path(value: Any) -> Any:
+    if isinstance(value, str) and (value == "" or "\0" in value):
+        raise ValueError("expected a non-empty path without NUL characters")
+    return value
+
+
+#: A path in a daemon config: a non-empty string with no NUL in it.
+FilePath = Annotated[Path, BeforeValidator(_usable_path)]
+
+
 @dataclass(frozen=True, slots=True)
 class DaemonSection:
     """The ``[daemon]`` table; ``origin`` is the drones' planning-frame origin when they give none."""
 
     __pydantic_config__ = FILE_CONFIG
 
-    socket: Path = Path("/run/choral/choral.sock")
-    state_dir: Path = Path("/var/lib/choral")
-    group: Annotated[str, Field(min_length=1, description="a group name")] | None = None
-    time_scale: Annotated[float, Field(gt=0)] = 1.0
+    socket: FilePath = Path("/run/choral/choral.sock")
+    state_dir: FilePath = Path("/var/lib/choral")
+    group: Annotated[str, Field(min_length=1, max_length=256, description="a group name")] | None = None
+    time_scale: Annotated[float, Field(gt=0, le=1000)] = 1.0
     origin: Origin | None = None
 
 
@@ -121,12 +132,15 @@ _ORIGIN_SCHEMA = TypeAdapter(Origin)
 
 
 def _read_toml(path: Path) -> dict[str, Any]:
+    """A regular UTF-8 file of at most 1 MiB, parsed as TOML (a FIFO or a device is refused unread)."""
     try:
-        return tomllib.loads(path.read_text())
-    except OSError as e:
-        raise ConfigError(f"{path}: cannot read: {e.strerror or e}") from e
+        return tomllib.loads(read_text(path))
+    except FileProblem as e:
+        raise ConfigError(str(e)) from None
     except tomllib.TOMLDecodeError as e:
         raise ConfigError(f"{path}: not valid TOML: {e}") from e
+    except RecursionError:
+        raise ConfigError(f"{path}: not valid TOML: nested too deeply") from None
 
 
 def _adapter_tables(doc: dict[str, Any], problems: list[Problem]) -> dict[str, Any]:

@@ -45,7 +45,7 @@ def test_example_config_and_mission_load() -> None:
         ),
         (
             'name = "m"\nscenario = "orchard"\ntime_limit_s = -1\n',
-            "time_limit_s: expected a positive number of seconds, got -1",
+            "time_limit_s: expected a number of seconds in (0, 3600], got -1",
         ),
         (
             'name = "m"\nscenario = "orchard"\nsurvey = "lidar"\n',

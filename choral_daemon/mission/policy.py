@@ -9,7 +9,9 @@ from pydantic import Field
 
 from planners.schema import FILE_CONFIG
 
-Seconds = Annotated[float, Field(gt=0, description="a positive number of seconds")]
+#: A day: no threshold of the monitor is sensibly longer.
+MAX_SECONDS = 86_400.0
+Seconds = Annotated[float, Field(gt=0, le=MAX_SECONDS, description="a number of seconds in (0, 86400]")]
 
 
 @dataclass(frozen=True, slots=True)
@@ -34,8 +36,10 @@ class ReplanPolicy:
     lost_after_s: Seconds = 10.0
     battery_threshold: Annotated[float, Field(ge=0, le=1, description="a state of charge in 0..1")] = 0.2
     behind_schedule_s: Seconds = 30.0
-    behind_schedule_ratio: Annotated[float, Field(ge=0)] = 0.5
+    behind_schedule_ratio: Annotated[float, Field(ge=0, le=100)] = 0.5
     stall_after_s: Seconds = 20.0
-    first_report_s: Annotated[float, Field(ge=0)] = 15.0
-    replan_time_limit_s: Seconds = 1.0
+    first_report_s: Annotated[float, Field(ge=0, le=MAX_SECONDS)] = 15.0
+    replan_time_limit_s: Annotated[
+        float, Field(gt=0, le=3600, description="a number of seconds in (0, 3600]")
+    ] = 1.0
     reconnect_s: Seconds = 5.0

@@ -5,7 +5,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Annotated, Any
 
-from pydantic import AliasChoices, Field
+from pydantic import AfterValidator, AliasChoices, Field
 
 from planners.schema import FILE_CONFIG, one_of
 from planners.team import SAFETY_SCALES
@@ -15,8 +15,22 @@ from planners.team import SAFETY_SCALES
 SURVEYS = ("none", "simulated")
 METHODS = ("het", "hom")
 
+#: Metres: no distance of a mission is sensibly longer (a 1000 km map).
+MAX_METRES = 1e6
 Positive = Annotated[float, Field(gt=0)]
 NonNegative = Annotated[float, Field(ge=0)]
+#: The longest first solve a mission may ask for (seconds).
+MAX_TIME_LIMIT_S = 3600.0
+Coordinate = Annotated[float, Field(ge=-MAX_METRES, le=MAX_METRES)]
+
+
+def _no_nul(value: str) -> str:
+    if "\0" in value:
+        raise ValueError("expected a string without NUL characters")
+    return value
+
+
+Text = Annotated[str, Field(min_length=1, max_length=256), AfterValidator(_no_nul)]
 
 
 @dataclass(frozen=True, slots=True)
@@ -36,20 +50,30 @@ class MissionSpec:
 
     __pydantic_config__ = FILE_CONFIG
 
-    name: Annotated[str, Field(min_length=1)]
-    scenario: Annotated[str, Field(min_length=1)] | None = None
-    map: Annotated[str, Field(min_length=1, description="a map file (.yaml or .pgm)")] | None = None
+    name: Text
+    scenario: Text | None = None
+    map: (
+        Annotated[
+            str,
+            Field(min_length=1, max_length=4096, description="a map file (.yaml or .pgm)"),
+            AfterValidator(_no_nul),
+        ]
+        | None
+    ) = None
     resolution: Positive | None = None
     safety_distance: NonNegative = 0.4
     method: Annotated[str, one_of(METHODS)] = "het"
-    time_limit_s: Annotated[float, Field(gt=0, description="a positive number of seconds")] = 2.0
-    safety_weight: NonNegative = 3.0
+    time_limit_s: Annotated[
+        float, Field(gt=0, le=MAX_TIME_LIMIT_S, description="a number of seconds in (0, 3600]")
+    ] = 2.0
+    safety_weight: Annotated[float, Field(ge=0, le=1e6)] = 3.0
     safety_scale: Annotated[str, one_of(SAFETY_SCALES)] = "absolute"
-    robots: tuple[str, ...] = ()
+    robots: Annotated[tuple[Text, ...], Field(max_length=1000)] = ()
     extra_targets: Annotated[
-        tuple[Annotated[tuple[float, float], Field(description="[x, y] in metres")], ...],
+        tuple[Annotated[tuple[Coordinate, Coordinate], Field(description="[x, y] in metres")], ...],
         Field(
             validation_alias=AliasChoices("targets", "extra_targets"),
+            max_length=10_000,
             description="a list of [x, y] points in metres",
         ),
     ] = ()
@@ -60,7 +84,7 @@ class MissionSpec:
     survey_speed: Positive | None = None
     survey_altitude_m: Positive | None = None
     survey_noise: Annotated[float, Field(ge=0, lt=1)] = 0.1
-    survey_seed: Annotated[int, Field(ge=0)] = 0
+    survey_seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
 
     def to_dict(self) -> dict[str, Any]:
         return {
