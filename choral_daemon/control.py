@@ -39,6 +39,7 @@ import structlog
 from .config import ConfigError, load_mission, mission_from_dict
 from .daemon import Daemon
 from .journal import EventRecord
+from .locks import LockError, PidLock
 from .mission import CommandError, Outcome
 from .service import Service
 
@@ -369,6 +370,7 @@ class ControlServer(Service):
         self._policy = policy
         self._server: asyncio.Server | None = None
         self._inode: int | None = None
+        self._lock_file: PidLock | None = None
         self._writers: set[asyncio.StreamWriter] = set()
         self._lock = asyncio.Lock()
         self._accepting = False
@@ -420,52 +422,103 @@ class ControlServer(Service):
             path.parent.mkdir(parents=True, exist_ok=True)
         except OSError as e:
             raise ControlError(f"{path.parent}: cannot create the socket directory: {e.strerror}") from e
-        self._check_stale(path)
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+        # The lock proves whether a daemon of ours is behind the path: held, it is; free, none is.
+        lock = PidLock(path.with_name(path.name + ".lock"), f"socket {path}")
         try:
-            with contextlib.suppress(FileNotFoundError):
-                tmp.unlink()
-            sock.bind(os.fspath(tmp))
-            os.chmod(tmp, 0o660)
-            if gid is not None and tmp.stat().st_gid != gid:  # already right under Group= in the unit
-                os.chown(tmp, -1, gid)
-            os.replace(tmp, path)
-            self._inode = path.stat().st_ino
-        except OSError as e:
-            sock.close()
-            with contextlib.suppress(OSError):
-                tmp.unlink()
-            what = f"set group {self.group!r} on" if gid is not None and e.errno == errno.EPERM else "bind"
-            raise ControlError(f"{path}: cannot {what} the command socket: {e.strerror or e}") from e
+            lock.acquire()
+        except LockError as e:
+            if e.held:
+                who = f"pid {e.pid}" if e.pid is not None else "its pid unknown"
+                raise ControlError(
+                    f"{path}: another daemon is listening on this socket ({who}; lock {lock.path})"
+                ) from None
+            raise ControlError(str(e)) from None
+        try:
+            existing = self._check_stale(path)
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
+            try:
+                with contextlib.suppress(FileNotFoundError):
+                    tmp.unlink()
+                sock.bind(os.fspath(tmp))
+                os.chmod(tmp, 0o660)
+                if gid is not None and tmp.stat().st_gid != gid:  # already right under Group= in the unit
+                    os.chown(tmp, -1, gid)
+                os.replace(tmp, path)
+                self._inode = path.stat().st_ino
+            except OSError as e:
+                sock.close()
+                with contextlib.suppress(OSError):
+                    tmp.unlink()
+                raise ControlError(self._bind_failure(e, existing, gid)) from e
+        except BaseException:
+            lock.release()
+            raise
+        self._lock_file = lock
         return sock
 
+    def _bind_failure(self, e: OSError, existing: os.stat_result | None, gid: int | None) -> str:
+        path = self.path
+        if (
+            e.errno in (errno.EPERM, errno.EACCES)
+            and existing is not None
+            and existing.st_uid != os.geteuid()
+        ):
+            sticky = bool(path.parent.stat().st_mode & stat.S_ISVTX)
+            why = "in a sticky directory only its owner may replace it" if sticky else e.strerror
+            return (
+                f"{path}: cannot replace the stale socket left by uid {existing.st_uid}: {why}; "
+                "remove it as that user or choose another --socket"
+            )
+        what = f"set group {self.group!r} on" if gid is not None and e.errno == errno.EPERM else "bind"
+        return f"{path}: cannot {what} the command socket: {e.strerror or e}"
+
     @staticmethod
-    def _check_stale(path: Path) -> None:
+    def _check_stale(path: Path) -> os.stat_result | None:
+        """The stale socket file at ``path`` that may be replaced (None when there is none);
+        :class:`ControlError` when something listens there or it cannot be told."""
         try:
-            mode = path.lstat().st_mode
+            st = path.lstat()
         except FileNotFoundError:
-            return
-        if not stat.S_ISSOCK(mode):
+            return None
+        if not stat.S_ISSOCK(st.st_mode):
             raise ControlError(f"{path}: exists and is not a socket; refusing to replace it")
+        owner = "this daemon's user" if st.st_uid == os.geteuid() else f"uid {st.st_uid}"
         probe = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM | socket.SOCK_CLOEXEC)
         try:
             probe.settimeout(1.0)
             probe.connect(os.fspath(path))
-        except OSError:
-            log.info("control_stale_socket_replaced", socket=str(path))
-            return
+        except ConnectionRefusedError:  # nobody listens: what a killed daemon leaves behind
+            log.info("control_stale_socket_replaced", socket=str(path), owner_uid=st.st_uid)
+            return st
+        except FileNotFoundError:
+            return None
+        except TimeoutError:
+            raise ControlError(
+                f"{path}: a process of {owner} holds this socket and does not accept (its backlog is "
+                "full); refusing to replace it"
+            ) from None
+        except OSError as e:
+            raise ControlError(
+                f"{path}: cannot tell whether a process of {owner} listens on this socket "
+                f"({e.strerror or e}); refusing to replace it"
+            ) from None
         finally:
             probe.close()
-        raise ControlError(f"{path}: another daemon is listening on this socket")
+        raise ControlError(
+            f"{path}: another daemon is listening on this socket (a process of {owner} that holds "
+            "no choral lock); refusing to replace it"
+        )
 
     def _remove_socket_file(self) -> None:
-        """Remove the socket file if it is still the one this server made."""
-        if self._inode is None:
-            return
-        with contextlib.suppress(OSError):
-            if self.path.lstat().st_ino == self._inode:
-                self.path.unlink()
-        self._inode = None
+        """Remove the socket file if it is still the one this server made, then drop its lock."""
+        if self._inode is not None:
+            with contextlib.suppress(OSError):
+                if self.path.lstat().st_ino == self._inode:
+                    self.path.unlink()
+            self._inode = None
+        lock, self._lock_file = self._lock_file, None
+        if lock is not None:
+            lock.release()
 
     # -- connections -------------------------------------------------------------------------
 

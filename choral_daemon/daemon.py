@@ -15,6 +15,7 @@ from adapters.sim import SimRobotSpec, SimulatedRobot
 from .config import DaemonConfig, RobotConfig, mission_from_dict
 from .fleet import Fleet, FleetMember
 from .journal import EventRecord, Journal
+from .locks import PidLock
 from .mission import CommandError, MissionPhase, MissionRunner, MissionSpec
 from .planning_worker import PlanWorker
 from .service import Service
@@ -72,6 +73,7 @@ class Daemon(Service):
         self.config = config
         self.clock = clock or ScaledClock(config.time_scale)
         self.journal = Journal(config.state_dir / "journal.sqlite3")
+        self.state_lock = PidLock(config.state_dir / "daemon.lock", f"state directory {config.state_dir}")
         if adapters is None:
             adapters = make_adapters(config.robots, self.clock, default_start)
         members = [FleetMember(a, r.spec) for a, r in zip(adapters, config.robots, strict=True)]
@@ -83,7 +85,12 @@ class Daemon(Service):
     # -- lifecycle -------------------------------------------------------------------------
 
     async def on_start(self) -> None:
-        self.journal.open()
+        self.state_lock.acquire()  # one daemon per journal: a second one refuses, naming the first
+        try:
+            self.journal.open()
+        except BaseException:
+            self.state_lock.release()
+            raise
         await self.planner.start()
         await self.fleet.start()
         latest = self.journal.latest_mission()
@@ -101,6 +108,7 @@ class Daemon(Service):
         await self.fleet.stop()
         await self.planner.stop()
         self.journal.close()
+        self.state_lock.release()
 
     # -- events ----------------------------------------------------------------------------
 
