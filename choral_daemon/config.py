@@ -1,7 +1,8 @@
 """Daemon configuration and mission files (TOML), read through one schema.
 
 A daemon config is a ``[daemon]`` table (:class:`DaemonSection`), a ``[policy]`` table (the
-fields of :class:`~choral_daemon.mission.policy.ReplanPolicy`) and ``[[robots]]`` tables
+fields of :class:`~choral_daemon.mission.policy.ReplanPolicy`), a ``[view]`` table (the live
+Foxglove view and the mission recordings, :class:`ViewSection`) and ``[[robots]]`` tables
 (:class:`RobotTable`: a team robot's planning fields, its adapter and that adapter's table,
 ``[robots.mavsdk]`` or ``[robots.zenoh]``). A mission file's keys are the fields of
 :class:`~choral_daemon.mission.spec.MissionSpec`. Every problem of a file is reported at once,
@@ -17,6 +18,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import AfterValidator, BeforeValidator, Field, TypeAdapter
 
+from adapters.geo import GeoOrigin
 from adapters.mavsdk_config import MavsdkDroneConfig, Origin
 from adapters.sim import Fault
 from adapters.sim import parse_fault as sim_fault
@@ -53,6 +55,55 @@ class RobotConfig:
     link: Any = None
 
 
+def _listen_address(value: str) -> str:
+    if value and parse_listen(value) is None:
+        raise ValueError(f"expected HOST:PORT (port 0 to 65535) or \"\" for no live view, got {shown(value)}")
+    return value
+
+
+def parse_listen(value: str) -> tuple[str, int] | None:
+    """``"127.0.0.1:8765"`` or ``"[::1]:8765"`` as (host, port); None when it is neither."""
+    host, sep, port = value.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not (sep and host and port.isascii() and port.isdigit() and int(port) <= 65535):
+        return None
+    return host, int(port)
+
+
+@dataclass(frozen=True, slots=True)
+class ViewSection:
+    """The ``[view]`` table: the live Foxglove view and the recording of every mission.
+
+    ``listen`` is where the Foxglove WebSocket server listens (``""``: no live view). Each
+    mission is recorded as MCAP under ``record_dir`` (default: the state directory's
+    ``recordings``), a new file once one passes ``record_max_file_mb``, the oldest files
+    deleted while all of them pass ``record_max_total_mb``; the file is flushed every
+    ``record_flush_s`` wall seconds, which is what a ``kill -9`` may lose.
+    """
+
+    __pydantic_config__ = FILE_CONFIG
+
+    listen: Annotated[str, AfterValidator(_listen_address), Field(max_length=300)] = "127.0.0.1:8765"
+    record: bool = True
+    record_dir: FilePath | None = None
+    record_max_file_mb: Annotated[float, Field(gt=0, le=1e6)] = 512.0
+    record_max_total_mb: Annotated[float, Field(gt=0, le=1e9)] = 4096.0
+    record_flush_s: Annotated[float, Field(gt=0, le=3600)] = 1.0
+
+    def __post_init__(self) -> None:
+        if self.record_max_total_mb < self.record_max_file_mb:
+            raise ValueError(
+                f"record_max_total_mb ({self.record_max_total_mb:g}) must be at least "
+                f"record_max_file_mb ({self.record_max_file_mb:g})"
+            )
+
+    @property
+    def address(self) -> tuple[str, int] | None:
+        """Where the live view listens, or None when it is off."""
+        return parse_listen(self.listen) if self.listen else None
+
+
 @dataclass(frozen=True, slots=True)
 class DaemonConfig:
     socket: Path
@@ -62,6 +113,13 @@ class DaemonConfig:
     robots: tuple[RobotConfig, ...] = ()
     policy: ReplanPolicy = field(default_factory=ReplanPolicy)
     source: str = "<config>"
+    view: ViewSection = field(default_factory=ViewSection)
+    origin: GeoOrigin | None = None  # [daemon] origin: where the planning frame is on the globe
+
+    @property
+    def recordings(self) -> Path:
+        """Where the missions are recorded."""
+        return self.view.record_dir or self.state_dir / "recordings"
 
 
 def parse_fault(text: str) -> Fault:
@@ -121,6 +179,7 @@ class DaemonFile:
 
     daemon: DaemonSection = field(default_factory=DaemonSection)
     policy: ReplanPolicy = field(default_factory=ReplanPolicy)
+    view: ViewSection = field(default_factory=ViewSection)
     robots: Annotated[
         tuple[RobotTable, ...], Field(min_length=1, description="at least one [[robots]] table")
     ]
@@ -215,7 +274,9 @@ def daemon_config_from_dict(doc: dict[str, Any], source: str, base: Path) -> Dae
             problems.append(Problem(("robots", i, "name"), f"{r.name!r} is robots[{j}]'s name already"))
     if problems:
         raise ConfigError(report(source, problems))
-    daemon = parsed.daemon
+    daemon, view = parsed.daemon, parsed.view
+    if view.record_dir is not None:
+        view = replace(view, record_dir=base / view.record_dir)
     return DaemonConfig(
         socket=base / daemon.socket,  # an absolute path stays as it is
         state_dir=base / daemon.state_dir,
@@ -224,6 +285,8 @@ def daemon_config_from_dict(doc: dict[str, Any], source: str, base: Path) -> Dae
         robots=robots,
         policy=parsed.policy,
         source=source,
+        view=view,
+        origin=daemon.origin,
     )
 
 
