@@ -18,6 +18,8 @@ odometry (as a simulated robot's count from ``connect()``), and follow the simul
 - ``link_loss``: silent (no topics, no replies) and holding; its goal is aborted, and a
   waiting get_result hears so when the link returns;
 - ``failed_leg``: the current goal (or the next one) is ABORTED part-way;
+- ``no_path``: the current goal (or the next one) is ABORTED by its planner, with Nav2's
+  NO_VALID_PATH error code (308, which Jazzy's result carries; Humble's has no code);
 - ``stuck``: stops moving but keeps reporting;
 - ``flat_battery``: the battery empties; the goal is aborted and new goals are rejected.
 
@@ -61,6 +63,7 @@ from typing import Any
 
 from .argtypes import positive as _positive
 from .ros_messages import (
+    NO_VALID_PATH,
     CancelCode,
     GoalStatus,
     GoalStatusEntry,
@@ -162,6 +165,7 @@ class _Goal:
     next: int = 0
     status: GoalStatus = GoalStatus.EXECUTING
     error_msg: str = ""
+    error_code: int = 0  # Nav2's error code (Jazzy results carry it)
 
 
 @dataclass(slots=True)
@@ -308,7 +312,7 @@ class FakeNav2Robot:
             running = {g.goal_id for g in (self.state.goal, self.state.pending) if g is not None}
             if self.state.link_up and (done := self.state.finished.get(goal_id)) is not None:
                 reply = codec.encode_get_result_response(
-                    NavResult(GoalStatus(done.status), 0, done.error_msg)
+                    NavResult(GoalStatus(done.status), done.error_code, done.error_msg)
                 )
             elif self.state.link_up and goal_id not in running:
                 reply = codec.encode_get_result_response(NavResult(GoalStatus.UNKNOWN))
@@ -320,9 +324,9 @@ class FakeNav2Robot:
 
     # -- the robot (the main thread, or a handler holding the lock) -------------------
 
-    def _finish(self, goal: _Goal, status: GoalStatus, why: str = "") -> None:
-        """End ``goal`` with ``status``; called with the lock held."""
-        goal.status, goal.error_msg = status, why
+    def _finish(self, goal: _Goal, status: GoalStatus, why: str = "", error: int = 0) -> None:
+        """End ``goal`` with ``status`` (and Nav2's ``error`` code); called with the lock held."""
+        goal.status, goal.error_msg, goal.error_code = status, why, error
         if self.state.goal is goal:
             self.state.goal = None
         if self.state.pending is goal:
@@ -339,7 +343,7 @@ class FakeNav2Robot:
         if not queries:
             return
         reply = self._codec().encode_get_result_response(
-            NavResult(GoalStatus(goal.status), 0, goal.error_msg)
+            NavResult(GoalStatus(goal.status), goal.error_code, goal.error_msg)
         )
         for q in queries:
             try:
@@ -352,7 +356,7 @@ class FakeNav2Robot:
         s = self.state
         for i, f in enumerate(self.faults):
             if self.phase[i] == 0 and elapsed >= f.at_s:
-                if f.kind is FaultKind.FAILED_LEG and s.goal is None:
+                if f.kind in (FaultKind.FAILED_LEG, FaultKind.NO_PATH) and s.goal is None:
                     continue  # fails the next leg driven
                 self.phase[i] = 1
                 print(f"fault {f.kind.value} at {elapsed:.1f} s", file=sys.stderr, flush=True)
@@ -366,6 +370,9 @@ class FakeNav2Robot:
                     s.battery = 0.0
                 elif f.kind is FaultKind.FAILED_LEG and s.goal is not None:
                     self._finish(s.goal, GoalStatus.ABORTED, "a leg of the route failed")
+                elif f.kind is FaultKind.NO_PATH and s.goal is not None:
+                    where = f"no valid path on from ({s.x:.1f}, {s.y:.1f})"
+                    self._finish(s.goal, GoalStatus.ABORTED, where, NO_VALID_PATH)
             if self.phase[i] == 1 and f.duration_s is not None and elapsed >= f.at_s + f.duration_s:
                 self.phase[i] = 2
                 if f.kind is FaultKind.LINK_LOSS:

@@ -153,6 +153,29 @@ class NavFeedback:
     number_of_poses_remaining: int
 
 
+#: Nav2's planner error codes (nav2_msgs ComputePathToPose 2xx, ComputePathThroughPoses 3xx),
+#: which Jazzy's NavigateThroughPoses result carries as its ``error_code`` when the planner
+#: was what failed; by name, as the adapter reports them.
+NAV2_ERRORS: dict[int, str] = {
+    base + offset: name
+    for base in (200, 300)
+    for offset, name in enumerate(
+        (
+            "UNKNOWN",
+            "INVALID_PLANNER",
+            "TF_ERROR",
+            "START_OUTSIDE_MAP",
+            "GOAL_OUTSIDE_MAP",
+            "START_OCCUPIED",
+            "GOAL_OCCUPIED",
+            "TIMEOUT",
+            "NO_VALID_PATH",
+        )
+    )
+} | {309: "NO_VIAPOINTS_GIVEN"}
+NO_VALID_PATH = 308
+
+
 @dataclass(frozen=True, slots=True)
 class NavResult:
     """A get_result response: the goal's final status and, on Jazzy, Nav2's error code."""

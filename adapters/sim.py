@@ -36,6 +36,7 @@ class FaultKind(StrEnum):
     FAILED_LEG = "failed_leg"  # the current route fails and the robot holds
     FLAT_BATTERY = "flat_battery"  # the battery empties and the robot stops for good
     STUCK = "stuck"  # stops moving but keeps reporting
+    NO_PATH = "no_path"  # its own planner finds no way on: the current route fails with NO_VALID_PATH
 
 
 @dataclass(frozen=True, slots=True)
@@ -83,6 +84,9 @@ class SimRobotSpec:
     battery_per_s: float = 1.0 / 20000.0
     telemetry_period_s: float = 0.5
     tick_s: float = 0.1
+    #: Obstacles the mission's map does not show, as (x, y, radius) circles: a route that
+    #: would take the robot into one fails with NO_VALID_PATH where the robot stands.
+    hidden: tuple[tuple[float, float, float], ...] = ()
 
 
 class SimulatedRobot:
@@ -189,7 +193,7 @@ class SimulatedRobot:
         elapsed = now - self._t0
         for i, f in enumerate(self._faults):
             if self._phase[i] == _PENDING and elapsed >= f.at_s:
-                if f.kind is FaultKind.FAILED_LEG and self._route is None:
+                if f.kind in (FaultKind.FAILED_LEG, FaultKind.NO_PATH) and self._route is None:
                     continue  # fails the next leg flown
                 self._phase[i] = _ACTIVE
                 self._start_fault(f, now)
@@ -212,6 +216,17 @@ class SimulatedRobot:
         elif fault.kind is FaultKind.FAILED_LEG and self._route is not None:
             route, self._route = self._route, None
             self._emit(RouteFailed(self.name, route.id, now, "a leg of the route failed", "leg_failed"))
+        elif fault.kind is FaultKind.NO_PATH and self._route is not None:
+            self._no_path(now)
+
+    def _no_path(self, now: float) -> None:
+        route, self._route = self._route, None
+        assert route is not None
+        why = f"no valid path on from ({self._x:.1f}, {self._y:.1f})"
+        self._emit(RouteFailed(self.name, route.id, now, why, "NO_VALID_PATH"))
+
+    def _blocked(self, x: float, y: float) -> bool:
+        return any(math.hypot(x - hx, y - hy) < hr for hx, hy, hr in self._spec.hidden)
 
     def _move(self, dt: float, now: float) -> None:
         route = self._route
@@ -224,6 +239,9 @@ class SimulatedRobot:
             w = route.waypoints[self._next]
             d = math.hypot(w.x - self._x, w.y - self._y)
             if d <= budget:
+                if self._blocked(w.x, w.y):
+                    self._no_path(now)
+                    return
                 self._x, self._y = w.x, w.y
                 budget -= d
                 travelled += d
@@ -231,8 +249,12 @@ class SimulatedRobot:
                 if w.target is not None:
                     self._emit(TargetReached(self.name, route.id, w.target, now))
             else:
-                self._x += (w.x - self._x) * budget / d
-                self._y += (w.y - self._y) * budget / d
+                x = self._x + (w.x - self._x) * budget / d
+                y = self._y + (w.y - self._y) * budget / d
+                if self._blocked(x, y):
+                    self._no_path(now)
+                    return
+                self._x, self._y = x, y
                 travelled += budget
                 budget = 0.0
         self._battery = max(0.0, self._battery - travelled * self._spec.battery_per_m)

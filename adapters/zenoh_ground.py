@@ -35,6 +35,7 @@ from typing import Any
 from .clock import Clock
 from .errors import CommandRejectedError, NotConnectedError
 from .ros_messages import (
+    NAV2_ERRORS,
     CancelCode,
     GoalStatus,
     NavGoal,
@@ -244,7 +245,7 @@ class _Leg:
     early: int = 0  # waypoints passed by feedback that came before the goal's accept reply
     cancel_requested: bool = False
     ended: bool = False  # its outcome has been taken
-    held: tuple[GoalStatus, str] | None = None  # an outcome waiting for a command in flight
+    held: tuple[GoalStatus, str, int] | None = None  # an outcome waiting for a command in flight
 
 
 class ZenohGroundRobot:
@@ -450,9 +451,9 @@ class ZenohGroundRobot:
             if self._in_flight == 0:
                 for leg in [leg for leg in self._legs.values() if leg.held is not None]:
                     assert leg.held is not None
-                    status, message = leg.held
+                    status, message, error = leg.held
                     leg.held = None
-                    self._settle(leg, status, message)
+                    self._settle(leg, status, message, error)
 
     def _poses(self, waypoints: Sequence[Waypoint]) -> tuple[Pose2D, ...]:
         """The waypoints as poses heading along the path (from the robot's position)."""
@@ -618,7 +619,7 @@ class ZenohGroundRobot:
             if reply is not None:
                 result = c.decode_get_result_response(reply)
                 if result.status.terminal or result.status is GoalStatus.UNKNOWN:
-                    self._on_result(leg, result.status, result.error_msg)
+                    self._on_result(leg, result.status, result.error_msg, result.error_code)
                     return
             if loop.time() - started < 0.5:  # nothing is serving the action yet: do not spin
                 await asyncio.sleep(0.5)
@@ -717,15 +718,15 @@ class ZenohGroundRobot:
             run.over = True
             self._emit(RouteCompleted(self.name, run.route.id, self._clock.now()))
 
-    def _on_result(self, leg: _Leg, status: GoalStatus, message: str) -> None:
+    def _on_result(self, leg: _Leg, status: GoalStatus, message: str, error: int = 0) -> None:
         if leg.ended or leg.held is not None:
             return
         if self._in_flight and self._is_current(leg):
-            leg.held = (status, message)  # judged once the command in flight is answered
+            leg.held = (status, message, error)  # judged once the command in flight is answered
             return
-        self._settle(leg, status, message)
+        self._settle(leg, status, message, error)
 
-    def _settle(self, leg: _Leg, status: GoalStatus, message: str) -> None:
+    def _settle(self, leg: _Leg, status: GoalStatus, message: str, error: int = 0) -> None:
         """Take ``leg``'s outcome (see the class docstring for what is reported)."""
         leg.ended = True
         self._legs.pop(leg.goal_id, None)
@@ -746,4 +747,5 @@ class ZenohGroundRobot:
         self._run = None
         run.over = True
         reason = message or f"the robot ended the route with status {status.name}"
-        self._emit(RouteFailed(self.name, run.route.id, self._clock.now(), reason, status.name))
+        code = NAV2_ERRORS.get(error, status.name)  # Nav2's own error (Jazzy) says more than the status
+        self._emit(RouteFailed(self.name, run.route.id, self._clock.now(), reason, code))

@@ -11,6 +11,10 @@ class MapError(PlanningError):
     """A map file or map value is unreadable, incomplete or inconsistent."""
 
 
+class AreaError(MapError, ValueError):
+    """A blocked area is malformed (a ValueError too, so that schemas report it as a value)."""
+
+
 class TeamError(PlanningError):
     """A team file or robot description is invalid."""
 

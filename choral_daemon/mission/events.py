@@ -24,6 +24,8 @@ from typing import Any, ClassVar
 
 from pydantic import TypeAdapter, ValidationError
 
+from planners.blocking import BlockedArea
+
 Point = tuple[float, float]
 
 
@@ -197,6 +199,46 @@ class Stalled:
     still_s: float
 
 
+# -- map changes -----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True, slots=True)
+class AreaBlocked:
+    """Robots (those the area applies to) keep out of ``area`` from now, until ``until_s``
+    (None: until unblocked)."""
+
+    kind: ClassVar[str] = "area_blocked"
+    at_s: float
+    area_id: int
+    area: BlockedArea
+    reason: str
+    until_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
+class AreaUnblocked:
+    kind: ClassVar[str] = "area_unblocked"
+    at_s: float
+    area_id: int
+    reason: str = ""
+
+
+@dataclass(frozen=True, slots=True)
+class WayBlocked:
+    """A robot gave up route ``route_id`` because its way is blocked (its own planner found no
+    path): the way ahead of it is blocked for robots of its kind, and the robot is fine."""
+
+    kind: ClassVar[str] = "way_blocked"
+    at_s: float
+    robot: str
+    route_id: str
+    reason: str
+    code: str
+    area_id: int
+    area: BlockedArea
+    until_s: float | None = None
+
+
 # -- plans and commands ----------------------------------------------------------------------
 
 
@@ -335,6 +377,9 @@ Fact = (
     | BatteryLow
     | BehindSchedule
     | Stalled
+    | AreaBlocked
+    | AreaUnblocked
+    | WayBlocked
     | Planned
     | Acked
     | Refused
@@ -366,6 +411,9 @@ FACTS: dict[str, type[Fact]] = {
         BatteryLow,
         BehindSchedule,
         Stalled,
+        AreaBlocked,
+        AreaUnblocked,
+        WayBlocked,
         Planned,
         Acked,
         Refused,

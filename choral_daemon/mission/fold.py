@@ -18,6 +18,7 @@ from .commands import Command, Follow, Hold, Pause, Resume, ReturnHome
 from .events import Fact, Notice, Point
 from .phases import MissionPhase, check_transition
 from .state import (
+    BlockState,
     Link,
     MissionState,
     PlanSummary,
@@ -117,6 +118,8 @@ def refusal(state: MissionState, fact: Fact) -> str | None:
         ev.RobotDisabled: "disable-robot",
         ev.RobotEnabled: "enable-robot",
         ev.SentHome: "return-home",
+        ev.AreaBlocked: "block",
+        ev.AreaUnblocked: "unblock",
     }.get(type(fact), type(fact).__name__)
     phase = state.phase
     if isinstance(fact, ev.ResumeRequested) and phase is not P.PAUSED:
@@ -147,6 +150,12 @@ def refusal(state: MissionState, fact: Fact) -> str | None:
                 return f"disable-robot: {name} is already disabled"
             if isinstance(fact, ev.RobotEnabled) and not (r.disabled or r.fault or r.sent_home):
                 return f"enable-robot: {name} is already enabled"
+        case ev.AreaBlocked(area_id=i):
+            if i <= state.last_area_id:
+                return f"block: area {i} was blocked before; the next is {state.last_area_id + 1}"
+        case ev.AreaUnblocked(area_id=i):
+            if i not in state.blocks:
+                return f"unblock: no blocked area {i}; blocked: {sorted(state.blocks) or 'none'}"
         case ev.SentHome(robots=names):
             unknown = [n for n in names if n not in state.robots]
             if unknown or not names:
@@ -427,6 +436,39 @@ def _stalled(c: _Change, f: ev.Stalled) -> None:
     _fault(c, f.robot, f"no progress for {f.still_s:.0f} s", "stalled")
 
 
+def _area_blocked(c: _Change, f: ev.AreaBlocked) -> None:
+    if f.area_id <= c.s.last_area_id:
+        return
+    c.set(
+        blocks={**c.s.blocks, f.area_id: BlockState(f.area, f.reason, f.at_s, f.until_s)},
+        last_area_id=f.area_id,
+    )
+    c.trigger("area_blocked", detail=str(f.area_id))
+
+
+def _area_unblocked(c: _Change, f: ev.AreaUnblocked) -> None:
+    if f.area_id not in c.s.blocks:
+        return
+    c.set(blocks={i: b for i, b in c.s.blocks.items() if i != f.area_id})
+    c.trigger("area_unblocked", detail=str(f.area_id))
+
+
+def _way_blocked(c: _Change, f: ev.WayBlocked) -> None:
+    route = _current(c, f.robot, f.route_id)
+    if f.area_id > c.s.last_area_id:
+        c.set(
+            blocks={**c.s.blocks, f.area_id: BlockState(f.area, f.reason, f.at_s, f.until_s)},
+            last_area_id=f.area_id,
+        )
+    if route is None:
+        c.trigger("area_blocked", detail=str(f.area_id))
+        return
+    if route.survey:
+        c._survey_failed(f"the survey flight failed: {f.reason} ({f.code})")
+    c.drop_route(f.robot, "way_blocked", f"{f.reason} ({f.code})")
+    c.trigger("area_blocked", detail=str(f.area_id))
+
+
 def _planned(c: _Change, f: ev.Planned) -> None:
     s = c.s
     if s.phase not in (P.PLAN, P.REPLAN) or f.seq != s.plan_seq + 1:
@@ -623,6 +665,9 @@ _HANDLERS: dict[type, Any] = {
     ev.BatteryLow: _battery_low,
     ev.BehindSchedule: _behind,
     ev.Stalled: _stalled,
+    ev.AreaBlocked: _area_blocked,
+    ev.AreaUnblocked: _area_unblocked,
+    ev.WayBlocked: _way_blocked,
     ev.Planned: _planned,
     ev.Acked: _acked,
     ev.Refused: _refused,

@@ -34,7 +34,11 @@ def watch(
     if not state.phase.active:
         return []
     heard = heard or {}
-    out: list[ev.Fact] = []
+    out: list[ev.Fact] = [
+        ev.AreaUnblocked(now, i, "its time ran out")
+        for i, b in state.blocks.items()
+        if b.until_s is not None and now >= b.until_s
+    ]
     for r in state.robots.values():
         fact = _lost(state, r, now, policy, max(r.reported_at, heard.get(r.name, -math.inf)))
         if fact is None and r.link is Link.UP:

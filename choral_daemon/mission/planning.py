@@ -8,14 +8,15 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from adapters.types import Route
+from planners.blocking import BlockedArea, blocked_cost_model
 from planners.costs import Method
 from planners.grid import SemanticGrid
-from planners.planning import Plan, build_cost_model, solve_plan
+from planners.planning import Plan, solve_plan
 from planners.roadmap import segments_clear
 from planners.team import RobotSpec, Team
 
@@ -42,13 +43,15 @@ class PlanRequest:
     epoch: int = 0
     requested_at_s: float = 0.0
     triggers: tuple[str, ...] = ()
+    blocks: Mapping[int, BlockedArea] = field(default_factory=dict)
 
 
 def compute_plan(req: PlanRequest) -> Plan:
-    model = build_cost_model(
+    model = blocked_cost_model(
         req.world.grid,
         req.team,
         req.world.targets,
+        req.blocks,
         method=req.method,
         safety_distance=req.safety_distance,
         starts=req.starts,
@@ -87,6 +90,7 @@ def plan_request(
         epoch=state.epoch,
         requested_at_s=now,
         triggers=tuple(t.kind for t in state.triggers),
+        blocks={i: b.area for i, b in state.blocks.items()},
     )
 
 
@@ -175,3 +179,30 @@ def _clear(
     inside = grid.cells_of(ends)[2] & bool(grid.cells_of(a)[2])
     ok = segments_clear(grid, starts, ends, safety)
     return [bool(v) for v in inside & ok]
+
+
+def way_ahead(
+    path: Sequence[tuple[float, float]], here: tuple[float, float], distance: float
+) -> tuple[float, float]:
+    """The point ``distance`` metres further along ``path`` than the point of it nearest ``here``
+    (its end if the path is shorter): where a robot at ``here`` following ``path`` goes next."""
+    pts = np.asarray(path, dtype=float).reshape(-1, 2)
+    if len(pts) < 2:
+        return here
+    a, b = pts[:-1], pts[1:]
+    d = b - a
+    length2 = np.maximum((d * d).sum(axis=1), 1e-12)
+    t = np.clip(((np.asarray(here) - a) * d).sum(axis=1) / length2, 0.0, 1.0)
+    foot = a + t[:, None] * d
+    k = int(np.argmin(np.hypot(*(foot - np.asarray(here)).T)))
+    seg_len = np.sqrt(length2)
+    left = distance
+    point, rest = foot[k], (1.0 - t[k]) * seg_len[k]
+    while left > rest and k + 1 < len(a):
+        left -= rest
+        k += 1
+        point, rest = a[k], seg_len[k]
+    if left > rest:
+        return float(b[k][0]), float(b[k][1])
+    direction = d[k] / seg_len[k]
+    return float(point[0] + direction[0] * left), float(point[1] + direction[1] * left)

@@ -26,7 +26,9 @@ class ReplanPolicy:
     how long the mission waits for each robot's first telemetry before the first plan (and
     after a restart) before it plans without it. ``replan_time_limit_s``: the solver's limit
     for replans. ``reconnect_s``: wall seconds between attempts to reach a robot that could
-    not be connected.
+    not be connected. ``block_codes``, ``block_radius_m``, ``block_ttl_s``: a robot whose route
+    fails with one of these codes (its own planner found no way) blocks a circle of that radius
+    just ahead of it, for robots of its platform, for that many seconds, and is replanned.
 
     Its fields' annotations are the schema of the daemon config's ``[policy]`` table.
     """
@@ -43,3 +45,8 @@ class ReplanPolicy:
         float, Field(gt=0, le=3600, description="a number of seconds in (0, 3600]")
     ] = 1.0
     reconnect_s: Seconds = 5.0
+    # A ground robot whose own planner finds no path (Nav2's NO_VALID_PATH) blocks the way ahead
+    # of it for robots of its kind: a circle of block_radius_m, for block_ttl_s.
+    block_codes: tuple[str, ...] = ("NO_VALID_PATH",)
+    block_radius_m: Annotated[float, Field(gt=0, le=100, description="metres in (0, 100]")] = 1.0
+    block_ttl_s: Annotated[float, Field(gt=0, le=604_800, description="seconds in (0, 604800]")] = 600.0

@@ -31,6 +31,7 @@ from adapters.types import (
     TargetReached,
     Telemetry,
 )
+from planners.blocking import BlockedArea, block_grid
 from planners.grid import SemanticGrid
 from planners.maps import load_map, save_map
 from planners.planning import Plan
@@ -44,7 +45,15 @@ from .commands import Command, Follow, Hold, Pause, Resume, ReturnHome
 from .fold import apply, refusal, replay, wants_plan
 from .monitor import watch, worth_journaling
 from .phases import MissionPhase
-from .planning import PlanRequest, compute_plan, plan_fact, plan_request, route_from_here, trivial_plan
+from .planning import (
+    PlanRequest,
+    compute_plan,
+    plan_fact,
+    plan_request,
+    route_from_here,
+    trivial_plan,
+    way_ahead,
+)
 from .policy import ReplanPolicy
 from .report import mission_report
 from .spec import MissionSpec
@@ -110,6 +119,7 @@ class MissionRunner(Service):
         self._specs: dict[str, RobotSpec] = {}
         self._latest: dict[str, Telemetry] = {}
         self._heard: dict[str, float] = {}  # mission time of each robot's last telemetry
+        self._blocked_grids: dict[tuple[tuple[int, BlockedArea], ...], SemanticGrid] = {}
         self._queues: dict[str, asyncio.Queue[tuple[Command, asyncio.Future[ev.Fact | None]]]] = {}
         self._plan_wanted = asyncio.Event()
         self._changed = asyncio.Event()
@@ -237,12 +247,41 @@ class MissionRunner(Service):
             case RouteCompleted():
                 return ev.RouteDone(now, u.robot, u.route_id)
             case RouteFailed():
+                if u.code in self.policy.block_codes and robot is not None:
+                    blocked = self._way_blocked(u, now)
+                    if blocked is not None:
+                        return blocked
                 return ev.LegFailed(now, u.robot, u.route_id, u.reason, u.code)
             case LinkChanged(state=LinkState.LOST):
                 if robot is None or robot.link is Link.LOST:
                     return None
                 return ev.RobotLost(now, u.robot, u.reason or "the adapter reported link loss")
         return None
+
+    def _way_blocked(self, u: RouteFailed, now: float) -> ev.WayBlocked | None:
+        """The way ahead of a robot whose own planner found no path, as an area to block for
+        robots of its kind; None when the failure is not on its current route."""
+        robot = self.state.robots[u.robot]
+        route = robot.route
+        if route is None or route.route_id != u.route_id or route.survey or robot.position is None:
+            return None
+        r = self.policy.block_radius_m
+        # Centred far enough ahead that the robot itself stays outside the area and its margin.
+        centre = way_ahead(route.path, robot.position, r + self.spec.safety_distance + 0.2)
+        area = BlockedArea(centre=centre, radius=r, platform=self._specs[u.robot].platform)
+        return ev.WayBlocked(
+            now,
+            u.robot,
+            u.route_id,
+            u.reason,
+            u.code,
+            self._next_area(),
+            area,
+            now + self.policy.block_ttl_s,
+        )
+
+    def _next_area(self) -> int:
+        return self.state.last_area_id + 1  # never reused, so `unblock N` means one area
 
     def _flush_reports(self) -> None:
         """Journal each robot's latest telemetry that is not journaled yet: a plan starts from it."""
@@ -315,7 +354,22 @@ class MissionRunner(Service):
             return route
         latest = self._latest.get(name)
         here = None if latest is None else (latest.x, latest.y)
-        return route_from_here(route, here, self.world.grid, self.spec.safety_distance)
+        return route_from_here(route, here, self._grid_for(name), self.spec.safety_distance)
+
+    def _grid_for(self, name: str) -> SemanticGrid:
+        """The mission's map with the areas blocked for ``name``'s kind of robot."""
+        assert self.world is not None
+        platform = self._specs[name].platform
+        areas = tuple(
+            sorted((i, b.area) for i, b in self.state.blocks.items() if b.area.applies_to(platform))
+        )
+        if not areas:
+            return self.world.grid
+        cached = self._blocked_grids.get(areas)
+        if cached is None:
+            cached = block_grid(self.world.grid, [a for _, a in areas])
+            self._blocked_grids = {areas: cached}  # the blocks in force only
+        return cached
 
     # -- the mission's course --------------------------------------------------------------
 
@@ -328,6 +382,8 @@ class MissionRunner(Service):
                 self.step(ev.Restarted(self.now()))
             else:
                 self.step(ev.Started(self.now(), tuple(self._specs)))
+                for i, area in enumerate(self.spec.blocked, start=1):
+                    self.step(ev.AreaBlocked(self.now(), i, area, "the mission file blocks it"))
             for name, why in list(self.fleet.unreachable.items()):  # known before the mission was
                 if name in self._specs:
                     self.step(ev.RobotLost(self.now(), name, why))
@@ -528,6 +584,16 @@ class MissionRunner(Service):
         await self.operate(ev.TargetAdded(self.now(), tid, (x, y), target.inspect_xy))
         self.world = world_of(grid, self.state.targets)
         return tid
+
+    async def block(self, area: BlockedArea, *, for_s: float | None = None) -> int:
+        """Keep robots out of ``area`` (for ``for_s`` mission seconds, or until unblocked)."""
+        area_id = self._next_area()
+        until = None if for_s is None else self.now() + for_s
+        await self.operate(ev.AreaBlocked(self.now(), area_id, area, "the operator blocked it", until))
+        return area_id
+
+    async def unblock(self, area_id: int) -> Outcome:
+        return await self.operate(ev.AreaUnblocked(self.now(), area_id, "the operator unblocked it"))
 
     async def remove_target(self, tid: int) -> Outcome:
         return await self.operate(ev.TargetRemoved(self.now(), tid))

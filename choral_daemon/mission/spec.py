@@ -7,6 +7,7 @@ from typing import Annotated, Any
 
 from pydantic import AfterValidator, AliasChoices, Field
 
+from planners.blocking import BlockedArea
 from planners.schema import FILE_CONFIG, one_of
 from planners.team import SAFETY_SCALES
 
@@ -41,7 +42,9 @@ class MissionSpec:
     the mission plans on the map the survey makes of it. ``survey_speed`` (m/s; None: the
     drone's own) is the survey flight's, ``survey_altitude_m`` its height (None: where a
     pixel of the camera covers 0.8 cells of the map), ``survey_noise`` the simulated segmenter's share of
-    confused pixels, ``survey_seed`` seeds its noise.
+    confused pixels, ``survey_seed`` seeds its noise. ``blocked`` are areas robots keep out of
+    from the start (circles ``{centre = [x, y], radius = r}`` or ``{polygon = [[x, y], ...]}``,
+    with ``platform = "ground"`` or ``"aerial"`` to block them for one kind of robot only).
 
     Its fields' annotations are the schema of a mission file and of an inline mission; the
     file's ``targets`` are ``extra_targets`` (which :meth:`to_dict` writes, and which is read
@@ -85,6 +88,7 @@ class MissionSpec:
     survey_altitude_m: Positive | None = None
     survey_noise: Annotated[float, Field(ge=0, lt=1)] = 0.1
     survey_seed: Annotated[int, Field(ge=0, le=2**32 - 1)] = 0
+    blocked: Annotated[tuple[BlockedArea, ...], Field(max_length=1000)] = ()
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -107,4 +111,5 @@ class MissionSpec:
             "survey_altitude_m": self.survey_altitude_m,
             "survey_noise": self.survey_noise,
             "survey_seed": self.survey_seed,
+            "blocked": [a.to_dict() for a in self.blocked],
         }

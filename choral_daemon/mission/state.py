@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any
 
+from planners.blocking import BlockedArea
+
 from .events import Point
 from .phases import MissionPhase
 
@@ -136,6 +138,16 @@ class RobotState:
 
 
 @dataclass(frozen=True, slots=True)
+class BlockState:
+    """A blocked area in force: why, since when, until when (None: until unblocked)."""
+
+    area: BlockedArea
+    reason: str
+    since_s: float
+    until_s: float | None = None
+
+
+@dataclass(frozen=True, slots=True)
 class Trigger:
     """Why a (re)plan is wanted."""
 
@@ -180,6 +192,8 @@ class MissionState:
     surveyed: bool = False
     survey_stats: Mapping[str, Any] | None = None
     mapped: bool = False
+    blocks: Mapping[int, BlockState] = field(default_factory=dict)
+    last_area_id: int = 0
     failure: str | None = None
     at_s: float = 0.0
     restarts: int = 0

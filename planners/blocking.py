@@ -1,0 +1,263 @@
+"""Blocked areas: places robots must keep out of, stamped into the map before planning.
+
+An operator blocks a passage (a fallen tree, a parked vehicle), a ground robot's planner
+fails in front of an obstacle the map does not show, a mission file names keep-out zones.
+Each is a :class:`BlockedArea`, a circle or a polygon in the planning frame, for every robot
+or only for those of one platform (a drone flies over what stops a ground robot).
+
+:func:`blocked_cost_model` plans around them: robots are grouped by the areas that apply to
+them, each group's paths come from the map with those areas made obstacles, and the groups'
+per-robot costs are merged into one cost model over the same terminals. A target none of
+the robots can reach any more is named unserved with the areas that cut it off.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, replace
+
+import numpy as np
+import numpy.typing as npt
+from scipy import ndimage
+
+from .costs import Method
+from .errors import AreaError
+from .grid import CellKind, GridClass, SemanticGrid
+from .planning import CostModel, UnservedTarget, build_cost_model, robot_starts
+from .schema import FILE_CONFIG
+from .targets import Target
+from .team import Platform, Team
+
+Point = tuple[float, float]
+
+#: The class blocked cells take when the map has no class of that name.
+BLOCKED_CLASS = "blocked"
+
+
+@dataclass(frozen=True, slots=True)
+class BlockedArea:
+    """A circle (``centre``, ``radius`` in metres) or a polygon (three or more vertices), for
+    every robot (``platform`` None) or those of one platform."""
+
+    __pydantic_config__ = FILE_CONFIG
+
+    centre: Point | None = None
+    radius: float = 0.0
+    polygon: tuple[Point, ...] = ()
+    platform: Platform | None = None
+
+    def __post_init__(self) -> None:
+        if (self.centre is None) == (not self.polygon):
+            raise AreaError("a blocked area is either a circle (centre and radius) or a polygon")
+        if self.centre is not None and not (
+            all(math.isfinite(v) for v in self.centre) and math.isfinite(self.radius) and self.radius > 0
+        ):
+            raise AreaError(f"a blocked circle needs a finite centre and a positive radius, got {self}")
+        if self.polygon and (
+            len(self.polygon) < 3 or not all(math.isfinite(v) for p in self.polygon for v in p)
+        ):
+            raise AreaError(f"a blocked polygon needs three or more finite vertices, got {self.polygon}")
+
+    def applies_to(self, platform: Platform) -> bool:
+        return self.platform is None or self.platform is platform
+
+    def to_dict(self) -> dict[str, object]:
+        """The area as a mission file writes it."""
+        if self.centre is not None:
+            out: dict[str, object] = {"centre": list(self.centre), "radius": self.radius}
+        else:
+            out = {"polygon": [list(p) for p in self.polygon]}
+        if self.platform is not None:
+            out["platform"] = self.platform.value
+        return out
+
+    def describe(self) -> str:
+        who = "" if self.platform is None else f" for {self.platform.value} robots"
+        if self.centre is not None:
+            x, y = self.centre
+            return f"within {self.radius:g} m of ({x:g}, {y:g}){who}"
+        return f"the polygon of {len(self.polygon)} vertices{who}"
+
+    def cells(self, grid: SemanticGrid) -> npt.NDArray[np.bool_]:
+        """The cells the area touches: every cell whose square meets the circle or the polygon
+        (for a polygon, also those whose centre is within half a diagonal of its outline)."""
+        ix = np.arange(grid.width)
+        iy = np.arange(grid.height)
+        cx = grid.origin[0] + (ix + 0.5) * grid.resolution
+        cy = grid.origin[1] + (iy + 0.5) * grid.resolution
+        half = 0.5 * grid.resolution
+        if self.centre is not None:
+            # Distance from the centre to the nearest point of each cell's square.
+            dx = np.maximum(np.abs(cx - self.centre[0]) - half, 0.0)
+            dy = np.maximum(np.abs(cy - self.centre[1]) - half, 0.0)
+            out: npt.NDArray[np.bool_] = dy[:, None] ** 2 + dx[None, :] ** 2 <= self.radius**2
+            return out
+        px, py = np.meshgrid(cx, cy)
+        inside = _inside_polygon(px, py, self.polygon)
+        # Cells the outline comes within half a cell's diagonal of count too (a little more
+        # than the squares the outline crosses: a blocked area errs on the safe side).
+        return inside | _near_outline(px, py, self.polygon, half)
+
+
+def _inside_polygon(
+    px: npt.NDArray[np.float64], py: npt.NDArray[np.float64], poly: Sequence[Point]
+) -> npt.NDArray[np.bool_]:
+    inside = np.zeros(px.shape, dtype=bool)
+    n = len(poly)
+    for k in range(n):
+        (x0, y0), (x1, y1) = poly[k], poly[(k + 1) % n]
+        crosses = (y0 > py) != (y1 > py)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            x_at = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
+        inside ^= crosses & (px < x_at)
+    return inside
+
+
+def _near_outline(
+    px: npt.NDArray[np.float64], py: npt.NDArray[np.float64], poly: Sequence[Point], half: float
+) -> npt.NDArray[np.bool_]:
+    near = np.zeros(px.shape, dtype=bool)
+    n = len(poly)
+    reach = half * math.sqrt(2.0)
+    for k in range(n):
+        (x0, y0), (x1, y1) = poly[k], poly[(k + 1) % n]
+        dx, dy = x1 - x0, y1 - y0
+        length2 = dx * dx + dy * dy or 1.0
+        t = np.clip(((px - x0) * dx + (py - y0) * dy) / length2, 0.0, 1.0)
+        near |= np.hypot(px - (x0 + t * dx), py - (y0 + t * dy)) <= reach
+    return near
+
+
+def block_grid(grid: SemanticGrid, areas: Sequence[BlockedArea]) -> SemanticGrid:
+    """``grid`` with every cell the areas touch turned into an obstacle of class ``blocked``."""
+    if not areas:
+        return grid
+    mask = np.zeros(grid.labels.shape, dtype=bool)
+    for area in areas:
+        mask |= area.cells(grid)
+    classes = list(grid.classes)
+    try:
+        index = grid.class_index(BLOCKED_CLASS)
+    except KeyError:
+        used = {c.value for c in classes}
+        value = next(v for v in range(255, -1, -1) if v not in used)
+        classes.append(GridClass(value, BLOCKED_CLASS, CellKind.OBSTACLE))
+        index = len(classes) - 1
+    labels = grid.labels.copy()
+    labels[mask] = index
+    from .grid import make_grid
+
+    return make_grid(
+        labels, classes, resolution=grid.resolution, origin=grid.origin, depot=grid.depot, source=grid.source
+    )
+
+
+def blocked_cost_model(
+    grid: SemanticGrid,
+    team: Team,
+    targets: Sequence[Target],
+    blocks: Mapping[int, BlockedArea],
+    *,
+    method: Method = Method.HETEROGENEOUS,
+    safety_distance: float,
+    starts: Sequence[Point] | None = None,
+) -> CostModel:
+    """The cost model of :func:`build_cost_model`, each robot's paths and costs taken on the map
+    with the areas that apply to it blocked. Targets that some robot can still reach are
+    left to the solver (unreachable arcs cost ``inf`` for the others); those no robot can
+    reach are unserved, naming the areas that cut them off."""
+    starts = tuple(starts) if starts is not None else robot_starts(grid, team)
+    groups: dict[tuple[int, ...], list[int]] = {}
+    for k, robot in enumerate(team.robots):
+        key = tuple(sorted(i for i, a in blocks.items() if a.applies_to(robot.platform)))
+        groups.setdefault(key, []).append(k)
+    models: dict[tuple[int, ...], CostModel] = {}
+    for key in groups:
+        blocked = block_grid(grid, [blocks[i] for i in key])
+        models[key] = build_cost_model(
+            blocked, team, targets, method=method, safety_distance=safety_distance, starts=starts
+        )
+    first = next(iter(models.values()))
+    if len(models) == 1 and not next(iter(models)):
+        return first
+    distance = first.distance.copy()
+    cost = first.cost.copy()
+    paths = list(first.paths)
+    for key, members in groups.items():
+        for k in members:
+            distance[k] = models[key].distance[k]
+            cost[k] = models[key].cost[k]
+            paths[k] = models[key].paths[k]
+    # A target is unserved when it is so in every group; say which areas cut it off.
+    unserved_by_group = [{u.id: u.reason for u in m.unserved} for m in models.values()]
+    common = set.intersection(*(set(u) for u in unserved_by_group))
+    regions = _Regions(grid, safety_distance)
+    unserved = []
+    for tid in sorted(common):
+        reason = unserved_by_group[0][tid]
+        cutting = _cutting_areas(grid, blocks, targets[tid], starts, regions)
+        if cutting:
+            reason = f"cut off by blocked area {', '.join(map(str, cutting))}: {reason}"
+        unserved.append(UnservedTarget(tid, reason))
+    return replace(
+        first,
+        grid=grid,
+        distance=distance,
+        cost=cost,
+        paths=tuple(paths),
+        unserved=tuple(unserved),
+    )
+
+
+class _Regions:
+    """4-connected regions of cells that keep the safety distance, on the map and on the map
+    with each single area blocked (computed once each, when first asked)."""
+
+    def __init__(self, grid: SemanticGrid, safety_distance: float) -> None:
+        self.grid = grid
+        self.safety = safety_distance
+        self.base = self._label(grid)
+        self._alone: dict[int, npt.NDArray[np.int32]] = {}
+
+    def _label(self, grid: SemanticGrid) -> npt.NDArray[np.int32]:
+        labels, _ = ndimage.label(grid.distance >= self.safety)
+        return np.asarray(labels, dtype=np.int32)
+
+    def without(self, i: int, area: BlockedArea) -> npt.NDArray[np.int32]:
+        if i not in self._alone:
+            self._alone[i] = self._label(block_grid(self.grid, [area]))
+        return self._alone[i]
+
+
+def _joined(
+    regions: npt.NDArray[np.int32],
+    ix: npt.NDArray[np.intp],
+    iy: npt.NDArray[np.intp],
+    ok: npt.NDArray[np.bool_],
+) -> bool:
+    """Whether point 0 shares a region with any of the other points inside the map."""
+    r = regions[iy, ix]
+    return bool(r[0]) and bool(np.any(r[1:][ok[1:]] == r[0]))
+
+
+def _cutting_areas(
+    grid: SemanticGrid,
+    blocks: Mapping[int, BlockedArea],
+    target: Target,
+    starts: Sequence[Point],
+    regions: _Regions,
+) -> list[int]:
+    """The areas without which ``target`` would share a safe region with some robot's start
+    (all of them when it takes more than one to cut it off), or none if the map alone does."""
+    if target.inspect_xy is None:
+        return []
+    ix, iy, inside = grid.cells_of(np.asarray([target.inspect_xy, *starts]))
+    if not bool(inside[0]) or not _joined(regions.base, ix, iy, inside):
+        return []
+    out = [
+        i
+        for i, area in sorted(blocks.items())
+        if area.cells(grid)[iy[0], ix[0]] or not _joined(regions.without(i, area), ix, iy, inside)
+    ]
+    return out or sorted(blocks)
