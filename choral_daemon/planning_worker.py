@@ -19,6 +19,12 @@ from .service import Service
 
 log = structlog.get_logger("choral.planner")
 
+#: Seconds an idle worker gets to exit when told to, and a busy one to die of SIGTERM (before
+#: SIGKILL): together well under 2 s, so that SIGTERM during a long solve still stops the
+#: daemon promptly.
+IDLE_EXIT_S, TERMINATE_S = 0.5, 1.0
+STOP_WITHIN_S = IDLE_EXIT_S + TERMINATE_S
+
 #: linux/prctl.h: the signal the kernel sends this process when its parent thread exits.
 PR_SET_PDEATHSIG = 1
 
@@ -82,12 +88,34 @@ class PlanWorker(Service):
         self._warming.add_done_callback(_report_warm_up)
 
     async def on_stop(self) -> None:
+        """Stop the worker within :data:`STOP_WITHIN_S`: an idle one exits when told, a busy one
+        (a solve in flight; its caller is gone, the mission stops first) is terminated."""
         warming, self._warming = self._warming, None
         if warming is not None and not warming.done():
             warming.cancel()
         pool, self._pool = self._pool, None
-        if pool is not None:
-            await asyncio.to_thread(pool.shutdown, wait=True, cancel_futures=True)
+        if pool is None:
+            return
+        # The executor's own processes (a private attribute; Python 3.14 has terminate_workers()).
+        processes: list[multiprocessing.process.BaseProcess] = list(
+            (getattr(pool, "_processes", None) or {}).values()
+        )
+        pool.shutdown(wait=False, cancel_futures=True)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + IDLE_EXIT_S
+        while any(p.is_alive() for p in processes) and loop.time() < deadline:
+            await asyncio.sleep(0.02)
+        busy = [p for p in processes if p.is_alive()]
+        for p in busy:
+            log.info("planning_worker_terminated", pid=p.pid, reason="a solve was in flight")
+            p.terminate()
+        deadline = loop.time() + TERMINATE_S
+        while any(p.is_alive() for p in busy) and loop.time() < deadline:
+            await asyncio.sleep(0.02)
+        for p in busy:
+            if p.is_alive():
+                p.kill()
+        await asyncio.to_thread(pool.shutdown, wait=True)
 
     async def compute(self, request: PlanRequest) -> Plan:
         if self._pool is None:

@@ -29,7 +29,30 @@ if TYPE_CHECKING:
 log = structlog.get_logger("choral.run")
 
 LEVELS = ("debug", "info", "warning", "error")
-CLEAN, CRASHED, CONFIG_ERROR = 0, 1, 2
+#: Exit statuses: stopped by a signal; a service crashed; an invalid config file; refused to
+#: start on its state (a damaged journal, a state directory or socket another daemon holds),
+#: which a restart would not change (the unit's RestartPreventExitStatus).
+CLEAN, CRASHED, CONFIG_ERROR, REFUSED_TO_START = 0, 1, 2, 3
+
+_STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
+#: Stop signals that arrived before the event loop took them over (see install_early_handlers).
+_early_signals: list[signal.Signals] = []
+
+
+def _early_handler(signum: int, frame: object) -> None:
+    _early_signals.append(signal.Signals(signum))
+
+
+def install_early_handlers() -> dict[signal.Signals, object]:
+    """Catch SIGTERM and SIGINT from now on, before anything starts and after the loop stops.
+
+    Until the event loop's handlers take over (and once they are gone again, while the
+    daemon tears down), a stop signal is only noted: one that came before start-up makes
+    :func:`serve` stop at once and exit 0, and a second SIGTERM during teardown is harmless
+    (the default action would kill the daemon with -15 half-way through its stop).
+    """
+    _early_signals.clear()
+    return {sig: signal.signal(sig, _early_handler) for sig in _STOP_SIGNALS}
 
 
 #: The root handler :func:`configure_logging` installs (and replaces when called again).
@@ -135,8 +158,10 @@ def status_text(daemon: Daemon) -> str:
 
 async def serve(config: DaemonConfig, *, notifier: Notifier | None = None) -> int:
     """Run until SIGTERM/SIGINT (returns 0) or until a service crashes (returns 1)."""
-    from ..control import ControlServer
+    from ..control import ControlError, ControlServer
     from ..daemon import Daemon
+    from ..journal import JournalError
+    from ..locks import LockError
     from ..service import Supervisor
 
     notifier = notifier or Notifier.from_env()
@@ -155,15 +180,23 @@ async def serve(config: DaemonConfig, *, notifier: Notifier | None = None) -> in
         log.info("signal_received", signal=sig.name)
         stop.set()
 
-    signals = (signal.SIGTERM, signal.SIGINT)
+    signals = _STOP_SIGNALS
     for sig in signals:
         loop.add_signal_handler(sig, on_signal, sig)
     code = CLEAN
     try:
+        if _early_signals:  # stopped before anything started
+            log.info("signal_received", signal=_early_signals[0].name, before="start")
+            notifier.stopping(status="stopped before start")
+            return CLEAN
         try:
             # A signal during start-up is acted on once start-up is done: cancelling a
             # service half-way through its on_start would leave what it opened behind.
             await supervisor.start()
+        except (JournalError, LockError, ControlError) as e:
+            log.error("daemon_start_refused", error=str(e))
+            print(f"choral daemon: error: {e}", file=sys.stderr)
+            return REFUSED_TO_START
         except Exception as e:
             log.error("daemon_start_failed", error=str(e))
             print(f"choral daemon: error: {e}", file=sys.stderr)
@@ -192,6 +225,7 @@ async def serve(config: DaemonConfig, *, notifier: Notifier | None = None) -> in
         await supervisor.stop()  # a no-op after a clean stop or a failed start
         for sig in signals:
             loop.remove_signal_handler(sig)
+        install_early_handlers()  # the rest of the teardown ignores (notes) further signals
         notifier.close()
 
 
@@ -206,12 +240,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Carry out ``choral daemon``; returns the exit status."""
+    previous = install_early_handlers()  # first: a SIGTERM from here on stops the daemon cleanly
     from ..config import ConfigError, load_daemon_config
 
     try:
         config = load_daemon_config(args.config)
     except ConfigError as e:
         print(f"choral daemon: error: {e}", file=sys.stderr)
+        for sig, handler in previous.items():  # (for a caller in the same process, as tests are)
+            signal.signal(sig, handler)  # type: ignore[arg-type]
         return CONFIG_ERROR
     config = with_overrides(config, socket=args.socket, state_dir=args.state_dir, group=args.group)
     configure_logging(args.log_level)
