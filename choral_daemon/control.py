@@ -295,6 +295,33 @@ async def _return_home(d: Daemon, a: dict[str, Any]) -> Reply:
     return {"robots": list(outcome.robots), **_answer_of("return-home", outcome)}
 
 
+async def _block(d: Daemon, a: dict[str, Any]) -> Reply:
+    from planners.blocking import BlockedArea
+    from planners.errors import AreaError
+    from planners.team import Platform
+
+    platform = a.get("platform")
+    platforms = [p.value for p in Platform]
+    if platform is not None and platform not in platforms:
+        raise RequestError(f"block: argument 'platform' must be one of {platforms}, got {platform!r}")
+    if a.get("for_s", 1.0) <= 0:
+        raise RequestError(f"block: argument 'for_s' must be a positive number of seconds, got {a['for_s']}")
+    try:
+        area = BlockedArea(
+            centre=(float(a["x"]), float(a["y"])),
+            radius=float(a["radius"]),
+            platform=None if platform is None else Platform(platform),
+        )
+    except AreaError as e:
+        raise RequestError(f"block: {e}") from None
+    area_id = await d.running("block").block(area, for_s=a.get("for_s"))
+    return {"area": area_id}
+
+
+async def _unblock(d: Daemon, a: dict[str, Any]) -> Reply:
+    return {"area": a["id"], **_answer_of("unblock", await d.running("unblock").unblock(a["id"]))}
+
+
 async def _events(d: Daemon, a: dict[str, Any]) -> Reply:
     return {"events": [event_dict(r) for r in d.events(a.get("after", 0))]}
 
@@ -318,6 +345,17 @@ COMMANDS: dict[str, Command] = {
     "disable-robot": Command(_disable_robot, (Arg("name", "name"),)),
     "enable-robot": Command(_enable_robot, (Arg("name", "name"),)),
     "return-home": Command(_return_home, (Arg("name", "name"),)),
+    "block": Command(
+        _block,
+        (
+            Arg("x", "number"),
+            Arg("y", "number"),
+            Arg("radius", "number"),
+            Arg("platform", "name", False),
+            Arg("for_s", "number", False),
+        ),
+    ),
+    "unblock": Command(_unblock, (Arg("id", "int"),)),
     "events": Command(_events, (Arg("after", "count", False), Arg("follow", "bool", False)), mutates=False),
 }
 

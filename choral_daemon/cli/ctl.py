@@ -161,6 +161,16 @@ def format_status(report: Mapping[str, Any]) -> str:
         removed_text = f", {removed} removed" if removed else ""
         extra = f" ({others}{removed_text})" if others or removed else ""
         lines.append(f"targets {counts.get('inspected', 0)}/{total} inspected{extra}")
+    for b in report.get("blocks") or []:
+        area = b.get("area", {})
+        where = (
+            f"within {area['radius']:g} m of ({area['centre'][0]:g}, {area['centre'][1]:g})"
+            if "centre" in area
+            else f"a polygon of {len(area.get('polygon', []))} vertices"
+        )
+        who = f" for {area['platform']} robots" if area.get("platform") else ""
+        until = "" if b.get("until_s") is None else f" until {b['until_s']:.0f} s"
+        lines.append(f"blocked area {b.get('id')}: {where}{who}{until} ({b.get('reason')})")
     rows = [["robot", "platform", "state", "moving", "inspected", "battery"]]
     for r in report.get("robots") or []:
         battery = r.get("battery")
@@ -201,6 +211,10 @@ def _say(reply: Mapping[str, Any], command: str) -> str:
             return f"enabled {reply.get('robot')}"
         case "return-home":
             return "returning home: " + ", ".join(reply.get("robots") or [])
+        case "block":
+            return f"blocked area {reply.get('area')}" + phase
+        case "unblock":
+            return f"unblocked area {reply.get('area')}" + phase
     return "ok"
 
 
@@ -236,6 +250,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("name")
     p = sub.add_parser("return-home", help="send a robot (or all) home and stop using it")
     p.add_argument("name", metavar="NAME|all")
+    p = sub.add_parser(
+        "block",
+        help="keep robots out of the circle of RADIUS metres around X Y (map frame) and replan",
+    )
+    p.add_argument("x", type=float)
+    p.add_argument("y", type=float)
+    p.add_argument("radius", type=float)
+    p.add_argument("--for", dest="platform", choices=["ground", "aerial"], help="only robots of this kind")
+    p.add_argument("--for-s", type=float, metavar="SECONDS", help="lift the block after this long")
+    p = sub.add_parser("unblock", help="lift blocked area ID (as block or status named it) and replan")
+    p.add_argument("id", type=int)
     p = sub.add_parser("events", help="the mission's events, one JSON object per line")
     p.add_argument("--after", type=int, default=0, help="only events with an id greater than this")
     p.add_argument("--follow", "-f", action="store_true", help="keep printing events as they happen")
@@ -251,6 +276,15 @@ def _request_args(args: argparse.Namespace) -> dict[str, Any]:
             return {"id": args.id}
         case "disable-robot" | "enable-robot" | "return-home":
             return {"name": args.name}
+        case "block":
+            out: dict[str, Any] = {"x": args.x, "y": args.y, "radius": args.radius}
+            if args.platform is not None:
+                out["platform"] = args.platform
+            if args.for_s is not None:
+                out["for_s"] = args.for_s
+            return out
+        case "unblock":
+            return {"id": args.id}
         case "events":
             return {"after": args.after}
     return {}

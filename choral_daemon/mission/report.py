@@ -78,5 +78,15 @@ def mission_report(
             for p in state.plans
         ],
         "phases": [{"phase": p.value, "at_s": round(at, 3)} for p, at in state.phases],
+        "blocks": [
+            {
+                "id": i,
+                "area": b.area.to_dict(),
+                "reason": b.reason,
+                "since_s": round(b.since_s, 3),
+                "until_s": None if b.until_s is None else round(b.until_s, 3),
+            }
+            for i, b in sorted(state.blocks.items())
+        ],
         "survey": None if state.survey_stats is None else dict(state.survey_stats),
     }

@@ -1,0 +1,192 @@
+"""Blocked areas: on the map, in plans, and in a mission whose corridor turns out blocked."""
+
+from __future__ import annotations
+
+import asyncio
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapters.clock import ScaledClock
+from adapters.sim import SimRobotSpec, SimulatedRobot
+from choral_daemon.config import DaemonConfig, RobotConfig
+from choral_daemon.daemon import Daemon
+from choral_daemon.journal import EventRecord
+from choral_daemon.mission import MissionPhase, MissionSpec, ReplanPolicy
+from choral_daemon.mission import events as ev
+from planners.blocking import BlockedArea, block_grid, blocked_cost_model
+from planners.errors import AreaError
+from planners.grid import make_grid
+from planners.maps import save_map
+from planners.planning import solve_plan
+from planners.targets import TargetParams, find_targets
+from planners.team import Platform, RobotSpec, Team
+from tests.conftest import CLASSES, FREE, OBSTACLE, TASK, grid_from_rows
+from tests.test_fold import Sim
+
+RES = 0.1
+SAFETY = 0.3
+WEST_TARGETS = (
+    (3.0, 2.0),
+    (4.0, 8.0),
+    (6.0, 5.0),
+    (1.0, 9.0),
+    (2.0, 5.5),
+    (5.0, 9.2),
+    (7.2, 1.0),
+    (0.8, 7.0),
+)
+EAST_TARGETS = ((16.0, 2.0), (17.0, 8.0), (18.0, 5.0))
+HIDDEN = (10.5, 4.7, 0.5)  # in the corridor, not on the map
+
+
+def two_rooms():  # type: ignore[no-untyped-def]
+    """20 x 10 m: a west room and an east room joined only by a corridor 1.4 m wide (x 8-13 m,
+    y 4.0-5.4 m), eight targets in the west room and three in the east, the depot in the west."""
+    w, h = int(20 / RES), int(10 / RES)
+    labels = np.full((h, w), FREE, dtype=np.uint8)
+    x0, x1 = int(8 / RES), int(13 / RES)
+    y0, y1 = int(4.0 / RES), int(5.4 / RES)
+    labels[:y0, x0:x1] = OBSTACLE
+    labels[y1:, x0:x1] = OBSTACLE
+    for x, y in WEST_TARGETS + EAST_TARGETS:
+        labels[int(y / RES), int(x / RES)] = TASK
+    return make_grid(labels, CLASSES, resolution=RES, depot=(1.5, 1.5), source="two_rooms")
+
+
+def test_areas_touch_the_cells_they_cover_and_refuse_nonsense() -> None:
+    grid = grid_from_rows(["......", "......", "......"])
+    circle = BlockedArea(centre=(3.0, 1.5), radius=0.4)
+    assert np.argwhere(circle.cells(grid)).tolist() == [[1, 2], [1, 3]]
+    blocked = block_grid(grid, [circle])
+    assert blocked.classes[-1].name == "blocked" and blocked.obstacle_mask.sum() == 2
+    assert float(blocked.distance_at((3.0, 1.5))) == 0.0
+    assert block_grid(grid, []) is grid
+    for bad in (
+        {"centre": (1.0, 1.0), "radius": 0.0},
+        {"centre": (1.0, 1.0), "radius": 1.0, "polygon": ((0.0, 0.0), (1.0, 0.0), (1.0, 1.0))},
+        {"polygon": ((0.0, 0.0), (1.0, 0.0))},
+        {},
+    ):
+        with pytest.raises(AreaError):
+            BlockedArea(**bad)  # type: ignore[arg-type]
+
+
+def test_a_blocked_corridor_cuts_off_the_room_behind_it_for_the_robots_it_applies_to() -> None:
+    grid = two_rooms()
+    targets = find_targets(grid, TargetParams(safety_distance=SAFETY))
+    east = {t.id for t in targets if t.kind.value == "task" and t.xy[0] > 13}
+    ground = RobotSpec("ugv1", Platform.GROUND, 0.5, start=(1.5, 1.5))
+    drone = RobotSpec("uav1", Platform.AERIAL, 1.0, start=(1.5, 1.5))
+    corridor = BlockedArea(centre=(11.0, 4.7), radius=1.0, platform=Platform.GROUND)
+    team = Team((ground,))
+    model = blocked_cost_model(grid, team, targets, {7: corridor}, safety_distance=SAFETY)
+    cut = {u.id: u.reason for u in model.unserved}
+    assert set(cut) == east and all("cut off by blocked area 7" in r for r in cut.values())
+    # The drone flies over: nothing is unserved, and the ground robot's arcs east cost inf.
+    both = Team((ground, drone))
+    model = blocked_cost_model(grid, both, targets, {7: corridor}, safety_distance=SAFETY)
+    assert not model.unserved
+    term = model.terminal_of_target
+    start = model.start_terminals[0]
+    assert all(np.isinf(model.cost[0, start, term[t]]) for t in east)
+    assert all(np.isfinite(model.cost[1, model.start_terminals[1], term[t]]) for t in east)
+    plan = solve_plan(model, time_limit_s=1.0)
+    assert {t for r in plan.robots if r.robot.name == "uav1" for t in r.targets} >= east
+    # Every path of the ground robot stays out of the area and its margin.
+    (ugv,) = [r for r in plan.robots if r.robot.name == "ugv1"]
+    if len(ugv.path) > 1:
+        pts = np.linspace(0, 1, 200)[:, None]
+        path = np.asarray(ugv.path)
+        samples = np.concatenate([a + pts * (b - a) for a, b in zip(path[:-1], path[1:], strict=True)])
+        assert np.all(np.hypot(*(samples - np.asarray(corridor.centre)).T) >= corridor.radius)
+
+
+def test_the_fold_blocks_unblocks_and_replans() -> None:
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    sim.plan()
+    sim.answer_all()
+    area = BlockedArea(centre=(2.0, 2.5), radius=0.5)
+    sim.step(ev.AreaBlocked(sim.now(), 1, area, "operator", until_s=sim.t + 100.0))
+    assert sim.state.phase is MissionPhase.REPLAN and "area_blocked" in [t.kind for t in sim.state.triggers]
+    assert "block: area 1 was blocked before" in _refusal(sim, ev.AreaBlocked(0, 1, area, "x"))
+    assert "no blocked area 5" in _refusal(sim, ev.AreaUnblocked(0, 5))
+    from choral_daemon.mission.monitor import watch
+
+    quiet = ReplanPolicy(lost_after_s=1e4, stall_after_s=1e4, behind_schedule_s=1e4)
+    assert watch(sim.state, sim.t + 50.0, quiet) == []
+    (expired,) = watch(sim.state, sim.t + 101.0, quiet)
+    assert isinstance(expired, ev.AreaUnblocked) and expired.area_id == 1
+    sim.plan()
+    sim.step(expired)
+    assert not sim.state.blocks and sim.state.last_area_id == 1
+    # A robot whose way is blocked is not faulted: it gives its targets back and plans on.
+    sim.answer_all()
+    r = sim.state.robots["ugv1"]
+    assert r.route is not None
+    sim.step(ev.WayBlocked(sim.now(), "ugv1", r.route.route_id, "no path", "NO_VALID_PATH", 2, area, None))
+    r = sim.state.robots["ugv1"]
+    assert r.route is None and r.fault is None and r.available and 2 in sim.state.blocks
+    sim.finish()
+
+
+def _refusal(sim: Sim, fact: ev.Fact) -> str:
+    from choral_daemon.mission.fold import refusal
+
+    return refusal(sim.state, fact) or ""
+
+
+async def test_a_robot_stopped_by_a_hidden_obstacle_blocks_the_corridor_and_the_room_behind_is_unserved(
+    tmp_path: Path,
+) -> None:
+    grid = two_rooms()
+    map_file = save_map(grid, tmp_path / "map")
+    scale = 20.0
+    team = (
+        RobotSpec("ugv1", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
+        RobotSpec("ugv2", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
+    )
+    robots = tuple(RobotConfig(r) for r in team)
+    clock = ScaledClock(scale)
+    adapters = [
+        SimulatedRobot(SimRobotSpec(r.name, (1.5 + i, 1.5), r.speed, hidden=(HIDDEN,)), clock)
+        for i, r in enumerate(team)
+    ]
+    config = DaemonConfig(
+        socket=tmp_path / "c.sock",
+        state_dir=tmp_path / "state",
+        time_scale=scale,
+        robots=robots,
+        policy=ReplanPolicy(lost_after_s=8.0, replan_time_limit_s=0.5, behind_schedule_s=1e6),
+    )
+    daemon = Daemon(config, clock=clock, adapters=adapters)
+    events: list[EventRecord] = []
+    daemon.subscribe(events.append)
+    async with daemon:
+        spec = MissionSpec(name="corridor", map=str(map_file), safety_distance=SAFETY, time_limit_s=1.0)
+        await daemon.submit(spec)
+        runner = daemon.running("t")
+        await asyncio.wait_for(runner.finished.wait(), 90)
+        report = daemon.status()
+    assert report["outcome"] == "done"
+    (blocked,) = [e for e in events if e.type == "way_blocked"]
+    assert blocked.data["code"] == "NO_VALID_PATH" and blocked.data["area"]["platform"] == "ground"
+    cx, cy = blocked.data["area"]["centre"]
+    assert 9.0 < cx < 13.0 and 4.0 < cy < 5.4, "the block lies in the corridor, ahead of the robot"
+    status = {tuple(t["xy"]): t for t in report["targets"]}
+    west = [t for xy, t in status.items() if xy[0] < 8]
+    east = [t for xy, t in status.items() if xy[0] > 13]
+    assert west and all(t["status"] == "inspected" for t in west), "everything reachable is inspected"
+    assert east and all(t["status"] == "unserved" for t in east)
+    area = blocked.data["area_id"]
+    assert all(f"cut off by blocked area {area}" in t["reason"] for t in east)
+    robots = {r["name"]: r for r in report["robots"]}
+    assert all(not r["final_state"].startswith("faulted") for r in robots.values()), "no robot was faulted"
+    plans = [e for e in events if e.type == "plan"]
+    after = [p for p in plans if p.id > blocked.id]
+    assert after and "area_blocked" in after[0].data["triggers"], "it replanned on the block"
+    later = [e for e in events if e.type == "target_inspected" and e.id > blocked.id]
+    assert later and after[0].data["routes"], "and went on with the targets it can still reach"
