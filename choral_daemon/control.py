@@ -38,9 +38,10 @@ import structlog
 
 from .config import ConfigError, load_mission, mission_from_dict
 from .daemon import Daemon
-from .journal import EventRecord
+from .journal import EventRecord, JournalError
 from .locks import LockError, PidLock
-from .mission import CommandError, Outcome
+from .mission import CommandError, MissionSpec, Outcome
+from .mission_check import in_thread
 from .service import Service
 
 log = structlog.get_logger("choral.control")
@@ -51,6 +52,15 @@ MAX_LINE = 1 << 20
 FOLLOW_BACKLOG = 10_000
 #: sun_path holds 108 bytes including the terminating NUL.
 MAX_SOCKET_PATH = 107
+#: Open connections at most (well under systemd's default of 1,024 open files); at the cap the
+#: connection idle the longest makes room for a new one.
+MAX_CONNECTIONS = 256
+#: Connections following events at most (they are never idle, so they are capped apart).
+MAX_FOLLOWERS = 64
+#: Seconds a connection may wait without sending a whole request line before it is closed.
+IDLE_TIMEOUT_S = 60.0
+#: Seconds a client may take to read a reply (or the events it follows) before it is dropped.
+WRITE_TIMEOUT_S = 30.0
 
 
 class ControlError(Exception):
@@ -120,19 +130,62 @@ def peer_credentials(sock: Any) -> tuple[int, int, int]:
 # -- request validation ----------------------------------------------------------------------
 
 
+#: The largest coordinate or other number a request may carry (metres: 1000 km).
+MAX_NUMBER = 1e6
+#: The largest integer a request may carry (SQLite's integers are 64-bit).
+MAX_INT = 2**63 - 1
+#: The longest name (robot, group) and path in a request.
+MAX_NAME, MAX_PATH = 256, 4096
+#: How deeply a request's objects and arrays may nest (an inline mission needs 3).
+MAX_DEPTH = 16
+
+
+def _is_int(v: Any) -> bool:
+    return isinstance(v, int) and not isinstance(v, bool)
+
+
 def _is_number(v: Any) -> bool:
-    return isinstance(v, int | float) and not isinstance(v, bool) and math.isfinite(v)
+    if _is_int(v):
+        return bool(-MAX_NUMBER <= v <= MAX_NUMBER)  # compared as integers: never overflows
+    return isinstance(v, float) and math.isfinite(v) and abs(v) <= MAX_NUMBER
+
+
+def _is_text(v: Any, longest: int) -> bool:
+    if not isinstance(v, str) or not 0 < len(v) <= longest or "\0" in v:
+        return False
+    try:
+        v.encode("utf-8")  # a lone surrogate ("\ud800") is valid JSON but no file name or text
+    except UnicodeEncodeError:
+        return False
+    return True
 
 
 #: argument kind -> (check, what the reply calls it)
 _KINDS: dict[str, tuple[Callable[[Any], bool], str]] = {
-    "number": (_is_number, "a number"),
-    "int": (lambda v: isinstance(v, int) and not isinstance(v, bool), "an integer"),
-    "count": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 0, "an integer >= 0"),
-    "name": (lambda v: isinstance(v, str) and v != "", "a non-empty string"),
+    "number": (_is_number, f"a number in -{MAX_NUMBER:g}..{MAX_NUMBER:g}"),
+    "int": (lambda v: _is_int(v) and -MAX_INT <= v <= MAX_INT, "an integer of at most 64 bits"),
+    "count": (lambda v: _is_int(v) and 0 <= v <= MAX_INT, "an integer >= 0 of at most 64 bits"),
+    "name": (lambda v: _is_text(v, MAX_NAME), f"a non-empty string of at most {MAX_NAME} characters"),
+    "path": (lambda v: _is_text(v, MAX_PATH), "a non-empty path without NUL characters"),
     "bool": (lambda v: isinstance(v, bool), "true or false"),
     "object": (lambda v: isinstance(v, dict), "an object"),
 }
+
+
+def _too_deep(value: Any, limit: int = MAX_DEPTH) -> bool:
+    """Whether objects and arrays nest more than ``limit`` deep in ``value`` (without recursion)."""
+    level: list[Any] = [value]
+    for _ in range(limit + 1):
+        inner: list[Any] = []
+        for v in level:
+            if isinstance(v, dict):
+                inner.extend(v.values())
+            elif isinstance(v, list):
+                inner.extend(v)
+        if not inner:
+            return False
+        level = inner
+    return True
 
 
 @dataclass(frozen=True, slots=True)
@@ -157,7 +210,7 @@ def _check_args(cmd: str, request: Mapping[str, Any], spec: tuple[Arg, ...]) -> 
             continue
         value = request[a.name]
         if not check(value):
-            raise RequestError(f"{cmd}: argument {a.name!r} must be {what}, got {json.dumps(value)}")
+            raise RequestError(f"{cmd}: argument {a.name!r} must be {what}, got {_shown(value)}")
         args[a.name] = value
     return args
 
@@ -176,16 +229,29 @@ def parse_request(line: bytes) -> dict[str, Any]:
         request = json.loads(text, parse_constant=_reject_constant)
     except json.JSONDecodeError as e:
         raise RequestError(f"not valid JSON: {e.msg} at column {e.colno}") from None
-    except ValueError as e:
+    except ValueError as e:  # NaN, Infinity, an integer of more than 4300 digits
         raise RequestError(f"not valid JSON: {e}") from None
+    except RecursionError:
+        raise RequestError(f"nested too deeply (at most {MAX_DEPTH} levels)") from None
+    if _too_deep(request):
+        raise RequestError(f"nested too deeply (at most {MAX_DEPTH} levels)")
     if not isinstance(request, dict):
         kind = type(request).__name__.replace("dict", "object").replace("list", "array")
         raise RequestError(f'a request must be a JSON object like {{"cmd": "status"}}, got {kind}')
     if "cmd" not in request:
         raise RequestError(f'missing "cmd"; commands: {", ".join(sorted(COMMANDS))}')
     if not isinstance(request["cmd"], str):
-        raise RequestError(f'"cmd" must be a string, got {json.dumps(request["cmd"])}')
+        raise RequestError(f'"cmd" must be a string, got {_shown(request["cmd"])}')
     return request
+
+
+def _shown(value: Any) -> str:
+    """A value from a request, as JSON, shortened for a reply."""
+    try:
+        text = json.dumps(value)
+    except (ValueError, RecursionError):
+        text = f"a {type(value).__name__}"
+    return text if len(text) <= 80 else text[:77] + "..."
 
 
 def _json_default(value: Any) -> Any:
@@ -215,22 +281,49 @@ async def _status(d: Daemon, a: dict[str, Any]) -> Reply:
     return {"report": d.status()}
 
 
-async def _submit(d: Daemon, a: dict[str, Any]) -> Reply:
+#: Seconds the daemon gives itself to read a mission file (a regular file of at most 1 MiB).
+READ_TIMEOUT_S = 5.0
+
+
+def _read_mission(path: Path) -> MissionSpec:
+    """A mission file the daemon reads itself: a regular UTF-8 TOML file of at most 1 MiB."""
+    return load_mission(path)
+
+
+async def _prepare_submit(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:
+    """Everything ``submit`` checks before it takes the command lock: the mission file read
+    (only a regular file of bounded size, with a time limit), its schema, and its world
+    loaded (off the event loop, with a time limit). A mission that cannot run is refused
+    here, with its reason."""
     if ("path" in a) == ("mission" in a):
         raise RequestError(
             "submit: give exactly one of 'path' (a mission TOML file the daemon can read) "
             "or 'mission' (the mission as an object)"
         )
+    if "source" in a and "mission" not in a:
+        raise RequestError("submit: 'source' names the file an inline 'mission' came from")
     try:
         if "path" in a:
             path = Path(a["path"])
             if not path.is_absolute():
                 raise RequestError(f"submit: 'path' must be an absolute path, got {a['path']!r}")
-            spec = await asyncio.to_thread(load_mission, path)
+            source = str(path)
+            try:
+                spec = await in_thread(_read_mission, path, timeout_s=READ_TIMEOUT_S)
+            except TimeoutError:
+                raise RequestError(f"submit: {path}: not read within {READ_TIMEOUT_S:g} s") from None
         else:
-            spec = mission_from_dict(a["mission"], "inline mission")
+            source = a.get("source", "inline mission")
+            spec = mission_from_dict(a["mission"], source)
     except ConfigError as e:
         raise RequestError(f"submit: {e}") from None
+    d.check_submittable(spec)  # cheap refusals first: a running mission, unknown robots
+    await d.check_mission(spec, source=source)
+    return {"spec": spec}
+
+
+async def _submit(d: Daemon, a: dict[str, Any]) -> Reply:
+    spec: MissionSpec = a["spec"]
     mission_id = await d.submit(spec)
     return {"mission_id": mission_id, "mission": spec.name}
 
@@ -268,9 +361,35 @@ async def _replan(d: Daemon, a: dict[str, Any]) -> Reply:
     return _answer_of("replan", await d.running("replan").replan())
 
 
+#: An added target inspected further than this from where it was asked for is said so.
+FAR_INSPECTION_M = 0.05
+
+
 async def _add_target(d: Daemon, a: dict[str, Any]) -> Reply:
-    tid = await d.running("add-target").add_target(float(a["x"]), float(a["y"]))
-    return {"target": tid}
+    x, y = float(a["x"]), float(a["y"])
+    mission = d.running("add-target")
+    tid = await mission.add_target(x, y)
+    reply: Reply = {"target": tid}
+    target = mission.state.targets.get(tid)
+    if target is not None and target.inspect_xy is not None:
+        ix, iy = target.inspect_xy
+        away = math.hypot(ix - x, iy - y)
+        reply["inspect_at"] = [round(ix, 3), round(iy, 3)]
+        reply["distance_m"] = round(away, 3)
+        if away > FAR_INSPECTION_M:
+            blocked = mission.world is not None and _in_obstacle(mission.world.grid, (x, y))
+            why = "inside an obstacle" if blocked else "closer to an obstacle than the safety distance"
+            reply["note"] = (
+                f"({x:g}, {y:g}) is {why}: it will be inspected from ({ix:.2f}, {iy:.2f}), {away:.2f} m away"
+            )
+    return reply
+
+
+def _in_obstacle(grid: Any, xy: tuple[float, float]) -> bool:
+    from planners.grid import CellKind
+
+    label = int(grid.labels_at(xy))
+    return label >= 0 and grid.classes[label].kind == CellKind.OBSTACLE
 
 
 async def _remove_target(d: Daemon, a: dict[str, Any]) -> Reply:
@@ -326,16 +445,26 @@ async def _events(d: Daemon, a: dict[str, Any]) -> Reply:
     return {"events": [event_dict(r) for r in d.events(a.get("after", 0))]}
 
 
+Prepare = Callable[[Daemon, dict[str, Any]], Awaitable[dict[str, Any]]]
+
+
 @dataclass(frozen=True, slots=True)
 class Command:
     handler: Handler
     args: tuple[Arg, ...] = ()
     mutates: bool = True  # serialised with the other mutating commands
+    #: Checks that may take a while (reading and loading a mission) and change nothing: run
+    #: before the command lock is taken; what they return are the handler's arguments.
+    prepare: Prepare | None = None
 
 
 COMMANDS: dict[str, Command] = {
     "status": Command(_status, mutates=False),
-    "submit": Command(_submit, (Arg("path", "name", False), Arg("mission", "object", False))),
+    "submit": Command(
+        _submit,
+        (Arg("path", "path", False), Arg("mission", "object", False), Arg("source", "path", False)),
+        prepare=_prepare_submit,
+    ),
     "pause": Command(_pause),
     "resume": Command(_resume),
     "abort": Command(_abort),
@@ -362,6 +491,12 @@ COMMANDS: dict[str, Command] = {
 
 class _LineTooLong(Exception):
     pass
+
+
+async def _drain(writer: asyncio.StreamWriter) -> None:
+    """Wait until the reply is on its way; TimeoutError for a client that does not read."""
+    async with asyncio.timeout(WRITE_TIMEOUT_S):
+        await writer.drain()
 
 
 async def _read_line(reader: asyncio.StreamReader) -> bytes | None:
@@ -413,6 +548,10 @@ class ControlServer(Service):
         self._lock = asyncio.Lock()
         self._accepting = False
         self._connections = 0
+        self._idle: dict[asyncio.StreamWriter, float] = {}  # connections waiting for a request: since
+        self._followers = 0
+        self._full = False
+        self._evicted = 0
 
     # -- lifecycle ---------------------------------------------------------------------------
 
@@ -568,36 +707,77 @@ class ControlServer(Service):
         if not self._accepting:
             writer.close()
             return
+        if len(self._writers) >= MAX_CONNECTIONS and not self._make_room():
+            writer.write(
+                encode({"ok": False, "error": f"too many connections ({MAX_CONNECTIONS}); retry later"})
+            )
+            writer.close()
+            return
         self._connections += 1
         self._writers.add(writer)
         self.spawn(self._serve(reader, writer), f"connection:{self._connections}")
 
+    def _make_room(self) -> bool:
+        """At the connection cap: close the connection idle the longest (one waiting for a
+        request, not one being answered or following events). False when none is idle."""
+        if not self._full:
+            self._full = True
+            log.warning("control_connection_cap_reached", connections=len(self._writers), cap=MAX_CONNECTIONS)
+        if not self._idle:
+            return False
+        victim = min(self._idle, key=lambda w: self._idle[w])
+        del self._idle[victim]
+        self._writers.discard(victim)
+        victim.close()  # its reader sees the end of input and its task ends
+        self._evicted += 1
+        return True
+
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
+        loop = asyncio.get_running_loop()
         try:
             refusal = self._check_peer(writer)
             if refusal is not None:
                 writer.write(encode({"ok": False, "error": refusal}))
-                await writer.drain()
+                await _drain(writer)
                 return
             while True:
+                self._idle[writer] = loop.time()
                 try:
-                    line = await _read_line(reader)
+                    async with asyncio.timeout(IDLE_TIMEOUT_S):
+                        line = await _read_line(reader)
                 except _LineTooLong:
                     writer.write(encode({"ok": False, "error": f"request line longer than {MAX_LINE} bytes"}))
-                    await writer.drain()
+                    await _drain(writer)
                     continue
+                except TimeoutError:
+                    error = f"no request in {IDLE_TIMEOUT_S:g} s; closing the connection"
+                    writer.write(encode({"ok": False, "error": error}))
+                    await _drain(writer)
+                    return
+                finally:
+                    self._idle.pop(writer, None)
                 if line is None:
                     return
                 if not line.strip():
                     continue
                 follow = await self._answer(line, writer)
                 if follow is not None:
-                    await self._follow(reader, writer, follow)
+                    self._followers += 1
+                    try:
+                        await self._follow(reader, writer, follow)
+                    finally:
+                        self._followers -= 1
                     return
-        except OSError as e:  # the client went away mid-reply
-            log.debug("control_connection_lost", error=str(e))
+        except (OSError, TimeoutError) as e:  # the client went away mid-reply, or does not read
+            log.debug("control_connection_lost", error=str(e) or type(e).__name__)
         finally:
+            self._idle.pop(writer, None)
             self._writers.discard(writer)
+            if self._full and len(self._writers) < MAX_CONNECTIONS // 2:
+                self._full = False
+                log.info(
+                    "control_connection_cap_cleared", connections=len(self._writers), evicted=self._evicted
+                )
             writer.close()
             with contextlib.suppress(ConnectionError, OSError):
                 await writer.wait_closed()
@@ -621,21 +801,31 @@ class ControlServer(Service):
             cmd = request["cmd"]
             command = COMMANDS.get(cmd)
             if command is None:
-                raise RequestError(f"unknown command {cmd!r}; commands: {', '.join(sorted(COMMANDS))}")
+                raise RequestError(f"unknown command {cmd[:40]!r}; commands: {', '.join(sorted(COMMANDS))}")
             args = _check_args(cmd, request, command.args)
             if cmd == "events" and args.get("follow"):
+                if self._followers >= MAX_FOLLOWERS:
+                    raise RequestError(
+                        f"events: {MAX_FOLLOWERS} connections follow events already; retry later"
+                    )
                 follow = args.get("after", 0)
                 reply: Reply = {"ok": True, "following": True}
             elif command.mutates:
+                prepared = args if command.prepare is None else await command.prepare(self.daemon, args)
                 async with self._lock:
-                    reply = {"ok": True, **await command.handler(self.daemon, args)}
-                log.info("operator_command", cmd=cmd, **{k: v for k, v in args.items() if k != "mission"})
+                    reply = {"ok": True, **await command.handler(self.daemon, prepared)}
+                logged = {k: v for k, v in args.items() if k not in ("mission", "spec")}
+                log.info("operator_command", cmd=cmd, **logged)
             else:
                 reply = {"ok": True, **await command.handler(self.daemon, args)}
         except (RequestError, CommandError) as e:
             follow = None
             reply = {"ok": False, "error": str(e)}
             log.info("operator_command_refused", error=str(e))
+        except JournalError as e:  # not the request's fault, but no bug either: say what failed
+            follow = None
+            reply = {"ok": False, "error": f"the journal failed: {e}"}
+            log.error("control_journal_failed", error=str(e))
         except RobotsRefused as e:  # carried out, but not by every robot: say who refused
             follow = None
             reply = {
@@ -650,7 +840,7 @@ class ControlServer(Service):
             follow = None
             reply = {"ok": False, "error": f"internal error: {e!r}"}
         writer.write(encode(reply))
-        await writer.drain()
+        await _drain(writer)
         return follow
 
     async def _follow(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter, after: int) -> None:
@@ -672,7 +862,7 @@ class ControlServer(Service):
             for record in self.daemon.events(after):
                 writer.write(encode(event_dict(record)))
                 seen = max(seen, record.id)
-            await writer.drain()
+            await _drain(writer)
             get = asyncio.ensure_future(queue.get())
             hangup = asyncio.ensure_future(reader.read(65536))
             while True:
@@ -689,12 +879,12 @@ class ControlServer(Service):
                         if record.id > seen:
                             writer.write(encode(event_dict(record)))
                             seen = record.id
-                    await writer.drain()
+                    await _drain(writer)
                     get = asyncio.ensure_future(queue.get())
                 if overflowed:
                     error = f"events: fell {FOLLOW_BACKLOG} events behind; follow again with after={seen}"
                     writer.write(encode({"ok": False, "error": error}))
-                    await writer.drain()
+                    await _drain(writer)
                     return
         finally:
             unsubscribe()

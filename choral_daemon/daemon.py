@@ -17,6 +17,7 @@ from .fleet import Fleet, FleetMember
 from .journal import EventRecord, Journal
 from .locks import PidLock
 from .mission import CommandError, MissionPhase, MissionRunner, MissionSpec
+from .mission_check import WORLD_TIMEOUT_S, WorldProblem, check_world, in_thread
 from .planning_worker import PlanWorker
 from .service import Service
 
@@ -142,13 +143,32 @@ class Daemon(Service):
         await runner.start()
         self.mission = runner
 
-    async def submit(self, spec: MissionSpec) -> int:
-        """Start a new mission; refused while another is running."""
+    def check_submittable(self, spec: MissionSpec) -> None:
+        """:class:`CommandError` when ``spec`` cannot be submitted now (cheap; no file is read)."""
         if self.mission is not None and not self.mission.phase.terminal:
             raise CommandError(f"submit: mission {self.mission.spec.name!r} is still running; abort it first")
         unknown = [n for n in spec.robots if n not in self.fleet.members]
         if unknown:
             raise CommandError(f"submit: the mission names robots this daemon does not have: {unknown}")
+
+    async def check_mission(
+        self, spec: MissionSpec, *, source: str = "mission", timeout_s: float = WORLD_TIMEOUT_S
+    ) -> None:
+        """Load the mission's world (its map and targets) as it would run: :class:`CommandError`
+        with the reason when it cannot. Off the event loop, in a thread of its own (a map that
+        takes too long is given up on, not waited for), and bounded by ``timeout_s``."""
+        try:
+            await in_thread(check_world, spec, source, timeout_s=timeout_s)
+        except WorldProblem as e:
+            raise CommandError(f"submit: {e}") from None
+        except TimeoutError:
+            raise CommandError(
+                f"submit: the mission's map did not load within {timeout_s:g} s; nothing was started"
+            ) from None
+
+    async def submit(self, spec: MissionSpec) -> int:
+        """Start a new mission; refused while another is running."""
+        self.check_submittable(spec)
         if self.mission is not None:
             await self.mission.stop()
         mission_id = self.journal.create_mission(spec.name, spec.to_dict(), MissionPhase.IDLE.value)
