@@ -1,8 +1,10 @@
 """``choral ctl``: the operator's command-line client for the daemon's command socket.
 
-Standard library only and synchronous, so it starts fast and works from any shell script.
-Exit status: 0 when the daemon did it, 1 when the daemon refused (its message goes to
-stderr), 3 when the socket cannot be reached; argparse's usage errors are 2.
+Standard library only (and ``planners.files``, which is) and synchronous, so it starts fast
+and works from any shell script. ``submit`` reads the mission file here and sends it inline.
+Exit status: 0 when the daemon did it, 1 when the daemon refused or the mission file cannot
+be read (the message goes to stderr), 3 when the socket cannot be reached; argparse's usage
+errors are 2.
 """
 
 from __future__ import annotations
@@ -13,10 +15,13 @@ import json
 import os
 import socket
 import sys
+import tomllib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from types import TracebackType
 from typing import Any, Self, TextIO
+
+from planners.files import FileProblem, read_text
 
 #: Where the systemd unit's daemon listens (RuntimeDirectory=choral).
 DEFAULT_SOCKET = Path("/run/choral/choral.sock")
@@ -202,7 +207,8 @@ def _say(reply: Mapping[str, Any], command: str) -> str:
         case "replan":
             return "replan requested" + phase
         case "add-target":
-            return f"added target {reply.get('target')}"
+            note = f"; {reply['note']}" if reply.get("note") else ""
+            return f"added target {reply.get('target')}{note}"
         case "remove-target":
             return f"removed target {reply.get('target')}"
         case "disable-robot":
@@ -234,7 +240,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p = sub.add_parser("status", help="the mission's phase, targets and robots")
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
     p = sub.add_parser("submit", help="start a mission from a mission file (TOML)")
-    p.add_argument("file", type=Path, help="mission file; the daemon reads it, so it must be readable by it")
+    p.add_argument("file", type=Path, help="mission file; read here and sent to the daemon whole")
     sub.add_parser("pause", help="hold every robot and stop replanning")
     sub.add_parser("resume", help="continue a paused mission")
     sub.add_parser("abort", help="cancel every route and end the mission")
@@ -266,10 +272,29 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--follow", "-f", action="store_true", help="keep printing events as they happen")
 
 
+def read_mission_file(path: Path) -> dict[str, Any]:
+    """A mission file, read here and sent inline: the daemon need not be able to read it, and
+    never opens what the operator names (a FIFO, a device). Only a regular UTF-8 TOML file of
+    at most 1 MiB; a relative ``map`` is made absolute against the file's directory."""
+    try:
+        doc = tomllib.loads(read_text(path))
+    except FileProblem as e:
+        raise CtlError(str(e)) from None
+    except tomllib.TOMLDecodeError as e:
+        raise CtlError(f"{path}: not valid TOML: {e}") from None
+    except RecursionError:
+        raise CtlError(f"{path}: not valid TOML: nested too deeply") from None
+    where = doc.get("map")
+    if isinstance(where, str) and where and "\0" not in where and not Path(where).is_absolute():
+        doc["map"] = str(path.parent / where)
+    return doc
+
+
 def _request_args(args: argparse.Namespace) -> dict[str, Any]:
     match args.ctl_command:
         case "submit":
-            return {"path": str(Path(args.file).absolute())}
+            path = Path(args.file).absolute()
+            return {"mission": read_mission_file(path), "source": str(path)}
         case "add-target":
             return {"x": args.x, "y": args.y}
         case "remove-target":
@@ -308,13 +333,31 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
     except KeyboardInterrupt:
         return 130
     except BrokenPipeError:  # stdout closed early, as by `| head`
-        return 0
-    if command == "status":
-        report = reply.get("report", {})
-        print(json.dumps(report, indent=2) if args.json else format_status(report), file=out)
-    elif command == "events":
-        for event in reply.get("events", []):
-            print(json.dumps(event), file=out)
-    else:
-        print(_say(reply, command), file=out)
+        return _stdout_closed(out)
+    try:
+        if command == "status":
+            report = reply.get("report", {})
+            print(json.dumps(report, indent=2) if args.json else format_status(report), file=out)
+        elif command == "events":
+            for event in reply.get("events", []):
+                print(json.dumps(event), file=out)
+        else:
+            print(_say(reply, command), file=out)
+        out.flush()
+    except BrokenPipeError:
+        return _stdout_closed(out)
+    return 0
+
+
+def _stdout_closed(out: TextIO) -> int:
+    """The reader of our output went away (``| head``): exit quietly, as ``cat`` would.
+
+    Python would report the pipe again when it flushes stdout at exit; pointing stdout at
+    /dev/null first keeps that traceback away.
+    """
+    if out is sys.stdout:
+        with contextlib.suppress(OSError, ValueError):
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, sys.stdout.fileno())
+            os.close(devnull)
     return 0
