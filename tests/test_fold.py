@@ -25,6 +25,7 @@ from choral_daemon.mission.commands import Command, Follow, Hold, Pause, ReturnH
 from choral_daemon.mission.fold import Step, apply, plan_inputs, refusal, replay, wants_plan
 from choral_daemon.mission.monitor import watch
 from choral_daemon.mission.state import Link, MissionState, TargetStatus
+from planners.blocking import BlockedArea
 
 P = MissionPhase
 ROBOTS = ("uav1", "ugv1", "ugv2")
@@ -199,7 +200,8 @@ def check_step(sim: Sim, before: MissionState, fact: ev.Fact, result: Step) -> N
                 and fact.robot == name
                 and fact.command in ("hold", "return_home")
             )
-            gone = isinstance(fact, ev.RobotLost | ev.LegFailed | ev.RouteDone) and fact.robot == name
+            ended = ev.RobotLost | ev.LegFailed | ev.WayBlocked | ev.RouteDone  # it stopped by itself
+            gone = isinstance(fact, ended) and fact.robot == name
             assert answered or gone or after.phase.terminal, f"{name}'s targets released by {fact}"
     # Every phase change is a notice, in order.
     phases = [n.data["phase"] for n in result.notices if n.kind == "phase"]
@@ -462,6 +464,9 @@ ACTIONS = (
     "home",
     "crash",
     "monitor",
+    "block",
+    "unblock",
+    "way",
     "abort",
 )
 
@@ -533,6 +538,17 @@ def act(sim: Sim, data: st.DataObject, action: str) -> None:
         case "crash":
             sim.crash()
             return
+        case "block":
+            area = BlockedArea(centre=(float(tid), 2.5), radius=0.5)
+            fact = ev.AreaBlocked(now, sim.state.last_area_id + 1, area, "test", now + 20.0)
+        case "unblock":
+            fact = ev.AreaUnblocked(now, data.draw(st.integers(0, sim.state.last_area_id + 1)))
+        case "way":
+            area = BlockedArea(centre=(float(tid), 2.5), radius=0.5)
+            route_id = _route_id(data, sim, robot)
+            fact = ev.WayBlocked(
+                now, robot, route_id, "no path", "NO_VALID_PATH", sim.state.last_area_id + 1, area
+            )
         case "monitor":
             for f in watch(sim.state, now, ReplanPolicy(), {}):
                 sim.step(f)
@@ -552,6 +568,8 @@ def act(sim: Sim, data: st.DataObject, action: str) -> None:
         | ev.RobotDisabled
         | ev.RobotEnabled
         | ev.SentHome
+        | ev.AreaBlocked
+        | ev.AreaUnblocked
         | ev.AbortRequested,
     )
     if operator and refusal(sim.state, fact) is not None:
