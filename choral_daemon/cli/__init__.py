@@ -97,8 +97,8 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         action="append",
         default=[],
         metavar="KIND:ROBOT:SECONDS",
-        help="inject a fault (link_loss, failed_leg, flat_battery, stuck) into a robot at a mission time; "
-        "an optional :DURATION ends it",
+        help="inject a fault (link_loss, failed_leg, flat_battery, stuck, no_path) into a robot at a "
+        "mission time; an optional :DURATION ends it",
     )
     p.add_argument("--time-limit", type=_positive, default=2.0, help="solver time limit of the first plan, s")
     p.add_argument(
