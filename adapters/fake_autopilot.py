@@ -48,88 +48,56 @@ from .sim import split_fault
 if TYPE_CHECKING:
     from .geo import GeoOrigin
 
-# -- MAVLink numbers used here (common.xml); named so the code reads as the protocol does --
+# -- MAVLink's numbers (common.xml), from pymavlink, which is imported when they are first used --
 
-MAV_TYPE_QUADROTOR = 2
-MAV_AUTOPILOT_PX4 = 12
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_MODE_FLAG_AUTO_ENABLED = 4
-MAV_MODE_FLAG_GUIDED_ENABLED = 8
-MAV_MODE_FLAG_STABILIZE_ENABLED = 16
-MAV_MODE_FLAG_MANUAL_INPUT_ENABLED = 64
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_STATE_STANDBY = 3
-MAV_STATE_ACTIVE = 4
 
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_DENIED = 2
-MAV_RESULT_UNSUPPORTED = 3
+class _Dialect:
+    """pymavlink's MAVLink 2 common dialect, imported on first use: the CLI imports this module
+    to build its parser, and pymavlink is only needed once the autopilot runs."""
 
-MAV_MISSION_ACCEPTED = 0
-MAV_MISSION_ERROR = 1
-MAV_MISSION_UNSUPPORTED = 3
-MAV_MISSION_INVALID_SEQUENCE = 13
-MAV_MISSION_DENIED = 14
-MAV_MISSION_TYPE_MISSION = 0
+    def __getattr__(self, name: str) -> int:
+        from pymavlink.dialects.v20 import common
 
-MISSION_STATE_NO_MISSION = 1
-MISSION_STATE_NOT_STARTED = 2
-MISSION_STATE_ACTIVE = 3
-MISSION_STATE_PAUSED = 4
-MISSION_STATE_COMPLETE = 5
+        value = getattr(common, name)  # every name used here is an enum value or message id
+        if not isinstance(value, int):
+            raise TypeError(f"pymavlink's {name} is not a MAVLink number")
+        return value
 
-MAV_LANDED_STATE_ON_GROUND = 1
-MAV_LANDED_STATE_IN_AIR = 2
-MAV_LANDED_STATE_TAKEOFF = 3
-MAV_LANDED_STATE_LANDING = 4
 
-MAV_FRAME_GLOBAL = 0
-MAV_FRAME_GLOBAL_RELATIVE_ALT = 3
-MAV_FRAME_GLOBAL_INT = 5
-MAV_FRAME_GLOBAL_RELATIVE_ALT_INT = 6
+mav = _Dialect()
 
-MAV_SEVERITY_CRITICAL = 2
-MAV_SEVERITY_WARNING = 4
-MAV_SEVERITY_INFO = 6
 
-CMD_NAV_WAYPOINT = 16
-CMD_NAV_LOITER_TIME = 19
-CMD_NAV_RETURN_TO_LAUNCH = 20
-CMD_NAV_LAND = 21
-CMD_NAV_TAKEOFF = 22
-CMD_DO_SET_MODE = 176
-CMD_DO_CHANGE_SPEED = 178
-CMD_DO_SET_MISSION_CURRENT = 224
-CMD_MISSION_START = 300
-CMD_COMPONENT_ARM_DISARM = 400
-CMD_SET_MESSAGE_INTERVAL = 511
-CMD_REQUEST_MESSAGE = 512
-CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+def healthy_sensors() -> int:
+    """Sensors reported present, enabled and healthy, and the pre-arm check passed."""
+    return (
+        mav.MAV_SYS_STATUS_SENSOR_3D_GYRO
+        | mav.MAV_SYS_STATUS_SENSOR_3D_ACCEL
+        | mav.MAV_SYS_STATUS_SENSOR_3D_MAG
+        | mav.MAV_SYS_STATUS_SENSOR_ABSOLUTE_PRESSURE
+        | mav.MAV_SYS_STATUS_SENSOR_GPS
+        | mav.MAV_SYS_STATUS_SENSOR_MOTOR_OUTPUTS
+        | mav.MAV_SYS_STATUS_AHRS
+        | mav.MAV_SYS_STATUS_SENSOR_BATTERY
+        | mav.MAV_SYS_STATUS_PREARM_CHECK
+    )
 
-MSG_HEARTBEAT = 0
-MSG_SYS_STATUS = 1
-MSG_GLOBAL_POSITION_INT = 33
-MSG_MISSION_CURRENT = 42
-MSG_BATTERY_STATUS = 147
-MSG_AUTOPILOT_VERSION = 148
-MSG_HOME_POSITION = 242
-MSG_EXTENDED_SYS_STATE = 245
 
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_AUTOPILOT_INVALID = 8
-MAV_COMP_ID_ONBOARD_COMPUTER = 191
-MAV_SENSOR_GPS = 32
-MAV_SYS_STATUS_PREARM_CHECK = 0x10000000
+def capabilities() -> int:
+    """What AUTOPILOT_VERSION says the autopilot can do (MAV_PROTOCOL_CAPABILITY)."""
+    return (
+        mav.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT
+        | mav.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+        | mav.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+        | mav.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+        | mav.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_GLOBAL_INT
+        | mav.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+        | mav.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
+        | mav.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    )
+
+
 COMPANION_EVERY_S = 0.25  # wall seconds between the companion's bursts
 COMPANION_OFFSET_M = 300.0  # where its misleading position is, east and north of home
-
-# Sensors reported present, enabled and healthy: gyro, accelerometer, magnetometer,
-# barometer, GPS, motor outputs, AHRS, battery, and the pre-arm check bit.
-HEALTHY_SENSORS = 1 | 2 | 4 | 8 | 32 | 0x8000 | 0x200000 | 0x2000000 | 0x10000000
-
-# Mission float and int, param float, command int, set attitude target, MAVLink 2, terrain, set actuator.
-CAPABILITIES = 1 | 2 | 4 | 8 | 256 | 8192 | 16384 | 32768
 
 FORCE_MAGIC = 21196.0
 CRITICAL_BATTERY = 0.07
@@ -334,7 +302,7 @@ class Vehicle:
     speed: float = 0.0
     items: list[MissionItem] = field(default_factory=list)
     current: int = 0
-    mission_state: int = MISSION_STATE_NO_MISSION
+    mission_state: int = mav.MISSION_STATE_NO_MISSION
     arrived: bool = False  # the current item's point has been reached (its hold may be running)
     hold_until: float = 0.0
     hold_at: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -352,10 +320,10 @@ class Vehicle:
     @property
     def landed_state(self) -> int:
         if self.taking_off:
-            return MAV_LANDED_STATE_TAKEOFF
+            return mav.MAV_LANDED_STATE_TAKEOFF
         if self.landing and self.in_air:
-            return MAV_LANDED_STATE_LANDING
-        return MAV_LANDED_STATE_IN_AIR if self.in_air else MAV_LANDED_STATE_ON_GROUND
+            return mav.MAV_LANDED_STATE_LANDING
+        return mav.MAV_LANDED_STATE_IN_AIR if self.in_air else mav.MAV_LANDED_STATE_ON_GROUND
 
     # -- commands --
 
@@ -364,11 +332,11 @@ class Vehicle:
         if mode is Px4Mode.AUTO_MISSION:
             if not self.items:
                 return False
-            if self.mission_state in (MISSION_STATE_NOT_STARTED, MISSION_STATE_PAUSED):
-                self.mission_state = MISSION_STATE_ACTIVE
+            if self.mission_state in (mav.MISSION_STATE_NOT_STARTED, mav.MISSION_STATE_PAUSED):
+                self.mission_state = mav.MISSION_STATE_ACTIVE
                 self.on_mission_current()
-        elif self.mode is Px4Mode.AUTO_MISSION and self.mission_state == MISSION_STATE_ACTIVE:
-            self.mission_state = MISSION_STATE_PAUSED
+        elif self.mode is Px4Mode.AUTO_MISSION and self.mission_state == mav.MISSION_STATE_ACTIVE:
+            self.mission_state = mav.MISSION_STATE_PAUSED
             self.on_mission_current()
         self.mode = mode
         self.landing = mode is Px4Mode.AUTO_LAND
@@ -382,7 +350,7 @@ class Vehicle:
         self.items = items
         self.current = 0
         self.arrived = False
-        self.mission_state = MISSION_STATE_NOT_STARTED if items else MISSION_STATE_NO_MISSION
+        self.mission_state = mav.MISSION_STATE_NOT_STARTED if items else mav.MISSION_STATE_NO_MISSION
         if was_running:
             self.set_mode(Px4Mode.AUTO_LOITER)
         self.on_mission_current()
@@ -391,15 +359,15 @@ class Vehicle:
         if not 0 <= seq < len(self.items):
             return False
         self.current, self.arrived = seq, False
-        if self.mission_state == MISSION_STATE_COMPLETE:
-            self.mission_state = MISSION_STATE_PAUSED
+        if self.mission_state == mav.MISSION_STATE_COMPLETE:
+            self.mission_state = mav.MISSION_STATE_PAUSED
         self.on_mission_current()
         return True
 
     def abort_mission(self, mode: Px4Mode, severity: int, text: str) -> None:
         self.on_text(severity, text)
-        if self.mode is Px4Mode.AUTO_MISSION and self.mission_state == MISSION_STATE_ACTIVE:
-            self.mission_state = MISSION_STATE_PAUSED
+        if self.mode is Px4Mode.AUTO_MISSION and self.mission_state == mav.MISSION_STATE_ACTIVE:
+            self.mission_state = mav.MISSION_STATE_PAUSED
             self.on_mission_current()
         self.set_mode(mode)
 
@@ -412,7 +380,11 @@ class Vehicle:
             e, n = self.e, self.n
         else:
             e, n, _ = to_planning(self.origin, item.x * 1e-7, item.y * 1e-7)
-        u = item.z - self.origin.alt if item.frame in (MAV_FRAME_GLOBAL_INT, MAV_FRAME_GLOBAL) else item.z
+        u = (
+            item.z - self.origin.alt
+            if item.frame in (mav.MAV_FRAME_GLOBAL_INT, mav.MAV_FRAME_GLOBAL)
+            else item.z
+        )
         return e, n, u
 
     def _fly_to(self, target: tuple[float, float, float], speed: float, dt: float) -> tuple[bool, float]:
@@ -453,7 +425,7 @@ class Vehicle:
             and self.battery <= CRITICAL_BATTERY
             and self.mode is not Px4Mode.AUTO_LAND
         ):
-            self.abort_mission(Px4Mode.AUTO_LAND, MAV_SEVERITY_CRITICAL, "Battery critical: landing")
+            self.abort_mission(Px4Mode.AUTO_LAND, mav.MAV_SEVERITY_CRITICAL, "Battery critical: landing")
 
     def _step_mode(self, t: float, dt: float) -> None:
         mode = self.mode
@@ -487,24 +459,24 @@ class Vehicle:
         self.arrived = False
         if self.current >= len(self.items):
             self.current = len(self.items) - 1
-            self.mission_state = MISSION_STATE_COMPLETE
+            self.mission_state = mav.MISSION_STATE_COMPLETE
             self.hold_at = (self.e, self.n, self.u)
-            self.on_text(MAV_SEVERITY_INFO, "Mission finished, loitering")
+            self.on_text(mav.MAV_SEVERITY_INFO, "Mission finished, loitering")
         self.on_mission_current()
 
     def _step_mission(self, t: float, dt: float) -> None:
-        if self.mission_state != MISSION_STATE_ACTIVE:
+        if self.mission_state != mav.MISSION_STATE_ACTIVE:
             if self.in_air:
                 self._fly_to(self.hold_at, self.cruise_speed, dt)
             return
         for _ in range(len(self.items) + 1):  # DO items take no time; bounded by the item count
             item = self.items[self.current]
             cmd = item.command
-            if cmd == CMD_DO_CHANGE_SPEED:
+            if cmd == mav.MAV_CMD_DO_CHANGE_SPEED:
                 if item.params[1] > 0:
                     self.speed = item.params[1]
                 self._advance()
-            elif cmd == CMD_NAV_TAKEOFF:
+            elif cmd == mav.MAV_CMD_NAV_TAKEOFF:
                 _, _, u = self._item_point(item)
                 self.taking_off = True
                 if self._vertical(max(u, 1.0), dt):
@@ -512,7 +484,7 @@ class Vehicle:
                     self.on_reached(item.seq)
                     self._advance()
                 return
-            elif cmd in (CMD_NAV_WAYPOINT, CMD_NAV_LOITER_TIME):
+            elif cmd in (mav.MAV_CMD_NAV_WAYPOINT, mav.MAV_CMD_NAV_LOITER_TIME):
                 if not self.arrived:
                     arrived, _ = self._fly_to(self._item_point(item), self.speed or self.cruise_speed, dt)
                     if not arrived:
@@ -523,13 +495,13 @@ class Vehicle:
                 if t < self.hold_until:
                     return
                 self._advance()
-            elif cmd == CMD_NAV_RETURN_TO_LAUNCH:
+            elif cmd == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
                 if self._return_home(dt):
                     self._touch_down()
                     self.on_reached(item.seq)
                     self._advance()
                 return
-            elif cmd == CMD_NAV_LAND:
+            elif cmd == mav.MAV_CMD_NAV_LAND:
                 e, n, _ = self._item_point(item)
                 self.landing = True
                 over, _ = self._fly_to((e, n, self.u), self.speed or self.cruise_speed, dt)
@@ -540,7 +512,7 @@ class Vehicle:
                 return
             else:
                 self._advance()  # items it does not fly are skipped, as PX4 does with unknown DO items
-            if self.mission_state != MISSION_STATE_ACTIVE:
+            if self.mission_state != mav.MISSION_STATE_ACTIVE:
                 return
 
 
@@ -575,20 +547,20 @@ class Autopilot:
         self.gcs: tuple[int, int] = (255, 190)
         # Sent in this order each period: health and home go out just before the heartbeat.
         self.intervals: dict[int, float] = {
-            MSG_SYS_STATUS: 0.25,
-            MSG_HOME_POSITION: 0.25,
-            MSG_HEARTBEAT: 0.25,
-            MSG_BATTERY_STATUS: 0.25,
-            MSG_EXTENDED_SYS_STATE: 0.25,
-            MSG_GLOBAL_POSITION_INT: 0.05,
-            MSG_MISSION_CURRENT: 0.25,
+            mav.MAVLINK_MSG_ID_SYS_STATUS: 0.25,
+            mav.MAVLINK_MSG_ID_HOME_POSITION: 0.25,
+            mav.MAVLINK_MSG_ID_HEARTBEAT: 0.25,
+            mav.MAVLINK_MSG_ID_BATTERY_STATUS: 0.25,
+            mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 0.25,
+            mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 0.05,
+            mav.MAVLINK_MSG_ID_MISSION_CURRENT: 0.25,
         }
         self.next_send: dict[int, float] = {}
         self.silent = False
         self.contact0: float | None = None  # when the ground station was first heard
         # Another component of this system on the same link, with its own sequence numbers.
         self.companion: Any = (
-            type(conn.mav)(conn, srcSystem=args.sysid, srcComponent=MAV_COMP_ID_ONBOARD_COMPUTER)
+            type(conn.mav)(conn, srcSystem=args.sysid, srcComponent=mav.MAV_COMP_ID_ONBOARD_COMPUTER)
             if args.companion
             else None
         )
@@ -621,26 +593,31 @@ class Autopilot:
     def send_stream(self, msg_id: int) -> None:
         if self.silent:
             return
-        if msg_id in (MSG_GLOBAL_POSITION_INT, MSG_HOME_POSITION) and not self.has_fix():
+        if (
+            msg_id in (mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT, mav.MAVLINK_MSG_ID_HOME_POSITION)
+            and not self.has_fix()
+        ):
             return  # PX4 publishes neither before its estimator has a global position
         v = self.vehicle
-        if msg_id == MSG_HEARTBEAT:
-            base = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_STABILIZE_ENABLED
+        if msg_id == mav.MAVLINK_MSG_ID_HEARTBEAT:
+            base = mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_STABILIZE_ENABLED
             if v.mode.main == 4:
-                base |= MAV_MODE_FLAG_AUTO_ENABLED | MAV_MODE_FLAG_GUIDED_ENABLED
+                base |= mav.MAV_MODE_FLAG_AUTO_ENABLED | mav.MAV_MODE_FLAG_GUIDED_ENABLED
             elif v.mode is Px4Mode.MANUAL:
-                base |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
+                base |= mav.MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
             if v.armed:
-                base |= MAV_MODE_FLAG_SAFETY_ARMED
-            state = MAV_STATE_ACTIVE if v.armed else MAV_STATE_STANDBY
-            self.mav.heartbeat_send(MAV_TYPE_QUADROTOR, MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, state)
-        elif msg_id == MSG_SYS_STATUS:
-            health = HEALTHY_SENSORS
+                base |= mav.MAV_MODE_FLAG_SAFETY_ARMED
+            state = mav.MAV_STATE_ACTIVE if v.armed else mav.MAV_STATE_STANDBY
+            self.mav.heartbeat_send(
+                mav.MAV_TYPE_QUADROTOR, mav.MAV_AUTOPILOT_PX4, base, v.mode.custom_mode, state
+            )
+        elif msg_id == mav.MAVLINK_MSG_ID_SYS_STATUS:
+            health = healthy_sensors()
             if not self.has_fix():
-                health &= ~(MAV_SENSOR_GPS | MAV_SYS_STATUS_PREARM_CHECK)
+                health &= ~(mav.MAV_SYS_STATUS_SENSOR_GPS | mav.MAV_SYS_STATUS_PREARM_CHECK)
             self.mav.sys_status_send(
-                HEALTHY_SENSORS,
-                HEALTHY_SENSORS,
+                healthy_sensors(),
+                healthy_sensors(),
                 health,
                 200,
                 int(self._voltage() * 1000),
@@ -653,7 +630,7 @@ class Autopilot:
                 0,
                 0,
             )
-        elif msg_id == MSG_BATTERY_STATUS:
+        elif msg_id == mav.MAVLINK_MSG_ID_BATTERY_STATUS:
             cells = [int(self._voltage() * 1000 / 4)] * 4 + [65535] * 6
             self.mav.battery_status_send(
                 0,
@@ -666,9 +643,9 @@ class Autopilot:
                 -1,
                 round(v.battery * 100),
             )
-        elif msg_id == MSG_EXTENDED_SYS_STATE:
+        elif msg_id == mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE:
             self.mav.extended_sys_state_send(0, v.landed_state)
-        elif msg_id == MSG_HOME_POSITION:
+        elif msg_id == mav.MAVLINK_MSG_ID_HOME_POSITION:
             self.mav.home_position_send(
                 int(self.origin.lat * 1e7),
                 int(self.origin.lon * 1e7),
@@ -682,7 +659,7 @@ class Autopilot:
                 0.0,
                 int(time.time() * 1e6),
             )
-        elif msg_id == MSG_GLOBAL_POSITION_INT:
+        elif msg_id == mav.MAVLINK_MSG_ID_GLOBAL_POSITION_INT:
             from .geo import to_geodetic
 
             p = to_geodetic(self.origin, v.e, v.n, v.u)
@@ -702,11 +679,11 @@ class Autopilot:
                 int(-v.vu * 100),
                 hdg,
             )
-        elif msg_id == MSG_MISSION_CURRENT:
+        elif msg_id == mav.MAVLINK_MSG_ID_MISSION_CURRENT:
             self._send_mission_current()
-        elif msg_id == MSG_AUTOPILOT_VERSION:
+        elif msg_id == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
             self.mav.autopilot_version_send(
-                CAPABILITIES,
+                capabilities(),
                 0x010E0000,
                 0,
                 0,
@@ -730,25 +707,25 @@ class Autopilot:
 
         land = Px4Mode.AUTO_LAND.custom_mode
         c.heartbeat_send(
-            MAV_TYPE_ONBOARD_CONTROLLER,
-            MAV_AUTOPILOT_INVALID,
-            MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | MAV_MODE_FLAG_SAFETY_ARMED,
+            mav.MAV_TYPE_ONBOARD_CONTROLLER,
+            mav.MAV_AUTOPILOT_INVALID,
+            mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | mav.MAV_MODE_FLAG_SAFETY_ARMED,
             land,
-            MAV_STATE_ACTIVE,
+            mav.MAV_STATE_ACTIVE,
         )
         p = to_geodetic(self.origin, COMPANION_OFFSET_M, COMPANION_OFFSET_M, 50.0)
         c.global_position_int_send(
             self._boot_ms(), round(p.lat * 1e7), round(p.lon * 1e7), round(p.alt * 1000), 50000, 800, 0, 0, 0
         )
         c.battery_status_send(0, 1, 1, 2500, [3300] * 4 + [65535] * 6, 2000, -1, -1, 3)
-        c.sys_status_send(HEALTHY_SENSORS, HEALTHY_SENSORS, 0, 900, 13200, 2000, 3, 0, 0, 0, 0, 0, 0)
-        c.extended_sys_state_send(0, MAV_LANDED_STATE_IN_AIR)
+        c.sys_status_send(healthy_sensors(), healthy_sensors(), 0, 900, 13200, 2000, 3, 0, 0, 0, 0, 0, 0)
+        c.extended_sys_state_send(0, mav.MAV_LANDED_STATE_IN_AIR)
         total = len(v.items)
-        c.mission_current_send(total, total, MISSION_STATE_COMPLETE, 0)
+        c.mission_current_send(total, total, mav.MISSION_STATE_COMPLETE, 0)
         if total:
             c.mission_item_reached_send(self.companion_reached % total)
             self.companion_reached += 1
-        c.statustext_send(MAV_SEVERITY_CRITICAL, b"Battery critical: landing")
+        c.statustext_send(mav.MAV_SEVERITY_CRITICAL, b"Battery critical: landing")
 
     def _voltage(self) -> float:
         return 14.0 + 2.8 * self.vehicle.battery
@@ -772,13 +749,13 @@ class Autopilot:
     def _ack(self, command: int, result: int) -> None:
         self.mav.command_ack_send(command, result, 0, 0, self.gcs[0], self.gcs[1])
 
-    def _mission_ack(self, result: int, mission_type: int = MAV_MISSION_TYPE_MISSION) -> None:
+    def _mission_ack(self, result: int, mission_type: int = mav.MAV_MISSION_TYPE_MISSION) -> None:
         self.mav.mission_ack_send(self.gcs[0], self.gcs[1], result, mission_type, 0)
 
     def _send_item(self, seq: int, mission_type: int) -> None:
-        items = self.vehicle.items if mission_type == MAV_MISSION_TYPE_MISSION else []
+        items = self.vehicle.items if mission_type == mav.MAV_MISSION_TYPE_MISSION else []
         if not 0 <= seq < len(items):
-            self._mission_ack(MAV_MISSION_INVALID_SEQUENCE, mission_type)
+            self._mission_ack(mav.MAV_MISSION_INVALID_SEQUENCE, mission_type)
             return
         it = items[seq]
         self.mav.mission_item_int_send(
@@ -824,78 +801,78 @@ class Autopilot:
 
     def _command(self, command: int, p: tuple[float, ...]) -> None:
         v = self.vehicle
-        result = MAV_RESULT_ACCEPTED
-        if command == CMD_REQUEST_MESSAGE:
-            if int(p[0]) in self.intervals or int(p[0]) == MSG_AUTOPILOT_VERSION:
-                self._ack(command, MAV_RESULT_ACCEPTED)
+        result = mav.MAV_RESULT_ACCEPTED
+        if command == mav.MAV_CMD_REQUEST_MESSAGE:
+            if int(p[0]) in self.intervals or int(p[0]) == mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION:
+                self._ack(command, mav.MAV_RESULT_ACCEPTED)
                 self.send_stream(int(p[0]))
                 return
-            result = MAV_RESULT_UNSUPPORTED
-        elif command == CMD_REQUEST_AUTOPILOT_CAPABILITIES:
-            self._ack(command, MAV_RESULT_ACCEPTED)
-            self.send_stream(MSG_AUTOPILOT_VERSION)
+            result = mav.MAV_RESULT_UNSUPPORTED
+        elif command == mav.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
+            self._ack(command, mav.MAV_RESULT_ACCEPTED)
+            self.send_stream(mav.MAVLINK_MSG_ID_AUTOPILOT_VERSION)
             return
-        elif command == CMD_SET_MESSAGE_INTERVAL:
+        elif command == mav.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval_us = int(p[0]), p[1]
             if msg_id not in self.intervals:
-                result = MAV_RESULT_UNSUPPORTED
+                result = mav.MAV_RESULT_UNSUPPORTED
             elif interval_us > 0:
                 self.intervals[msg_id] = max(0.02, interval_us / 1e6)
-        elif command == CMD_COMPONENT_ARM_DISARM:
+        elif command == mav.MAV_CMD_COMPONENT_ARM_DISARM:
             result = self._arm(p[0] >= 0.5, p[1] == FORCE_MAGIC)
-        elif command == CMD_DO_SET_MODE:
-            custom = int(p[0]) & MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        elif command == mav.MAV_CMD_DO_SET_MODE:
+            custom = int(p[0]) & mav.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
             mode = Px4Mode.from_main_sub(int(p[1]), int(p[2])) if custom else None
             if mode is None:
-                result = MAV_RESULT_UNSUPPORTED
+                result = mav.MAV_RESULT_UNSUPPORTED
             elif not v.set_mode(mode):
-                result = MAV_RESULT_DENIED
-        elif command == CMD_MISSION_START:
+                result = mav.MAV_RESULT_DENIED
+        elif command == mav.MAV_CMD_MISSION_START:
             first = int(p[0])
             if not v.items or (first and not v.set_current(first)):
-                result = MAV_RESULT_DENIED
+                result = mav.MAV_RESULT_DENIED
             else:
                 v.set_mode(Px4Mode.AUTO_MISSION)
-        elif command == CMD_NAV_RETURN_TO_LAUNCH:
+        elif command == mav.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             v.set_mode(Px4Mode.AUTO_RTL)
-        elif command == CMD_NAV_LAND:
+        elif command == mav.MAV_CMD_NAV_LAND:
             v.set_mode(Px4Mode.AUTO_LAND)
-        elif command == CMD_NAV_TAKEOFF:
+        elif command == mav.MAV_CMD_NAV_TAKEOFF:
             if not v.armed:
-                result = MAV_RESULT_DENIED
+                result = mav.MAV_RESULT_DENIED
             else:
                 rel = p[6] - self.origin.alt if math.isfinite(p[6]) else DEFAULT_TAKEOFF_M
                 v.takeoff_to = rel if rel > 0.5 else DEFAULT_TAKEOFF_M
                 v.set_mode(Px4Mode.AUTO_TAKEOFF)
-        elif command == CMD_DO_CHANGE_SPEED:
+        elif command == mav.MAV_CMD_DO_CHANGE_SPEED:
             if p[1] > 0:
                 v.speed = p[1]
             else:
-                result = MAV_RESULT_DENIED
-        elif command == CMD_DO_SET_MISSION_CURRENT:
+                result = mav.MAV_RESULT_DENIED
+        elif command == mav.MAV_CMD_DO_SET_MISSION_CURRENT:
             if not v.set_current(int(p[0])):
-                result = MAV_RESULT_DENIED
+                result = mav.MAV_RESULT_DENIED
         else:
             self.log(f"unsupported command {command}")
-            result = MAV_RESULT_UNSUPPORTED
+            result = mav.MAV_RESULT_UNSUPPORTED
         self._ack(command, result)
 
     def _arm(self, arm: bool, force: bool) -> int:
         v = self.vehicle
         if not arm:
             if v.in_air and not force:
-                return MAV_RESULT_DENIED
+                return mav.MAV_RESULT_DENIED
             v.armed = False
-            return MAV_RESULT_ACCEPTED
+            return mav.MAV_RESULT_ACCEPTED
         t = self.fault_t()
         if any(f.kind is FaultKind.ARMING_REFUSED and f.active(t) for f in self.faults):
-            self._send_text(MAV_SEVERITY_CRITICAL, "Arming denied: preflight checks failed")
-            return MAV_RESULT_DENIED
+            self._send_text(mav.MAV_SEVERITY_CRITICAL, "Arming denied: preflight checks failed")
+            return mav.MAV_RESULT_DENIED
         if v.battery <= CRITICAL_BATTERY:
-            self._send_text(MAV_SEVERITY_CRITICAL, "Arming denied: battery critical")
-            return MAV_RESULT_DENIED
+            self._send_text(mav.MAV_SEVERITY_CRITICAL, "Arming denied: battery critical")
+            return mav.MAV_RESULT_DENIED
         v.armed = True
-        return MAV_RESULT_ACCEPTED
+        return mav.MAV_RESULT_ACCEPTED
 
     def _on_ping(self, msg: Any) -> None:
         if msg.target_system == 0:  # a ping request: answer it, addressed to who asked
@@ -903,13 +880,13 @@ class Autopilot:
 
     def _on_mission_count(self, msg: Any) -> None:
         mission_type = getattr(msg, "mission_type", 0)
-        if mission_type != MAV_MISSION_TYPE_MISSION:
-            self._mission_ack(MAV_MISSION_UNSUPPORTED, mission_type)
+        if mission_type != mav.MAV_MISSION_TYPE_MISSION:
+            self._mission_ack(mav.MAV_MISSION_UNSUPPORTED, mission_type)
             return
         if msg.count == 0:
             self.upload = None
             self.vehicle.load_mission([])
-            self._mission_ack(MAV_MISSION_ACCEPTED)
+            self._mission_ack(mav.MAV_MISSION_ACCEPTED)
             return
         self.upload = _Upload(msg.count, [], time.monotonic())
         self._request_next()
@@ -918,11 +895,13 @@ class Autopilot:
         up = self.upload
         assert up is not None
         up.requested_at = time.monotonic()
-        self.mav.mission_request_int_send(self.gcs[0], self.gcs[1], len(up.items), MAV_MISSION_TYPE_MISSION)
+        self.mav.mission_request_int_send(
+            self.gcs[0], self.gcs[1], len(up.items), mav.MAV_MISSION_TYPE_MISSION
+        )
 
     def _on_mission_item_int(self, msg: Any) -> None:
         up = self.upload
-        if up is None or getattr(msg, "mission_type", 0) != MAV_MISSION_TYPE_MISSION:
+        if up is None or getattr(msg, "mission_type", 0) != mav.MAV_MISSION_TYPE_MISSION:
             return
         if msg.seq != len(up.items):
             self._request_next()  # a repeat or a gap: ask again for the one expected
@@ -946,11 +925,11 @@ class Autopilot:
         self.upload = None
         too_far = [it.seq for it in up.items if self._distance(it) > self.args.max_distance]
         if too_far:
-            self._send_text(MAV_SEVERITY_CRITICAL, f"Mission denied: item {too_far[0]} too far from home")
-            self._mission_ack(MAV_MISSION_DENIED)
+            self._send_text(mav.MAV_SEVERITY_CRITICAL, f"Mission denied: item {too_far[0]} too far from home")
+            self._mission_ack(mav.MAV_MISSION_DENIED)
             return
         self.vehicle.load_mission(up.items)
-        self._mission_ack(MAV_MISSION_ACCEPTED)
+        self._mission_ack(mav.MAV_MISSION_ACCEPTED)
 
     def _distance(self, item: MissionItem) -> float:
         if item.x == 0 and item.y == 0:
@@ -962,7 +941,7 @@ class Autopilot:
 
     def _on_mission_request_list(self, msg: Any) -> None:
         mission_type = getattr(msg, "mission_type", 0)
-        count = len(self.vehicle.items) if mission_type == MAV_MISSION_TYPE_MISSION else 0
+        count = len(self.vehicle.items) if mission_type == mav.MAV_MISSION_TYPE_MISSION else 0
         self.mav.mission_count_send(self.gcs[0], self.gcs[1], count, mission_type, 0)
 
     def _on_mission_request_int(self, msg: Any) -> None:
@@ -976,9 +955,9 @@ class Autopilot:
 
     def _on_mission_clear_all(self, msg: Any) -> None:
         mission_type = getattr(msg, "mission_type", 0)
-        if mission_type in (MAV_MISSION_TYPE_MISSION, 255):
+        if mission_type in (mav.MAV_MISSION_TYPE_MISSION, 255):
             self.vehicle.load_mission([])
-        self._mission_ack(MAV_MISSION_ACCEPTED, mission_type)
+        self._mission_ack(mav.MAV_MISSION_ACCEPTED, mission_type)
 
     def _on_mission_set_current(self, msg: Any) -> None:
         self.vehicle.set_current(msg.seq)
@@ -995,10 +974,10 @@ class Autopilot:
             if i in self.fired or t < f.at_s:
                 continue
             if f.kind is FaultKind.FAILED_LEG:
-                if v.mode is Px4Mode.AUTO_MISSION and v.mission_state == MISSION_STATE_ACTIVE:
+                if v.mode is Px4Mode.AUTO_MISSION and v.mission_state == mav.MISSION_STATE_ACTIVE:
                     self.fired.add(i)
                     text = f"Mission item {v.current} failed"
-                    v.abort_mission(Px4Mode.AUTO_LOITER, MAV_SEVERITY_CRITICAL, text)
+                    v.abort_mission(Px4Mode.AUTO_LOITER, mav.MAV_SEVERITY_CRITICAL, text)
             elif f.kind is FaultKind.FLAT_BATTERY:
                 if v.armed and v.in_air:  # a battery that fails on the ground fails the next flight
                     self.fired.add(i)
@@ -1006,13 +985,13 @@ class Autopilot:
             elif f.kind is FaultKind.BATTERY_SAG:
                 self.fired.add(i)
                 v.battery = max(0.0, v.battery - BATTERY_SAG_STEP)
-                self._send_text(MAV_SEVERITY_WARNING, "Battery voltage sag")
+                self._send_text(mav.MAV_SEVERITY_WARNING, "Battery voltage sag")
         up = self.upload
         now = time.monotonic()
         if up is not None and now - up.requested_at > 0.5:
             if up.retries >= 5:
                 self.upload = None
-                self._mission_ack(MAV_MISSION_ERROR)
+                self._mission_ack(mav.MAV_MISSION_ERROR)
             else:
                 up.retries += 1
                 self._request_next()
@@ -1025,7 +1004,11 @@ class Autopilot:
 
 def run(args: argparse.Namespace) -> int:
     os.environ["MAVLINK20"] = "1"
-    from pymavlink import mavutil
+    try:
+        from pymavlink import mavutil
+    except ImportError:
+        print("choral sim drone: error: the fake autopilot needs pymavlink: pip install 'choral[sitl]'")
+        return 2
 
     from .geo import GeoOrigin
 
@@ -1045,9 +1028,9 @@ def run(args: argparse.Namespace) -> int:
     try:
         ap = Autopilot(args, conn, GeoOrigin(lat, lon, alt))
         # MAVSDK's first health reading must see the sensors and home before the first heartbeat.
-        ap.send_stream(MSG_SYS_STATUS)
-        ap.send_stream(MSG_HOME_POSITION)
-        ap.send_stream(MSG_EXTENDED_SYS_STATE)
+        ap.send_stream(mav.MAVLINK_MSG_ID_SYS_STATUS)
+        ap.send_stream(mav.MAVLINK_MSG_ID_HOME_POSITION)
+        ap.send_stream(mav.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)
         ap.tick()
         print(f"READY sysid={args.sysid}", flush=True)
         last_wall = time.monotonic()

@@ -15,16 +15,18 @@ from dataclasses import dataclass
 from typing import Any
 
 import pytest
+from pymavlink.dialects.v20.common import (
+    MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_NAV_TAKEOFF,
+    MAV_CMD_NAV_WAYPOINT,
+    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
+    MISSION_STATE_ACTIVE,
+    MISSION_STATE_COMPLETE,
+)
 
 from adapters.clock import ScaledClock
 from adapters.errors import CommandRejectedError, NotConnectedError
 from adapters.fake_autopilot import (
-    CMD_DO_CHANGE_SPEED,
-    CMD_NAV_TAKEOFF,
-    CMD_NAV_WAYPOINT,
-    MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
-    MISSION_STATE_ACTIVE,
-    MISSION_STATE_COMPLETE,
     AutopilotFault,
     FaultKind,
     MissionItem,
@@ -200,10 +202,10 @@ def test_the_fake_flies_its_mission_at_the_mission_speed() -> None:
     v = Vehicle(origin=HOME, cruise_speed=5.0, on_reached=reached.append)
     v.load_mission(
         [
-            item(0, CMD_NAV_TAKEOFF),
-            item(1, CMD_DO_CHANGE_SPEED, p1=1.0, p2=2.0),
-            item(2, CMD_NAV_WAYPOINT, 20.0, 0.0, p1=3.0),
-            item(3, CMD_NAV_WAYPOINT, 20.0, 10.0),
+            item(0, MAV_CMD_NAV_TAKEOFF),
+            item(1, MAV_CMD_DO_CHANGE_SPEED, p1=1.0, p2=2.0),
+            item(2, MAV_CMD_NAV_WAYPOINT, 20.0, 0.0, p1=3.0),
+            item(3, MAV_CMD_NAV_WAYPOINT, 20.0, 10.0),
         ]
     )
     v.armed = True
@@ -218,7 +220,7 @@ def test_the_fake_flies_its_mission_at_the_mission_speed() -> None:
 
 def test_a_stuck_fake_stays_put_and_a_hold_holds() -> None:
     v = Vehicle(origin=HOME, cruise_speed=5.0)
-    v.load_mission([item(0, CMD_NAV_WAYPOINT, 50.0, 0.0)])
+    v.load_mission([item(0, MAV_CMD_NAV_WAYPOINT, 50.0, 0.0)])
     v.armed, v.stuck = True, True
     v.set_mode(Px4Mode.AUTO_MISSION)
     fly(v, 5.0)

@@ -97,7 +97,12 @@ class OnnxSegmenter:
         threads: int = 1,
     ) -> OnnxSegmenter:
         """Open the model at ``path`` and check its interface (one image in, one class map out)."""
-        import onnxruntime as ort
+        try:
+            import onnxruntime as ort
+        except ImportError:
+            raise SegmenterError(
+                "an ONNX segmentation model needs onnxruntime: pip install 'choral[onnx]'"
+            ) from None
 
         p = Path(path)
         if not p.is_file():
