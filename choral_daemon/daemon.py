@@ -81,6 +81,7 @@ class Daemon(Service):
         self.fleet = Fleet(members, reconnect_s=config.policy.reconnect_s)
         self.mission: MissionRunner | None = None
         self.planner = PlanWorker()
+        self.recording: str | None = None  # the MCAP file the mission is recorded to (set by the view)
         self._subscribers: list[Callable[[EventRecord], None]] = []
 
     # -- lifecycle -------------------------------------------------------------------------
@@ -181,6 +182,9 @@ class Daemon(Service):
         return self.mission
 
     def status(self) -> dict[str, Any]:
+        return {**self._report(), "recording": self.recording}
+
+    def _report(self) -> dict[str, Any]:
         if self.mission is None:
             return {
                 "schema": "choral.report/1",

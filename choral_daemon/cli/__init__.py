@@ -123,7 +123,23 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         "mission plans on the map it makes (default); none: plan on the scenario's own map",
     )
     p.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out)")
+    p.add_argument("--record", action="store_true", help="record the mission to DIR/mission.mcap")
+    p.add_argument(
+        "--view",
+        type=_listen,
+        metavar="HOST:PORT",
+        help="serve the live Foxglove view there while the demo runs (e.g. 127.0.0.1:8765)",
+    )
     p.set_defaults(run=_run_demo)
+
+
+def _listen(text: str) -> tuple[str, int]:
+    from ..config import parse_listen
+
+    address = parse_listen(text)
+    if address is None:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return address
 
 
 def _run_demo(args: argparse.Namespace) -> int:
@@ -146,6 +162,8 @@ def _run_demo(args: argparse.Namespace) -> int:
                 drones=args.drones,
                 ground=args.ground,
                 survey=args.survey,
+                record=args.record,
+                view=args.view,
             )
         )
     except (ConfigError, SitlError) as e:
@@ -280,6 +298,20 @@ def _add_map(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.set_defaults(run=map_command.run)
 
 
+def _add_replay(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
+    from . import replay
+
+    p = sub.add_parser(
+        "replay",
+        help="serve a mission recording (MCAP) to Foxglove over the live view's WebSocket",
+        description="Serve a recording over the Foxglove WebSocket protocol at its original pace (or "
+        "--speed times faster), with Foxglove's playback controls (play, pause, seek, speed). A file "
+        "cut short by a kill is played up to its last complete chunk. Stops on SIGINT or SIGTERM.",
+    )
+    replay.add_arguments(p)
+    p.set_defaults(run=replay.run)
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="choral", description="CHORAL heterogeneous inspection missions")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -290,6 +322,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_bench(sub)
     _add_sim(sub)
     _add_map(sub)
+    _add_replay(sub)
     return parser
 
 

@@ -166,6 +166,8 @@ def format_status(report: Mapping[str, Any]) -> str:
         removed_text = f", {removed} removed" if removed else ""
         extra = f" ({others}{removed_text})" if others or removed else ""
         lines.append(f"targets {counts.get('inspected', 0)}/{total} inspected{extra}")
+    if report.get("recording"):
+        lines.append(f"recording {report['recording']}")
     for b in report.get("blocks") or []:
         area = b.get("area", {})
         where = (

@@ -1,10 +1,10 @@
 """``choral daemon``: run the daemon in the foreground, the way systemd starts it.
 
 Logs are JSON lines on stdout (journald keeps them). The supervisor starts the daemon (journal,
-planner, fleet, mission), then the command socket, then the watchdog, and stops them in
-reverse order. SIGTERM or SIGINT stops everything cleanly (STOPPING=1 first) and exits 0;
-a crashed service stops everything and exits 1; an invalid config file exits 2 before
-anything starts.
+planner, fleet, mission), then the view (the live Foxglove server and the mission recorder),
+then the command socket, then the watchdog, and stops them in reverse order. SIGTERM or
+SIGINT stops everything cleanly (STOPPING=1 first) and exits 0; a crashed service stops
+everything and exits 1; an invalid config file exits 2 before anything starts.
 """
 
 from __future__ import annotations
@@ -163,12 +163,13 @@ async def serve(config: DaemonConfig, *, notifier: Notifier | None = None) -> in
     from ..journal import JournalError
     from ..locks import LockError
     from ..service import Supervisor
+    from ..view import view_services
 
     notifier = notifier or Notifier.from_env()
     daemon = Daemon(config)
     control = ControlServer(daemon, config.socket, group=config.group)
     watchdog = Watchdog(notifier, interval_s=watchdog_interval_s(), status=lambda: status_text(daemon))
-    supervisor = Supervisor([daemon, control, watchdog])
+    supervisor = Supervisor([daemon, *view_services(daemon), control, watchdog])
 
     loop = asyncio.get_running_loop()
     stop = asyncio.Event()

@@ -3,17 +3,21 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
+import itertools
 import json
 import math
 import sys
 import tempfile
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, TextIO
 
 import numpy as np
 
+from adapters.geo import GeoOrigin
 from adapters.sim import Fault
 from adapters.types import RobotUpdate, Telemetry
 from planners.grid import CellKind
@@ -23,7 +27,8 @@ from ..config import ConfigError, DaemonConfig, parse_fault
 from ..daemon import Daemon
 from ..journal import EventRecord
 from ..mission import MissionPhase, MissionRunner, MissionSpec, ReplanPolicy
-from ..sitl_fleet import sitl_fleet
+from ..sitl_fleet import DEMO_ORIGIN, sitl_fleet
+from ..view.channels import STATUS_COLOURS, lighter
 from .daemon import configure_logging
 
 #: m/s: the demo's survey flight is faster than its inspection flights.
@@ -99,8 +104,12 @@ def render_mission(
     replans: list[tuple[float, dict[str, tuple[float, float]]]],
     grid_name: str,
     path: Path,
+    *,
+    survey: Survey | None = None,
 ) -> None:
-    """Routes as planned (dashed, first plan), as driven (solid), replans marked."""
+    """Routes as planned (dashed, first plan), as driven (solid), replans marked; the survey's
+    coverage path (dotted) and the track flown along it (thin) lighter than the inspection
+    routes, and its distance apart from theirs in the legend."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -133,6 +142,22 @@ def render_mission(
                 ax.plot(p[:, 0], p[:, 1], "--", color=c, lw=1.0, alpha=0.6)
         track = np.array(tracks.get(name, [])).reshape(-1, 2)
         robot = next(r for r in report["robots"] if r["name"] == name)
+        flown = survey is not None and survey.robot == name and len(survey.track) > 1
+        surveyed_m = _length(survey.track) if survey is not None and flown else 0.0
+        if flown and survey is not None:
+            light = lighter(c, 0.5)
+            if len(survey.waypoints) > 1:
+                pattern = np.array(survey.waypoints)
+                ax.plot(pattern[:, 0], pattern[:, 1], ":", color=light, lw=0.7)
+            along = np.array(survey.track)
+            ax.plot(
+                along[:, 0],
+                along[:, 1],
+                "-",
+                color=light,
+                lw=0.8,
+                label=f"{name}: survey, {surveyed_m:.0f} m",
+            )
         if len(track):
             ax.plot(
                 track[:, 0],
@@ -140,27 +165,39 @@ def render_mission(
                 "-",
                 color=c,
                 lw=1.8,
-                label=f"{name}: {robot['targets_inspected']} targets, {robot['distance_m']:.0f} m "
-                f"({robot['final_state']})",
+                label=f"{name}: {robot['targets_inspected']} targets, "
+                f"{max(0.0, robot['distance_m'] - surveyed_m):.0f} m ({robot['final_state']})",
             )
     for at_s, positions in replans:
         for x, y in positions.values():
             ax.plot(x, y, marker="*", ms=12, color="red", mec="black")
         ax.annotate(f"replan {at_s:.0f} s", next(iter(positions.values()), (0, 0)), fontsize=7)
     for t in report["targets"]:
-        colour = {"inspected": "#2a9d2a", "unserved": "red"}.get(t["status"], "black")
-        ax.plot(*t["xy"], "o", ms=4, color=colour)
+        ax.plot(*t["xy"], "o", ms=4, color=STATUS_COLOURS.get(t["status"], STATUS_COLOURS["pending"]))
     ax.set_xlim(0, w)
     ax.set_ylim(0, h)
     ax.set_title(
         f"CHORAL mission {report['mission']}: {report['outcome']}  (dashed: first plan; solid: driven; "
-        f"stars: replans)",
+        f"light: survey; stars: replans)",
         fontsize=9,
     )
     ax.legend(loc="upper center", bbox_to_anchor=(0.5, -0.06), fontsize=8, frameon=False)
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
+
+
+@dataclass(slots=True)
+class Survey:
+    """The survey as the PNG draws it: its coverage path and the track flown along it."""
+
+    robot: str
+    waypoints: list[tuple[float, float]]
+    track: list[tuple[float, float]] = field(default_factory=list)
+
+
+def _length(points: Sequence[tuple[float, float]]) -> float:
+    return sum(math.dist(a, b) for a, b in itertools.pairwise(points))
 
 
 def quiet_logs() -> None:
@@ -178,8 +215,12 @@ async def run_demo(
     drones: str = "sim",
     ground: str = "sim",
     survey: str = "simulated",
+    record: bool = False,
+    view: tuple[str, int] | None = None,
     stream: TextIO | None = None,
 ) -> dict[str, Any]:
+    """Run the demo mission; with ``record``, record it to ``out/mission.mcap``; with ``view``,
+    serve the live Foxglove view on that (host, port) while it runs."""
     stream = stream or sys.stdout
     sc = scenario(scenario_name)
     names = [r.name for r in sc.team.robots]
@@ -200,11 +241,14 @@ async def run_demo(
                 robots=robot_configs,
                 policy=ReplanPolicy(lost_after_s=5.0, replan_time_limit_s=1.0),
                 source="choral demo",
+                origin=GeoOrigin(*DEMO_ORIGIN),
             )
             daemon = Daemon(config, default_start=depot)
             progress = Progress(0, stream)  # the total is known once the map is loaded
             replans: list[tuple[float, dict[str, tuple[float, float]]]] = []
-            async with daemon:
+            async with daemon, contextlib.AsyncExitStack() as viewing:
+                if record or view is not None:
+                    await _watch(viewing, daemon, out if record else None, view, stream)
                 spec = MissionSpec(
                     name=f"demo-{scenario_name}",
                     scenario=scenario_name,
@@ -218,16 +262,24 @@ async def run_demo(
                 runner = daemon.running("demo")
 
                 tracks: dict[str, list[tuple[float, float]]] = {}
+                surveyed: list[Survey] = []
 
                 def on_update(u: RobotUpdate) -> None:
                     if isinstance(u, Telemetry):
-                        track = tracks.setdefault(u.robot, [])
+                        flying = runner.state.survey is not None and runner.state.survey.status == "flying"
+                        if flying and surveyed and surveyed[0].robot == u.robot:
+                            track = surveyed[0].track
+                        else:
+                            track = tracks.setdefault(u.robot, [])
                         if not track or math.dist(track[-1], (u.x, u.y)) > 0.05:
                             track.append((u.x, u.y))
 
                 daemon.fleet.subscribe(on_update)
 
                 def on_event(e: EventRecord) -> None:
+                    if e.type == "survey_started":
+                        waypoints = [(float(x), float(y)) for x, y in e.data["waypoints"]]
+                        surveyed[:] = [Survey(str(e.data["robot"]), waypoints)]
                     if e.type == "plan" and e.data.get("seq", 1) > 1:
                         starts = {n: (float(x), float(y)) for n, (x, y) in e.data["starts"].items()}
                         replans.append((e.at_s, starts))
@@ -242,15 +294,48 @@ async def run_demo(
                 plans = [e.data for e in daemon.journal.events(runner.mission_id) if e.type == "plan"]
         out.mkdir(parents=True, exist_ok=True)
         (out / "report.json").write_text(json.dumps(report, indent=1) + "\n")
-        render_mission(report, plans, tracks, replans, scenario_name, out / "mission.png")
+        render_mission(
+            report,
+            plans,
+            tracks,
+            replans,
+            scenario_name,
+            out / "mission.png",
+            survey=next(iter(surveyed), None),
+        )
     inspected = sum(t["status"] == "inspected" for t in report["targets"])
     print(
         f"mission {report['outcome']}: {inspected}/{len(report['targets'])} targets inspected, "
         f"{len(report['replans']) - 1} replan(s), {report['at_s']:.0f} mission s in {wall:.1f} s wall",
         file=stream,
     )
-    print(f"wrote {out / 'report.json'} and {out / 'mission.png'}", file=stream)
+    recorded = f", {out / 'mission.mcap'}" if record else ""
+    print(f"wrote {out / 'report.json'}{recorded} and {out / 'mission.png'}", file=stream)
     return report
+
+
+async def _watch(
+    stack: contextlib.AsyncExitStack,
+    daemon: Daemon,
+    out: Path | None,
+    view: tuple[str, int] | None,
+    stream: TextIO,
+) -> None:
+    """Start the view's feed, and the recorder (to ``out/mission.mcap``) or the live server."""
+    from ..view import LiveView, MissionFeed, Recorder
+
+    feed = await stack.enter_async_context(MissionFeed(daemon))
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        await stack.enter_async_context(
+            Recorder(feed, out, fixed_name="mission.mcap", max_file_bytes=1 << 40)
+        )
+    if view is not None:
+        live = await stack.enter_async_context(LiveView(feed, *view))
+        if live.url is not None:
+            print(
+                f"live view: open {live.url} in Foxglove (layout: config/foxglove-layout.json)", file=stream
+            )
 
 
 async def until_finished(runner: MissionRunner) -> None:
