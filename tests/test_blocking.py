@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -99,7 +100,7 @@ def test_a_blocked_corridor_cuts_off_the_room_behind_it_for_the_robots_it_applie
     if len(ugv.path) > 1:
         pts = np.linspace(0, 1, 200)[:, None]
         path = np.asarray(ugv.path)
-        samples = np.concatenate([a + pts * (b - a) for a, b in zip(path[:-1], path[1:], strict=True)])
+        samples = np.concatenate([a + pts * (b - a) for a, b in itertools.pairwise(path)])
         assert np.all(np.hypot(*(samples - np.asarray(corridor.centre)).T) >= corridor.radius)
 
 
