@@ -342,7 +342,7 @@ def solve_plan(
     *,
     time_limit_s: float = 5.0,
     seed: int = 0,
-    engine: Literal["ortools", "pyvrp"] = "ortools",
+    engine: Literal["ortools", "pyvrp"] = "pyvrp",
     visit: Sequence[int] | None = None,
     warm_start: Mapping[str, Sequence[int]] | None = None,
 ) -> Plan:

@@ -9,21 +9,28 @@ min-max (the largest route cost, total cost as tie-breaker); ``minsum`` minimise
 How it is solved
 ----------------
 Visits no robot can reach within its capacity are set aside first, with a reason naming
-every robot. The rest go to one of two engines behind the same driver:
+every robot. Problems small enough (few visits; see ``_EXACT_MAX_WORK``) are then solved
+exactly by a subset dynamic programme (:mod:`planners.routing_exact`) in milliseconds,
+whatever the time limit. The rest go to one of two engines behind the same driver:
 
+* ``pyvrp`` (the default, by measurement: it wins first plans and warm replans on the
+  paper's maps and the orchard scenario, see ``benchmarks/routing_bench.py``): PyVRP's
+  iterated local search, one routing profile and vehicle type per robot with
+  ``max_distance`` as the cap; clients are required while the plan to beat serves every
+  visit, and optional with a prize of the same size otherwise.
 * ``ortools``: OR-Tools' routing library with guided local search. Each robot's arc costs
   are registered as a transit matrix; a cost dimension carries the caps; every visit is a
   disjunction with a penalty that makes dropping it worse than any plan serving it.
-* ``pyvrp``: PyVRP's iterated local search, one routing profile and vehicle type per robot
-  with ``max_distance`` as the cap; clients are required while the plan to beat serves
-  every visit, and optional with a prize of the same size otherwise.
 
 Open routes end at a dummy node that every node reaches for free. For min-max, OR-Tools'
-span cost (the paper's recipe, still available as ``minmax_search="span"``) stalls well
-above the best plans, so the driver bisects instead on a cap on every route:
+span cost (the paper's recipe, still available as ``minmax_search="span"``, the baseline:
+it always spends the whole limit) stalls well above the best plans, so the driver bisects
+instead on a cap on every route:
 
-1. a min-sum run that stops at the first plan serving every visit it can, then (OR-Tools,
-   without a warm start) a short span-cost run from it: an upper bound;
+1. an upper bound: the visits the warm start lacks (all of them without one) inserted
+   where they raise the largest route least; if some do not fit, a min-sum run that stops
+   at the first plan serving every visit it can; then (OR-Tools, without a warm start) a
+   short span-cost run from it;
 2. an LP relaxation: a proven lower bound (``RoutingSolution.lower_bound``);
 3. steps: min-sum with every robot capped at a target below the best plan so far,
    warm-started from that plan cut back to fit, and once more from scratch if that fails;
@@ -31,7 +38,10 @@ above the best plans, so the driver bisects instead on a cap on every route:
    success and bisects after a failure; a closed bracket is reopened with longer steps;
 4. a last min-sum run under the final cap for the total cost (the tie-breaker).
 
-Everything runs within ``options.time_limit_s``.
+Everything runs within ``options.time_limit_s``, and ends earlier when the plan is proven
+optimal (solved exactly, or the lower bound met) or, for a warm-started solve, once it has
+not improved for a patience (:data:`PATIENCE_SHARE` of the limit by default).
+``RoutingSolution.stopped`` says which.
 
 Costs are scaled to integers with a factor chosen from the largest finite arc cost and
 the number of visits so that no sum can overflow int64 (nor PyVRP's value bound). Arc
@@ -42,7 +52,8 @@ variable domains. Every plan an engine returns is re-checked in float costs.
 
 Determinism: OR-Tools' search has no random component (``options.seed`` only seeds
 PyVRP), but both engines stop on wall-clock limits and the bisection's targets depend on
-what each timed step found, so results vary from run to run with machine load. With
+what each timed step found, so results vary from run to run with machine load. The exact
+programme is deterministic. With
 ``options.iterations`` set, every solver run also stops after that many solutions
 (OR-Tools) or iterations (PyVRP) and the bisection ends when its bracket closes; as long
 as no run and not the whole call hits its time limit, the result is then a deterministic
@@ -67,6 +78,7 @@ from scipy.optimize import linprog
 from scipy.sparse import coo_matrix
 
 from .errors import RoutingError
+from .routing_exact import exact_work, solve_exact
 
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.int64]
@@ -75,6 +87,7 @@ EngineName = Literal["ortools", "pyvrp"]
 ObjectiveName = Literal["minmax", "minsum"]
 MinmaxSearch = Literal["bisection", "span"]
 RunMode = Literal["sum", "span", "paper"]
+StopReason = Literal["optimal", "patience", "time", "iterations", "nothing"]
 
 # Relative slack when checking float route costs against a capacity or a cap.
 _CAP_RTOL = 1e-9
@@ -88,6 +101,15 @@ _STEP_FRAC = 0.06
 _GAP0 = 0.05
 _GAP_MAX = 0.3
 _TOL = 2e-3
+#: Early stop: a warm-started search ends once it has not improved for this share of the
+#: time limit (unless ``RoutingOptions.patience_s`` says otherwise). Measured on warm
+#: replans after events on park, cave and the orchard scenario (1 s limit): 0.1 returns
+#: in a median 0.18 s but 3.8% above a cold 10 s solve, 0.15 in 0.37 s at 1.7%, 0.2 in
+#: 0.50 s at 1.7%, the whole second at 0.0% (benchmarks/routing_bench.py).
+PATIENCE_SHARE = 0.15
+# Problems whose exact programme touches at most this many array elements are solved
+# exactly (see routing_exact.exact_work; about 10 ns an element).
+_EXACT_MAX_WORK = 3_000_000
 # Span cost coefficient of the OR-Tools span solve (the paper's recipe).
 _SPAN_COEF = 100
 # Largest scaled arc cost we ever ask for: finer than this buys nothing.
@@ -245,7 +267,12 @@ class RoutingSolution:
     is a proven lower bound on the largest route cost of any plan serving the same visits
     (an LP relaxation), so ``objective / lower_bound - 1`` bounds the optimality gap of a
     min-max solve. ``history`` lists ``(seconds since the call, objective)`` each time the
-    search's incumbent improved; ``solver_runs`` counts engine runs.
+    search's incumbent improved; ``solver_runs`` counts engine runs. ``optimal`` is true
+    when the plan is proven optimal for the objective (solved exactly, or the lower bound
+    met); ``stopped`` says why the search ended: ``optimal``, ``patience`` (no improvement
+    for the patience, see :class:`RoutingOptions`), ``time`` (the limit), ``iterations``
+    (the bisection's bracket closed under ``options.iterations``) or ``nothing`` (no visit
+    any robot can reach).
     """
 
     routes: tuple[tuple[int, ...], ...]
@@ -258,6 +285,8 @@ class RoutingSolution:
     lower_bound: float = 0.0
     history: tuple[tuple[float, float], ...] = ()
     solver_runs: int = 0
+    optimal: bool = False
+    stopped: StopReason = "time"
 
 
 @dataclass(frozen=True, slots=True)
@@ -266,17 +295,29 @@ class RoutingOptions:
 
     ``time_limit_s`` bounds the whole call. ``minmax_search`` selects, for the min-max
     objective, the cap bisection (default) or the paper's plain span-cost search
-    (OR-Tools only; kept for comparison). ``iterations``, when set, also stops every
-    solver run after that many solutions (OR-Tools) or iterations (PyVRP), which makes the
-    result reproducible as long as no time limit is hit.
+    (OR-Tools only; kept for comparison: it always spends the whole limit). ``iterations``,
+    when set, also stops every solver run after that many solutions (OR-Tools) or
+    iterations (PyVRP), which makes the result reproducible as long as no time limit is
+    hit.
+
+    The search ends before the limit when the plan is proven optimal (``exact``: problems
+    small enough are solved exactly by a subset dynamic programme, see
+    :mod:`planners.routing_exact`; or the lower bound is met) and when it has not improved
+    for ``patience_s`` seconds (``math.inf``: never; ``None``, the default: a share of the
+    limit, :data:`PATIENCE_SHARE`, for a warm-started solve, whose routes should go out as
+    soon as they are good, and never for a first plan, which is judged by its quality at
+    the limit). The patience is measured on the clock, so it is not used when
+    ``iterations`` is set.
     """
 
     time_limit_s: float = 5.0
-    engine: EngineName = "ortools"
+    engine: EngineName = "pyvrp"
     objective: ObjectiveName = "minmax"
     seed: int = 0
     minmax_search: MinmaxSearch = "bisection"
     iterations: int | None = None
+    patience_s: float | None = None
+    exact: bool = True
 
     def __post_init__(self) -> None:
         t = self.time_limit_s
@@ -297,6 +338,21 @@ class RoutingOptions:
         it = self.iterations
         if it is not None and (not _is_int(it) or it < 1):
             raise RoutingError(f"options.iterations must be None or a positive integer, got {it!r}")
+        p = self.patience_s
+        if p is not None and (isinstance(p, bool) or not isinstance(p, int | float) or not p > 0):
+            raise RoutingError(
+                f"options.patience_s must be None or a positive number of seconds (inf: never), got {p!r}"
+            )
+        if not isinstance(self.exact, bool):
+            raise RoutingError(f"options.exact must be True or False, got {self.exact!r}")
+
+    def patience(self, warm: bool) -> float:
+        """Seconds without improvement after which a (``warm``-started) search stops."""
+        if self.iterations is not None or (self.objective == "minmax" and self.minmax_search == "span"):
+            return math.inf
+        if self.patience_s is not None:
+            return float(self.patience_s)
+        return PATIENCE_SHARE * self.time_limit_s if warm else math.inf
 
 
 def route_cost(problem: RoutingProblem, robot: int, route: Sequence[int]) -> float:
@@ -414,7 +470,9 @@ class _Instance:
                 )
         return "no robot can reach it: " + "; ".join(parts)
 
-    def dropped_reason(self, node: int, time_limit_s: float) -> str:
+    def dropped_reason(self, node: int, time_limit_s: float | None) -> str:
+        """Why a reachable visit is left out: no route was found in the time limit, or
+        (``None``) it is proven that no plan serving as many visits includes it."""
         i = self.solvable.index(node)
         problem = self.problem
         alone = [
@@ -423,10 +481,12 @@ class _Instance:
             for k in range(problem.n_robots)
             if self.can[k, i]
         ]
-        return (
-            f"no route within the robots' capacities was found in {time_limit_s:.1f} s that also serves "
-            f"it (on its own it is reachable by {', '.join(alone)})"
-        )
+        found = "no route within the robots' capacities was found"
+        if time_limit_s is None:
+            found += " that also serves it: no plan serving as many visits includes it"
+        else:
+            found += f" in {time_limit_s:.1f} s that also serves it"
+        return f"{found} (on its own it is reachable by {', '.join(alone)})"
 
 
 def _cheapest_approach(costs: FloatArray, start: int, visits: Sequence[int]) -> FloatArray:
@@ -539,6 +599,67 @@ def _make_plan(problem: RoutingProblem, routes: Sequence[Sequence[int]]) -> _Pla
     return _Plan(tuple(out), tuple(costs), len(seen))
 
 
+def _insert_missing(problem: RoutingProblem, inst: _Instance, plan: _Plan) -> _Plan:
+    """``plan`` with the solvable visits it leaves out inserted where they raise the largest
+    route cost least (then the total), hardest visit first, as capacities allow.
+
+    A repaired warm start (or, from empty routes, a first plan) in microseconds per visit,
+    already balanced: a min-sum solve that completes the plan would pile the missing visits
+    onto the cheapest robot and leave the bisection a long way down.
+    """
+    served = {v for r in plan.routes for v in r}
+    missing = [v for v in inst.solvable if v not in served]
+    if not missing:
+        return plan
+    n_robots = problem.n_robots
+    routes = [list(r) for r in plan.routes]
+    costs = list(plan.costs)
+    caps = problem.capacities * (1 + _CAP_RTOL)
+    column = {v: i for i, v in enumerate(inst.solvable)}
+    pending = np.array(missing, dtype=np.intp)
+    while len(pending):
+        can = inst.can[:, [column[int(v)] for v in pending]]
+        # best[k] = (resulting largest route cost, cost increase, position) per pending visit.
+        top = max(costs, default=0.0)
+        best_key = np.full((n_robots, len(pending)), np.inf)
+        best_delta = np.full((n_robots, len(pending)), np.inf)
+        best_pos = np.zeros((n_robots, len(pending)), dtype=np.intp)
+        for k in range(n_robots):
+            c = problem.costs[k]
+            path = [problem.starts[k], *routes[k]]
+            prev = np.array(path, dtype=np.intp)
+            # Between consecutive nodes: c[p, v] + c[v, n] - c[p, n]; after the last: c[last, v].
+            into = c[np.ix_(prev, pending)]  # [position, visit]
+            delta = into.copy()
+            if len(path) > 1:
+                nxt = prev[1:]
+                delta[:-1] = into[:-1] + c[np.ix_(pending, nxt)].T - c[prev[:-1], nxt][:, None]
+            with np.errstate(invalid="ignore"):
+                delta[np.isnan(delta)] = np.inf
+            pos = np.argmin(delta, axis=0)
+            d = delta[pos, np.arange(len(pending))]
+            new_cost = costs[k] + d
+            ok = np.isfinite(d) & (new_cost <= caps[k]) & can[k]
+            best_key[k] = np.where(ok, np.maximum(new_cost, top), np.inf)
+            best_delta[k] = np.where(ok, d, np.inf)
+            best_pos[k] = pos
+        # Per visit its best robot by (largest cost, increase); insert the visit whose best is worst.
+        order = np.lexsort((best_delta, best_key), axis=0)[0]
+        cols = np.arange(len(pending))
+        vkey = best_key[order, cols]
+        vdelta = best_delta[order, cols]
+        feasible = np.isfinite(vkey)
+        if not feasible.any():
+            break
+        cand = np.flatnonzero(feasible)
+        pick = int(cand[np.lexsort((-vdelta[cand], -vkey[cand]))[0]])
+        k = int(order[pick])
+        routes[k].insert(int(best_pos[k, pick]), int(pending[pick]))
+        costs[k] = route_cost(problem, k, routes[k])
+        pending = np.delete(pending, pick)
+    return _make_plan(problem, routes)
+
+
 def _read_warm_start(
     problem: RoutingProblem, inst: _Instance, warm_start: Sequence[Sequence[int]] | None
 ) -> _Plan | None:
@@ -630,12 +751,14 @@ class _Engine:
         stop_drops: int | None,
         iterations: int | None,
         run_no: int,
+        patience_s: float = math.inf,
     ) -> list[list[int]] | None:
         """One solver run; routes in original node ids, or None if nothing came out.
 
         ``caps`` are per-robot caps on the route cost, ``init`` routes to start from (cut
         back to fit the caps), ``stop_drops`` stops the run at the first plan leaving out
-        at most that many visits.
+        at most that many visits, ``patience_s`` once its best plan has not improved for
+        that long.
         """
         raise NotImplementedError
 
@@ -685,6 +808,7 @@ class _OrToolsEngine(_Engine):
         stop_drops: int | None,
         iterations: int | None,
         run_no: int,
+        patience_s: float = math.inf,
     ) -> list[list[int]] | None:
         inst = self.inst
         n_robots = inst.problem.n_robots
@@ -712,17 +836,25 @@ class _OrToolsEngine(_Engine):
             if banned:
                 routing.NextVar(routing.Start(k)).RemoveValues([index[j] for j in banned])
 
-        done = [False]
-        if stop_drops is not None:
-            threshold = (stop_drops + 1) * self.penalty
+        if stop_drops is not None or math.isfinite(patience_s):
+            threshold = -1 if stop_drops is None else (stop_drops + 1) * self.penalty
+            # [done, best objective, when it was found]
+            state: list[Any] = [False, math.inf, time.perf_counter()]
 
             def at_solution() -> None:
                 # Exceptions raised here would be swallowed by the solver: keep it trivial.
-                if routing.CostVar().Value() < threshold:
-                    done[0] = True
+                value = routing.CostVar().Value()
+                if value < threshold:
+                    state[0] = True
+                if value < state[1]:
+                    state[1] = value
+                    state[2] = time.perf_counter()
+
+            def stop() -> bool:
+                return bool(state[0]) or time.perf_counter() - state[2] > patience_s
 
             routing.AddAtSolutionCallback(at_solution)
-            routing.AddSearchMonitor(routing.solver().CustomLimit(lambda: done[0]))
+            routing.AddSearchMonitor(routing.solver().CustomLimit(stop))
 
         strategies = routing_enums_pb2.FirstSolutionStrategy
         params = pywrapcp.DefaultRoutingSearchParameters()
@@ -766,21 +898,31 @@ class _OrToolsEngine(_Engine):
 
 
 class _PyVrpStop:
-    """PyVRP stopping criterion: deadline, iteration cap, and 'serves enough visits'."""
+    """PyVRP stopping criterion: deadline, iteration cap, 'serves enough visits', patience."""
 
-    def __init__(self, deadline: float, iterations: int | None, threshold: int | None) -> None:
+    def __init__(
+        self, deadline: float, iterations: int | None, threshold: int | None, patience_s: float = math.inf
+    ) -> None:
         self.deadline = deadline
         self.iterations = iterations
         self.threshold = threshold
+        self.patience_s = patience_s
         self.calls = 0
+        self.best = math.inf
+        self.best_at = time.perf_counter()
 
-    def __call__(self, best_cost: int) -> bool:
+    def __call__(self, best_cost: float) -> bool:
         self.calls += 1
         if self.iterations is not None and self.calls > self.iterations:
             return True
         if self.threshold is not None and best_cost < self.threshold:
             return True
-        return time.perf_counter() >= self.deadline
+        now = time.perf_counter()
+        if best_cost < self.best:
+            self.best, self.best_at = best_cost, now
+        elif now - self.best_at > self.patience_s:
+            return True
+        return now >= self.deadline
 
 
 class _PyVrpEngine(_Engine):
@@ -838,6 +980,7 @@ class _PyVrpEngine(_Engine):
         stop_drops: int | None,
         iterations: int | None,
         run_no: int,
+        patience_s: float = math.inf,
     ) -> list[list[int]] | None:
         if mode != "sum":
             raise RoutingError("the pyvrp engine has no span objective")  # pragma: no cover
@@ -855,7 +998,7 @@ class _PyVrpEngine(_Engine):
                 data, [pyvrp.Route(data, [c - first for c in r], k) for k, r in enumerate(trimmed) if r]
             )
         threshold = None if stop_drops is None else (stop_drops + 1) * self.penalty
-        stop = _PyVrpStop(time.perf_counter() + time_s, iterations, threshold)
+        stop = _PyVrpStop(time.perf_counter() + time_s, iterations, threshold, patience_s)
         seed = (self.seed + 7919 * run_no) % 2**32
         with warnings.catch_warnings():
             # Steps below the optimum are infeasible by design; PyVRP warns when its penalties
@@ -886,6 +1029,10 @@ class _Driver:
     runs: int = 0
     overhead_s: float = 0.02
     lb: float = 0.0
+    improved_at: float = 0.0
+    patience: float = math.inf
+    optimal: bool = False
+    stopped: StopReason = "time"
 
     @property
     def deadline(self) -> float:
@@ -895,6 +1042,10 @@ class _Driver:
 
     def remaining(self) -> float:
         return self.deadline - time.perf_counter()
+
+    def stale(self) -> bool:
+        """No improvement for the patience: time to stop."""
+        return time.perf_counter() - self.improved_at > self.patience
 
     def key(self, plan: _Plan) -> tuple[int, float, float]:
         if self.options.objective == "minsum":
@@ -907,8 +1058,18 @@ class _Driver:
     def improve(self, best: _Plan, found: _Plan | None) -> _Plan:
         new = self.better(best, found)
         if new is not best:
-            self.history.append((time.perf_counter() - self.t0, new.max))
+            now = time.perf_counter()
+            self.history.append((now - self.t0, new.max))
+            self.improved_at = now
         return new
+
+    def at_bound(self, plan: _Plan) -> bool:
+        """The plan serves every visit and meets the lower bound: min-max optimal."""
+        return (
+            self.options.objective == "minmax"
+            and plan.served == len(self.inst.solvable)
+            and plan.max <= self.lb * (1 + _CAP_RTOL)
+        )
 
     def run(
         self,
@@ -918,6 +1079,7 @@ class _Driver:
         init: _Plan | None,
         time_s: float,
         stop_drops: int | None,
+        patience_s: float = math.inf,
     ) -> _Plan | None:
         assert self.engine is not None
         budget = min(time_s, self.remaining() - self.overhead_s)
@@ -932,6 +1094,7 @@ class _Driver:
             stop_drops=stop_drops,
             iterations=self.options.iterations,
             run_no=self.runs,
+            patience_s=patience_s,
         )
         self.runs += 1
         elapsed = time.perf_counter() - t
@@ -942,11 +1105,23 @@ class _Driver:
     def solve(self, warm: _Plan | None) -> _Plan:
         problem, inst, opts = self.problem, self.inst, self.options
         n_robots = problem.n_robots
+        self.improved_at = time.perf_counter()
+        self.patience = patience = opts.patience(warm is not None)
         best = _Plan(tuple(() for _ in range(n_robots)), tuple(0.0 for _ in range(n_robots)), 0)
         best = self.improve(best, warm)
         if not inst.solvable:
+            self.optimal, self.stopped = True, "nothing"
             return best
+        paper = opts.objective == "minmax" and opts.minmax_search == "span"
+        if opts.exact and not paper:
+            exact = self.exact()
+            if exact is not None:
+                self.optimal, self.stopped = True, "optimal"
+                return self.improve(best, exact)
         self.lb = _lower_bound(problem, inst, inst.solvable)
+        if not paper and self.at_bound(best):
+            self.optimal, self.stopped = True, "optimal"
+            return best
         if opts.engine == "pyvrp":
             self.engine = _PyVrpEngine(inst, opts.seed)
         else:
@@ -954,29 +1129,43 @@ class _Driver:
         robot_caps = [float(c) for c in problem.capacities]
         total = self.remaining()
 
-        if opts.objective == "minsum" or opts.minmax_search == "span":
+        if opts.objective == "minsum" or paper:
             mode: RunMode = "sum" if opts.objective == "minsum" else "paper"
-            found = self.run(caps=robot_caps, mode=mode, init=warm, time_s=total, stop_drops=None)
-            return self.improve(best, found)
+            found = self.run(
+                caps=robot_caps, mode=mode, init=warm, time_s=total, stop_drops=None, patience_s=patience
+            )
+            best = self.improve(best, found)
+            self.stopped = "time" if self.remaining() < 0.05 else "patience"
+            return best
 
-        # Bisection on a common cap. First an upper bound: any plan serving every visit it can,
-        # then (OR-Tools) a short span-cost search from it for a balanced one.
+        # Bisection on a common cap. First an upper bound: the missing visits inserted where
+        # they raise the largest route least; if some do not fit, any plan serving every visit
+        # it can; then (OR-Tools, without a warm start) a short span-cost search from it.
+        if best.served < len(inst.solvable):
+            best = self.improve(best, _insert_missing(problem, inst, best))
         if best.served < len(inst.solvable):
             found = self.run(
                 caps=robot_caps,
                 mode="sum",
-                init=warm,
+                init=best,
                 time_s=max(_COMPLETE_FRAC * total, 0.05),
                 stop_drops=0,
             )
             best = self.improve(best, found)
-            if warm is None and self.engine.name == "ortools":
-                found = self.run(
-                    caps=robot_caps, mode="span", init=best, time_s=_FIRST_FRAC * total, stop_drops=None
-                )
-                best = self.improve(best, found)
+        if warm is None and self.engine.name == "ortools":
+            found = self.run(
+                caps=robot_caps,
+                mode="span",
+                init=best,
+                time_s=_FIRST_FRAC * total,
+                stop_drops=None,
+                patience_s=0.5 * patience,
+            )
+            best = self.improve(best, found)
         polish_s = _POLISH_FRAC * total
         best = self.bisect(best, robot_caps, step_s=max(0.04, _STEP_FRAC * total), reserve_s=polish_s)
+        if self.optimal:
+            return best
         # Polish: the least total cost under the best cap found.
         if self.remaining() > 0.02 and best.served > 0:
             found = self.run(
@@ -985,9 +1174,27 @@ class _Driver:
                 init=best,
                 time_s=self.remaining(),
                 stop_drops=None,
+                patience_s=0.5 * patience,
             )
             best = self.improve(best, found)
+        if self.stopped == "patience" and self.remaining() < 0.05:
+            self.stopped = "time"
         return best
+
+    def exact(self) -> _Plan | None:
+        """The optimum by the subset programme, if the problem is small enough for it."""
+        problem, inst = self.problem, self.inst
+        if exact_work(len(inst.solvable), problem.n_robots) > _EXACT_MAX_WORK:
+            return None
+        plan = solve_exact(
+            problem.costs,
+            problem.starts,
+            inst.solvable,
+            problem.capacities,
+            objective=self.options.objective,
+        )
+        self.runs += 1
+        return _make_plan(problem, plan.routes)
 
     def bisect(self, best: _Plan, robot_caps: Sequence[float], *, step_s: float, reserve_s: float) -> _Plan:
         """Lowers a cap on every route while a min-sum solve under it serves as many visits.
@@ -995,22 +1202,31 @@ class _Driver:
         The target gallops down from the incumbent (the step doubles after each success)
         and bisects between the incumbent and the lowest failed target after a failure.
         Failures are heuristic (the solver may just have needed longer), so once the bracket
-        is closed it is reopened with steps twice as long, as time allows.
+        is closed it is reopened with steps twice as long, as time and patience allow.
         """
         n_solvable = len(self.inst.solvable)
         hi = best.max
         failed: float | None = None
         gap = _GAP0
-        while self.remaining() - reserve_s > max(0.02, 0.25 * step_s):
-            if hi <= self.lb * (1 + _CAP_RTOL):
-                break  # proven optimal
+        while True:
+            if self.remaining() - reserve_s <= max(0.02, 0.25 * step_s):
+                self.stopped = "time"
+                break
+            if self.at_bound(best):
+                self.optimal, self.stopped = True, "optimal"
+                break
+            if self.stale():
+                self.stopped = "patience"
+                break
             target = hi * (1 - gap)
             if failed is not None:
                 target = max(target, 0.5 * (failed + hi))
             target = max(target, self.lb)
             if hi - target <= _TOL * hi:
                 if self.options.iterations is not None:
-                    break  # runs are bounded by iterations, not time: longer steps change nothing
+                    # Runs are bounded by iterations, not time: longer steps change nothing.
+                    self.stopped = "iterations"
+                    break
                 # Closed at this step length: reopen with longer steps.
                 step_s *= 2
                 failed = None
@@ -1030,7 +1246,7 @@ class _Driver:
                 )
                 ok = found is not None and found.served >= best.served
                 ok = ok and found is not None and found.max <= target * (1 + _CAP_RTOL)
-                if ok or self.remaining() - reserve_s < 0.25 * step_s:
+                if ok or self.remaining() - reserve_s < 0.25 * step_s or self.stale():
                     break
             if ok:
                 best = self.improve(best, found)
@@ -1044,15 +1260,18 @@ class _Driver:
     def finish(self, best: _Plan) -> RoutingSolution:
         inst, problem = self.inst, self.problem
         served = {v for r in best.routes for v in r}
+        proven = self.optimal and self.stopped == "optimal"
         dropped = [
-            Unserved(v, inst.dropped_reason(v, self.options.time_limit_s))
+            Unserved(v, inst.dropped_reason(v, None if proven else self.options.time_limit_s))
             for v in inst.solvable
             if v not in served
         ]
         order = {v: i for i, v in enumerate(problem.visits)}
         unserved = sorted([*inst.unreachable, *dropped], key=lambda u: order[u.node])
         served_list = [v for v in inst.solvable if v in served]
-        if len(served_list) == len(inst.solvable) and self.lb > 0:
+        if proven and self.options.objective == "minmax":
+            lb = best.max  # the optimum itself
+        elif len(served_list) == len(inst.solvable) and self.lb > 0:
             lb = self.lb
         else:
             lb = _lower_bound(problem, inst, served_list)
@@ -1067,4 +1286,6 @@ class _Driver:
             lower_bound=min(lb, best.max),
             history=tuple(self.history),
             solver_runs=self.runs,
+            optimal=self.optimal,
+            stopped=self.stopped,
         )

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import itertools
 import math
+import time
 from collections.abc import Sequence
 from functools import cache
+from typing import Any
 
 import numpy as np
 import numpy.typing as npt
@@ -13,12 +15,14 @@ import pytest
 
 from planners.errors import RoutingError
 from planners.routing import (
+    PATIENCE_SHARE,
     RoutingOptions,
     RoutingProblem,
     RoutingSolution,
     route_cost,
     solve_routing,
 )
+from planners.routing_exact import solve_exact
 
 ENGINES = ("ortools", "pyvrp")
 FloatArray = npt.NDArray[np.float64]
@@ -27,6 +31,11 @@ FloatArray = npt.NDArray[np.float64]
 # --------------------------------------------------------------------------------------
 # Instances and reference answers
 # --------------------------------------------------------------------------------------
+
+
+def engine_only(engine: str, time_limit_s: float, **kw: Any) -> RoutingOptions:
+    """The engine alone: no exact programme, no early stop (what it finds within the limit)."""
+    return RoutingOptions(time_limit_s=time_limit_s, engine=engine, exact=False, patience_s=math.inf, **kw)
 
 
 def random_costs(
@@ -148,7 +157,7 @@ def test_small_instances_reach_the_brute_force_optimum(
     engine: str, seed: int, n_visits: int, speeds: tuple[float, ...]
 ) -> None:
     problem = random_problem(seed, n_visits, speeds)
-    sol = solve_routing(problem, RoutingOptions(time_limit_s=0.6, engine=engine))  # type: ignore[arg-type]
+    sol = solve_routing(problem, engine_only(engine, 0.6))
     check_solution(problem, sol)
     assert not sol.unserved
     assert sol.engine == engine
@@ -164,7 +173,7 @@ def test_binding_capacities_are_respected_and_optimal(engine: str) -> None:
     capped = RoutingProblem(problem.costs, problem.starts, problem.visits, caps)
     optimum = brute_force(capped)
     assert math.isfinite(optimum)
-    sol = solve_routing(capped, RoutingOptions(time_limit_s=0.6, engine=engine))  # type: ignore[arg-type]
+    sol = solve_routing(capped, engine_only(engine, 0.6))
     check_solution(capped, sol)
     assert not sol.unserved
     assert sol.objective == pytest.approx(optimum, rel=1e-7)
@@ -173,7 +182,7 @@ def test_binding_capacities_are_respected_and_optimal(engine: str) -> None:
 @pytest.mark.parametrize("engine", ENGINES)
 def test_minsum_reaches_the_brute_force_optimum(engine: str) -> None:
     problem = random_problem(5, 6, (1.0, 0.6))
-    opts = RoutingOptions(time_limit_s=0.5, engine=engine, objective="minsum")  # type: ignore[arg-type]
+    opts = engine_only(engine, 0.5, objective="minsum")
     sol = solve_routing(problem, opts)
     check_solution(problem, sol)
     assert sol.total_cost == pytest.approx(brute_force(problem, "minsum"), rel=1e-7)
@@ -222,7 +231,7 @@ def test_impossible_arcs_are_never_used(engine: str) -> None:
     costs[0, problem.starts[0], v_first] = np.inf
     blocked = RoutingProblem(costs, problem.starts, problem.visits, problem.capacities)
     optimum = brute_force(blocked)
-    sol = solve_routing(blocked, RoutingOptions(time_limit_s=0.6, engine=engine))  # type: ignore[arg-type]
+    sol = solve_routing(blocked, engine_only(engine, 0.6))
     check_solution(blocked, sol)  # includes: every route cost is finite
     if math.isfinite(optimum):
         assert not sol.unserved
@@ -240,7 +249,7 @@ def test_a_visit_no_robot_can_reach_is_unserved_with_a_reason(engine: str) -> No
     problem = RoutingProblem(
         costs, base.starts, base.visits, np.array([900.0, np.inf]), robot_names=("ugv1", "uav1")
     )
-    sol = solve_routing(problem, RoutingOptions(time_limit_s=0.5, engine=engine))  # type: ignore[arg-type]
+    sol = solve_routing(problem, engine_only(engine, 0.5))
     check_solution(problem, sol)
     reasons = {u.node: u.reason for u in sol.unserved}
     assert set(reasons) == {far, cut}
@@ -256,7 +265,7 @@ def test_visits_that_do_not_fit_together_are_dropped_with_a_reason(engine: str) 
     # One robot; either visit fits its capacity alone, both do not.
     costs = np.array([[[0.0, 10.0, 10.0], [10.0, 0.0, 50.0], [10.0, 50.0, 0.0]]])
     problem = RoutingProblem(costs, (0,), (1, 2), np.array([30.0]), robot_names=("rover",))
-    sol = solve_routing(problem, RoutingOptions(time_limit_s=0.4, engine=engine))  # type: ignore[arg-type]
+    sol = solve_routing(problem, engine_only(engine, 0.4))
     check_solution(problem, sol)
     assert len(sol.routes[0]) == 1 and len(sol.unserved) == 1
     assert sol.objective == pytest.approx(10.0)
@@ -271,7 +280,7 @@ def test_small_safety_costs_are_not_rounded_away() -> None:
     costs[0, 2, 1] = 450.0 + 2e-5
     problem = RoutingProblem(costs, (0,), (1, 2), np.array([np.inf]))
     for engine in ENGINES:
-        sol = solve_routing(problem, RoutingOptions(time_limit_s=0.3, engine=engine))  # type: ignore[arg-type]
+        sol = solve_routing(problem, engine_only(engine, 0.3))
         assert sol.routes == ((1, 2),)
         assert sol.objective == 1350.0
 
@@ -303,7 +312,7 @@ def test_minmax_beats_sending_everything_to_the_fastest_robot(engine: str) -> No
     costs = np.stack([dist / 1.0, dist / 0.2])
     problem = RoutingProblem(costs, (0, 1), tuple(range(2, 9)), np.full(2, np.inf))
     fastest_alone = best_paths(problem, 0)[(1 << 7) - 1]
-    sol = solve_routing(problem, RoutingOptions(time_limit_s=0.6, engine=engine))  # type: ignore[arg-type]
+    sol = solve_routing(problem, engine_only(engine, 0.6))
     check_solution(problem, sol)
     assert sol.routes[1], "the slow robot should take the cluster it starts in"
     assert sol.objective < 0.8 * fastest_alone
@@ -461,3 +470,149 @@ def test_every_permutation_of_a_tiny_instance_is_costed_like_route_cost() -> Non
         total = problem.costs[1, problem.starts[1], perm[0]]
         total += sum(problem.costs[1, a, b] for a, b in itertools.pairwise(perm))
         assert route_cost(problem, 1, perm) == pytest.approx(float(total), rel=1e-12)
+
+
+# --------------------------------------------------------------------------------------
+# The exact programme, early stops
+# --------------------------------------------------------------------------------------
+
+
+def rough_problem(seed: int, n_visits: int, n_robots: int) -> RoutingProblem:
+    """Asymmetric random costs, about a fifth of the arcs impossible, capacities that bind."""
+    rng = np.random.default_rng(seed)
+    n = n_robots + n_visits
+    costs = rng.uniform(1.0, 20.0, size=(n_robots, n, n))
+    costs[rng.random(costs.shape) < 0.2] = np.inf
+    caps = rng.choice([np.inf, 25.0, 40.0, 60.0], size=n_robots)
+    return RoutingProblem(costs, tuple(range(n_robots)), tuple(range(n_robots, n)), caps)
+
+
+def enumerated_optimum(problem: RoutingProblem, objective: str = "minmax") -> tuple[int, float, float]:
+    """(visits served, largest route, total) of the best plan, by trying every assignment of
+    the visits to robots (or to nobody) and every order of each robot's visits."""
+    k = problem.n_robots
+    visits = problem.visits
+
+    @cache
+    def cheapest(robot: int, chosen: tuple[int, ...]) -> float:
+        best = math.inf
+        for order in itertools.permutations(chosen):
+            c = route_cost(problem, robot, order)
+            best = min(best, c)
+        return best if best <= problem.capacities[robot] * (1 + 1e-9) else math.inf
+
+    best_key: tuple[float, float, float] = (0.0, math.inf, math.inf)
+    for owner in itertools.product(range(k + 1), repeat=len(visits)):
+        route_costs = [
+            cheapest(r, tuple(v for v, o in zip(visits, owner, strict=True) if o == r)) for r in range(k)
+        ]
+        if not all(math.isfinite(c) for c in route_costs):
+            continue
+        served = sum(1 for o in owner if o < k)
+        key = (-served, max(route_costs), sum(route_costs))
+        if objective == "minsum":
+            key = (-served, sum(route_costs), max(route_costs))
+        best_key = min(best_key, key)
+    served, first, second = best_key
+    if objective == "minsum":
+        return int(-served), second, first
+    return int(-served), first, second
+
+
+@pytest.mark.parametrize("objective", ["minmax", "minsum"])
+@pytest.mark.parametrize("seed", range(12))
+def test_the_exact_programme_matches_enumeration(seed: int, objective: str) -> None:
+    n_robots = 1 + seed % 3
+    n_visits = 1 + seed % 5 if n_robots == 3 else 2 + seed % 5
+    problem = rough_problem(seed, n_visits, n_robots)
+    served, top, total = enumerated_optimum(problem, objective)
+    plan = solve_exact(problem.costs, problem.starts, problem.visits, problem.capacities, objective=objective)  # type: ignore[arg-type]
+    assert sum(len(r) for r in plan.routes) == served
+    for r, route in enumerate(plan.routes):
+        assert plan.costs[r] == pytest.approx(route_cost(problem, r, route), rel=1e-12)
+        assert plan.costs[r] <= problem.capacities[r] * (1 + 1e-9)
+    if served:
+        key = (
+            (max(plan.costs), sum(plan.costs))
+            if objective == "minmax"
+            else (sum(plan.costs), max(plan.costs))
+        )
+        want = (top, total) if objective == "minmax" else (total, top)
+        assert key[0] == pytest.approx(want[0], rel=1e-9)
+        if objective == "minmax":  # the tie-breaker: least total among the min-max optima
+            assert key[1] == pytest.approx(want[1], rel=1e-9)
+
+
+def test_small_problems_are_solved_exactly_and_at_once_whatever_the_limit() -> None:
+    for seed in range(6):
+        problem = rough_problem(100 + seed, 6, 2)
+        served, top, total = enumerated_optimum(problem)
+        sol = solve_routing(problem, RoutingOptions(time_limit_s=30.0))
+        check_solution(problem, sol)
+        assert sol.optimal and sol.stopped == "optimal"
+        assert sol.solve_ms < 2000  # milliseconds in practice; a loaded machine is slower
+        assert len(problem.visits) - len(sol.unserved) == served
+        if served:
+            assert sol.objective == pytest.approx(top, rel=1e-9)
+            assert sol.total_cost == pytest.approx(total, rel=1e-9)
+        if served == len(problem.visits):
+            assert sol.lower_bound == pytest.approx(sol.objective)
+        for u in sol.unserved:
+            assert "no plan serving as many visits includes it" in u.reason or "no robot" in u.reason
+
+
+def test_a_search_that_meets_the_lower_bound_stops() -> None:
+    # One robot on a line of 40 visits: the LP bound (each visit's cheapest incoming arc) is
+    # the path itself, too many visits for the exact programme.
+    n = 41
+    x = np.arange(n, dtype=float)
+    costs = np.abs(x[:, None] - x[None, :])[None] * np.where(x[None, :] > x[:, None], 1.0, 3.0)[None]
+    problem = RoutingProblem(costs, (0,), tuple(range(1, n)), np.array([np.inf]))
+    sol = solve_routing(problem, RoutingOptions(time_limit_s=20.0))
+    check_solution(problem, sol)
+    assert sol.optimal and sol.stopped == "optimal"
+    assert sol.objective == pytest.approx(n - 1.0)
+    assert sol.solve_ms < 5000
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_a_warm_replan_stops_once_out_of_patience_and_keeps_the_repaired_warm_start(engine: str) -> None:
+    problem = random_problem(19, 40, (1.0, 0.5))
+    first = solve_routing(problem, RoutingOptions(time_limit_s=1.0, engine=engine))  # type: ignore[arg-type]
+    # The situation changes: the visit the fast robot was about to make is done (gone).
+    done = first.routes[0][0]
+    later = RoutingProblem(
+        problem.costs,
+        (done, problem.starts[1]),
+        tuple(v for v in problem.visits if v != done),
+        problem.capacities,
+    )
+    warm = [list(first.routes[0]), list(first.routes[1])]  # still lists the visit done
+    repaired = [first.routes[0][1:], first.routes[1]]
+    repaired_obj = max(route_cost(later, k, r) for k, r in enumerate(repaired))
+    limit = 20.0
+    t = time.perf_counter()
+    sol = solve_routing(
+        later, RoutingOptions(time_limit_s=limit, engine=engine, patience_s=0.3), warm_start=warm
+    )  # type: ignore[arg-type]
+    wall = time.perf_counter() - t
+    check_solution(later, sol)
+    assert not sol.unserved
+    assert sol.objective <= repaired_obj * (1 + 1e-12)
+    assert sol.stopped in ("patience", "optimal")
+    assert wall < 0.5 * limit
+    # The default patience of a warm-started solve is a share of the limit; a cold one has none.
+    assert RoutingOptions(time_limit_s=2.0).patience(True) == pytest.approx(2.0 * PATIENCE_SHARE)
+    assert RoutingOptions(time_limit_s=2.0).patience(False) == math.inf
+
+
+@pytest.mark.parametrize("engine", ENGINES)
+def test_iteration_bounded_warm_replans_are_deterministic(engine: str) -> None:
+    problem = random_problem(20, 25, (1.0, 0.5, 0.7))
+    warm = [list(problem.visits[0:8]), list(problem.visits[8:12]), []]  # the rest is missing
+    opts = RoutingOptions(time_limit_s=8.0, engine=engine, iterations=25, seed=3)  # type: ignore[arg-type]
+    first = solve_routing(problem, opts, warm_start=warm)
+    second = solve_routing(problem, opts, warm_start=warm)
+    check_solution(problem, first)
+    assert first.routes == second.routes and first.stopped == second.stopped
+    assert first.stopped in ("iterations", "optimal")
