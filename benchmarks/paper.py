@@ -8,12 +8,15 @@ Four tables, all by default (``--tables`` picks some):
 * **II**: per map and team, the worst case over the team (distance, time, traversability
   and collision accident probabilities) of homogeneous and heterogeneous plans solved for
   ``--time-limit`` seconds, beside the paper's Table II.
-* **convergence**: the min-max objective of the (G,A) heterogeneous problem against the
-  time budget, as the gap to the best objective any run found, for each engine
-  configuration (OR-Tools with the cap bisection, the default; OR-Tools with the paper's
-  span cost and guided local search; PyVRP with the bisection), beside the paper's curve;
-  and the (2G,2A) team with the default engine at 10 s. All budgets of one map reuse the
-  same cost matrices.
+* **convergence**: the min-max objective of the heterogeneous problem against the time
+  budget, as the gap to a long reference run of the same problem (the best of one run of
+  each engine with the cap bisection for :func:`reference_budget_s`, never stopping
+  early), which is never one of the runs judged; and the time each run used (solves stop
+  early once optimal or out of patience). (G,A): every engine configuration (the default,
+  ``RoutingOptions().engine`` with the cap bisection; the other engine with it; OR-Tools
+  with the paper's span cost and guided local search) at every budget, beside the paper's
+  curve; (2G,2A): the default at every budget and the others at 10 s. The runs of one
+  budget are interleaved, and all reuse the same cost matrices.
 * **paths**: per map, the ratio of our shortest pair path lengths (the homogeneous
   model) to the paper code's (``distance_m`` of ``peer_matrices_<map>.npz``), targets
   matched by coordinates, at the same safety distance.
@@ -61,19 +64,24 @@ from .paper_data import (
     PAPER_TABLE_II,
     PATH_MEDIAN_TARGET,
     PATH_P95_TARGET,
+    SOLVER_SHORT_CELLS,
+    SOLVER_SHORT_GAP,
+    SOLVER_SHORT_S,
     SOLVER_TARGET_GAP,
     SOLVER_TARGET_S,
     TEAMS,
     PaperMap,
     collision_d_half,
     paper_team,
+    reference_budget_s,
 )
 
 FloatArray = npt.NDArray[np.float64]
 
 STAGES = ("roadmap", "distances", "costs")
 METHODS = ("hom", "het")
-DEFAULT_ENGINE = "ortools"
+#: The routing engine's default, the configuration the targets are about.
+DEFAULT_ENGINE: Literal["ortools", "pyvrp"] = RoutingOptions().engine
 
 
 @dataclass(frozen=True, slots=True)
@@ -84,11 +92,22 @@ class EngineConfig:
     minmax_search: Literal["bisection", "span"]
 
 
-ENGINES: tuple[EngineConfig, ...] = (
-    EngineConfig("ortools", "ortools, cap bisection (default)", "ortools", "bisection"),
-    EngineConfig("ortools-span", "ortools, span + GLS (paper's recipe)", "ortools", "span"),
-    EngineConfig("pyvrp", "pyvrp, cap bisection", "pyvrp", "bisection"),
+def _label(engine: str, text: str) -> str:
+    return f"{text} (default)" if engine == DEFAULT_ENGINE else text
+
+
+ENGINES: tuple[EngineConfig, ...] = tuple(
+    sorted(
+        (
+            EngineConfig("ortools", _label("ortools", "ortools, cap bisection"), "ortools", "bisection"),
+            EngineConfig("pyvrp", _label("pyvrp", "pyvrp, cap bisection"), "pyvrp", "bisection"),
+            EngineConfig("ortools-span", "ortools, span + GLS (paper's recipe)", "ortools", "span"),
+        ),
+        key=lambda c: c.key != DEFAULT_ENGINE,
+    )
 )
+#: The engines whose long runs make the reference (the best of them).
+REFERENCE_ENGINES = ("pyvrp", "ortools")
 
 
 @dataclass(frozen=True, slots=True)
@@ -228,21 +247,22 @@ class MapRun:
     timings: dict[str, list[float]] = field(default_factory=dict)
     path_ratio: dict[str, Any] | None = None
     results: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
-    # team -> engine -> budget key -> objective
+    # team -> engine -> budget key -> objective (inf: a visit left out), and the seconds used
     objectives: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    used_s: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    # team -> reference engine -> objective of its long run
+    reference: dict[str, dict[str, float]] = field(default_factory=dict)
+    reference_s: float = 0.0
     lower_bound: dict[str, float] = field(default_factory=dict)
     reused: list[str] = field(default_factory=list)
 
     def best(self, team: str) -> float | None:
-        found = [v for per in self.objectives.get(team, {}).values() for v in per.values()]
-        het = self.results.get(team, {}).get("het")
-        if het is not None and het["unserved"] == 0:
-            found.append(het["objective"])
-        finite = [v for v in found if math.isfinite(v)]
+        """The reference objective: the best long reference run (none of the judged runs)."""
+        finite = [v for v in self.reference.get(team, {}).values() if math.isfinite(v)]
         return min(finite) if finite else None
 
     def n_runs(self, team: str) -> int:
-        return sum(len(per) for per in self.objectives.get(team, {}).values())
+        return len(self.reference.get(team, {}))
 
     def gaps(self, team: str, engine: str) -> dict[str, float]:
         best = self.best(team)
@@ -314,7 +334,9 @@ class MapBench:
             per: dict[str, dict[str, float]] = {}
             for method in METHODS:
                 model = self.model(team, method)
-                plan = solve_plan(model, time_limit_s=self.opts.time_limit_s, seed=self.opts.seed)
+                plan = solve_plan(
+                    model, time_limit_s=self.opts.time_limit_s, seed=self.opts.seed, engine=DEFAULT_ENGINE
+                )
                 w = plan.worst
                 per[method] = {
                     "distance_m": w.distance_m,
@@ -323,6 +345,7 @@ class MapBench:
                     "collision_risk": w.collision_risk,
                     "objective": plan.objective,
                     "unserved": float(len(plan.unserved)),
+                    "solve_ms": float(plan.timings_ms.get("solve", 0.0)),
                 }
                 _progress(
                     f"{self.pmap.name} {TEAMS[team][0]} {method}: worst time {w.time_s:.1f} s, "
@@ -331,43 +354,62 @@ class MapBench:
                 )
             self.out.results[team] = per
 
-    def _solve(self, team: str, cfg: EngineConfig, budget: float) -> float:
-        if cfg.key == DEFAULT_ENGINE and budget == self.opts.time_limit_s and team in self.out.results:
+    def _solve(
+        self, team: str, cfg: EngineConfig, budget: float, *, patience_s: float | None = None
+    ) -> tuple[float, float]:
+        """The objective (inf if a visit is left out) and the seconds the solve used."""
+        if (
+            cfg.key == DEFAULT_ENGINE
+            and patience_s is None
+            and budget == self.opts.time_limit_s
+            and team in self.out.results
+        ):
             # Table II's heterogeneous solve is this very run (same matrices, options, budget).
             self.out.reused.append(f"{team}/{cfg.key}/{_budget_key(budget)}")
             het = self.out.results[team]["het"]
-            return het["objective"] if het["unserved"] == 0 else math.inf
+            return (het["objective"] if het["unserved"] == 0 else math.inf), het["solve_ms"] / 1000.0
         problem = routing_problem(self.model(team, "het"))
         options = RoutingOptions(
-            time_limit_s=budget, engine=cfg.engine, minmax_search=cfg.minmax_search, seed=self.opts.seed
+            time_limit_s=budget,
+            engine=cfg.engine,
+            minmax_search=cfg.minmax_search,
+            seed=self.opts.seed,
+            patience_s=patience_s,
         )
         sol = solve_routing(problem, options)
         if len(sol.unserved):
             _progress(f"{self.pmap.name} {team} {cfg.key} {budget:g} s left {len(sol.unserved)} unserved")
         lb = self.out.lower_bound.get(team, 0.0)
         self.out.lower_bound[team] = max(lb, sol.lower_bound)
-        return sol.objective if not sol.unserved else math.inf
+        return (sol.objective if not sol.unserved else math.inf), sol.solve_ms / 1000.0
 
     def convergence(self) -> None:
         budgets = budgets_for(self.opts.time_limit_s)
-        ga: dict[str, dict[str, float]] = {}
-        for cfg in ENGINES:
-            ga[cfg.key] = {}
+        at = min(SOLVER_TARGET_S, self.opts.time_limit_s)
+        by_key = {c.key: c for c in ENGINES}
+        for team in self.opts.teams:
+            label = TEAMS[team][0]
+            objectives: dict[str, dict[str, float]] = {}
+            used: dict[str, dict[str, float]] = {}
+            # The runs of one budget are interleaved, engine after engine.
             for b in budgets:
-                ga[cfg.key][_budget_key(b)] = obj = self._solve("ga", cfg, b)
-                _progress(f"{self.pmap.name} G,A {cfg.key} {b:g} s: objective {obj:.2f}")
-        self.out.objectives["ga"] = ga
-        if "2g2a" in self.opts.teams:
-            # (2G,2A): the default engine at the target's budget and at the time limit, and
-            # PyVRP at the target's budget, so that the best known is not one run alone.
-            at = min(SOLVER_TARGET_S, self.opts.time_limit_s)
-            plan = {DEFAULT_ENGINE: sorted({at, self.opts.time_limit_s}), "pyvrp": [at]}
-            big: dict[str, dict[str, float]] = {}
-            for cfg in ENGINES:
-                for b in plan.get(cfg.key, []):
-                    big.setdefault(cfg.key, {})[_budget_key(b)] = obj = self._solve("2g2a", cfg, b)
-                    _progress(f"{self.pmap.name} 2G,2A {cfg.key} {b:g} s: objective {obj:.2f}")
-            self.out.objectives["2g2a"] = big
+                for cfg in ENGINES:
+                    if team != "ga" and cfg.key != DEFAULT_ENGINE and b != at:
+                        continue
+                    obj, secs = self._solve(team, cfg, b)
+                    objectives.setdefault(cfg.key, {})[_budget_key(b)] = obj
+                    used.setdefault(cfg.key, {})[_budget_key(b)] = secs
+                    _progress(f"{self.pmap.name} {label} {cfg.key} {b:g} s: {obj:.2f} in {secs:.2f} s")
+            self.out.objectives[team] = objectives
+            self.out.used_s[team] = used
+            # The reference: long runs that never stop early, none of them judged.
+            ref_s = reference_budget_s(self.opts.time_limit_s)
+            self.out.reference_s = ref_s
+            ref: dict[str, float] = {}
+            for key in REFERENCE_ENGINES:
+                ref[key], _ = self._solve(team, by_key[key], ref_s, patience_s=math.inf)
+                _progress(f"{self.pmap.name} {label} reference {key} {ref_s:g} s: objective {ref[key]:.2f}")
+            self.out.reference[team] = ref
 
 
 # --------------------------------------------------------------------------------------
@@ -480,31 +522,39 @@ def table_ii_text(runs: Sequence[MapRun], teams: Sequence[str], time_limit_s: fl
                     row.append(_fmt_paper(metric, PAPER_TABLE_II[r.pmap.name][team][method][metric]))
                 rows.append(row)
     title = (
-        f"Table II: worst case over the team, ours (ortools, {time_limit_s:g} s solve) beside the paper's "
-        "(120 s solve); Hom = distance-only, Het = traversal-aware"
+        f"Table II: worst case over the team, ours ({DEFAULT_ENGINE}, {time_limit_s:g} s limit) beside the "
+        "paper's (120 s solve); Hom = distance-only, Het = traversal-aware"
     )
     return title + "\n" + format_table(head, rows, left=3)
+
+
+def _gap_cell(gaps: dict[str, float], used: dict[str, float], key: str) -> str:
+    if key not in gaps:
+        return "—"
+    g = gaps[key]
+    shown = "n/a" if not math.isfinite(g) else f"{100 * g:+.1f}%"
+    return f"{shown} in {used[key]:.2f} s" if key in used else shown
 
 
 def table_convergence_text(
     runs: Sequence[MapRun], curves: dict[str, dict[float, float]], time_limit_s: float
 ) -> str:
     budgets = budgets_for(time_limit_s)
-    head = ["map", "team", "engine", *(f"{_budget_key(b)} s" for b in budgets), "best known", "LP bound"]
+    head = ["map", "team", "engine", *(f"{_budget_key(b)} s" for b in budgets), "reference", "LP bound"]
     rows = []
+    ref_s = 0.0
     for r in runs:
         if not r.objectives:
             continue
+        ref_s = r.reference_s
         for team, per_engine in r.objectives.items():
             best = r.best(team)
             for cfg in ENGINES:
                 if cfg.key not in per_engine:
                     continue
                 gaps = r.gaps(team, cfg.key)
-                cells = [
-                    f"{100 * gaps[_budget_key(b)]:+.1f}%" if _budget_key(b) in gaps else "—" for b in budgets
-                ]
-                cells = ["n/a" if c == "+inf%" else c for c in cells]
+                used = r.used_s.get(team, {}).get(cfg.key, {})
+                cells = [_gap_cell(gaps, used, _budget_key(b)) for b in budgets]
                 rows.append(
                     [
                         r.pmap.name,
@@ -531,8 +581,10 @@ def table_convergence_text(
             )
     title = (
         "Solver convergence: min-max objective (longest route cost, s + weighted risk) of the heterogeneous "
-        "problem against the time budget, as the gap to the best objective any run found on that map and "
-        "team; the paper's curve is its total cost against its budget, as the gap to its best (up to 360 s)"
+        "problem against the time budget, as the gap to the reference (the best of long runs of "
+        f"{' and '.join(REFERENCE_ENGINES)} with the cap bisection, {ref_s:g} s each, never stopping early, "
+        "none of them a judged run), and the seconds each run used; the paper's curve is its total cost "
+        "against its budget, as the gap to its best (up to 360 s)"
     )
     return title + "\n" + format_table(head, rows, left=3)
 
@@ -638,20 +690,48 @@ def checks_for(r: MapRun, teams: Sequence[str], time_limit_s: float) -> list[Che
                     f"het {_fmt_metric(metric, het)} vs hom {_fmt_metric(metric, hom)}",
                 )
             )
-    key = _budget_key(SOLVER_TARGET_S)
     for team in r.objectives:
         gaps = r.gaps(team, DEFAULT_ENGINE)
-        if key not in gaps:
+        for at, target in ((SOLVER_TARGET_S, SOLVER_TARGET_GAP), (SOLVER_SHORT_S, SOLVER_SHORT_GAP)):
+            key = _budget_key(at)
+            if key not in gaps:
+                continue
+            g = gaps[key]
+            used = r.used_s.get(team, {}).get(DEFAULT_ENGINE, {}).get(key, math.nan)
+            out.append(
+                Check(
+                    f"Solver {TEAMS[team][0]}: within {100 * target:g}% of the reference after "
+                    f"{at:g} s ({DEFAULT_ENGINE})",
+                    name,
+                    g <= target,
+                    f"gap {100 * g:+.2f}% in {used:.2f} s (reference {r.best(team) or math.nan:.2f}, "
+                    f"the best of {r.n_runs(team)} runs of {r.reference_s:g} s)",
+                )
+            )
+    return out
+
+
+def solver_summary(runs: Sequence[MapRun]) -> list[Check]:
+    """The issue's cell counts: within the target gap after 10 s in every map/team cell, and
+    within the short gap after 1 s in at least SOLVER_SHORT_CELLS of them."""
+    out: list[Check] = []
+    for at, target, need in (
+        (SOLVER_TARGET_S, SOLVER_TARGET_GAP, None),
+        (SOLVER_SHORT_S, SOLVER_SHORT_GAP, SOLVER_SHORT_CELLS),
+    ):
+        key = _budget_key(at)
+        gaps = [g[key] for r in runs for team in r.objectives if key in (g := r.gaps(team, DEFAULT_ENGINE))]
+        if not gaps:
             continue
-        g = gaps[key]
+        ok = sum(g <= target for g in gaps)
+        want = len(gaps) if need is None else min(need, len(gaps))
         out.append(
             Check(
-                f"Solver {TEAMS[team][0]}: within {100 * SOLVER_TARGET_GAP:g}% of the best known after "
-                f"{SOLVER_TARGET_S:g} s ({DEFAULT_ENGINE})",
-                name,
-                g <= SOLVER_TARGET_GAP,
-                f"gap {100 * g:+.2f}% (best known {r.best(team) or math.nan:.2f} over "
-                f"{r.n_runs(team)} runs of up to {time_limit_s:g} s)",
+                f"Solver: within {100 * target:g}% of the reference after {at:g} s ({DEFAULT_ENGINE}), "
+                f"in {'every' if need is None else f'at least {need} of the'} map/team cells",
+                "all",
+                ok >= want,
+                f"{ok} of {len(gaps)} cells",
             )
         )
     return out
@@ -701,7 +781,12 @@ def map_json(r: MapRun, curves: dict[str, dict[float, float]]) -> dict[str, Any]
             }
             for team, per_engine in r.objectives.items()
         }
-        doc["best_objective"] = {team: r.best(team) for team in r.objectives}
+        doc["used_s"] = r.used_s
+        doc["reference_objective"] = {team: r.best(team) for team in r.objectives}
+        doc["reference_runs"] = {
+            team: {eng: _finite(v) for eng, v in per.items()} for team, per in r.reference.items()
+        }
+        doc["reference_s"] = r.reference_s
         doc["lower_bound"] = dict(r.lower_bound)
         doc["reused_table_ii_solves"] = list(r.reused)
         if r.pmap.name in curves:
@@ -737,7 +822,7 @@ def write_plot(path: Path, runs: Sequence[MapRun], curves: dict[str, dict[float,
             ax.plot([b for b, _ in g], [100 * v for _, v in g], "k--", marker="x", label="paper's curve")
         ax.set_xscale("log")
         ax.set_xlabel("time budget, s")
-        ax.set_ylabel("gap to the best known, %")
+        ax.set_ylabel("gap to the reference, %")
         ax.set_title(f"{r.pmap.name}, (G,A), heterogeneous")
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=7)
@@ -778,13 +863,12 @@ def estimated_solver_s(opts: BenchOptions, n_maps: int) -> float:
         per_map += len(opts.teams) * len(METHODS) * opts.time_limit_s
     if "convergence" in opts.tables:
         budgets = budgets_for(opts.time_limit_s)
-        per_map += len(ENGINES) * sum(budgets)
-        if "II" in opts.tables and "ga" in opts.teams:
-            per_map -= opts.time_limit_s
-        if "2g2a" in opts.teams:
-            per_map += 2 * min(SOLVER_TARGET_S, opts.time_limit_s)
-            if "II" not in opts.tables:
-                per_map += opts.time_limit_s if opts.time_limit_s > SOLVER_TARGET_S else 0.0
+        at = min(SOLVER_TARGET_S, opts.time_limit_s)
+        for team in opts.teams:
+            per_map += sum(budgets) + (len(ENGINES) - 1) * (sum(budgets) if team == "ga" else at)
+            per_map += len(REFERENCE_ENGINES) * reference_budget_s(opts.time_limit_s)
+            if "II" in opts.tables:
+                per_map -= opts.time_limit_s
     return per_map * n_maps
 
 
@@ -826,6 +910,7 @@ def run_bench(opts: BenchOptions, emit: Callable[[str], None] = print) -> dict[s
     if "paths" in opts.tables:
         sections.append(table_paths_text(runs))
     checks = [c for r in runs for c in checks_for(r, opts.teams, opts.time_limit_s)]
+    checks += solver_summary(runs)
     sections.append(checks_text(checks))
     emit("\n\n".join(sections))
 

@@ -125,9 +125,22 @@ PAPER_TABLE_II: dict[str, dict[str, dict[str, dict[str, float]]]] = {
 
 #: The time budgets of the convergence table, seconds.
 BUDGETS_S = (1.0, 2.0, 5.0, 10.0, 30.0, 60.0, 120.0)
-#: The solver target: gap to the best known objective after this many seconds.
+#: The solver targets (issue 16): the default engine's gap to the long reference run after
+#: this many seconds, in every map/team cell; and after the short budget, in at least
+#: SOLVER_SHORT_CELLS of the eight cells.
 SOLVER_TARGET_S = 10.0
 SOLVER_TARGET_GAP = 0.02
+SOLVER_SHORT_S = 1.0
+SOLVER_SHORT_GAP = 0.05
+SOLVER_SHORT_CELLS = 6
+
+
+def reference_budget_s(time_limit_s: float) -> float:
+    """The long reference run's budget: 6x the time limit up to 60 s, at least 3x (360 s at
+    the paper's 120 s)."""
+    return max(3.0 * time_limit_s, min(6.0 * time_limit_s, 60.0))
+
+
 #: Path quality targets: median ratio and 95th percentile.
 PATH_MEDIAN_TARGET = 1.0
 PATH_P95_TARGET = 1.05

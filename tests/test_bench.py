@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from choral_daemon.cli import main
+from planners.routing import RoutingOptions
 
 # The paper's pixel codes.
 OBSTACLE, FREE, ROUGH, TASK = 0, 255, 125, 200
@@ -106,8 +107,10 @@ def test_bench_tables_and_json_on_tiny_maps(
     }
     conv = printed["Solver convergence"]
     assert conv[0][:4] == ["map", "team", "engine", "0.3 s"]
-    # per map: three engines for (G,A), two for (2G,2A), the paper's curve
-    assert len(conv) == 1 + len(MAPS) * 6
+    assert conv[0][-2:] == ["reference", "LP bound"]
+    # per map: three engines for each team (the others only at 10 s or the limit), the paper's curve
+    assert len(conv) == 1 + len(MAPS) * 7
+    assert all("(default)" in r[2] for r in conv[1:] if r[2].startswith(RoutingOptions().engine))
     paths = printed["Path quality"]
     assert len(paths) == 1 + len(MAPS) and paths[0][3] == "median"
     assert all(len(r) == len(tbl[0]) for tbl in printed.values() for r in tbl)
@@ -128,7 +131,15 @@ def test_bench_tables_and_json_on_tiny_maps(
                 assert set(cell) >= {"distance_m", "time_s", "traversability_risk", "collision_risk"}
         assert set(entry["convergence"]) == {"0.3"}
         assert min(v for v in entry["convergence"].values() if v is not None) >= 0.0
+        # Judged against long reference runs of their own, never against a set holding them.
+        assert set(entry["reference_runs"]) == {"ga", "2g2a"}
+        for team, runs in entry["reference_runs"].items():
+            assert set(runs) == {"pyvrp", "ortools"}
+            assert entry["reference_objective"][team] == min(runs.values())
+        assert entry["reference_s"] > 0.3
+        assert set(entry["used_s"]["ga"]) == {"pyvrp", "ortools", "ortools-span"}
     assert doc["checks"] and all({"target", "map", "holds", "figure"} <= set(c) for c in doc["checks"])
+    assert doc["settings"]["default_engine"] == RoutingOptions().engine
     assert out_png.stat().st_size > 0
 
 
