@@ -818,14 +818,21 @@ def special_file_cases() -> list[FileCase]:
         cases.append(FileCase(f"special: {name}", "mission", make, (expect,)))
     for name, target, expect in [
         ("map a FIFO", None, "FIFO"),
-        ("map /dev/zero", "/dev/zero", "character device"),
-        ("map a directory", "/tmp", "directory"),
+        ("map /dev/zero", "/dev/zero", "unknown map format"),
+        ("map a directory", "/tmp", "unknown map format"),
+        ("map.yaml a link to /dev/zero", "link:/dev/zero", "character device"),
+        ("map.yaml a link to a directory", "link:/tmp", "directory"),
+        ("map.pgm a link to /dev/urandom", "link:/dev/urandom", "character device"),
     ]:
 
         def make(d: Path, target: str | None = target) -> Path:
             if target is None:
                 os.mkfifo(d / "map.yaml")
                 where = str(d / "map.yaml")
+            elif target.startswith("link:"):
+                suffix = ".pgm" if "urandom" in target else ".yaml"
+                os.symlink(target.removeprefix("link:"), d / f"map{suffix}")
+                where = str(d / f"map{suffix}")
             else:
                 where = target
             p = d / "uses_special_map.toml"
@@ -839,6 +846,7 @@ def special_file_cases() -> list[FileCase]:
 
 
 async def _file_cases(tallies: dict[str, Tally], cases: list[FileCase], *, ctl_fifo: bool) -> None:
+    from choral_daemon.cli.ctl import CtlError, read_mission_file
     from choral_daemon.config import ConfigError, DaemonConfig, RobotConfig, load_daemon_config
     from choral_daemon.control import ControlServer
     from choral_daemon.daemon import Daemon
@@ -880,17 +888,15 @@ async def _file_cases(tallies: dict[str, Tally], cases: list[FileCase], *, ctl_f
                         error = f"crashed: {e!r}"
                     ok = error != "accepted" and not error.startswith("crashed") and str(path) in error
                 else:
-                    if case.kind == "inline":
-                        import tomllib
-
-                        req: dict[str, Any] = {
-                            "cmd": "submit",
-                            "mission": tomllib.loads(path.read_text()),
-                            "source": str(path),
-                        }
+                    if case.kind == "inline":  # as choral ctl submit sends it
+                        try:
+                            doc = read_mission_file(path)
+                        except CtlError as e:
+                            reply: dict[str, Any] = {"ok": False, "error": str(e)}
+                        else:
+                            reply = await ask({"cmd": "submit", "mission": doc, "source": str(path)})
                     else:
-                        req = {"cmd": "submit", "path": str(path)}
-                    reply = await ask(req)
+                        reply = await ask({"cmd": "submit", "path": str(path)})
                     error = str(reply.get("error", "accepted"))
                     ok = reply.get("ok") is False and "internal error" not in error and str(path) in error
                     # the daemon answers at once afterwards

@@ -317,7 +317,7 @@ async def _prepare_submit(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:
             spec = mission_from_dict(a["mission"], source)
     except ConfigError as e:
         raise RequestError(f"submit: {e}") from None
-    d.check_submittable(spec)  # cheap refusals first: a running mission, unknown robots
+    d.check_submittable(spec, source)  # cheap refusals first: a running mission, unknown robots
     await d.check_mission(spec, source=source)
     return {"spec": spec}
 

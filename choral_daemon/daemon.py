@@ -144,13 +144,15 @@ class Daemon(Service):
         await runner.start()
         self.mission = runner
 
-    def check_submittable(self, spec: MissionSpec) -> None:
-        """:class:`CommandError` when ``spec`` cannot be submitted now (cheap; no file is read)."""
+    def check_submittable(self, spec: MissionSpec, source: str | None = None) -> None:
+        """:class:`CommandError` when ``spec`` (from ``source``) cannot be submitted now (cheap)."""
         if self.mission is not None and not self.mission.phase.terminal:
             raise CommandError(f"submit: mission {self.mission.spec.name!r} is still running; abort it first")
         unknown = [n for n in spec.robots if n not in self.fleet.members]
         if unknown:
-            raise CommandError(f"submit: the mission names robots this daemon does not have: {unknown}")
+            where = f"{source}: robots: " if source else ""
+            why = f"the mission names robots this daemon does not have: {unknown}"
+            raise CommandError(f"submit: {where}{why}")
 
     async def check_mission(
         self, spec: MissionSpec, *, source: str = "mission", timeout_s: float = WORLD_TIMEOUT_S

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import socket
 import sys
@@ -286,10 +287,28 @@ def read_mission_file(path: Path) -> dict[str, Any]:
         raise CtlError(f"{path}: not valid TOML: {e}") from None
     except RecursionError:
         raise CtlError(f"{path}: not valid TOML: nested too deeply") from None
+    bad = _not_finite(doc)
+    if bad is not None:  # JSON has no NaN or infinity: say so here, where the file is known
+        raise CtlError(f"{path}: {bad[0]}: expected a finite number, got {bad[1]}")
     where = doc.get("map")
     if isinstance(where, str) and where and "\0" not in where and not Path(where).is_absolute():
         doc["map"] = str(path.parent / where)
     return doc
+
+
+def _not_finite(value: Any, where: str = "") -> tuple[str, float] | None:
+    """The key path and value of the first NaN or infinity in a parsed TOML document."""
+    items: Any = (
+        value.items() if isinstance(value, dict) else enumerate(value) if isinstance(value, list) else ()
+    )
+    if isinstance(value, float) and not math.isfinite(value):
+        return where, value
+    for key, item in items:
+        path = f"{where}[{key}]" if isinstance(key, int) else f"{where}.{key}" if where else str(key)
+        found = _not_finite(item, path)
+        if found is not None:
+            return found
+    return None
 
 
 def _request_args(args: argparse.Namespace) -> dict[str, Any]:
@@ -323,12 +342,13 @@ def run(args: argparse.Namespace, out: TextIO | None = None, err: TextIO | None 
     err = err or sys.stderr
     command: str = args.ctl_command
     try:
+        request_args = _request_args(args)  # a mission file is read before anything is sent
         with ControlClient(args.socket, timeout_s=args.timeout) as client:
             if command == "events" and args.follow:
                 for event in client.follow(args.after):
                     print(json.dumps(event), file=out, flush=True)
                 return 0
-            reply = client.request(command, **_request_args(args))
+            reply = client.request(command, **request_args)
     except CtlError as e:
         print(f"choral ctl {command}: error: {e}", file=err)
         return e.code
