@@ -205,6 +205,9 @@ def stop(proc: subprocess.Popen[bytes]) -> None:
     if proc.poll() is None:
         proc.kill()
         proc.wait(10)
+    for stream in (proc.stdout, proc.stderr):
+        if stream is not None:
+            stream.close()
     for k in kids:
         with contextlib.suppress(OSError):
             os.kill(k, signal.SIGKILL)
@@ -939,32 +942,67 @@ def run_file_cases(*, quick: bool = False) -> tuple[Tally, Tally]:
 
 # -- socket takeover ----------------------------------------------------------------------------
 
-_LISTEN = """
-import socket, sys, time
-s = socket.socket(socket.AF_UNIX)
-s.bind(sys.argv[1])
-s.listen(8)
-print("LISTENING", flush=True)
-time.sleep(float(sys.argv[2]))
-"""
 
-_BIND = """
-import asyncio, sys
-from pathlib import Path
-from choral_daemon.control import ControlError, ControlServer
-class Stub:
-    pass
-async def main():
-    server = ControlServer(Stub(), Path(sys.argv[1]))
-    try:
-        await server.start()
-    except ControlError as e:
-        print("REFUSED", e)
-        return
-    print("BOUND")
-    await server.stop()
-asyncio.run(main())
-"""
+def _forked(who: tuple[int, int] | None, work: Callable[[], str], *, keep: bool = False) -> tuple[int, str]:
+    """Run ``work`` in a forked child as user ``who`` (the parent's modules are already
+    imported, so the child needs no access to the virtualenv); (its pid, what it said). With
+    ``keep`` the child stays (until killed) once it has said something."""
+    r, w = os.pipe()
+    pid = os.fork()
+    if pid == 0:  # the child
+        code = 0
+        try:
+            os.close(r)
+            if who is not None:
+                os.setgroups([])
+                os.setgid(who[1])
+                os.setuid(who[0])
+            said = work()
+        except BaseException as e:
+            said, code = f"ERROR {e!r}", 1
+        os.write(w, (said + "\n").encode()[:4000])
+        os.close(w)
+        if keep:
+            time.sleep(120)
+        os._exit(code)
+    os.close(w)
+    with os.fdopen(r, "rb") as f:
+        said = f.readline().decode().strip()
+    if not keep:
+        os.waitpid(pid, 0)
+    return pid, said
+
+
+def _listen_here(path: Path) -> Callable[[], str]:
+    def work() -> str:
+        s = socket.socket(socket.AF_UNIX)
+        s.bind(str(path))
+        s.listen(8)
+        _keep.append(s)
+        return "LISTENING"
+
+    return work
+
+
+_keep: list[socket.socket] = []
+
+
+def _bind_here(path: Path) -> Callable[[], str]:
+    def work() -> str:
+        from choral_daemon.control import ControlError, ControlServer
+
+        async def main() -> str:
+            server = ControlServer(None, path)  # type: ignore[arg-type]  # (no daemon: not served)
+            try:
+                await server.start()
+            except ControlError as e:
+                return f"REFUSED {e}"
+            await server.stop()
+            return "BOUND"
+
+        return asyncio.run(main())
+
+    return work
 
 
 def _nobody() -> tuple[int, int] | None:
@@ -982,28 +1020,23 @@ def _as(uid_gid: tuple[int, int] | None) -> dict[str, Any]:
 
 
 def run_takeover() -> Tally:
+    import choral_daemon.control  # noqa: F401  (imported before the forked children drop privileges)
+
     tally = Tally("socket takeover")
     nobody = _nobody()
     base = short_dir()
     procs: list[subprocess.Popen[bytes]] = []
+    children: list[int] = []
     try:
         base.chmod(0o755)
 
-        def listener(path: Path, who: tuple[int, int] | None) -> subprocess.Popen[bytes]:
-            p = subprocess.Popen(
-                [sys.executable, "-c", _LISTEN, str(path), "60"], stdout=subprocess.PIPE, **_as(who)
-            )  # fmt: skip
-            procs.append(p)
-            assert p.stdout is not None
-            assert p.stdout.readline().startswith(b"LISTENING")
-            return p
+        def listener(path: Path, who: tuple[int, int] | None) -> None:
+            pid, said = _forked(who, _listen_here(path), keep=True)
+            children.append(pid)
+            assert said == "LISTENING", said
 
         def bind(path: Path, who: tuple[int, int] | None) -> str:
-            out = subprocess.run(
-                [sys.executable, "-c", _BIND, str(path)], capture_output=True, text=True, cwd=ROOT,
-                timeout=60, **_as(who),
-            )  # fmt: skip
-            return out.stdout.strip() or out.stderr.strip()[-300:]
+            return _forked(who, _bind_here(path))[1]
 
         def reachable(path: Path) -> bool:
             with socket.socket(socket.AF_UNIX) as s:
@@ -1034,11 +1067,15 @@ def run_takeover() -> Tally:
                 # A stale socket of another user in a sticky directory: named as such.
                 if mode & stat.S_ISVTX:
                     stale = d / "stale.sock"
-                    code = (
-                        "import os, socket; s = socket.socket(socket.AF_UNIX); "
-                        f"s.bind({str(stale)!r}); os.chmod({str(stale)!r}, 0o777)"
-                    )
-                    subprocess.run([sys.executable, "-c", code], check=True, **_as(nobody))
+
+                    def leave_stale(stale: Path = stale) -> str:
+                        s = socket.socket(socket.AF_UNIX)
+                        s.bind(str(stale))
+                        os.chmod(stale, 0o777)
+                        s.close()
+                        return "LEFT"
+
+                    _forked(nobody, leave_stale)
                     me = pwd.getpwnam("daemon") if _has_user("daemon") else None
                     if me is not None:
                         said = bind(stale, (me.pw_uid, me.pw_gid))
@@ -1062,6 +1099,10 @@ def run_takeover() -> Tally:
     finally:
         for p in procs:
             stop(p)
+        for pid in children:
+            with contextlib.suppress(OSError):
+                os.kill(pid, signal.SIGKILL)
+                os.waitpid(pid, 0)
         shutil.rmtree(base, ignore_errors=True)
     return tally
 
@@ -1238,6 +1279,7 @@ def run_journal_corruption_quick() -> Tally:
             proc.stdout.readline()
             proc.kill()
             proc.wait(10)
+            proc.stdout.close()
             if kind != "intact":
                 CORRUPTIONS[kind](path)
             journal = Journal(path)

@@ -107,7 +107,7 @@ class PlanWorker(Service):
             await asyncio.sleep(0.02)
         busy = [p for p in processes if p.is_alive()]
         for p in busy:
-            log.info("planning_worker_terminated", pid=p.pid, reason="a solve was in flight")
+            log.info("planning_worker_terminated", pid=p.pid, reason="busy (a solve, or its warm-up)")
             p.terminate()
         deadline = loop.time() + TERMINATE_S
         while any(p.is_alive() for p in busy) and loop.time() < deadline:
