@@ -16,6 +16,7 @@ from choral_daemon.daemon import Daemon
 from choral_daemon.mission import MissionSpec, ReplanPolicy
 from choral_daemon.view import LiveView, MissionFeed, Recorder, view_services
 from choral_daemon.view import channels as ch
+from choral_daemon.view.replay import Recording
 from planners.scenarios import scenario
 
 from .foxglove_client import FoxgloveClient
@@ -172,3 +173,24 @@ async def test_a_stalled_client_and_a_full_disk_do_not_hold_the_mission(tmp_path
     assert len(opened) >= 2 and opened[1].name == "mission-1-002.mcap", "recording went on in a new part"
     assert status["recording"] == str(opened[-1])
     assert daemon.recording is None, "closed once the mission ended"
+
+
+async def test_recordings_rotate_each_part_on_its_own_and_stay_within_their_bound(tmp_path: Path) -> None:
+    cfg = config(tmp_path, time_scale=40.0, listen="")
+    daemon = Daemon(cfg, default_start=scenario("orchard").grid.depot or (0.0, 0.0))
+    feed = MissionFeed(daemon)
+    old = cfg.recordings / "mission-0-001.mcap"  # an older mission's recording, to be pruned first
+    old.parent.mkdir(parents=True)
+    old.write_bytes(b"\x89MCAP0\r\n" + bytes(100_000))
+    recorder = Recorder(
+        feed, cfg.recordings, max_file_bytes=60_000, max_total_bytes=240_000, flush_s=0.1, chunk_bytes=8192
+    )
+    async with daemon, feed, recorder:
+        await daemon.submit(mission())
+        await asyncio.wait_for(daemon.running("test").finished.wait(), 120)
+    parts = sorted(cfg.recordings.glob("mission-1-*.mcap"))
+    assert len(recorder.files) >= 3 and not old.exists()
+    assert sum(p.stat().st_size for p in cfg.recordings.glob("*.mcap")) <= 240_000 + 60_000
+    for part in parts[1:]:
+        counts = Recording.open(part).counts
+        assert counts[ch.GRID] == 1 and counts[ch.TARGETS] >= 1 and counts[ch.MISSION_STATUS] >= 1, part.name
