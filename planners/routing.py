@@ -101,6 +101,13 @@ _STEP_FRAC = 0.06
 _GAP0 = 0.05
 _GAP_MAX = 0.3
 _TOL = 2e-3
+# A closed bracket reopens this close to the incumbent (measured: 0.8% beats 5% in 5 of 8
+# 10 s solves of the (2G,2A) paper problems, two seeds each, and ties in the others); a
+# warm start, usually close to the optimum already, starts its gallop at 2% (measured on
+# replans after events on park, cave and the orchard scenario: mean 1.0% above a cold 10 s
+# solve against 2.0% from 5%, and a little sooner).
+_GAP_REOPEN = 4 * _TOL
+_GAP0_WARM = 0.02
 #: Early stop: a warm-started search ends once it has not improved for this share of the
 #: time limit (unless ``RoutingOptions.patience_s`` says otherwise). Measured on warm
 #: replans after events on park, cave and the orchard scenario (1 s limit): 0.1 returns
@@ -110,6 +117,8 @@ PATIENCE_SHARE = 0.15
 # Problems whose exact programme touches at most this many array elements are solved
 # exactly (see routing_exact.exact_work; about 10 ns an element).
 _EXACT_MAX_WORK = 3_000_000
+# Bisection: whether a failed warm-started step is tried once more from scratch, per engine.
+_RETRY_COLD = {"ortools": True, "pyvrp": True}
 # Span cost coefficient of the OR-Tools span solve (the paper's recipe).
 _SPAN_COEF = 100
 # Largest scaled arc cost we ever ask for: finer than this buys nothing.
@@ -617,46 +626,45 @@ def _insert_missing(problem: RoutingProblem, inst: _Instance, plan: _Plan) -> _P
     caps = problem.capacities * (1 + _CAP_RTOL)
     column = {v: i for i, v in enumerate(inst.solvable)}
     pending = np.array(missing, dtype=np.intp)
+    can = inst.can[:, [column[int(v)] for v in pending]]
+
+    def best_insertion(k: int) -> tuple[FloatArray, IntArray]:
+        """Per pending visit: the least cost increase of inserting it in robot k's route
+        (inf where it breaks the capacity or the robot cannot serve it), and where."""
+        c = problem.costs[k]
+        prev = np.array([problem.starts[k], *routes[k]], dtype=np.intp)
+        # Between consecutive nodes: c[p, v] + c[v, n] - c[p, n]; after the last: c[last, v].
+        delta = c[np.ix_(prev, pending)]  # [position, visit]
+        if len(prev) > 1:
+            nxt = prev[1:]
+            delta[:-1] += c[np.ix_(pending, nxt)].T - c[prev[:-1], nxt][:, None]
+        pos = np.argmin(delta, axis=0)
+        d = delta[pos, np.arange(len(pending))]
+        d[~(np.isfinite(d) & (costs[k] + d <= caps[k]) & can[k])] = np.inf
+        return d, pos.astype(np.int64)
+
+    cached = [best_insertion(k) for k in range(n_robots)]
     while len(pending):
-        can = inst.can[:, [column[int(v)] for v in pending]]
-        # best[k] = (resulting largest route cost, cost increase, position) per pending visit.
         top = max(costs, default=0.0)
-        best_key = np.full((n_robots, len(pending)), np.inf)
-        best_delta = np.full((n_robots, len(pending)), np.inf)
-        best_pos = np.zeros((n_robots, len(pending)), dtype=np.intp)
-        for k in range(n_robots):
-            c = problem.costs[k]
-            path = [problem.starts[k], *routes[k]]
-            prev = np.array(path, dtype=np.intp)
-            # Between consecutive nodes: c[p, v] + c[v, n] - c[p, n]; after the last: c[last, v].
-            into = c[np.ix_(prev, pending)]  # [position, visit]
-            delta = into.copy()
-            if len(path) > 1:
-                nxt = prev[1:]
-                delta[:-1] = into[:-1] + c[np.ix_(pending, nxt)].T - c[prev[:-1], nxt][:, None]
-            with np.errstate(invalid="ignore"):
-                delta[np.isnan(delta)] = np.inf
-            pos = np.argmin(delta, axis=0)
-            d = delta[pos, np.arange(len(pending))]
-            new_cost = costs[k] + d
-            ok = np.isfinite(d) & (new_cost <= caps[k]) & can[k]
-            best_key[k] = np.where(ok, np.maximum(new_cost, top), np.inf)
-            best_delta[k] = np.where(ok, d, np.inf)
-            best_pos[k] = pos
+        delta = np.stack([d for d, _ in cached])  # [robot, visit]
+        key = np.maximum(np.array(costs)[:, None] + delta, top)
+        key[~np.isfinite(delta)] = np.inf
         # Per visit its best robot by (largest cost, increase); insert the visit whose best is worst.
-        order = np.lexsort((best_delta, best_key), axis=0)[0]
+        order = np.lexsort((delta, key), axis=0)[0]
         cols = np.arange(len(pending))
-        vkey = best_key[order, cols]
-        vdelta = best_delta[order, cols]
-        feasible = np.isfinite(vkey)
-        if not feasible.any():
+        vkey, vdelta = key[order, cols], delta[order, cols]
+        cand = np.flatnonzero(np.isfinite(vkey))
+        if not len(cand):
             break
-        cand = np.flatnonzero(feasible)
         pick = int(cand[np.lexsort((-vdelta[cand], -vkey[cand]))[0]])
         k = int(order[pick])
-        routes[k].insert(int(best_pos[k, pick]), int(pending[pick]))
+        routes[k].insert(int(cached[k][1][pick]), int(pending[pick]))
         costs[k] = route_cost(problem, k, routes[k])
         pending = np.delete(pending, pick)
+        can = np.delete(can, pick, axis=1)
+        cached = [(np.delete(d, pick), np.delete(pos, pick)) for d, pos in cached]
+        if len(pending):
+            cached[k] = best_insertion(k)
     return _make_plan(problem, routes)
 
 
@@ -1207,7 +1215,7 @@ class _Driver:
         n_solvable = len(self.inst.solvable)
         hi = best.max
         failed: float | None = None
-        gap = _GAP0
+        gap = _GAP0 if self.patience == math.inf else _GAP0_WARM
         while True:
             if self.remaining() - reserve_s <= max(0.02, 0.25 * step_s):
                 self.stopped = "time"
@@ -1230,13 +1238,13 @@ class _Driver:
                 # Closed at this step length: reopen with longer steps.
                 step_s *= 2
                 failed = None
-                gap = _GAP0
+                gap = _GAP_REOPEN
                 continue
             caps = [min(c, target) for c in robot_caps]
             ok = False
             # Warm-started from the incumbent (cut back to fit); if that fails, once more from
             # scratch: the two fail on different instances, as measured.
-            for init in (best, None):
+            for init in (best, None) if _RETRY_COLD[self.options.engine] else (best,):
                 found = self.run(
                     caps=caps,
                     mode="sum",
