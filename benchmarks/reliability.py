@@ -802,6 +802,7 @@ def special_file_cases() -> list[FileCase]:
         p = d / "m.sock"
         s = socket.socket(socket.AF_UNIX)
         s.bind(str(p))
+        _keep.append(s)  # closed once the cases have run
         return p
 
     for name, make, expect in [
@@ -926,6 +927,8 @@ async def _file_cases(tallies: dict[str, Tally], cases: list[FileCase], *, ctl_f
                 )
                 tallies["special"].check(ok, f"ctl submit {target}: {out.returncode} {said[:200]}")
     finally:
+        while _keep:
+            _keep.pop().close()
         shutil.rmtree(base, ignore_errors=True)
 
 
@@ -1301,6 +1304,8 @@ def run_journal_corruption_quick() -> Tally:
 
 
 def run_flood(*, connections: int = 1100, rounds: int = 5) -> Tally:
+    from choral_daemon.cli.ctl import ControlClient, CtlError
+
     tally = Tally("connection flood")
     soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
     want = min(hard, connections + 256)
@@ -1323,9 +1328,10 @@ def run_flood(*, connections: int = 1100, rounds: int = 5) -> Tally:
                 idle.append(s)
             for _ in range(5):
                 t0 = time.monotonic()
-                try:
-                    ok = request(sock, timeout_s=2.0, cmd="status")["ok"] is True
-                except (OSError, ValueError) as e:
+                try:  # as choral ctl status asks
+                    with ControlClient(sock, timeout_s=2.0) as client:
+                        ok = client.request("status")["ok"] is True
+                except (OSError, ValueError, CtlError) as e:
                     ok = False
                     print(f"  round {r}: {e!r}", file=sys.stderr)
                 took = time.monotonic() - t0

@@ -55,6 +55,8 @@ MAX_SOCKET_PATH = 107
 #: Open connections at most (well under systemd's default of 1,024 open files); at the cap the
 #: connection idle the longest makes room for a new one.
 MAX_CONNECTIONS = 256
+#: Connections the kernel queues for accept (asyncio's default, 100, overflows under a burst).
+LISTEN_BACKLOG = 1024
 #: Connections following events at most (they are never idle, so they are capped apart).
 MAX_FOLLOWERS = 64
 #: Seconds a connection may wait without sending a whole request line before it is closed.
@@ -560,7 +562,9 @@ class ControlServer(Service):
             self._policy = PeerPolicy.for_group(self.group)
         sock = self._bind()
         try:
-            self._server = await asyncio.get_running_loop().create_unix_server(self._protocol, sock=sock)
+            self._server = await asyncio.get_running_loop().create_unix_server(
+                self._protocol, sock=sock, backlog=LISTEN_BACKLOG
+            )
         except BaseException:
             sock.close()
             self._remove_socket_file()
@@ -715,6 +719,7 @@ class ControlServer(Service):
             return
         self._connections += 1
         self._writers.add(writer)
+        self._idle[writer] = asyncio.get_running_loop().time()  # idle until its first request
         self.spawn(self._serve(reader, writer), f"connection:{self._connections}")
 
     def _make_room(self) -> bool:
@@ -735,6 +740,8 @@ class ControlServer(Service):
     async def _serve(self, reader: asyncio.StreamReader, writer: asyncio.StreamWriter) -> None:
         loop = asyncio.get_running_loop()
         try:
+            if writer.is_closing():  # closed to make room before it was served
+                return
             refusal = self._check_peer(writer)
             if refusal is not None:
                 writer.write(encode({"ok": False, "error": refusal}))
@@ -786,8 +793,8 @@ class ControlServer(Service):
         assert self._policy is not None
         try:
             pid, uid, gid = peer_credentials(writer.get_extra_info("socket"))
-        except OSError as e:
-            return f"permission denied: cannot read the peer's credentials ({e.strerror})"
+        except (OSError, AttributeError) as e:  # (no socket: the connection is gone already)
+            return f"permission denied: cannot read the peer's credentials ({getattr(e, 'strerror', e)})"
         refusal = self._policy.refusal(uid, gid)
         if refusal is not None:
             log.warning("control_peer_refused", pid=pid, uid=uid, gid=gid)

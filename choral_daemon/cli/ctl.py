@@ -16,6 +16,7 @@ import math
 import os
 import socket
 import sys
+import time
 import tomllib
 from collections.abc import Iterator, Mapping
 from pathlib import Path
@@ -47,15 +48,28 @@ class ControlClient:
         self._buffer = b""
 
     def connect(self) -> None:
-        sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        sock.settimeout(self.timeout_s)
-        try:
-            sock.connect(os.fspath(self.path))
-        except OSError as e:
-            sock.close()
-            why = e.strerror or str(e)
-            raise CtlError(f"cannot reach the daemon at {self.path}: {why}", UNREACHABLE) from None
-        self._sock = sock
+        # A Unix socket whose accept queue is full refuses at once (EAGAIN) rather than
+        # waiting: try again for a while, as a TCP client's connect would wait.
+        deadline = time.monotonic() + min(self.timeout_s or 10.0, 10.0)
+        while True:
+            sock = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+            sock.settimeout(self.timeout_s)
+            try:
+                sock.connect(os.fspath(self.path))
+            except BlockingIOError:
+                sock.close()
+                if time.monotonic() < deadline:
+                    time.sleep(0.05)
+                    continue
+                raise CtlError(
+                    f"cannot reach the daemon at {self.path}: it is not accepting", UNREACHABLE
+                ) from None
+            except OSError as e:
+                sock.close()
+                why = e.strerror or str(e)
+                raise CtlError(f"cannot reach the daemon at {self.path}: {why}", UNREACHABLE) from None
+            self._sock = sock
+            return
 
     def close(self) -> None:
         if self._sock is not None:
