@@ -192,14 +192,14 @@ def blocked_cost_model(
     # A target is unserved when it is so in every group; say which areas cut it off.
     unserved_by_group = [{u.id: u.reason for u in m.unserved} for m in models.values()]
     common = set.intersection(*(set(u) for u in unserved_by_group))
-    regions = _Regions(grid, safety_distance)
-    unserved = []
-    for tid in sorted(common):
-        reason = unserved_by_group[0][tid]
-        cutting = _cutting_areas(grid, blocks, targets[tid], starts, regions)
-        if cutting:
-            reason = f"cut off by blocked area {', '.join(map(str, cutting))}: {reason}"
-        unserved.append(UnservedTarget(tid, reason))
+    unserved = explain_unserved(
+        [UnservedTarget(tid, unserved_by_group[0][tid]) for tid in sorted(common)],
+        grid,
+        blocks,
+        targets,
+        starts,
+        safety_distance,
+    )
     return replace(
         first,
         grid=grid,
@@ -208,6 +208,29 @@ def blocked_cost_model(
         paths=tuple(paths),
         unserved=tuple(unserved),
     )
+
+
+def explain_unserved(
+    unserved: Sequence[UnservedTarget],
+    grid: SemanticGrid,
+    blocks: Mapping[int, BlockedArea],
+    targets: Sequence[Target],
+    starts: Sequence[Point],
+    safety_distance: float,
+) -> tuple[UnservedTarget, ...]:
+    """``unserved`` with the reason of each target that blocked areas cut off from every start
+    naming those areas (the others as they are)."""
+    if not blocks or not unserved:
+        return tuple(unserved)
+    regions = _Regions(grid, safety_distance)
+    out = []
+    for u in unserved:
+        cutting = _cutting_areas(grid, blocks, targets[u.id], starts, regions)
+        reason = (
+            f"cut off by blocked area {', '.join(map(str, cutting))}: {u.reason}" if cutting else u.reason
+        )
+        out.append(UnservedTarget(u.id, reason))
+    return tuple(out)
 
 
 class _Regions:

@@ -13,11 +13,12 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from adapters.types import Route
-from planners.blocking import BlockedArea, blocked_cost_model
+from planners.blocking import BlockedArea, blocked_cost_model, explain_unserved
 from planners.costs import Method
 from planners.grid import SemanticGrid
 from planners.planning import Plan, solve_plan
 from planners.roadmap import segments_clear
+from planners.session import PlanningSession, StartNotJoined
 from planners.team import RobotSpec, Team
 
 from . import events as ev
@@ -46,17 +47,41 @@ class PlanRequest:
     blocks: Mapping[int, BlockedArea] = field(default_factory=dict)
 
 
+#: The planning worker's session: what the mission's plans share stays here between them.
+_SESSION = PlanningSession()
+
+
 def compute_plan(req: PlanRequest) -> Plan:
-    model = blocked_cost_model(
-        req.world.grid,
-        req.team,
-        req.world.targets,
-        req.blocks,
-        method=req.method,
-        safety_distance=req.safety_distance,
-        starts=req.starts,
-    )
-    return solve_plan(model, time_limit_s=req.time_limit_s, visit=req.visit, warm_start=req.warm_start)
+    """The plan for ``req``, reusing the session's roadmap and target paths when it can."""
+    world = req.world
+    method, safety, starts = req.method, req.safety_distance, req.starts
+    try:
+        model = _SESSION.cost_model(
+            world.grid,
+            req.team,
+            world.targets,
+            method=method,
+            safety_distance=safety,
+            starts=starts,
+            blocks=req.blocks,
+        )
+    except StartNotJoined:  # a robot in a pocket of the map the session's roadmap misses
+        model = blocked_cost_model(
+            world.grid,
+            req.team,
+            world.targets,
+            req.blocks,
+            method=method,
+            safety_distance=safety,
+            starts=starts,
+        )
+    plan = solve_plan(model, time_limit_s=req.time_limit_s, visit=req.visit, warm_start=req.warm_start)
+    if req.blocks and plan.unserved:
+        unserved = explain_unserved(
+            plan.unserved, world.grid, req.blocks, world.targets, req.starts, req.safety_distance
+        )
+        plan = replace(plan, unserved=unserved)
+    return plan
 
 
 def plan_request(

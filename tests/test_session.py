@@ -1,0 +1,108 @@
+"""The planning session: plans from its kept roadmap are valid and as good as a full build's,
+and only what changed is built again."""
+
+from __future__ import annotations
+
+import itertools
+
+import numpy as np
+import pytest
+
+from choral_daemon.plan_report import plan_document
+from planners.blocking import BlockedArea
+from planners.costs import Method
+from planners.grid import make_grid
+from planners.planning import build_cost_model, solve_plan
+from planners.scenarios import scenario
+from planners.session import PlanningSession, StartNotJoined
+from planners.targets import Target, TargetKind, TargetParams, find_targets
+from planners.team import Platform, RobotSpec, Team
+from tests.conftest import CLASSES, OBSTACLE, TASK
+from tests.plan_check import check_plan
+
+ORCHARD = scenario("orchard")
+TARGETS = find_targets(ORCHARD.grid, TargetParams(safety_distance=ORCHARD.safety_distance))
+STARTS = [(1.5, 1.5), (20.0, 12.0), (30.5, 3.2)]
+
+
+def test_a_session_plan_is_valid_and_costs_what_a_full_build_does() -> None:
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    session = PlanningSession()
+    model = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    full = build_cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    plan = solve_plan(model, time_limit_s=1.0, seed=0)
+    check_plan(plan_document(plan, grid), grid)
+    assert [r.start for r in plan.robots] == [tuple(s) for s in STARTS], "every robot starts where it is"
+    ids = sorted(model.terminal_of_target)
+    mine = model.cost[:, [model.terminal_of_target[t] for t in ids]][
+        :, :, [model.terminal_of_target[t] for t in ids]
+    ]
+    theirs = full.cost[:, [full.terminal_of_target[t] for t in ids]][
+        :, :, [full.terminal_of_target[t] for t in ids]
+    ]
+    both = np.isfinite(mine) & np.isfinite(theirs) & (theirs > 0)
+    assert np.array_equal(np.isfinite(mine), np.isfinite(theirs)), "the same pairs are reachable"
+    ratio = mine[both] / theirs[both]
+    assert abs(float(np.median(ratio)) - 1.0) < 0.005 and ratio.min() > 0.95 and ratio.max() < 1.05
+    for k in range(len(team.robots)):
+        a = model.cost[k, model.start_terminals[k], [model.terminal_of_target[t] for t in ids]]
+        b = full.cost[k, full.start_terminals[k], [full.terminal_of_target[t] for t in ids]]
+        assert np.array_equal(np.isfinite(a), np.isfinite(b))
+        ok = np.isfinite(a) & (b > 0)
+        assert abs(float(np.median(a[ok] / b[ok])) - 1.0) < 0.01
+    full_plan = solve_plan(full, time_limit_s=1.0, seed=0)
+    assert plan.objective <= 1.05 * full_plan.objective
+
+
+def test_only_what_changed_is_built_again() -> None:
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    session = PlanningSession()
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    moved = [(x + 0.7, y + 0.3) for x, y in STARTS]
+    model = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=moved)
+    assert session.builds == 1 and model.timings_ms["session_base"] == 0.0, "new starts reuse the roadmap"
+    assert [tuple(model.starts[k]) for k in range(3)] == moved
+    one_more = (*TARGETS, Target(len(TARGETS), (12.0, 6.0), (12.0, 5.6), TargetKind.TASK))
+    session.cost_model(grid, team, one_more, safety_distance=safety, starts=moved)
+    assert session.builds == 2, "a new target builds the targets' paths again"
+    wall = BlockedArea(centre=(10.0, 10.0), radius=1.0, platform=Platform.GROUND)
+    model = session.cost_model(grid, team, one_more, safety_distance=safety, starts=moved, blocks={1: wall})
+    assert session.builds == 3, "the drone reuses its base; the ground robots plan on the blocked map"
+    plan = solve_plan(model, time_limit_s=0.5)
+    for r in plan.robots:
+        if r.robot.platform is Platform.GROUND and len(r.path) > 1:
+            path = np.asarray(r.path)
+            t = np.linspace(0.0, 1.0, 50)[:, None]
+            pts = np.concatenate([a + t * (b - a) for a, b in itertools.pairwise(path)])
+            assert np.hypot(*(pts - np.asarray(wall.centre)).T).min() >= wall.radius
+
+
+def test_the_homogeneous_method_plans_on_distances() -> None:
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    session = PlanningSession()
+    model = session.cost_model(
+        grid, team, TARGETS, method=Method.HOMOGENEOUS, safety_distance=safety, starts=STARTS
+    )
+    assert np.allclose(model.cost[np.isfinite(model.cost)], model.distance[np.isfinite(model.cost)])
+    plan = solve_plan(model, time_limit_s=0.5)
+    check_plan(plan_document(plan, grid), grid)
+
+
+def test_a_start_the_roadmap_does_not_reach_asks_for_a_full_build() -> None:
+    # 12 x 8 m: open ground with one target, and a solid block 5 m wide: a robot reported in
+    # its middle (a bad fix, a map that is wrong) is more than 2 m from any safe place.
+    res = 0.1
+    labels = np.zeros((80, 120), dtype=np.uint8)
+    labels[10:70, 60:115] = OBSTACLE
+    labels[20, 20] = TASK
+    grid = make_grid(labels, CLASSES, resolution=res)
+    targets = find_targets(grid, TargetParams(safety_distance=0.4))
+    team = Team((RobotSpec("ugv1", Platform.GROUND, 1.0),))
+    session = PlanningSession()
+    model = session.cost_model(grid, team, targets, safety_distance=0.4, starts=[(5.0, 5.0)])
+    assert np.isfinite(model.cost[0, model.start_terminals[0]]).all()
+    inside = (8.75, 4.0)
+    with pytest.raises(StartNotJoined, match="keeps no safety distance"):
+        session.cost_model(grid, team, targets, safety_distance=0.4, starts=[inside])
+    full = build_cost_model(grid, team, targets, safety_distance=0.4, starts=[inside])
+    assert np.isinf(full.cost[0, full.start_terminals[0], full.terminal_of_target[0]])
