@@ -115,8 +115,12 @@ _GAP0_WARM = 0.02
 #: 0.50 s at 1.7%, the whole second at 0.0% (benchmarks/routing_bench.py).
 PATIENCE_SHARE = 0.15
 # Problems whose exact programme touches at most this many array elements are solved
-# exactly (see routing_exact.exact_work; about 10 ns an element).
-_EXACT_MAX_WORK = 3_000_000
+# exactly (see routing_exact.exact_work): up to 11 visits for 2 to 4 robots, 12 for one.
+# Measured on 2 shared cores under load: 11 visits take 9 to 22 ms (2 to 4 robots), 12 up
+# to 53 ms and 13 up to 172 ms, the first call of a process up to twice that. It is also
+# skipped when it could take more than half the time limit (at 20 ns an element).
+_EXACT_MAX_WORK = 2_000_000
+_EXACT_S_PER_WORK = 2e-8
 # Bisection: whether a failed warm-started step is tried once more from scratch, per engine.
 _RETRY_COLD = {"ortools": True, "pyvrp": True}
 # Span cost coefficient of the OR-Tools span solve (the paper's recipe).
@@ -1192,7 +1196,8 @@ class _Driver:
     def exact(self) -> _Plan | None:
         """The optimum by the subset programme, if the problem is small enough for it."""
         problem, inst = self.problem, self.inst
-        if exact_work(len(inst.solvable), problem.n_robots) > _EXACT_MAX_WORK:
+        work = exact_work(len(inst.solvable), problem.n_robots)
+        if work > _EXACT_MAX_WORK or work * _EXACT_S_PER_WORK > 0.5 * self.remaining():
             return None
         plan = solve_exact(
             problem.costs,

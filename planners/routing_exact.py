@@ -29,7 +29,7 @@ IntArray = npt.NDArray[np.int64]
 
 # Relative slack when comparing a path cost with a capacity.
 _RTOL = 1e-9
-# Sets are 16-bit keys when grouped (and 3**16 pairs would not fit in memory anyway).
+# 3**16 pairs would not fit in memory anyway.
 _MAX_VISITS = 16
 
 
@@ -48,19 +48,32 @@ def exact_work(n_visits: int, n_robots: int) -> int:
 
 @lru_cache(maxsize=4)
 def _pairs(n: int) -> tuple[IntArray, IntArray, IntArray]:
-    """Every (set, subset) pair of ``n`` bits, grouped by set: sets, subsets, group starts."""
-    t = np.arange(3**n, dtype=np.int64)
-    sets = np.zeros_like(t)
-    subs = np.zeros_like(t)
+    """Every (set, subset) pair of ``n`` bits, grouped by set in increasing order: sets,
+    subsets, and where each set's group starts (``3**n`` pairs, built bit by bit)."""
+    sets = np.zeros(1, dtype=np.int64)
+    subs = np.zeros(1, dtype=np.int64)
+    starts = np.zeros(1, dtype=np.int64)
+    sizes = np.ones(1, dtype=np.int64)
     for i in range(n):
-        d = t % 3
-        t //= 3
-        sets |= (d > 0).astype(np.int64) << i
-        subs |= (d == 2).astype(np.int64) << i
-    # A stable sort of 16-bit keys is a radix sort: linear in the number of pairs.
-    order = np.argsort(sets.astype(np.uint16), kind="stable")
-    sets, subs = sets[order], subs[order]
-    starts = np.flatnonzero(np.r_[True, sets[1:] != sets[:-1]])
+        bit = np.int64(1 << i)
+        # Sets with the new bit follow those without it; the group of S | bit holds the
+        # subsets of S, then the same with the bit.
+        group = np.repeat(np.arange(len(starts)), sizes)
+        local = np.arange(len(sets)) - starts[group]
+        first = len(sets) + 2 * starts[group] + local
+        second = first + sizes[group]
+        total = 3 * len(sets)
+        new_sets = np.empty(total, dtype=np.int64)
+        new_subs = np.empty(total, dtype=np.int64)
+        new_sets[: len(sets)] = sets
+        new_subs[: len(sets)] = subs
+        new_sets[first] = sets | bit
+        new_subs[first] = subs
+        new_sets[second] = sets | bit
+        new_subs[second] = subs | bit
+        starts = np.concatenate([starts, len(sets) + 2 * starts])
+        sizes = np.concatenate([sizes, 2 * sizes])
+        sets, subs = new_sets, new_subs
     for a in (sets, subs, starts):
         a.setflags(write=False)
     return sets, subs, starts
