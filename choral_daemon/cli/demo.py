@@ -328,7 +328,7 @@ async def _watch(
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
         await stack.enter_async_context(
-            Recorder(feed, out, fixed_name="mission.mcap", max_file_bytes=1 << 40)
+            Recorder(feed, out, fixed_name="mission.mcap", max_file_bytes=1 << 40, max_total_bytes=1 << 40)
         )
     if view is not None:
         live = await stack.enter_async_context(LiveView(feed, *view))
