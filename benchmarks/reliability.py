@@ -1363,7 +1363,7 @@ PHASES: dict[str, tuple[dict[str, Any] | None, str | float]] = {
     "start 2 s": (None, 2.0),
     "IDLE": (None, "IDLE"),
     "SURVEY": ({"name": "s", "scenario": "orchard", "survey": "simulated"}, "SURVEY"),
-    "MAP": ({"name": "s", "scenario": "orchard", "survey": "simulated"}, "MAP"),
+    "MAP (end of survey)": ({"name": "s", "scenario": "orchard", "survey": "simulated"}, "MAP"),
     "PLAN": ({"name": "p", "scenario": "orchard", "time_limit_s": 45.0}, "PLAN"),
     "MONITOR": ({"name": "m", "scenario": "orchard"}, "MONITOR"),
     "PAUSED": ({"name": "m", "scenario": "orchard"}, "PAUSED"),
@@ -1386,9 +1386,10 @@ def _signal_trial(tally: Tally, phase: str, *, twice: bool) -> None:
             reached = bool(wait_for(lambda: request(sock, cmd="status")["ok"], 60, daemon))
             if mission is not None:
                 request(sock, cmd="submit", mission=mission)
-                target = "MONITOR" if when == "PAUSED" else when
+                # (MAP lasts well under a second: the moment the survey is over, MAP or PLAN)
+                target = {"PAUSED": ("MONITOR",), "MAP": ("MAP", "PLAN")}.get(str(when), (str(when),))
                 reached = bool(
-                    wait_for(lambda: phase_of(sock) == target, 180 if when == "DONE" else 60, daemon)
+                    wait_for(lambda: phase_of(sock) in target, 180 if when == "DONE" else 60, daemon)
                 )
                 if when == "PAUSED":
                     reached = reached and request(sock, cmd="pause")["ok"]

@@ -327,6 +327,10 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    if list(sys.argv[1:] if argv is None else argv)[:1] == ["daemon"]:
+        from .daemon import install_early_handlers
+
+        install_early_handlers()  # before the parser is built: SIGTERM from here on exits 0
     args = build_parser().parse_args(argv)
     try:
         code: int = args.run(args)

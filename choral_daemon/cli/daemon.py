@@ -37,6 +37,7 @@ CLEAN, CRASHED, CONFIG_ERROR, REFUSED_TO_START = 0, 1, 2, 3
 _STOP_SIGNALS = (signal.SIGTERM, signal.SIGINT)
 #: Stop signals that arrived before the event loop took them over (see install_early_handlers).
 _early_signals: list[signal.Signals] = []
+_before: dict[signal.Signals, object] = {}
 
 
 def _early_handler(signum: int, frame: object) -> None:
@@ -51,8 +52,10 @@ def install_early_handlers() -> dict[signal.Signals, object]:
     :func:`serve` stop at once and exit 0, and a second SIGTERM during teardown is harmless
     (the default action would kill the daemon with -15 half-way through its stop).
     """
-    _early_signals.clear()
-    return {sig: signal.signal(sig, _early_handler) for sig in _STOP_SIGNALS}
+    before = {sig: signal.signal(sig, _early_handler) for sig in _STOP_SIGNALS}
+    if not _before:  # what was there before this module's first handler, to restore on a config error
+        _before.update({sig: h for sig, h in before.items() if h is not _early_handler})
+    return dict(_before)
 
 
 #: The root handler :func:`configure_logging` installs (and replaces when called again).
