@@ -83,9 +83,11 @@ class PlanWorker(Service):
             initargs=(os.getpid(),),
         )
         # The first submit spawns the worker, from this (the event loop's) thread: see _init_worker.
-        # The daemon does not wait for the imports: the first plan queues behind them.
+        # Start-up waits for the imports, so that a mission's first plan (and mission time, which
+        # robots' own clocks follow) does not pay for them.
         self._warming = asyncio.get_running_loop().run_in_executor(self._pool, _warm_up)
         self._warming.add_done_callback(_report_warm_up)
+        await asyncio.shield(self._warming)
 
     async def on_stop(self) -> None:
         """Stop the worker within :data:`STOP_WITHIN_S`: an idle one exits when told, a busy one
