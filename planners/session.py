@@ -51,8 +51,11 @@ from .team import RobotSpec, Team
 
 Point = tuple[float, float]
 
-#: Bases kept per session (one per map, targets, blocked areas and team kinds seen lately).
+#: Bases kept per session (one per map, blocked areas and team kinds seen lately).
 KEEP_BASES = 4
+#: Targets added since a base was built that join it as leaves (beyond 10% of its targets,
+#: whichever is more, the base is built again with them).
+MAX_LEAF_TARGETS = 16
 
 
 class StartNotJoined(Exception):
@@ -84,6 +87,7 @@ class _Base:
     unserved: tuple[UnservedTarget, ...]
     reach_cells: float | None
     build_ms: float
+    targets: Mapping[int, tuple[Point | None, str]]  # the targets it was built with
 
 
 def _digest(grid: SemanticGrid) -> str:
@@ -152,16 +156,15 @@ class PlanningSession:
             key = tuple(sorted(i for i, a in blocks.items() if a.applies_to(robot.platform)))
             groups.setdefault(key, []).append(k)
         digest = _digest(grid)
-        points = tuple((t.id, t.inspect_xy, t.kind.value) for t in targets)
         models: dict[tuple[int, ...], CostModel] = {}
         built = 0.0
         for key in groups:
             areas = tuple((i, blocks[i]) for i in key)
             before = self.builds
-            base = self._base(grid, digest, areas, points, targets, team, method, safety_distance)
+            base = self._base(grid, digest, areas, targets, team, method, safety_distance)
             if self.builds > before:
                 built += base.build_ms
-            models[key] = self._with_starts(base, grid, team, targets, method, tuple(starts))
+            models[key] = _with_leaves(base, grid, team, targets, method, tuple(starts))
         first = next(iter(models.values()))
         if len(models) > 1:
             distance, cost, paths = first.distance.copy(), first.cost.copy(), list(first.paths)
@@ -190,105 +193,128 @@ class PlanningSession:
         grid: SemanticGrid,
         digest: str,
         areas: tuple[tuple[int, BlockedArea], ...],
-        points: tuple[object, ...],
         targets: Sequence[Target],
         team: Team,
         method: Method,
         safety_distance: float,
     ) -> _Base:
+        """The base for these robots on this map: the last one built, if the targets it was
+        built with are still there unchanged and few have been added since (they join it as
+        leaves); otherwise a new one with every target."""
         kinds = tuple(sorted({_path_key(r) for r in team.robots}, key=repr))
-        key = (digest, areas, points, kinds, method, safety_distance, team.safety_weight, team.safety_scale)
+        key = (digest, areas, kinds, method, safety_distance, team.safety_weight, team.safety_scale)
         base = self._bases.get(key)
+        now = {t.id: (t.inspect_xy, t.kind.value) for t in targets}
         if base is not None:
-            self._bases.move_to_end(key)
-            return base
+            kept = all(now.get(i) == v for i, v in base.targets.items())
+            added = len(now) - len(base.targets)
+            if kept and added <= max(MAX_LEAF_TARGETS, len(base.targets) // 10):
+                self._bases.move_to_end(key)
+                return base
         base = _build_base(block_grid(grid, [a for _, a in areas]), targets, team, method, safety_distance)
         self.builds += 1
         self._bases[key] = base
+        self._bases.move_to_end(key)
         while len(self._bases) > self._keep:
             self._bases.popitem(last=False)
         return base
 
-    # -- starts ---------------------------------------------------------------------------
 
-    def _with_starts(
-        self,
-        base: _Base,
-        grid: SemanticGrid,
-        team: Team,
-        targets: Sequence[Target],
-        method: Method,
-        starts: tuple[Point, ...],
-    ) -> CostModel:
-        rm = base.roadmap
-        n_term = rm.n_terminals
-        safety = base.safety_distance
-        # The terminal each robot starts from: the depot's own, or a new leaf.
-        depot = next(
-            (t for t in targets if t.kind is TargetKind.DEPOT and t.id in base.terminal_of_target), None
-        )
-        leaves: list[Point] = []
-        start_terminals: list[int] = []
-        for s in starts:
-            if depot is not None and s == depot.xy:
-                start_terminals.append(base.terminal_of_target[depot.id])
-                continue
-            p = s
-            if bool(base.grid.cells_of(s)[2]) and float(base.grid.distance_at(s)) < safety:
-                safe = inspection_point(base.grid, s, standoff=0.0, safety_distance=safety, search_radius=2.0)
-                p = safe if safe is not None else s
-            if p in leaves:
-                start_terminals.append(n_term + leaves.index(p))
+def _with_leaves(
+    base: _Base,
+    grid: SemanticGrid,
+    team: Team,
+    targets: Sequence[Target],
+    method: Method,
+    starts: tuple[Point, ...],
+) -> CostModel:
+    """The cost model over the base's targets, the targets added since (leaves) and the
+    robots' starts (leaves)."""
+    rm = base.roadmap
+    n_base = rm.n_terminals
+    safety = base.safety_distance
+    terminal_of_target = dict(base.terminal_of_target)
+    unserved = list(base.unserved)
+    leaves: list[Point] = []
+    for t in targets:
+        if t.id in base.targets:
+            continue
+        if t.inspect_xy is None:
+            if t.kind is TargetKind.TASK:
+                unserved.append(UnservedTarget(t.id, _no_point(t, safety)))
+            continue
+        terminal_of_target[t.id] = n_base + len(leaves)
+        leaves.append(t.inspect_xy)
+    n_targets = n_base + len(leaves)
+    # The terminal each robot starts from: the depot's own, or a leaf of its own.
+    depot = next((t for t in targets if t.kind is TargetKind.DEPOT and t.id in base.terminal_of_target), None)
+    start_terminals: list[int] = []
+    start_leaves: list[Point] = []
+    for s in starts:
+        if depot is not None and s == depot.xy:
+            start_terminals.append(base.terminal_of_target[depot.id])
+            continue
+        p = s
+        if bool(base.grid.cells_of(s)[2]) and float(base.grid.distance_at(s)) < safety:
+            safe = inspection_point(base.grid, s, standoff=0.0, safety_distance=safety, search_radius=2.0)
+            p = safe if safe is not None else s
+        if p not in start_leaves:
+            start_leaves.append(p)
+        start_terminals.append(n_targets + start_leaves.index(p))
+    leaves += start_leaves
+    joins = [_join(base, p) for p in leaves]
+    n = n_base + len(leaves)
+    distance = np.full((len(team.robots), n, n), np.inf)
+    cost = np.full((len(team.robots), n, n), np.inf)
+    paths: list[_SessionPaths] = []
+    by_kind: dict[tuple[object, ...], tuple[FloatArray, FloatArray, _SessionPaths]] = {}
+    for k, robot in enumerate(team.robots):
+        kkey = _path_key(robot)
+        if kkey not in by_kind:
+            kind = base.kinds[kkey]
+            d = np.full((n, n), np.inf)
+            c = np.full((n, n), np.inf)
+            d[:n_base, :n_base] = kind.distance
+            c[:n_base, :n_base] = kind.cost
+            if joins:
+                rows_d, rows_c, trees = _search_from_leaves(base, kind, joins, method)
+                d[n_base:, :] = rows_d
+                c[n_base:, :] = rows_c
+                # Best paths are undirected: a target joined as a leaf is reached from the others
+                # by its own paths backwards (starts are never reached).
+                d[:n_targets, n_base:n_targets] = rows_d[: n_targets - n_base, :n_targets].T
+                c[:n_targets, n_base:n_targets] = rows_c[: n_targets - n_base, :n_targets].T
             else:
-                start_terminals.append(n_term + len(leaves))
-                leaves.append(p)
-        joins = [_join(base, p) for p in leaves]
-        n = n_term + len(leaves)
-        k_robots = len(team.robots)
-        distance = np.full((k_robots, n, n), np.inf)
-        cost = np.full((k_robots, n, n), np.inf)
-        paths: list[_SessionPaths] = []
-        by_kind: dict[tuple[object, ...], tuple[FloatArray, FloatArray, _SessionPaths]] = {}
-        for k, robot in enumerate(team.robots):
-            kkey = _path_key(robot)
-            if kkey not in by_kind:
-                kind = base.kinds[kkey]
-                d = np.full((n, n), np.inf)
-                c = np.full((n, n), np.inf)
-                d[:n_term, :n_term] = kind.distance
-                c[:n_term, :n_term] = kind.cost
-                trees = []
-                for u, join in enumerate(joins):
-                    row_d, row_c, tree = _search_from(base, kind, join, method)
-                    d[n_term + u, :n_term] = row_d
-                    c[n_term + u, :n_term] = row_c
-                    trees.append(tree)
-                np.fill_diagonal(d, 0.0)
-                np.fill_diagonal(c, 0.0)
-                by_kind[kkey] = (d, c, _SessionPaths(kind.pairs, n_term, tuple(trees)))
-            d, c, sp = by_kind[kkey]
-            distance[k], cost[k] = d, c
-            paths.append(sp)
-        nodes = np.concatenate([rm.nodes, np.asarray(leaves, dtype=np.float64).reshape(-1, 2)])
-        terminal_nodes = np.concatenate(
-            [rm.terminal_nodes, rm.nodes.shape[0] + np.arange(len(leaves), dtype=np.intp)]
-        )
-        roadmap = replace(rm, nodes=nodes, terminal_nodes=terminal_nodes)
-        return CostModel(
-            grid=grid,
-            team=team,
-            method=method,
-            targets=tuple(targets),
-            starts=starts,
-            terminal_of_target=base.terminal_of_target,
-            start_terminals=tuple(start_terminals),
-            roadmap=roadmap,
-            paths=tuple(paths),  # type: ignore[arg-type]
-            distance=distance,
-            cost=cost,
-            unserved=base.unserved,
-            timings_ms={},
-        )
+                trees = None
+            np.fill_diagonal(d, 0.0)
+            np.fill_diagonal(c, 0.0)
+            by_kind[kkey] = (d, c, _SessionPaths(kind.pairs, n_base, n_targets, trees))
+        d, c, sp = by_kind[kkey]
+        distance[k], cost[k] = d, c
+        paths.append(sp)
+    nodes = np.concatenate([rm.nodes, np.asarray(leaves, dtype=np.float64).reshape(-1, 2)])
+    terminal_nodes = np.concatenate(
+        [rm.terminal_nodes, rm.nodes.shape[0] + np.arange(len(leaves), dtype=np.intp)]
+    )
+    return CostModel(
+        grid=grid,
+        team=team,
+        method=method,
+        targets=tuple(targets),
+        starts=starts,
+        terminal_of_target=terminal_of_target,
+        start_terminals=tuple(start_terminals),
+        roadmap=replace(rm, nodes=nodes, terminal_nodes=terminal_nodes),
+        paths=tuple(paths),  # type: ignore[arg-type]
+        distance=distance,
+        cost=cost,
+        unserved=tuple(unserved),
+        timings_ms={},
+    )
+
+
+def _no_point(t: Target, safety: float) -> str:
+    return f"no point within reach of ({t.xy[0]:.2f}, {t.xy[1]:.2f}) keeps the safety distance {safety:.2f} m"
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -327,100 +353,129 @@ def _join(base: _Base, p: Point) -> _Join:
     return _Join(p, seen.astype(np.intp), near[candidates][ok] * grid.resolution)
 
 
-def _search_from(
-    base: _Base, kind: _Kind, join: _Join, method: Method
-) -> tuple[FloatArray, FloatArray, _Tree]:
-    """Distances and arc costs from a leaf to every target, and its search tree."""
+@dataclass(frozen=True, slots=True, eq=False)
+class _Trees:
+    """Best paths from every leaf over one kind's graph (the roadmap's nodes, then the leaves)."""
+
+    nodes: FloatArray  # (N + L, 2)
+    predecessors: npt.NDArray[np.int32]  # (L, N + L)
+    n_nodes: int
+
+
+def _search_from_leaves(
+    base: _Base, kind: _Kind, joins: Sequence[_Join], method: Method
+) -> tuple[FloatArray, FloatArray, _Trees]:
+    """Distances and arc costs from each leaf to every terminal (base targets, then leaves), and
+    the leaves' search trees. The search graph holds every leaf with its edges."""
     rm = base.roadmap
     n = rm.nodes.shape[0]
+    n_leaves = len(joins)
     robot = kind.robot
-    if method is Method.HOMOGENEOUS:
-        w_new = join.length
-        risk_new = np.zeros_like(w_new)
-    else:
-        a = np.repeat(np.asarray([join.point]), len(join.nodes), axis=0)
-        pts, seg, ds = sample_segments(a, rm.nodes[join.nodes], base.grid.resolution)
-        risk_new = edge_risk_integrals(base.grid, [robot], pts, seg, ds, len(join.nodes))[:, 0]
-        w_new = join.length / robot.speed + base.alpha * risk_new
-        kinds = rm.node_kind[join.nodes]
-        if not terrain_matters(base.grid, robot):
-            w_new = np.where(kinds == NODE_TERRAIN, np.inf, w_new)
-        if robot.collision is None:
-            w_new = np.where(kinds == NODE_CLEARANCE, np.inf, w_new)
-    ok = np.isfinite(w_new)
-    extra = sparse.csr_array(
+    rows, cols, weights = [], [], []
+    for u, join in enumerate(joins):
+        if method is Method.HOMOGENEOUS:
+            w = join.length
+        else:
+            a = np.repeat(np.asarray([join.point]), len(join.nodes), axis=0)
+            pts, seg, ds = sample_segments(a, rm.nodes[join.nodes], base.grid.resolution)
+            risk = edge_risk_integrals(base.grid, [robot], pts, seg, ds, len(join.nodes))[:, 0]
+            w = join.length / robot.speed + base.alpha * risk
+            kinds = rm.node_kind[join.nodes]
+            if not terrain_matters(base.grid, robot):
+                w = np.where(kinds == NODE_TERRAIN, np.inf, w)
+            if robot.collision is None:
+                w = np.where(kinds == NODE_CLEARANCE, np.inf, w)
+        ok = np.isfinite(w)
+        leaf = np.full(int(ok.sum()), n + u)
+        rows += [join.nodes[ok], leaf]
+        cols += [leaf, join.nodes[ok]]
+        weights += [w[ok], w[ok]]
+    size = n + n_leaves
+    g = kind.graph
+    coo = g.tocoo()
+    graph = sparse.csr_array(
         (
-            np.concatenate([w_new[ok], w_new[ok]]),
-            (
-                np.concatenate([join.nodes[ok], np.full(ok.sum(), n)]),
-                np.concatenate([np.full(ok.sum(), n), join.nodes[ok]]),
-            ),
+            np.concatenate([coo.data, *weights]),
+            (np.concatenate([coo.row, *rows]), np.concatenate([coo.col, *cols])),
         ),
-        shape=(n + 1, n + 1),
+        shape=(size, size),
     )
-    graph = sparse.csr_array(sparse.block_diag([kind.graph, sparse.csr_array((1, 1))], format="csr")) + extra
-    dist, pred = csgraph.dijkstra(graph, directed=True, indices=n, return_predecessors=True)
-    pred = np.asarray(pred, dtype=np.int32)
-    length = _tree_lengths(rm, pred, np.argsort(dist, kind="stable"), join.point)
-    targets = rm.terminal_nodes
-    d = length[targets]
-    w = np.asarray(dist, dtype=np.float64)[targets]
+    dist, pred = csgraph.dijkstra(graph, directed=True, indices=np.arange(n, size), return_predecessors=True)
+    dist = np.asarray(dist, dtype=np.float64).reshape(n_leaves, size)
+    pred = np.asarray(pred, dtype=np.int32).reshape(n_leaves, size)
+    xy = np.concatenate([rm.nodes, np.asarray([j.point for j in joins], dtype=np.float64)])
+    length = _tree_lengths(pred, dist, xy)
+    terminals = np.concatenate([rm.terminal_nodes, np.arange(n, size)])
+    d = length[:, terminals]
+    w = dist[:, terminals]
     if method is Method.HOMOGENEOUS:
         c = w
     else:
         reached = np.isfinite(d)
         risk = np.full_like(d, np.inf)
-        if base.alpha > 0:
-            risk[reached] = np.maximum((w[reached] - d[reached] / robot.speed) / base.alpha, 0.0)
-        else:
-            risk[reached] = 0.0
+        risk[reached] = (
+            np.maximum((w[reached] - d[reached] / robot.speed) / base.alpha, 0.0) if base.alpha > 0 else 0.0
+        )
         c = arc_cost(d, risk, speed=robot.speed, safety_weight=base.alpha)
-    return d, c, _Tree(join.point, pred, n)
+    return d, c, _Trees(xy, pred, n)
 
 
-def _tree_lengths(rm: Roadmap, pred: npt.NDArray[np.int32], order: IntArray, leaf: Point) -> FloatArray:
-    """Metres along the search tree (the leaf is node ``n``, settled first in ``order``) to
-    every node: inf where unreached."""
-    n = rm.nodes.shape[0]
-    xy = np.concatenate([rm.nodes, np.asarray([leaf])])
-    length = np.full(n + 1, np.inf)
-    length[n] = 0.0
-    has = pred >= 0
-    step = np.zeros(n + 1)
-    idx = np.nonzero(has)[0]
-    step[idx] = np.hypot(*(xy[idx] - xy[pred[idx]]).T)
-    for v in order.tolist():
-        p = int(pred[v])
-        if p >= 0:
-            length[v] = length[p] + step[v]
-    return length
+def _tree_lengths(pred: npt.NDArray[np.int32], dist: FloatArray, xy: FloatArray) -> FloatArray:
+    """(L, M) metres along each search tree from its root to every node (inf where unreached),
+    by pointer jumping: each round adds the length up to the ancestor twice as far up."""
+    m = pred.shape[1]
+    own = np.arange(m)
+    parent = np.where(pred >= 0, pred, own[None, :]).astype(np.intp)
+    step = xy[own][None, :, :] - xy[parent]
+    acc = np.where(pred >= 0, np.hypot(step[..., 0], step[..., 1]), 0.0)
+    rows = np.arange(pred.shape[0])[:, None]
+    for _ in range(64):
+        up = parent[rows, parent]
+        if np.array_equal(up, parent):
+            break
+        acc = acc + acc[rows, parent]
+        parent = up
+    acc[~np.isfinite(dist)] = np.inf
+    out: FloatArray = acc
+    return out
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _SessionPaths:
-    """Polylines between terminals: targets' pairs from the base, starts' from their trees."""
+    """Polylines between terminals: the base targets' pairs from the base, everything that
+    involves a leaf (a target added since, a start) from the leaves' search trees."""
 
     pairs: PairPaths
+    n_base: int
     n_targets: int
-    trees: tuple[_Tree, ...]
+    trees: _Trees | None
 
     def polyline(self, i: int, j: int) -> FloatArray:
-        if i < self.n_targets:
+        if i < self.n_base and j < self.n_base:
             return self.pairs.polyline(i, j)
-        tree = self.trees[i - self.n_targets]
-        rm = self.pairs.roadmap
-        node = int(rm.terminal_nodes[j])
+        assert self.trees is not None
+        if i < self.n_base:  # to a target joined as a leaf: its own path backwards
+            return self.polyline(j, i)[::-1]
+        trees = self.trees
+        u = i - self.n_base
+        node = self._node(j)
         out = [node]
-        for _ in range(len(tree.predecessors)):
-            node = int(tree.predecessors[node])
-            if node < 0:
-                raise ValueError(f"terminal {j} is not reached from start terminal {i}")
-            out.append(node)
-            if node == tree.leaf:
+        root = trees.n_nodes + u
+        for _ in range(trees.predecessors.shape[1]):
+            if node == root:
                 break
-        xy = np.concatenate([rm.nodes, np.asarray([tree.point])])
-        result: FloatArray = xy[np.asarray(out[::-1], dtype=np.intp)]
+            node = int(trees.predecessors[u, node])
+            if node < 0:
+                raise ValueError(f"terminal {j} is not reached from terminal {i}")
+            out.append(node)
+        result: FloatArray = trees.nodes[np.asarray(out[::-1], dtype=np.intp)]
         return result
+
+    def _node(self, terminal: int) -> int:
+        if terminal < self.n_base:
+            return int(self.pairs.roadmap.terminal_nodes[terminal])
+        assert self.trees is not None
+        return self.trees.n_nodes + terminal - self.n_base
 
 
 def _build_base(
@@ -435,13 +490,7 @@ def _build_base(
     for t in targets:
         if t.inspect_xy is None:
             if t.kind is TargetKind.TASK:
-                unserved.append(
-                    UnservedTarget(
-                        t.id,
-                        f"no point within reach of ({t.xy[0]:.2f}, {t.xy[1]:.2f}) keeps the "
-                        f"safety distance {safety_distance:.2f} m",
-                    )
-                )
+                unserved.append(UnservedTarget(t.id, _no_point(t, safety_distance)))
             continue
         terminal_of_target[t.id] = len(points)
         points.append(t.inspect_xy)
@@ -505,4 +554,5 @@ def _build_base(
         unserved=tuple(unserved),
         reach_cells=reach,
         build_ms=(time.perf_counter() - t0) * 1000.0,
+        targets={t.id: (t.inspect_xy, t.kind.value) for t in targets},
     )

@@ -62,12 +62,28 @@ def test_only_what_changed_is_built_again() -> None:
     model = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=moved)
     assert session.builds == 1 and model.timings_ms["session_base"] == 0.0, "new starts reuse the roadmap"
     assert [tuple(model.starts[k]) for k in range(3)] == moved
-    one_more = (*TARGETS, Target(len(TARGETS), (12.0, 6.0), (12.0, 5.6), TargetKind.TASK))
-    session.cost_model(grid, team, one_more, safety_distance=safety, starts=moved)
-    assert session.builds == 2, "a new target builds the targets' paths again"
+    added = Target(len(TARGETS), (12.0, 6.0), (12.0, 5.6), TargetKind.TASK)
+    one_more = (*TARGETS, added)
+    model = session.cost_model(grid, team, one_more, safety_distance=safety, starts=moved)
+    assert session.builds == 1, "a target added joins the roadmap as a leaf"
+    full = build_cost_model(grid, team, one_more, safety_distance=safety, starts=moved)
+    new, old = model.terminal_of_target[added.id], full.terminal_of_target[added.id]
+    ids = [t.id for t in TARGETS if t.id in full.terminal_of_target]
+    for k in range(len(team.robots)):
+        to = model.cost[k, [model.terminal_of_target[t] for t in ids], new]
+        back = model.cost[k, new, [model.terminal_of_target[t] for t in ids]]
+        assert np.allclose(to, back), "paths are undirected"
+        ref = full.cost[k, [full.terminal_of_target[t] for t in ids], old]
+        ok = np.isfinite(to) & (ref > 0)
+        assert (
+            np.array_equal(np.isfinite(to), np.isfinite(ref)) and abs(np.median(to[ok] / ref[ok]) - 1) < 0.02
+        )
+    plan = solve_plan(model, time_limit_s=0.5)
+    check_plan(plan_document(plan, grid), grid)
+    assert any(added.id in r.targets for r in plan.robots), "the new target is served"
     wall = BlockedArea(centre=(10.0, 10.0), radius=1.0, platform=Platform.GROUND)
     model = session.cost_model(grid, team, one_more, safety_distance=safety, starts=moved, blocks={1: wall})
-    assert session.builds == 3, "the drone reuses its base; the ground robots plan on the blocked map"
+    assert session.builds == 2, "the drone reuses its base; the ground robots plan on the blocked map"
     plan = solve_plan(model, time_limit_s=0.5)
     for r in plan.robots:
         if r.robot.platform is Platform.GROUND and len(r.path) > 1:
