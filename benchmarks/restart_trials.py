@@ -43,6 +43,7 @@ from typing import Any
 from adapters.geo import GeoOrigin, to_geodetic
 from adapters.sitl import SitlProcess, free_port
 from benchmarks.machine import machine_line
+from choral_daemon.cli.ctl import REFUSED, ControlClient, CtlError
 from planners.scenarios import scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -81,18 +82,14 @@ class Trial:
 
 
 def request(sock_path: Path, timeout_s: float = 10.0, **req: Any) -> dict[str, Any]:
-    with socket.socket(socket.AF_UNIX, socket.SOCK_STREAM) as s:
-        s.settimeout(timeout_s)
-        s.connect(str(sock_path))
-        s.sendall((json.dumps(req) + "\n").encode())
-        data = b""
-        while not data.endswith(b"\n"):
-            chunk = s.recv(1 << 20)
-            if not chunk:
-                break
-            data += chunk
-    reply: dict[str, Any] = json.loads(data)
-    return reply
+    """One command to the daemon's socket; its reply (``ok`` false when it refused)."""
+    try:
+        with ControlClient(sock_path, timeout_s=timeout_s) as client:
+            return client.request(req.pop("cmd"), **req)
+    except CtlError as e:
+        if e.code != REFUSED:
+            raise OSError(str(e)) from None
+        return {"ok": False, "error": str(e)}
 
 
 def free_places(n: int, rng: random.Random) -> list[tuple[float, float]]:
