@@ -271,18 +271,44 @@ def _add_sim(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p = sub.add_parser(
         "sim",
         help="run a SITL-style fake robot that speaks a real protocol on loopback",
-        description="Run a fake robot process: a PX4-flavoured MAVLink autopilot (drone) or a Nav2 "
-        "robot over Zenoh (ground). It prints READY once serving and stops on SIGTERM or SIGINT.",
+        description="Run a fake robot process: a PX4-flavoured MAVLink autopilot (drone), a Nav2 "
+        "robot over Zenoh (ground) or an RGB-D survey camera riding on a fake drone, publishing ROS 2 "
+        "topics over Zenoh (camera). It prints READY once serving and stops on SIGTERM or SIGINT.",
     )
     kinds = p.add_subparsers(dest="kind", required=True, metavar="KIND")
     drone = kinds.add_parser("drone", help="fake PX4 autopilot over MAVLink (UDP)")
     ground = kinds.add_parser("ground", help="fake Nav2 ground robot over Zenoh (TCP)")
-    from adapters import fake_autopilot, fake_ground
+    camera = kinds.add_parser(
+        "camera",
+        help="fake RGB-D survey camera over Zenoh, following a fake drone's MAVLink",
+        description="Render synthetic RGB-D frames and class probabilities of a map at the pose of the "
+        "fake drone whose MAVLink passes through it, and publish them as ROS 2 topics over Zenoh.",
+    )
+    from adapters import fake_autopilot, fake_camera, fake_ground
 
     fake_autopilot.add_arguments(drone)
     drone.set_defaults(run=fake_autopilot.run)
     fake_ground.add_arguments(ground)
     ground.set_defaults(run=fake_ground.run)
+    fake_camera.add_arguments(camera)
+    camera.set_defaults(run=_run_sim_camera)
+
+
+def _run_sim_camera(args: argparse.Namespace) -> int:
+    """``choral sim camera``: the fake camera, seeing the map ``--map`` (default the orchard)."""
+    import numpy as np
+
+    from adapters import fake_camera
+    from planners.grid import SemanticGrid
+    from planners.mapping.simulate import CameraScene, SurveyParams
+
+    from .map import load_world
+
+    grid = load_world(args.map or "orchard", args.resolution)
+    assert isinstance(grid, SemanticGrid)
+    params = SurveyParams(noise=args.noise, image_width=args.width, hfov_deg=args.hfov)
+    scene = CameraScene.of(grid, params, np.random.default_rng(args.seed))
+    return fake_camera.run(args, scene)
 
 
 def _add_map(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:

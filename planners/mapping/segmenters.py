@@ -2,7 +2,9 @@
 
 - :class:`CarriedSegmenter`: the probabilities arrived with the image (a bag's probability
   topic, a segmenter running on the robot); it hands them on after checking their shape.
-- :class:`OnnxSegmenter`: an ONNX model from a file the user gives, run with onnxruntime.
+- :class:`OnnxSegmenter`: an ONNX model from a file the user gives, run with onnxruntime (the
+  image resized to the model's input with OpenCV); :class:`MappedSegmenter` sums its classes
+  into the map's.
 - :class:`NoisySegmenter`: the simulator's segmenter; it reads classes off a colour palette
   and confuses them at a configurable rate with a seeded generator.
 """
@@ -10,6 +12,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Protocol, runtime_checkable
@@ -61,11 +64,44 @@ class CarriedSegmenter:
         return np.asarray(np.divide(p, s, out=np.full_like(p, 1.0 / p.shape[2]), where=s > 0), np.float32)
 
 
+#: What an ONNX model's output holds: probabilities, logits (softmax applied) or embeddings.
+MODEL_OUTPUTS = ("probabilities", "logits", "embeddings")
+
+
+def _fixed(dim: Any) -> int | None:
+    return dim if isinstance(dim, int) and dim > 0 else None
+
+
+def resize(image: npt.NDArray[Any], width: int, height: int, *, nearest: bool = False) -> npt.NDArray[Any]:
+    """``image`` (``H x W`` or ``H x W x C``, any number of channels) resized with OpenCV:
+    bilinear (area when shrinking), or nearest neighbour."""
+    import cv2
+
+    h, w = image.shape[:2]
+    if (w, h) == (width, height):
+        return image
+    shrink = width < w and height < h
+    mode = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
+    src = np.ascontiguousarray(image)
+    channels = 1 if src.ndim == 2 else src.shape[2]
+    if channels <= 512:  # OpenCV's limit on channels
+        out = cv2.resize(src, (width, height), interpolation=mode)
+        return out.reshape(height, width, channels) if src.ndim == 3 else out
+    parts = [
+        cv2.resize(src[:, :, k : k + 512], (width, height), interpolation=mode)
+        for k in range(0, channels, 512)
+    ]
+    return np.concatenate([p.reshape(height, width, -1) for p in parts], axis=2)
+
+
 class OnnxSegmenter:
     """An ONNX segmentation model: input ``1 x 3 x H x W`` float32 (RGB scaled to [0, 1], then
-    ``(x - mean) / std``), output ``1 x C x H x W``, probabilities or logits (``softmax=True``).
+    ``(x - mean) / std``), output ``1 x C x h x w``: class probabilities, logits (a softmax
+    over the classes is applied) or per-pixel embeddings (``output``).
 
-    Build it with :meth:`load`; the constructor takes an open session and does no I/O.
+    An image of another size than the model's fixed input is resized to it (OpenCV, bilinear or
+    area), and the output, whatever its size, is resized back to the image (bilinear, before the
+    softmax). Build it with :meth:`load`; the constructor takes an open session and does no I/O.
     """
 
     def __init__(
@@ -76,14 +112,22 @@ class OnnxSegmenter:
         mean: tuple[float, float, float] = (0.0, 0.0, 0.0),
         std: tuple[float, float, float] = (1.0, 1.0, 1.0),
         softmax: bool = False,
+        output: str | None = None,
+        input_size: tuple[int, int] | None = None,
         source: str = "<onnx>",
     ) -> None:
+        output = output or ("logits" if softmax else "probabilities")
+        if output not in MODEL_OUTPUTS:
+            raise SegmenterError(f"output must be one of {', '.join(MODEL_OUTPUTS)}, got {output!r}")
+        if len(mean) != 3 or len(std) != 3 or not all(math.isfinite(v) and v > 0 for v in std):
+            raise SegmenterError(f"mean and std are three numbers each, std positive; got {mean} and {std}")
         self._session = session
         self._input = session.get_inputs()[0].name
         self._n_classes = n_classes
         self._mean = np.asarray(mean, dtype=np.float32).reshape(1, 3, 1, 1)
         self._std = np.asarray(std, dtype=np.float32).reshape(1, 3, 1, 1)
-        self._softmax = softmax
+        self.output = output
+        self.input_size = input_size  # (width, height) the model takes; None: any
         self.source = source
 
     @classmethod
@@ -94,6 +138,7 @@ class OnnxSegmenter:
         mean: tuple[float, float, float] = (0.0, 0.0, 0.0),
         std: tuple[float, float, float] = (1.0, 1.0, 1.0),
         softmax: bool = False,
+        output: str | None = None,
         threads: int = 1,
     ) -> OnnxSegmenter:
         """Open the model at ``path`` and check its interface (one image in, one class map out)."""
@@ -125,33 +170,100 @@ class OnnxSegmenter:
             raise SegmenterError(
                 f"{p}: output {outputs[0].name!r} must be N x C x H x W with a fixed C, got {out_shape}"
             )
-        return cls(session, n_classes=out_shape[1], mean=mean, std=std, softmax=softmax, source=str(p))
+        h, w = _fixed(shape[2]), _fixed(shape[3])
+        size = (w, h) if w is not None and h is not None else None
+        return cls(
+            session,
+            n_classes=out_shape[1],
+            mean=mean,
+            std=std,
+            softmax=softmax,
+            output=output,
+            input_size=size,
+            source=str(p),
+        )
 
     @property
     def n_classes(self) -> int:
+        """Output channels: classes, or the embedding size."""
         return self._n_classes
 
     def segment(self, rgb: UInt8Array) -> npt.NDArray[np.float32]:
         _check_rgb(rgb)
-        x = np.ascontiguousarray(rgb.transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(255.0)
+        h, w = rgb.shape[:2]
+        image = rgb if self.input_size is None else resize(rgb, *self.input_size)
+        x = np.ascontiguousarray(image.transpose(2, 0, 1)[None], dtype=np.float32) / np.float32(255.0)
         x = (x - self._mean) / self._std
         try:
             (out, *_) = self._session.run(None, {self._input: x})
         except Exception as e:
             raise SegmenterError(f"{self.source}: inference failed: {e}") from e
         out = np.asarray(out, dtype=np.float32)
-        h, w = rgb.shape[:2]
-        if out.shape != (1, self._n_classes, h, w):
+        if out.ndim != 4 or out.shape[:2] != (1, self._n_classes) or min(out.shape[2:]) < 1:
             raise SegmenterError(
-                f"{self.source}: output has shape {out.shape}, expected (1, {self._n_classes}, {h}, {w})"
+                f"{self.source}: output has shape {out.shape}, expected (1, {self._n_classes}, H, W)"
             )
-        p = out[0].transpose(1, 2, 0)
-        if self._softmax:
+        p = np.ascontiguousarray(out[0].transpose(1, 2, 0))
+        p = resize(p, w, h).astype(np.float32, copy=False)
+        if not np.isfinite(p).all():
+            raise SegmenterError(f"{self.source}: output is not finite")
+        if self.output == "embeddings":
+            return p
+        if self.output == "logits":
             p = np.exp(p - p.max(axis=2, keepdims=True))
-        if not np.isfinite(p).all() or (p < 0).any():
-            raise SegmenterError(f"{self.source}: output is not a probability map (negative or not finite)")
+        if (p < 0).any():
+            raise SegmenterError(f"{self.source}: output is not a probability map (negative values)")
         s = p.sum(axis=2, keepdims=True)
         return np.asarray(np.divide(p, s, out=np.full_like(p, 1.0 / p.shape[2]), where=s > 0), np.float32)
+
+
+def class_matrix(
+    model_classes: Sequence[str], map_classes: Sequence[str], class_map: Mapping[str, str] | None = None
+) -> FloatArray:
+    """The ``len(model_classes) x len(map_classes)`` 0/1 matrix that sends each model class to
+    the map class ``class_map`` names for it (default: the map class of the same name); several
+    model classes may go to one map class. Unknown names are an error naming them."""
+    class_map = dict(class_map or {})
+    unknown = sorted(set(class_map) - set(model_classes))
+    if unknown:
+        raise SegmenterError(
+            f"class_map names classes the model does not have: {unknown}; model: {list(model_classes)}"
+        )
+    index = {name: j for j, name in enumerate(map_classes)}
+    m = np.zeros((len(model_classes), len(map_classes)))
+    unmapped = []
+    for i, name in enumerate(model_classes):
+        target = class_map.get(name, name)
+        if target not in index:
+            unmapped.append(f"{name} -> {target}" if name in class_map else name)
+            continue
+        m[i, index[target]] = 1.0
+    if unmapped:
+        raise SegmenterError(
+            f"model classes without a map class: {', '.join(unmapped)}; "
+            f"map classes: {', '.join(map_classes)} (map them with class_map)"
+        )
+    return m
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class MappedSegmenter:
+    """A segmenter whose classes are summed into the map's: ``matrix`` from :func:`class_matrix`."""
+
+    inner: Segmenter
+    matrix: FloatArray
+
+    @property
+    def n_classes(self) -> int:
+        return int(self.matrix.shape[1])
+
+    def segment(self, rgb: UInt8Array) -> npt.NDArray[np.float32]:
+        p = self.inner.segment(rgb)
+        if p.shape[2] != self.matrix.shape[0]:
+            raise SegmenterError(
+                f"the model gives {p.shape[2]} classes, the class map {self.matrix.shape[0]}"
+            )
+        return np.asarray(p @ self.matrix.astype(np.float32), dtype=np.float32)
 
 
 def confusion_matrix(n_classes: int, noise: float) -> FloatArray:
@@ -213,3 +325,36 @@ class NoisySegmenter:
         p = np.full((true.size, c), rest, dtype=np.float32)
         p[np.arange(true.size), reported] = self.confidence if c > 1 else 1.0
         return p.reshape(*rgb.shape[:2], c)
+
+
+def onnx_segmenter(
+    path: str | Path,
+    map_classes: Sequence[str],
+    *,
+    mean: tuple[float, float, float] = (0.0, 0.0, 0.0),
+    std: tuple[float, float, float] = (1.0, 1.0, 1.0),
+    output: str = "probabilities",
+    model_classes: Sequence[str] = (),
+    class_map: Mapping[str, str] | None = None,
+    embedding_dim: int | None = None,
+    threads: int = 1,
+) -> Segmenter:
+    """The ONNX model at ``path`` as the map's segmenter: its classes (``model_classes``, in
+    output order; default the map's, in order) summed into the map's ``map_classes`` by name or
+    ``class_map``. With ``output = "embeddings"`` its channels are embeddings of
+    ``embedding_dim`` (when given, checked) and no class is mapped."""
+    model = OnnxSegmenter.load(path, mean=mean, std=std, output=output, threads=threads)
+    if output == "embeddings":
+        if embedding_dim is not None and model.n_classes != embedding_dim:
+            raise SegmenterError(
+                f"{path}: the model gives {model.n_classes}-dimensional embeddings, "
+                f"the class embeddings have {embedding_dim}"
+            )
+        return model
+    names = tuple(model_classes) or tuple(map_classes)
+    if len(names) != model.n_classes:
+        what = "model_classes names" if model_classes else "the map has"
+        raise SegmenterError(f"{path}: the model gives {model.n_classes} classes, {what} {len(names)}")
+    if names == tuple(map_classes) and not class_map:
+        return model
+    return MappedSegmenter(model, class_matrix(names, map_classes, class_map))

@@ -326,6 +326,74 @@ class SurveyStats:
     accuracy: MapAccuracy
 
 
+def survey_world(truth: SemanticGrid, params: SurveyParams) -> SimWorld:
+    """The simulated survey's world of ``truth``: its heights are ``params``' in cells, and the
+    ground sits mid-voxel (surfaces on voxel faces would split every cell's returns between
+    two voxels)."""
+    res = truth.resolution
+    return SimWorld.from_grid(
+        truth,
+        obstacle_height=params.obstacle_height * res,
+        task_height=params.task_height * res,
+        ground_z=0.5 * res,
+    )
+
+
+def survey_camera(truth: SemanticGrid, params: SurveyParams, rng: np.random.Generator) -> SimulatedCamera:
+    """The simulated survey's camera over :func:`survey_world`, with its noisy segmenter."""
+    world = survey_world(truth, params)
+    segmenter = NoisySegmenter(
+        palette=world.colours,
+        confusion=confusion_matrix(len(truth.classes), params.noise),
+        rng=rng,
+        confidence=params.confidence,
+    )
+    return SimulatedCamera(
+        world, params.camera(), segmenter, rng, depth_noise=params.depth_noise * truth.resolution
+    )
+
+
+class CameraScene:
+    """What the simulated survey camera sees from anywhere above its world, for a camera process
+    (``choral sim camera``): colour, depth and its segmenter's class probabilities."""
+
+    def __init__(self, camera: SimulatedCamera) -> None:
+        self.camera = camera
+
+    @classmethod
+    def of(cls, truth: SemanticGrid, params: SurveyParams, rng: np.random.Generator) -> CameraScene:
+        return cls(survey_camera(truth, params, rng))
+
+    @property
+    def width(self) -> int:
+        return self.camera.camera.width
+
+    @property
+    def height(self) -> int:
+        return self.camera.camera.height
+
+    @property
+    def intrinsics(self) -> tuple[float, float, float, float]:
+        k = self.camera.camera.intrinsics
+        return k.fx, k.fy, k.cx, k.cy
+
+    @property
+    def min_altitude(self) -> float:
+        """Metres: it sees from above the tallest object and a cell."""
+        return self.camera.world.max_height + self.camera.world.grid.resolution
+
+    def view(
+        self, x: float, y: float, z: float
+    ) -> tuple[npt.NDArray[np.uint8], npt.NDArray[np.float32], npt.NDArray[np.float32]] | None:
+        """RGB, depth (metres) and probabilities of a nadir view from ``(x, y, z)``; None below
+        :attr:`min_altitude` or off the finite numbers."""
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)) or z <= self.min_altitude:
+            return None
+        rgb, depth = self.camera.render(x, y, z)
+        probs = self.camera.segmenter.segment(rgb)
+        return rgb, depth.astype(np.float32), np.asarray(probs, dtype=np.float32)
+
+
 class SurveySession:
     """A simulated survey one frame at a time, for a drone that really flies the pattern.
 
@@ -355,23 +423,8 @@ class SurveySession:
     @classmethod
     def over(cls, truth: SemanticGrid, params: SurveyParams, rng: np.random.Generator) -> SurveySession:
         res = truth.resolution
-        # The ground sits mid-voxel: surfaces on voxel faces would split every cell's returns
-        # between two voxels.
-        ground = 0.5 * res
-        world = SimWorld.from_grid(
-            truth,
-            obstacle_height=params.obstacle_height * res,
-            task_height=params.task_height * res,
-            ground_z=ground,
-        )
-        cam = params.camera()
-        segmenter = NoisySegmenter(
-            palette=world.colours,
-            confusion=confusion_matrix(len(truth.classes), params.noise),
-            rng=rng,
-            confidence=params.confidence,
-        )
-        sim = SimulatedCamera(world, cam, segmenter, rng, depth_noise=params.depth_noise * res)
+        sim = survey_camera(truth, params, rng)
+        world, cam, ground = sim.world, sim.camera, sim.world.ground_z
         altitude = params.altitude(res)
         if altitude <= world.max_height + res:
             raise MappingError(
