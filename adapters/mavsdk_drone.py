@@ -429,6 +429,7 @@ class MavsdkDrone:
         cfg = self._config
         nan = math.nan
         items: list[Any] = []
+        altitude = cfg.altitude_m if route.altitude_m is None else route.altitude_m
 
         def add(
             command: int,
@@ -450,7 +451,7 @@ class MavsdkDrone:
                 (0.0, 0.0, 0.0, nan),
                 self._lat,
                 self._lon,
-                cfg.altitude_m,
+                altitude,
             )
         speed = cfg.speed or route.speed
         if speed:
@@ -462,7 +463,7 @@ class MavsdkDrone:
             hold = hover if w.target is not None else 0.0
             params = (hold, _ACCEPTANCE_M, 0.0, nan)
             seqs.append(
-                add(_CMD_NAV_WAYPOINT, _FRAME_GLOBAL_RELATIVE_ALT_INT, params, p.lat, p.lon, cfg.altitude_m)
+                add(_CMD_NAV_WAYPOINT, _FRAME_GLOBAL_RELATIVE_ALT_INT, params, p.lat, p.lon, altitude)
             )
         if cfg.end == "rtl":
             add(_CMD_NAV_RETURN_TO_LAUNCH, _FRAME_MISSION, (0.0, 0.0, 0.0, 0.0), nan, nan, 0.0)

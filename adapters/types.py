@@ -21,12 +21,14 @@ class Waypoint:
 
 @dataclass(frozen=True, slots=True)
 class Route:
-    """An ordered list of waypoints for one robot. ``id`` names it in progress reports."""
+    """An ordered list of waypoints for one robot. ``id`` names it in progress reports;
+    ``altitude_m`` (drones: metres above home; None: the adapter's own) is the height to fly it at."""
 
     id: str
     waypoints: tuple[Waypoint, ...]
     speed: float | None = None
     hover_s: float = 0.0
+    altitude_m: float | None = None
 
     @property
     def targets(self) -> tuple[int, ...]:

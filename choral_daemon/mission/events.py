@@ -66,11 +66,32 @@ class SurveyStarted:
     length_m: float
     altitude_m: float
     frame_spacing_m: float
+    source: str = "simulated"  # "simulated": the daemon's own camera; "zenoh": a camera's topics
+
+
+@dataclass(frozen=True, slots=True)
+class CameraLost:
+    """The survey's camera stopped, or never started: the survey ends short of its pattern. The
+    shell decided, by the mission's ``on_camera_loss``, whether the mission then plans on what
+    was mapped (``plan``) or fails."""
+
+    kind: ClassVar[str] = "camera_lost"
+    at_s: float
+    robot: str
+    reason: str
+    plan: bool = False
 
 
 @dataclass(frozen=True, slots=True)
 class Surveyed:
-    """The survey flight ended and its frames were fused into a map."""
+    """The survey flight ended and its frames were fused into a map.
+
+    ``source`` is where the frames came from (``simulated``: the daemon's own simulated camera;
+    ``zenoh``: a camera's topics); ``frames_received`` colour images arrived, ``frames_fused``
+    were fused, ``frames_dropped`` found the queue full and ``frames_unpaired`` had no partner;
+    ``fused_per_s`` is the frames fused per second of fusion work. ``reason`` says why the survey
+    ended short (empty when the pattern was flown whole).
+    """
 
     kind: ClassVar[str] = "survey"
     at_s: float
@@ -83,6 +104,13 @@ class Surveyed:
     surveyed_targets: int
     recovered: int
     spurious: int
+    source: str = "simulated"
+    frames_received: int = 0
+    frames_fused: int = 0
+    frames_dropped: int = 0
+    frames_unpaired: int = 0
+    fused_per_s: float = 0.0
+    reason: str = ""
 
 
 @dataclass(frozen=True, slots=True)
@@ -366,6 +394,7 @@ Fact = (
     Started
     | Restarted
     | SurveyStarted
+    | CameraLost
     | Surveyed
     | Mapped
     | MissionFailed
@@ -400,6 +429,7 @@ FACTS: dict[str, type[Fact]] = {
         Started,
         Restarted,
         SurveyStarted,
+        CameraLost,
         Surveyed,
         Mapped,
         MissionFailed,

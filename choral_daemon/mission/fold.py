@@ -305,7 +305,20 @@ def _survey_started(c: _Change, f: ev.SurveyStarted) -> None:
     c.robot(f.robot, route=route, routes=r.routes | {f.route_id})
     c.set(survey=SurveyState(f.robot, f.route_id))
     waypoints = tuple(Waypoint(x, y) for x, y in f.waypoints)
-    c.command(Follow(f.robot, Route(f.route_id, waypoints, speed=f.speed)))
+    c.command(Follow(f.robot, Route(f.route_id, waypoints, speed=f.speed, altitude_m=f.altitude_m)))
+
+
+def _camera_lost(c: _Change, f: ev.CameraLost) -> None:
+    """The camera is gone: the surveyor stops flying the pattern; the survey is cut short (the
+    mission plans on what was mapped) or failed."""
+    survey = c.s.survey
+    if c.s.phase is not P.SURVEY or survey is None or survey.status != "flying" or survey.robot != f.robot:
+        return
+    c.set(survey=replace(survey, status="cut" if f.plan else "failed", reason=f.reason))
+    r = c.s.robots.get(f.robot)
+    if r is not None and r.route is not None and r.route.survey:
+        c.command(Hold(f.robot))
+        c.robot(f.robot, route=None)
 
 
 def _surveyed(c: _Change, f: ev.Surveyed) -> None:
@@ -654,6 +667,7 @@ _HANDLERS: dict[type, Any] = {
     ev.Started: _started,
     ev.Restarted: _restarted,
     ev.SurveyStarted: _survey_started,
+    ev.CameraLost: _camera_lost,
     ev.Surveyed: _surveyed,
     ev.Mapped: _mapped,
     ev.MissionFailed: _failed,

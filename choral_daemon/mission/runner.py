@@ -12,6 +12,7 @@ a new trigger is dropped and asked again.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
@@ -58,7 +59,7 @@ from .policy import ReplanPolicy
 from .report import mission_report
 from .spec import MissionSpec
 from .state import Link, MissionState
-from .survey import FrameFuser, SurveyError, survey_session
+from .survey import SurveyCamera, SurveyError, survey_camera
 from .world import World, load_grid, new_target, target_specs, world_of, world_on
 
 log = structlog.get_logger("choral.mission")
@@ -68,6 +69,8 @@ P = MissionPhase
 COMMAND_TIMEOUT_S = 30.0
 #: Mission seconds between two runs of the monitor.
 WATCH_PERIOD_S = 0.5
+#: Wall seconds between two looks at the survey camera's health.
+CAMERA_WATCH_S = 0.25
 
 
 class CommandError(Exception):
@@ -471,8 +474,11 @@ class MissionRunner(Service):
         return await self._survey()
 
     async def _survey(self) -> SemanticGrid | None:
-        """Fly the first available drone over the coverage pattern, fusing a simulated frame
-        each time it has moved a frame spacing; None when the mission ends meanwhile."""
+        """Fly the first available drone over the coverage pattern at the survey altitude,
+        fusing its camera's frames (the simulated camera's, one each frame spacing flown, or a
+        real camera's over Zenoh, as they arrive); None when the mission ends meanwhile. A
+        camera that stops or never starts ends the survey: journaled, with the mission's choice
+        to plan on what was mapped or to fail."""
         truth = await asyncio.to_thread(load_grid, self.spec)
         drones = [n for n, s in self._specs.items() if s.platform is Platform.AERIAL]
         await self.until(
@@ -486,18 +492,19 @@ class MissionRunner(Service):
         name = available[0]
         home = self.state.robots[name].position
         assert home is not None
-        session = await asyncio.to_thread(survey_session, truth, self.spec)
+        camera = await asyncio.to_thread(survey_camera, truth, self.spec, name)
         # The pattern reaches beyond the map's edges; the drone comes back to where it took
         # off, on the map, for the inspection plan to start from.
-        waypoints = (*session.plan.waypoints, home)
-        fuser = FrameFuser(session, home)
+        waypoints = (*camera.plan.waypoints, home)
+        await camera.start(home)
 
         def on_update(u: RobotUpdate) -> None:
             if u.robot == name and isinstance(u, Telemetry):
-                fuser.moved_to(u.x, u.y)
+                camera.on_telemetry(u)
 
         unsubscribe = self.fleet.subscribe(on_update)
-        fusing = self.spawn(fuser.run(), "survey-fusion")
+        fusing = self.spawn(camera.run(), "survey-fusion")
+        abandon = True
         try:
             self.step(
                 ev.SurveyStarted(
@@ -506,39 +513,74 @@ class MissionRunner(Service):
                     f"{self.mission_id}.survey.r{self.state.restarts}.{name}",
                     tuple((float(x), float(y)) for x, y in waypoints),
                     self.spec.survey_speed,
-                    round(session.plan.length, 1),
-                    round(session.altitude, 2),
-                    round(session.plan.frame_spacing, 2),
+                    round(camera.plan.length, 1),
+                    round(camera.plan.altitude, 2),
+                    round(camera.plan.frame_spacing, 2),
+                    camera.source,
                 )
             )
-            await self.until(lambda s: s.phase.terminal or s.survey is None or s.survey.status != "flying")
+            await self._fly_survey(camera, name)
+            survey = self.state.survey
+            if not self.ended() and survey is not None and survey.status in ("flown", "cut"):
+                await camera.drain()
+                abandon = False
         finally:
             unsubscribe()
-            fuser.close()
+            await camera.close(abandon=abandon)
         await fusing
         survey = self.state.survey
         if self.ended():
             return None
         if survey is None or survey.status == "failed":
             raise SurveyError(survey.reason if survey is not None else "the survey was interrupted")
-        grid, stats = await asyncio.to_thread(session.result)
+        grid, outcome = await asyncio.to_thread(camera.result)
+        if outcome.fused == 0:
+            why = (
+                survey.reason
+                or f"the camera's frames could not be used{': ' + outcome.error if outcome.error else ''}"
+            )
+            raise SurveyError(f"survey: nothing was mapped: {why}")
         await asyncio.to_thread(save_map, grid, self._survey_dir())
-        acc = stats.accuracy
+        acc = outcome.accuracy
         self.step(
             ev.Surveyed(
                 self.now(),
                 name,
-                stats.frames,
-                stats.rays,
-                stats.voxel_blocks,
-                {k: round(v, 4) for k, v in acc.iou.items()},
-                acc.true_targets,
-                acc.surveyed_targets,
-                acc.recovered,
-                acc.spurious,
+                outcome.fused,
+                outcome.rays,
+                outcome.voxel_blocks,
+                {} if acc is None else {k: round(v, 4) for k, v in acc.iou.items()},
+                0 if acc is None else acc.true_targets,
+                0 if acc is None else acc.surveyed_targets,
+                0 if acc is None else acc.recovered,
+                0 if acc is None else acc.spurious,
+                source=outcome.source,
+                frames_received=outcome.received,
+                frames_fused=outcome.fused,
+                frames_dropped=outcome.dropped,
+                frames_unpaired=outcome.unpaired,
+                fused_per_s=round(outcome.fused_per_s, 1),
+                reason=survey.reason if survey.status == "cut" else "",
             )
         )
         return grid
+
+    async def _fly_survey(self, camera: SurveyCamera, name: str) -> None:
+        """Wait for the survey flight to end, watching the camera: a lost camera is journaled
+        (the shell decides, by ``on_camera_loss``, whether the mission plans or fails)."""
+        while True:
+            s = self.state
+            if s.phase.terminal or s.survey is None or s.survey.status != "flying":
+                return
+            why = camera.lost()
+            if why is not None:
+                plan = self.spec.on_camera_loss == "plan"
+                self.step(ev.CameraLost(self.now(), name, why, plan))
+                continue
+            changed = self._changed
+            with contextlib.suppress(TimeoutError):
+                async with asyncio.timeout(CAMERA_WATCH_S):
+                    await changed.wait()
 
     # -- operator commands (checked first; a refused command changes nothing) -----------------
 

@@ -171,7 +171,7 @@ class PlanSummary:
 class SurveyState:
     robot: str
     route_id: str
-    status: str = "flying"  # flying, flown, failed
+    status: str = "flying"  # flying, flown, cut (the camera was lost: map what was seen), failed
     reason: str = ""
 
 

@@ -1,15 +1,47 @@
-"""The SURVEY phase's camera: frames taken along the surveyor's reported track and fused."""
+"""The SURVEY phase's camera: frames fused into a voxel map while the surveyor flies its pattern.
+
+Two cameras share one shape (:class:`SurveyCamera`), which the runner's survey drives:
+
+- :class:`SimulatedSurvey` (``survey = "simulated"``): the daemon's own simulated camera shoots
+  every frame spacing along the surveyor's reported track (:class:`CameraTrigger`) and the
+  frames are rendered and fused off the event loop, one at a time (:class:`FrameFuser`);
+- :class:`CameraSurvey` (``survey = "camera"``): a real camera's ROS 2 topics over Zenoh
+  (:class:`adapters.zenoh_camera.CameraSubscription`), paired and fused as they arrive by a
+  :class:`planners.mapping.live.LiveMapper` on a worker thread; the pose from the camera's pose
+  topic or from the surveyor's telemetry through the camera mount. It says when the camera is
+  lost (:meth:`CameraSurvey.lost`): no frame within ``first_frame_s`` of the start, or none for
+  ``silence_s`` since the last.
+
+Either gives the map over the mission map's extent and what the survey did
+(:class:`SurveyOutcome`); with a truth to compare against, its accuracy.
+"""
 
 from __future__ import annotations
 
 import asyncio
 import math
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
+from typing import Any, Protocol
 
 import numpy as np
 
+from adapters.types import Telemetry
+from adapters.zenoh_camera import CameraStreamError, CameraSubscription, topic_name
 from planners.grid import SemanticGrid
 from planners.mapping import SurveyParams, SurveySession
+from planners.mapping.bag import frame_of, message_types, pose_of, stamp_ns
+from planners.mapping.collapse import CollapseParams, GridExtent, collapse, observed_columns
+from planners.mapping.coverage import CoveragePlan, coverage_path, rectangle
+from planners.mapping.errors import MappingError
+from planners.mapping.frames import PinholeCamera
+from planners.mapping.live import LiveMapper, LiveStats
+from planners.mapping.pairing import FramePairer, Pose
+from planners.mapping.segmenters import Segmenter, onnx_segmenter
+from planners.mapping.simulate import MapAccuracy, evaluate
+from planners.mapping.voxels import OccupancyParams, SemanticParams, VoxelMap
 
 from .spec import MissionSpec
 
@@ -56,6 +88,7 @@ class FrameFuser:
     def __init__(self, session: SurveySession, start: tuple[float, float]) -> None:
         self.session = session
         self.trigger = CameraTrigger(start, session.plan.frame_spacing)
+        self.busy_s = 0.0
         self._shots: asyncio.Queue[tuple[float, float] | None] = asyncio.Queue()
 
     def moved_to(self, x: float, y: float) -> None:
@@ -65,7 +98,356 @@ class FrameFuser:
     def close(self) -> None:
         self._shots.put_nowait(None)
 
+    def _observe(self, x: float, y: float) -> None:
+        start = time.perf_counter()
+        self.session.observe(x, y)
+        self.busy_s += time.perf_counter() - start
+
     async def run(self) -> None:
         """Fuse shots until :meth:`close`."""
         while (xy := await self._shots.get()) is not None:
-            await asyncio.to_thread(self.session.observe, *xy)
+            await asyncio.to_thread(self._observe, *xy)
+
+
+@dataclass(frozen=True, slots=True)
+class SurveyOutcome:
+    """What a survey did: frames received, fused, dropped (queue full) and unpaired; rays cast,
+    voxel blocks; fusion speed; its map's accuracy against the truth (None: not scored)."""
+
+    source: str
+    received: int
+    fused: int
+    dropped: int
+    unpaired: int
+    rays: int
+    voxel_blocks: int
+    fused_per_s: float
+    accuracy: MapAccuracy | None
+    error: str = ""
+
+
+class SurveyCamera(Protocol):
+    """The survey's camera as the runner drives it."""
+
+    source: str
+    plan: CoveragePlan
+
+    async def start(self, home: tuple[float, float]) -> None: ...
+
+    def on_telemetry(self, t: Telemetry) -> None: ...
+
+    def lost(self) -> str | None: ...
+
+    async def run(self) -> None: ...
+
+    async def drain(self) -> None: ...
+
+    async def close(self, *, abandon: bool = False) -> None: ...
+
+    def result(self) -> tuple[SemanticGrid, SurveyOutcome]: ...
+
+
+class SimulatedSurvey:
+    """``survey = "simulated"``: the daemon's own camera over the mission's map."""
+
+    source = "simulated"
+
+    def __init__(self, truth: SemanticGrid, spec: MissionSpec) -> None:
+        self.session = survey_session(truth, spec)
+        self.plan = self.session.plan
+        self._fuser: FrameFuser | None = None
+
+    @property
+    def fuser(self) -> FrameFuser:
+        if self._fuser is None:
+            raise RuntimeError("the simulated survey is not started: call start() first")
+        return self._fuser
+
+    async def start(self, home: tuple[float, float]) -> None:
+        self._fuser = FrameFuser(self.session, home)
+
+    def on_telemetry(self, t: Telemetry) -> None:
+        self.fuser.moved_to(t.x, t.y)
+
+    def lost(self) -> str | None:
+        return None  # it cannot stop
+
+    async def run(self) -> None:
+        await self.fuser.run()
+
+    async def drain(self) -> None:
+        return None
+
+    async def close(self, *, abandon: bool = False) -> None:
+        self.fuser.close()
+
+    def result(self) -> tuple[SemanticGrid, SurveyOutcome]:
+        grid, stats = self.session.result()
+        busy = self.fuser.busy_s
+        outcome = SurveyOutcome(
+            source=self.source,
+            received=stats.frames,
+            fused=stats.frames,
+            dropped=0,
+            unpaired=0,
+            rays=stats.rays,
+            voxel_blocks=stats.voxel_blocks,
+            fused_per_s=stats.frames / busy if busy > 0 else 0.0,
+            accuracy=stats.accuracy,
+        )
+        return grid, outcome
+
+
+def camera_altitude(truth: SemanticGrid, spec: MissionSpec, camera: PinholeCamera) -> float:
+    """The survey's altitude: the mission's, or where a pixel covers the simulated survey's
+    ground sample distance (0.8 cells)."""
+    if spec.survey_altitude_m is not None:
+        return spec.survey_altitude_m
+    return SurveyParams().gsd * truth.resolution * camera.intrinsics.fx
+
+
+@dataclass(slots=True)
+class _Clock:
+    """Wall time (monotonic seconds) of the survey's start and of the flight's end."""
+
+    started: float | None = None
+    flown: float | None = None
+
+
+class CameraSurvey:
+    """``survey = "camera"``: a camera's topics over Zenoh, fused as they arrive.
+
+    Constructing it plans the pattern and loads the segmenter (no network); :meth:`start`
+    opens the subscription (off the event loop); :meth:`run` fuses until :meth:`close`.
+    """
+
+    source = "zenoh"
+
+    def __init__(self, truth: SemanticGrid, spec: MissionSpec, robot: str) -> None:
+        self.truth = truth
+        self.spec = spec
+        self.robot = robot
+        cam, seg = spec.camera, spec.segmentation
+        self.settings = cam
+        try:
+            self.camera = PinholeCamera.from_fov(cam.width, cam.height, cam.hfov_deg)
+            self.altitude = camera_altitude(truth, spec, self.camera)
+            x0, y0 = truth.origin
+            w, h = truth.size_m
+            self.plan = coverage_path(
+                rectangle(x0, y0, x0 + w, y0 + h),
+                self.camera,
+                altitude=self.altitude,
+                side_overlap=SurveyParams().side_overlap,
+                forward_overlap=SurveyParams().forward_overlap,
+                extend_edges=True,
+            )
+        except MappingError as e:
+            raise SurveyError(f"survey: the camera's coverage pattern cannot be planned: {e}") from None
+        names = [c.name for c in truth.classes]
+        self.embeddings = seg.semantics == "embeddings"
+        self.class_embeddings: np.ndarray[Any, np.dtype[np.float64]] | None = None
+        if self.embeddings:
+            missing = [n for n in names if n not in seg.class_embeddings]
+            unknown = sorted(set(seg.class_embeddings) - set(names))
+            dims = {len(v) for v in seg.class_embeddings.values()}
+            if missing or unknown or len(dims) != 1:
+                raise SurveyError(
+                    "segmentation.class_embeddings: expected one embedding of one length for each of "
+                    f"the map's classes ({', '.join(names)}); missing {missing or 'none'}, "
+                    f"unknown {unknown or 'none'}"
+                )
+            self.class_embeddings = np.asarray([seg.class_embeddings[n] for n in names], dtype=np.float64)
+        self.segmenter: Segmenter | None = None
+        if seg.source == "onnx":
+            assert seg.model is not None
+            try:
+                self.segmenter = onnx_segmenter(
+                    seg.model,
+                    names,
+                    mean=seg.mean,
+                    std=seg.std,
+                    output=seg.output,
+                    model_classes=seg.model_classes,
+                    class_map=seg.class_map,
+                    embedding_dim=None if self.class_embeddings is None else self.class_embeddings.shape[1],
+                    threads=seg.threads,
+                )
+            except MappingError as e:
+                raise SurveyError(f"segmentation: {e}") from None
+        ns = robot if cam.namespace is None else cam.namespace
+        self.topics = {
+            "color": topic_name(ns, cam.color),
+            "depth": topic_name(ns, cam.depth),
+            "info": topic_name(ns, cam.info),
+        }
+        if cam.pose_source == "topic":
+            self.topics["pose"] = topic_name(ns, cam.pose)
+        semantic = None if self.segmenter is not None else ("embeddings" if self.embeddings else "probs")
+        if semantic is not None:
+            self.topics[semantic] = topic_name(ns, seg.topic)
+        self.vmap = VoxelMap(
+            truth.resolution,
+            n_classes=None if self.embeddings else len(names),
+            embedding_dim=None if self.class_embeddings is None else int(self.class_embeddings.shape[1]),
+            occupancy=OccupancyParams(max_range=cam.max_range_m),
+            semantics=SemanticParams(alpha=SurveyParams().alpha),
+        )
+        pairer = FramePairer(
+            ("depth",) if semantic is None else ("depth", semantic),
+            max_dt_s=cam.max_dt_s,
+            pose_gap_s=cam.pose_gap_s,
+        )
+        where = f"{self.topics['color']} on {', '.join([*cam.connect, *cam.listen])}"
+        self.where = where
+        self.mapper = LiveMapper(
+            self.vmap,
+            pairer,
+            lambda parts: frame_of(
+                parts, self.topics, segmenter=self.segmenter, embeddings=self.embeddings, source=where
+            ),
+            queue_frames=cam.queue_frames,
+            block_s=cam.block_s,
+        )
+        types = message_types(compressed=cam.compressed)
+        self.subscription = CameraSubscription(
+            self.topics, types, self._on_message, connect=cam.connect, listen=cam.listen
+        )
+        self._clock = _Clock()
+        self._poses: ThreadPoolExecutor | None = None
+        self._closed = False
+        self._lock = threading.Lock()
+
+    # -- receiving --------------------------------------------------------------------------
+
+    def _on_message(self, role: str, msg: Any) -> None:
+        """A decoded message, on a Zenoh thread (it may block: back-pressure)."""
+        if role == "pose":
+            self.mapper.offer_pose(stamp_ns(msg), pose_of(msg))
+        else:
+            self.mapper.offer(role, stamp_ns(msg), msg)
+
+    def on_telemetry(self, t: Telemetry) -> None:
+        """The surveyor's report, on the event loop: the camera's pose when it comes from telemetry."""
+        if self.settings.pose_source != "telemetry" or self._poses is None:
+            return
+        dx, dy, dz = self.settings.mount.offset_m
+        pose = Pose((t.x + dx, t.y + dy, self.altitude + dz), self.settings.mount.quaternion)
+        # Wall clock, as the camera's stamps; offered on a thread of its own (it may block).
+        self._poses.submit(self.mapper.offer_pose, time.time_ns(), pose)
+
+    async def start(self, home: tuple[float, float]) -> None:
+        """Subscribe to the camera's topics; :class:`SurveyError` when the session cannot open."""
+        if self.settings.pose_source == "telemetry":
+            self._poses = ThreadPoolExecutor(max_workers=1, thread_name_prefix="survey-pose")
+        try:
+            await asyncio.to_thread(self.subscription.open)
+        except CameraStreamError as e:
+            raise SurveyError(f"survey: the camera ({self.where}): {e}") from None
+        self._clock.started = time.monotonic()
+
+    def lost(self) -> str | None:
+        """Why the camera counts as lost now, or None."""
+        started = self._clock.started
+        if started is None or self._clock.flown is not None:
+            return None
+        now = time.monotonic()
+        s = self.mapper.stats()
+        if s.received == 0:
+            if now - started > self.settings.first_frame_s:
+                return (
+                    f"the camera sent no frame within {self.settings.first_frame_s:g} s of the survey's "
+                    f"start ({self.where}){self._why_not(s)}"
+                )
+            return None
+        if s.last_s is not None and now - s.last_s > self.settings.silence_s:
+            return (
+                f"the camera stopped: no frame for {self.settings.silence_s:g} s after "
+                f"{s.received} frames ({self.where}){self._why_not(s)}"
+            )
+        if s.fused == 0 and s.failed >= 10:
+            return f"the camera's frames cannot be used ({self.where}): {s.error}"
+        return None
+
+    def _why_not(self, s: LiveStats) -> str:
+        err = self.subscription.error or s.error
+        return f"; {err}" if err else ""
+
+    async def run(self) -> None:
+        """Fuse frames on a worker thread until :meth:`close`."""
+        try:
+            await asyncio.to_thread(self.mapper.run)
+        except asyncio.CancelledError:
+            self.mapper.stop()  # the thread ends after its frame
+            raise
+
+    async def drain(self) -> None:
+        """The flight is over: take the frames still on their way for ``settle_s``, and until
+        the queue is empty (at most four times as long)."""
+        self._clock.flown = time.monotonic()
+        settle = self.settings.settle_s
+        await asyncio.sleep(settle)
+        deadline = time.monotonic() + 3 * settle
+        while time.monotonic() < deadline:
+            quiet = self.mapper.quiet_s
+            if self.mapper.stats().queued == 0 and (quiet is None or quiet >= 0.2):
+                break
+            await asyncio.sleep(0.05)
+
+    async def close(self, *, abandon: bool = False) -> None:
+        """Unsubscribe, then let the worker fuse what it has (or, ``abandon``, stop it)."""
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        if abandon:
+            self.mapper.stop()
+        await asyncio.to_thread(self.subscription.close)
+        if self._poses is not None:
+            self._poses.shutdown(wait=True, cancel_futures=True)
+        await asyncio.to_thread(self.mapper.finish)
+
+    def result(self) -> tuple[SemanticGrid, SurveyOutcome]:
+        """The map over the mission map's extent (after :meth:`run` has ended) and the outcome."""
+        cam = self.settings
+        extent = GridExtent.of(self.truth)
+        s = self.mapper.stats()
+        if s.fused == 0:
+            grid = self.truth  # never used: nothing was mapped
+            accuracy = None
+        else:
+            grid = collapse(
+                self.vmap,
+                self.truth.classes,
+                extent,
+                params=CollapseParams(height_threshold=cam.height_threshold_m, ground_z=cam.ground_z_m),
+                class_embeddings=self.class_embeddings,
+                depot=self.truth.depot,
+                source=f"survey:{self.where}",
+            )
+            accuracy = (
+                evaluate(self.truth, grid, observed=observed_columns(self.vmap, extent))
+                if cam.score
+                else None
+            )
+        error = self.subscription.error or s.error
+        outcome = SurveyOutcome(
+            source=self.source,
+            received=s.received,
+            fused=s.fused,
+            dropped=s.dropped,
+            unpaired=s.unpaired,
+            rays=s.rays,
+            voxel_blocks=self.vmap.n_blocks,
+            fused_per_s=s.fused_per_s,
+            accuracy=accuracy,
+            error=error,
+        )
+        return grid, outcome
+
+
+def survey_camera(truth: SemanticGrid, spec: MissionSpec, robot: str) -> SurveyCamera:
+    """The mission's survey camera (``simulated`` or ``camera``) for the surveyor ``robot``."""
+    if spec.survey == "camera":
+        return CameraSurvey(truth, spec, robot)
+    return SimulatedSurvey(truth, spec)
