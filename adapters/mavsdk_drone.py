@@ -453,7 +453,7 @@ class MavsdkDrone:
                 self._lon,
                 altitude,
             )
-        speed = cfg.speed or route.speed
+        speed = route.speed or cfg.speed  # a route's own speed (the survey's) comes first
         if speed:
             add(_CMD_DO_CHANGE_SPEED, _FRAME_MISSION, (_SPEED_TYPE_GROUND, speed, -1.0, 0.0), nan, nan, 0.0)
         hover = route.hover_s or cfg.hover_s

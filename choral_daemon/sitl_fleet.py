@@ -3,7 +3,9 @@
 Drones can fly as PX4-style fake autopilots over MAVLink (all on one UDP port, one sysid
 each, reached through one MAVSDK instance), ground robots as Nav2-style fakes over Zenoh
 (each listening on its own TCP port; the daemon's one Zenoh session connects to all).
-Robots of the other kinds stay in-process simulations.
+Robots of the other kinds stay in-process simulations. With a :class:`SitlCamera`, the first
+fake drone carries a fake RGB-D camera (``choral sim camera``, its own process): the drone's
+MAVLink passes through it, and it publishes its frames over Zenoh on the camera's endpoint.
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from __future__ import annotations
 import contextlib
 import socket
 from collections.abc import AsyncIterator, Mapping, Sequence
-from dataclasses import replace
+from dataclasses import dataclass, replace
 
 from adapters.sim import Fault
 from adapters.sitl import SitlProcess, free_port
@@ -24,6 +26,22 @@ GROUND_LINKS = ("sim", "zenoh")
 #: The planning frame's geodetic origin for the demo (PX4 SITL's default home).
 DEMO_ORIGIN = (47.397742, 8.545594, 488.0)
 DEMO_ALTITUDE_M = 3.0
+
+
+@dataclass(frozen=True, slots=True)
+class SitlCamera:
+    """The fake camera on the first fake drone: it listens on ``endpoint`` (Zenoh), sees the map
+    or scenario ``world``, takes ``rate`` frames a mission second, sends its colour images as
+    ``color`` (raw, jpeg, png) and breaks as ``faults`` say (``stop:SECONDS[:DURATION]``...)."""
+
+    endpoint: str
+    world: str
+    rate: float = 2.0
+    color: str = "raw"
+    faults: tuple[str, ...] = ()
+    noise: float = 0.1
+    seed: int = 0
+    shuffle: int | None = None
 
 
 def _fault_args(faults: Sequence[Fault]) -> list[str]:
@@ -43,10 +61,13 @@ async def sitl_fleet(
     time_scale: float,
     drones: str = "sim",
     ground: str = "sim",
+    camera: SitlCamera | None = None,
 ) -> AsyncIterator[tuple[RobotConfig, ...]]:
     """Start the fake processes the choice of links needs; yield the robots' configs; stop them."""
     if drones not in DRONE_LINKS:
         raise ValueError(f"drones must be one of {DRONE_LINKS}, got {drones!r}")
+    if camera is not None and drones != "mavlink":
+        raise ValueError("the fake camera rides on a fake drone: it needs drones = 'mavlink'")
     if ground not in GROUND_LINKS:
         raise ValueError(f"ground must be one of {GROUND_LINKS}, got {ground!r}")
     from adapters.geo import GeoOrigin, to_geodetic
@@ -72,8 +93,12 @@ async def sitl_fleet(
 
             sysid += 1
             home = to_geodetic(origin, *start)
+            to = udp_port
+            if camera is not None and sysid == 1:  # its MAVLink goes through the camera
+                to = free_port()
+                processes.append(_camera_process(camera, spec.name, to, udp_port, time_scale))
             args = [
-                "--mavlink", f"udpout:127.0.0.1:{udp_port}",
+                "--mavlink", f"udpout:127.0.0.1:{to}",
                 "--sysid", str(sysid),
                 "--home", f"{home.lat:.9f},{home.lon:.9f},{home.alt:.3f}",
                 "--speed", f"{spec.speed:g}",
@@ -111,3 +136,27 @@ async def sitl_fleet(
     finally:
         for p in processes:
             await p.stop()
+
+
+def _camera_process(
+    camera: SitlCamera, name: str, air_port: int, ground_port: int, time_scale: float
+) -> SitlProcess:
+    args = [
+        "sim", "camera",
+        "--zenoh", camera.endpoint,
+        "--namespace", name,
+        "--autopilot", f"udpin:127.0.0.1:{air_port}",
+        "--ground-station", f"udpout:127.0.0.1:{ground_port}",
+        "--origin", ",".join(f"{v:.9f}" for v in DEMO_ORIGIN),
+        "--map", camera.world,
+        "--rate", f"{camera.rate:g}",
+        "--time-scale", f"{time_scale:g}",
+        "--color", camera.color,
+        "--noise", f"{camera.noise:g}",
+        "--seed", str(camera.seed),
+    ]  # fmt: skip
+    for fault in camera.faults:
+        args += ["--fault", fault]
+    if camera.shuffle is not None:
+        args += ["--shuffle", str(camera.shuffle)]
+    return SitlProcess("choral_daemon.cli", args)

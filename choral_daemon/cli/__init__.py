@@ -98,15 +98,15 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
         default=[],
         metavar="KIND:ROBOT:SECONDS",
         help="inject a fault (link_loss, failed_leg, flat_battery, stuck, no_path) into a robot at a "
-        "mission time; an optional :DURATION ends it",
+        "mission time; an optional :DURATION ends it; camera_stop and camera_no_depth break the drone's "
+        "camera, SECONDS after its first frame",
     )
     p.add_argument("--time-limit", type=_positive, default=2.0, help="solver time limit of the first plan, s")
     p.add_argument(
         "--drones",
         choices=["sim", "mavlink"],
-        default="sim",
-        help="sim: in-process drones (default); mavlink: fake PX4 autopilot processes over MAVLink "
-        "on loopback UDP, flown through MAVSDK",
+        help="sim: in-process drones; mavlink: fake PX4 autopilot processes over MAVLink on loopback "
+        "UDP, flown through MAVSDK (default: mavlink with --survey camera, sim otherwise)",
     )
     p.add_argument(
         "--ground",
@@ -117,10 +117,18 @@ def _add_demo(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument(
         "--survey",
-        choices=["simulated", "none"],
-        default="simulated",
-        help="simulated: the drone first surveys the scenario with a simulated RGB-D camera and the "
-        "mission plans on the map it makes (default); none: plan on the scenario's own map",
+        choices=["camera", "simulated", "none"],
+        default="camera",
+        help="camera: the drone first surveys the scenario with a fake RGB-D camera process riding on it, "
+        "whose ROS 2 topics the daemon fuses over Zenoh, and the mission plans on the map it makes "
+        "(default); simulated: the same with the daemon's own in-process simulated camera; none: plan "
+        "on the scenario's own map",
+    )
+    p.add_argument(
+        "--on-camera-loss",
+        choices=["fail", "plan"],
+        default="fail",
+        help="when the camera stops or never starts: fail the mission (default) or plan on what was mapped",
     )
     p.add_argument("--out", type=Path, default=Path("out"), help="output directory (default: out)")
     p.add_argument("--record", action="store_true", help="record the mission to DIR/mission.mcap")
@@ -162,6 +170,7 @@ def _run_demo(args: argparse.Namespace) -> int:
                 drones=args.drones,
                 ground=args.ground,
                 survey=args.survey,
+                on_camera_loss=args.on_camera_loss,
                 record=args.record,
                 view=args.view,
             )

@@ -7,6 +7,7 @@ import contextlib
 import itertools
 import json
 import math
+import socket
 import sys
 import tempfile
 import time
@@ -27,16 +28,23 @@ from ..config import ConfigError, DaemonConfig, parse_fault
 from ..daemon import Daemon
 from ..journal import EventRecord
 from ..mission import MissionPhase, MissionRunner, MissionSpec, ReplanPolicy
-from ..sitl_fleet import DEMO_ORIGIN, sitl_fleet
+from ..mission.spec import CameraSettings
+from ..sitl_fleet import DEMO_ORIGIN, SitlCamera, sitl_fleet
 from ..view.channels import STATUS_COLOURS, lighter
 from .daemon import configure_logging
 
 #: m/s: the demo's survey flight is faster than its inspection flights.
 DEMO_SURVEY_SPEED = 4.0
+#: Camera faults ``--inject`` takes (``camera_stop:uav1:60``): the drone's camera stops.
+CAMERA_FAULTS = {"camera_stop": "stop", "camera_no_depth": "no_depth"}
+#: The demo camera's frames per metre of the coverage pattern's frame spacing (above 1: overlap).
+CAMERA_OVERSAMPLING = 1.25
+SURVEYS = ("camera", "simulated", "none")
 
 
 def parse_injection(text: str, robots: Sequence[str]) -> tuple[str, str]:
-    """``KIND:ROBOT:SECONDS[:DURATION]`` -> (robot, fault text for :func:`parse_fault`)."""
+    """``KIND:ROBOT:SECONDS[:DURATION]`` -> (robot, fault text for :func:`parse_fault`); camera
+    faults (``camera_stop``) come back as ``camera:stop:SECONDS``."""
     parts = text.split(":")
     if len(parts) not in (3, 4):
         raise ConfigError(
@@ -45,9 +53,45 @@ def parse_injection(text: str, robots: Sequence[str]) -> tuple[str, str]:
     kind, robot, *rest = parts
     if robot not in robots:
         raise ConfigError(f"--inject {text!r}: unknown robot {robot!r}; robots: {', '.join(robots)}")
+    if kind in CAMERA_FAULTS:
+        try:
+            seconds = [float(v) for v in rest]
+        except ValueError:
+            seconds = [-1.0]
+        if not all(math.isfinite(v) and v >= 0 for v in seconds):
+            raise ConfigError(f"--inject {text!r}: SECONDS[:DURATION] must be numbers >= 0")
+        return robot, ":".join(["camera", CAMERA_FAULTS[kind], *rest])
     fault = ":".join([kind, *rest])
     parse_fault(fault)
     return robot, fault
+
+
+def demo_camera(
+    scenario_name: str, endpoint: str, faults: Sequence[str]
+) -> tuple[SitlCamera, CameraSettings]:
+    """The demo's fake camera and the mission's settings that reach it: the simulated survey's
+    camera (96 x 72 px, 60 degrees) at its rate for the survey speed, its colour as JPEG."""
+    from planners.mapping.simulate import SurveyParams, SurveySession
+
+    sc = scenario(scenario_name)
+    params = SurveyParams()
+    session = SurveySession.over(sc.grid, params, np.random.default_rng(0))
+    rate = CAMERA_OVERSAMPLING * DEMO_SURVEY_SPEED / session.plan.frame_spacing
+    cam = params.camera()
+    sim = SitlCamera(
+        endpoint=endpoint, world=scenario_name, rate=round(rate, 2), color="jpeg", faults=tuple(faults)
+    )
+    settings = CameraSettings(
+        connect=(endpoint,),
+        compressed=True,
+        width=cam.width,
+        height=cam.height,
+        hfov_deg=params.hfov_deg,
+        height_threshold_m=params.height_threshold * sc.grid.resolution,
+        silence_s=3.0,
+        score=True,
+    )
+    return sim, settings
 
 
 #: Events about one robot that the progress lines show.
@@ -76,10 +120,22 @@ class Progress:
             )
         elif e.type == "survey":
             iou = ", ".join(f"{k} {v:.3f}" for k, v in d["iou"].items())
+            via = ""
+            if d.get("source") == "zenoh":
+                via = (
+                    f" from the camera over Zenoh ({d['frames_received']} received, {d['frames_dropped']} "
+                    f"dropped, {d['frames_unpaired']} unpaired; {d['fused_per_s']:.0f} fused/s)"
+                )
+            short = f" (cut short: {d['reason']})" if d.get("reason") else ""
             line = (
-                f"survey: {d['frames']} frames fused; IoU {iou}; targets {d['surveyed_targets']} found, "
-                f"{d['recovered']}/{d['true_targets']} true ones recovered, {d['spurious']} spurious"
+                f"survey: {d['frames']} frames fused{via}; IoU {iou}; targets {d['surveyed_targets']} found, "
+                f"{d['recovered']}/{d['true_targets']} true ones recovered, {d['spurious']} spurious{short}"
             )
+        elif e.type == "camera_lost":
+            then = "plans on what was mapped" if d.get("plan") else "fails"
+            line = f"camera lost: {d['robot']}: {d['reason']}; the mission {then}"
+        elif e.type == "failed":
+            line = f"mission failed: {d['reason']}"
         elif e.type == "plan":
             n = {r: len(route["targets"]) for r, route in d["routes"].items()}
             line = f"plan #{d['seq']} ({','.join(d['triggers'])}): {n}, solve {d['solve_ms']:.0f} ms"
@@ -212,25 +268,61 @@ async def run_demo(
     injections: Sequence[str],
     out: Path,
     time_limit_s: float,
-    drones: str = "sim",
+    drones: str | None = None,
     ground: str = "sim",
-    survey: str = "simulated",
+    survey: str = "camera",
+    on_camera_loss: str = "fail",
     record: bool = False,
     view: tuple[str, int] | None = None,
     stream: TextIO | None = None,
 ) -> dict[str, Any]:
     """Run the demo mission; with ``record``, record it to ``out/mission.mcap``; with ``view``,
-    serve the live Foxglove view on that (host, port) while it runs."""
+    serve the live Foxglove view on that (host, port) while it runs. ``survey = "camera"`` (the
+    default) surveys through the fake camera riding on a fake drone over MAVLink (``drones``
+    defaults to ``mavlink`` with it, ``sim`` otherwise)."""
     stream = stream or sys.stdout
+    if survey not in SURVEYS:
+        raise ConfigError(f"--survey {survey!r}: expected one of {', '.join(SURVEYS)}")
+    if drones is None:
+        drones = "mavlink" if survey == "camera" else "sim"
+    if survey == "camera" and drones != "mavlink":
+        raise ConfigError(
+            "--survey camera: the fake camera rides on a fake drone over MAVLink; use --drones mavlink "
+            "(the default with it) or --survey simulated"
+        )
     sc = scenario(scenario_name)
     names = [r.name for r in sc.team.robots]
     faults: dict[str, list[Fault]] = {n: [] for n in names}
+    camera_faults: list[str] = []
     for text in injections:
         robot, fault = parse_injection(text, names)
+        if fault.startswith("camera:"):
+            camera_faults.append(fault.removeprefix("camera:"))
+            continue
         faults[robot].append(parse_fault(fault))
+    surveyor = next((r.name for r in sc.team.robots if r.platform.value == "aerial"), None)
+    bad = [t for t in injections if t.split(":")[0] in CAMERA_FAULTS and t.split(":")[1] != surveyor]
+    if bad or (camera_faults and survey != "camera"):
+        raise ConfigError(
+            f"--inject {(bad or injections)[0]!r}: camera faults go to the surveyor's camera "
+            f"({surveyor}) with --survey camera"
+        )
     depot = sc.grid.depot or (0.0, 0.0)
+    camera: SitlCamera | None = None
+    camera_settings = CameraSettings()
+    if survey == "camera":
+        from adapters.sitl import free_port
+
+        endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+        camera, camera_settings = demo_camera(scenario_name, endpoint, camera_faults)
     fleet = sitl_fleet(
-        sc.team.robots, faults, default_start=depot, time_scale=time_scale, drones=drones, ground=ground
+        sc.team.robots,
+        faults,
+        default_start=depot,
+        time_scale=time_scale,
+        drones=drones,
+        ground=ground,
+        camera=camera,
     )
     with tempfile.TemporaryDirectory(prefix="choral-demo-") as state:
         async with fleet as robot_configs:
@@ -256,6 +348,8 @@ async def run_demo(
                     time_limit_s=time_limit_s,
                     survey=survey,
                     survey_speed=DEMO_SURVEY_SPEED,
+                    on_camera_loss=on_camera_loss,
+                    camera=camera_settings,
                 )
                 t0 = time.monotonic()
                 await daemon.submit(spec)

@@ -71,7 +71,8 @@ class CameraSettings:
 
     ``connect``/``listen`` are the Zenoh endpoints (the bridge on the drone usually listens);
     topics are relative to ``namespace`` (default: the surveyor's name) unless absolute; the
-    colour topic is a sensor_msgs/CompressedImage with ``compressed``. The pose comes from the
+    colour topic (default ``camera/color/image_raw``, image_transport's ``.../compressed`` with
+    ``compressed``) is a sensor_msgs/CompressedImage with ``compressed``. The pose comes from the
     ``pose`` topic or, with ``pose_source = "telemetry"``, from the drone's reports at the survey
     altitude through ``mount``. ``width``, ``height`` and ``hfov_deg`` plan the coverage pattern.
     Frames are paired within ``max_dt_s`` (poses interpolated over ``pose_gap_s``) and queued
@@ -88,7 +89,7 @@ class CameraSettings:
     connect: Annotated[tuple[Endpoint, ...], Field(max_length=16)] = ("tcp/127.0.0.1:7447",)
     listen: Annotated[tuple[Endpoint, ...], Field(max_length=16)] = ()
     namespace: Annotated[str, Field(max_length=256), AfterValidator(_no_nul)] | None = None
-    color: Topic = "camera/color/image_raw"
+    color: Topic | None = None  # default camera/color/image_raw, or .../image_raw/compressed
     compressed: bool = False
     depth: Topic = "camera/aligned_depth_to_color/image_raw"
     info: Topic = "camera/color/camera_info"

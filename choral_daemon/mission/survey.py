@@ -29,7 +29,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from adapters.types import Telemetry
-from adapters.zenoh_camera import CameraStreamError, CameraSubscription, topic_name
+from adapters.zenoh_camera import DEFAULT_TOPICS, CameraStreamError, CameraSubscription, topic_name
 from planners.grid import SemanticGrid
 from planners.mapping import SurveyParams, SurveySession
 from planners.mapping.bag import frame_of, message_types, pose_of, stamp_ns
@@ -276,8 +276,9 @@ class CameraSurvey:
             except MappingError as e:
                 raise SurveyError(f"segmentation: {e}") from None
         ns = robot if cam.namespace is None else cam.namespace
+        color = cam.color or DEFAULT_TOPICS["compressed" if cam.compressed else "color"]
         self.topics = {
-            "color": topic_name(ns, cam.color),
+            "color": topic_name(ns, color),
             "depth": topic_name(ns, cam.depth),
             "info": topic_name(ns, cam.info),
         }

@@ -179,8 +179,9 @@ class SimulatedCamera:
             with np.errstate(divide="ignore", invalid="ignore"):
                 t_b = (boundary - o) / da
             out = np.where(moved, np.maximum(out, t_b), out)
-        # A hair inside the cell, so the return lands in it.
-        return out + 1e-6 * res
+        # A hair inside the cell, so the return lands in it, even after the depth has gone
+        # through a 32-bit float (a depth image's), which is exact to about 1e-7 of the range.
+        return out + 1e-3 * res
 
     def capture(self, x: float, y: float, altitude: float, *, stamp_ns: int = 0) -> Frame:
         """One frame from a nadir camera at ``(x, y, altitude)``, segmented."""
