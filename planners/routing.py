@@ -99,7 +99,7 @@ _COMPLETE_FRAC = 0.3
 _POLISH_FRAC = 0.1
 _STEP_FRAC = 0.06
 _GAP0 = 0.05
-_GAP_MAX = 0.3
+_GAP_MAX = 0.1
 _TOL = 2e-3
 # A closed bracket reopens this close to the incumbent (measured: 0.8% beats 5% in 5 of 8
 # 10 s solves of the (2G,2A) paper problems, two seeds each, and ties in the others); a
@@ -121,8 +121,14 @@ PATIENCE_SHARE = 0.15
 # skipped when it could take more than half the time limit (at 20 ns an element).
 _EXACT_MAX_WORK = 2_000_000
 _EXACT_S_PER_WORK = 2e-8
-# Bisection: whether a failed warm-started step is tried once more from scratch, per engine.
+# Bisection: whether a failed warm-started step is tried once more from scratch, per engine,
+# and the warm attempt's share of the step (it succeeds within milliseconds or not at all,
+# while the attempt from scratch needs its time). Measured with the gallop capped at 10%
+# instead of 30%, over the eight paper cells at 1 s and 10 s, two seeds on four of them: the
+# sum of the gaps to the long reference fell from 17.7 to 7.8 points at 10 s (cells over
+# 2%: 2 of 12 to 1) and from 33.5 to 28.8 at 1 s; warm replans did not change.
 _RETRY_COLD = {"ortools": True, "pyvrp": True}
+_WARM_STEP_SHARE = 0.25
 # Span cost coefficient of the OR-Tools span solve (the paper's recipe).
 _SPAN_COEF = 100
 # Largest scaled arc cost we ever ask for: finer than this buys nothing.
@@ -1250,11 +1256,12 @@ class _Driver:
             # Warm-started from the incumbent (cut back to fit); if that fails, once more from
             # scratch: the two fail on different instances, as measured.
             for init in (best, None) if _RETRY_COLD[self.options.engine] else (best,):
+                share = _WARM_STEP_SHARE if init is not None and _RETRY_COLD[self.options.engine] else 1.0
                 found = self.run(
                     caps=caps,
                     mode="sum",
                     init=init,
-                    time_s=min(step_s, self.remaining() - reserve_s),
+                    time_s=min(share * step_s, self.remaining() - reserve_s),
                     stop_drops=n_solvable - best.served,
                 )
                 ok = found is not None and found.served >= best.served
