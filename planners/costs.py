@@ -145,3 +145,20 @@ def arc_cost(
     """Time plus weighted safety cost: ``d / v + alpha * (1 - exp(-integral))``."""
     d = np.asarray(distance, dtype=np.float64)
     return np.asarray(d / speed + safety_weight * safety_cost(risk_integral), dtype=np.float64)
+
+
+def search_arc_cost(
+    weight: npt.ArrayLike, distance: npt.ArrayLike, *, speed: float, safety_weight: float
+) -> FloatArray:
+    """Arc costs of best paths found on edge weights ``d / v + alpha * risk integral``: the risk
+    integral is what the path's summed ``weight`` holds beyond its travel time (so the search's
+    own sums give it); ``inf`` where ``distance`` is (no path)."""
+    w = np.asarray(weight, dtype=np.float64)
+    d = np.asarray(distance, dtype=np.float64)
+    reached = np.isfinite(d)
+    risk = np.full_like(d, np.inf)
+    if safety_weight > 0:
+        risk[reached] = np.maximum((w[reached] - d[reached] / speed) / safety_weight, 0.0)
+    else:
+        risk[reached] = 0.0
+    return arc_cost(d, risk, speed=speed, safety_weight=safety_weight)

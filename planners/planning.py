@@ -21,10 +21,10 @@ import numpy.typing as npt
 from .costs import (
     Method,
     RouteMetrics,
-    arc_cost,
     edge_risk_integrals,
     route_metrics,
     safety_cost,
+    search_arc_cost,
     terrain_matters,
 )
 from .errors import TeamError
@@ -302,14 +302,7 @@ def build_cost_model(
                 pp = search(weight, terrain_matters(grid, robot), robot.collision is not None)
             with _stopwatch(timings, "costs"):
                 d = pp.accumulate(length)
-                if alpha > 0:
-                    # The search's own sums give the risk integral: weight = d / v + alpha * risk.
-                    reached = np.isfinite(d)
-                    risk = np.full_like(d, np.inf)
-                    risk[reached] = np.maximum((pp.weight[reached] - d[reached] / robot.speed) / alpha, 0.0)
-                else:
-                    risk = np.zeros_like(d)
-                c = arc_cost(d, risk, speed=robot.speed, safety_weight=alpha)
+                c = search_arc_cost(pp.weight, d, speed=robot.speed, safety_weight=alpha)
             by_rep[i] = (pp, d, c)
         for i, robot in enumerate(team.robots):
             pp, d, c = by_rep[first[_path_key(robot)]]

@@ -28,7 +28,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 
 from .blocking import BlockedArea, block_grid
-from .costs import Method, arc_cost, edge_risk_integrals, safety_cost, terrain_matters
+from .costs import Method, edge_risk_integrals, safety_cost, search_arc_cost, terrain_matters
 from .geometry import sample_segments
 from .grid import FloatArray, IntArray, SemanticGrid
 from .planning import CostModel, UnservedTarget, _path_key, clearance_rings
@@ -411,12 +411,7 @@ def _search_from_leaves(
     if method is Method.HOMOGENEOUS:
         c = w
     else:
-        reached = np.isfinite(d)
-        risk = np.full_like(d, np.inf)
-        risk[reached] = (
-            np.maximum((w[reached] - d[reached] / robot.speed) / base.alpha, 0.0) if base.alpha > 0 else 0.0
-        )
-        c = arc_cost(d, risk, speed=robot.speed, safety_weight=base.alpha)
+        c = search_arc_cost(w, d, speed=robot.speed, safety_weight=base.alpha)
     return d, c, _Trees(xy, pred, n)
 
 
@@ -528,13 +523,7 @@ def _build_base(
             )
             pairs = shortest_paths(roadmap, search)
             d = pairs.accumulate(length)
-            reached = np.isfinite(d)
-            risk = np.full_like(d, np.inf)
-            if alpha > 0:
-                risk[reached] = np.maximum((pairs.weight[reached] - d[reached] / robot.speed) / alpha, 0.0)
-            else:
-                risk[reached] = 0.0
-            c = arc_cost(d, risk, speed=robot.speed, safety_weight=alpha)
+            c = search_arc_cost(pairs.weight, d, speed=robot.speed, safety_weight=alpha)
             kinds[key] = _Kind(robot, search, lam[:, col], pairs, d, c, _graph(roadmap, search))
     area = float(np.count_nonzero(grid.distance >= safety_distance))
     reach = None
