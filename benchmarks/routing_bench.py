@@ -181,12 +181,12 @@ def first_plans(probs: dict[str, RoutingProblem], budgets: Sequence[float], seed
 
 def first_table(runs: dict[str, Any]) -> str:
     lines = [
-        "First plans: objective / the default's at the same budget (median over problems, and the worst), "
-        "seconds used (median), load average (median)"
+        "First plans: objective / the default's at the same budget (median over problems, the best and the "
+        "worst; 'better': problems where it beats the default), seconds used (median), load average (median)"
     ]
     head = (
-        f"{'budget':>6} | {'configuration':<28} | {'ratio med':>9} | {'ratio max':>9} | "
-        f"{'used s':>6} | {'load':>5}"
+        f"{'budget':>6} | {'configuration':<28} | {'ratio med':>9} | {'ratio min':>9} | {'ratio max':>9} | "
+        f"{'better':>6} | {'used s':>6} | {'load':>5}"
     )
     lines += [head, "-" * len(head)]
     for b, per in runs.items():
@@ -194,9 +194,10 @@ def first_table(runs: dict[str, Any]) -> str:
             ratios = [p[cfg.name]["objective"] / p[CONFIGS[0].name]["objective"] for p in per.values()]
             used = [p[cfg.name]["used_s"] for p in per.values()]
             load = [p[cfg.name]["load"] for p in per.values()]
+            better = f"{sum(r < 1.0 for r in ratios)}/{len(ratios)}"
             lines.append(
-                f"{b:>6} | {cfg.name:<28} | {_median(ratios):9.4f} | {max(ratios):9.4f} | "
-                f"{_median(used):6.2f} | {_median(load):5.2f}"
+                f"{b:>6} | {cfg.name:<28} | {_median(ratios):9.4f} | {min(ratios):9.4f} | "
+                f"{max(ratios):9.4f} | {better:>6} | {_median(used):6.2f} | {_median(load):5.2f}"
             )
     return "\n".join(lines)
 

@@ -33,9 +33,10 @@ instead on a cap on every route:
    short span-cost run from it;
 2. an LP relaxation: a proven lower bound (``RoutingSolution.lower_bound``);
 3. steps: min-sum with every robot capped at a target below the best plan so far,
-   warm-started from that plan cut back to fit, and once more from scratch if that fails;
-   each stops at the first plan serving as many visits. The target gallops down after a
-   success and bisects after a failure; a closed bracket is reopened with longer steps;
+   warm-started from that plan cut back to fit, and (first plans only) once more from
+   scratch if that fails; each stops at the first plan serving as many visits. The target
+   gallops down after a success and bisects after a failure; a closed bracket is reopened
+   with longer steps;
 4. a last min-sum run under the final cap for the total cost (the tie-breaker).
 
 Everything runs within ``options.time_limit_s``, and ends earlier when the plan is proven
@@ -110,10 +111,12 @@ _GAP_REOPEN = 4 * _TOL
 _GAP0_WARM = 0.02
 #: Early stop: a warm-started search ends once it has not improved for this share of the
 #: time limit (unless ``RoutingOptions.patience_s`` says otherwise). Measured on warm
-#: replans after events on park, cave and the orchard scenario (1 s limit): 0.1 returns
-#: in a median 0.18 s but 3.8% above a cold 10 s solve, 0.15 in 0.37 s at 1.7%, 0.2 in
-#: 0.50 s at 1.7%, the whole second at 0.0% (benchmarks/routing_bench.py).
-PATIENCE_SHARE = 0.15
+#: replans after robot-lost, target-added, target-removed and area-blocked events on park
+#: and cave (one drone, two ground robots) and the orchard scenario, 1 s limit, PyVRP:
+#: 0.1 returns in a median 0.18 s at 0.9% above a cold 10 s solve of the same situation,
+#: 0.15 in 0.35 s at 0.0% (mean 0.03%); spending the whole second: 0.0%
+#: (benchmarks/routing_bench.py).
+PATIENCE_SHARE = 0.1
 # Problems whose exact programme touches at most this many array elements are solved
 # exactly (see routing_exact.exact_work): up to 11 visits for 2 to 4 robots, 12 for one.
 # Measured on 2 shared cores under load: 11 visits take 9 to 22 ms (2 to 4 robots), 12 up
@@ -1227,6 +1230,10 @@ class _Driver:
         hi = best.max
         failed: float | None = None
         gap = _GAP0 if self.patience == math.inf else _GAP0_WARM
+        # A replan in a hurry (with a patience) has no time for attempts from scratch: its
+        # warm attempts get the whole step (measured on replans after events: median 1.000
+        # of a cold 10 s solve instead of 1.009, sooner at the same patience).
+        retry = _RETRY_COLD[self.options.engine] and self.patience == math.inf
         while True:
             if self.remaining() - reserve_s <= max(0.02, 0.25 * step_s):
                 self.stopped = "time"
@@ -1255,8 +1262,8 @@ class _Driver:
             ok = False
             # Warm-started from the incumbent (cut back to fit); if that fails, once more from
             # scratch: the two fail on different instances, as measured.
-            for init in (best, None) if _RETRY_COLD[self.options.engine] else (best,):
-                share = _WARM_STEP_SHARE if init is not None and _RETRY_COLD[self.options.engine] else 1.0
+            for init in (best, None) if retry else (best,):
+                share = _WARM_STEP_SHARE if init is not None and retry else 1.0
                 found = self.run(
                     caps=caps,
                     mode="sum",
