@@ -88,7 +88,7 @@ def demo_camera(
         height=cam.height,
         hfov_deg=params.hfov_deg,
         height_threshold_m=params.height_threshold * sc.grid.resolution,
-        silence_s=3.0,
+        silence_s=2.0,
         score=True,
     )
     return sim, settings

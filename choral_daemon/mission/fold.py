@@ -309,10 +309,17 @@ def _survey_started(c: _Change, f: ev.SurveyStarted) -> None:
 
 
 def _camera_lost(c: _Change, f: ev.CameraLost) -> None:
-    """The camera is gone: the surveyor stops flying the pattern; the survey is cut short (the
-    mission plans on what was mapped) or failed."""
+    """The camera is gone (while flying, or found to have stopped before the flight's end): the
+    surveyor stops flying the pattern; the survey is cut short (the mission plans on what was
+    mapped) or failed."""
     survey = c.s.survey
-    if c.s.phase is not P.SURVEY or survey is None or survey.status != "flying" or survey.robot != f.robot:
+    if (
+        c.s.phase is not P.SURVEY
+        or c.s.surveyed
+        or survey is None
+        or survey.status not in ("flying", "flown")
+        or survey.robot != f.robot
+    ):
         return
     c.set(survey=replace(survey, status="cut" if f.plan else "failed", reason=f.reason))
     r = c.s.robots.get(f.robot)

@@ -524,6 +524,9 @@ class MissionRunner(Service):
             if not self.ended() and survey is not None and survey.status in ("flown", "cut"):
                 await camera.drain()
                 abandon = False
+                why = camera.lost(final=True) if survey.status == "flown" else None
+                if why is not None:  # it stopped before the end, unnoticed in flight
+                    self.step(ev.CameraLost(self.now(), name, why, self.spec.on_camera_loss == "plan"))
         finally:
             unsubscribe()
             await camera.close(abandon=abandon)
@@ -575,7 +578,10 @@ class MissionRunner(Service):
             why = camera.lost()
             if why is not None:
                 plan = self.spec.on_camera_loss == "plan"
-                self.step(ev.CameraLost(self.now(), name, why, plan))
+                # The surveyor is told to hold: the survey ends once it has answered.
+                holds = self.step(ev.CameraLost(self.now(), name, why, plan))
+                if holds:
+                    await asyncio.wait(holds, timeout=COMMAND_TIMEOUT_S)
                 continue
             changed = self._changed
             with contextlib.suppress(TimeoutError):

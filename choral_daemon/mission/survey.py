@@ -136,7 +136,7 @@ class SurveyCamera(Protocol):
 
     def on_telemetry(self, t: Telemetry) -> None: ...
 
-    def lost(self) -> str | None: ...
+    def lost(self, *, final: bool = False) -> str | None: ...
 
     async def run(self) -> None: ...
 
@@ -169,7 +169,7 @@ class SimulatedSurvey:
     def on_telemetry(self, t: Telemetry) -> None:
         self.fuser.moved_to(t.x, t.y)
 
-    def lost(self) -> str | None:
+    def lost(self, *, final: bool = False) -> str | None:
         return None  # it cannot stop
 
     async def run(self) -> None:
@@ -347,13 +347,21 @@ class CameraSurvey:
             raise SurveyError(f"survey: the camera ({self.where}): {e}") from None
         self._clock.started = time.monotonic()
 
-    def lost(self) -> str | None:
-        """Why the camera counts as lost now, or None."""
+    def lost(self, *, final: bool = False) -> str | None:
+        """Why the camera counts as lost now, or None; ``final``: once the flight is over and
+        the frames on their way are in, whether it stopped before the flight's end."""
         started = self._clock.started
-        if started is None or self._clock.flown is not None:
+        if started is None or (self._clock.flown is not None) != final:
             return None
-        now = time.monotonic()
+        now = time.monotonic() if self._clock.flown is None else self._clock.flown
         s = self.mapper.stats()
+        if final and s.received == 0:
+            return f"the camera sent no frame during the survey flight ({self.where}){self._why_not(s)}"
+        if final and s.last_s is not None and now - s.last_s > self.settings.silence_s:
+            return (
+                f"the camera stopped {now - s.last_s:.0f} s before the survey flight ended, after "
+                f"{s.received} frames ({self.where}){self._why_not(s)}"
+            )
         if s.received == 0:
             if now - started > self.settings.first_frame_s:
                 return (
