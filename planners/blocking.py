@@ -133,6 +133,19 @@ def block_grid(grid: SemanticGrid, areas: Sequence[BlockedArea]) -> SemanticGrid
     """``grid`` with every cell the areas touch turned into an obstacle of class ``blocked``."""
     if not areas:
         return grid
+    from .grid import make_grid
+
+    b = block_grid_labels(grid, areas)
+    return make_grid(
+        b.labels, b.classes, resolution=b.resolution, origin=b.origin, depot=b.depot, source=b.source
+    )
+
+
+def block_grid_labels(grid: SemanticGrid, areas: Sequence[BlockedArea]) -> SemanticGrid:
+    """``grid``'s labels and classes with the areas blocked, its distance field NOT updated (for
+    callers that update it themselves, as :func:`block_grid` does in full)."""
+    if not areas:
+        return grid
     mask = np.zeros(grid.labels.shape, dtype=bool)
     for area in areas:
         mask |= area.cells(grid)
@@ -146,11 +159,8 @@ def block_grid(grid: SemanticGrid, areas: Sequence[BlockedArea]) -> SemanticGrid
         index = len(classes) - 1
     labels = grid.labels.copy()
     labels[mask] = index
-    from .grid import make_grid
-
-    return make_grid(
-        labels, classes, resolution=grid.resolution, origin=grid.origin, depot=grid.depot, source=grid.source
-    )
+    labels.setflags(write=False)
+    return replace(grid, labels=labels, classes=tuple(classes))
 
 
 def blocked_cost_model(

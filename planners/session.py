@@ -24,23 +24,26 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
-from scipy import sparse
+from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
-from .blocking import BlockedArea, block_grid
+from .blocking import BlockedArea, block_grid, block_grid_labels
 from .costs import Method, edge_risk_integrals, safety_cost, search_arc_cost, terrain_matters
 from .geometry import sample_segments
 from .grid import FloatArray, IntArray, SemanticGrid
 from .planning import CostModel, UnservedTarget, _path_key, clearance_rings
 from .roadmap import (
     NODE_CLEARANCE,
+    NODE_CORNER,
     NODE_TERRAIN,
     PairPaths,
     Roadmap,
     RoadmapParams,
     _box_min,
     _check_segments,
+    _components,
     _make_field,
+    _segments_hit_box,
     _to_cells,
     build_roadmap,
     sample_edges,
@@ -90,6 +93,16 @@ class _Base:
     targets: Mapping[int, tuple[Point | None, str]]  # the targets it was built with
 
 
+@dataclass(frozen=True, slots=True)
+class _Key:
+    """What a base depends on: the map, the areas blocked on it, and the robot kinds and
+    planning parameters (``rest``)."""
+
+    digest: str
+    areas: tuple[tuple[int, BlockedArea], ...]
+    rest: tuple[object, ...]
+
+
 def _digest(grid: SemanticGrid) -> str:
     h = hashlib.blake2b(grid.labels.tobytes(), digest_size=16)
     h.update(repr((grid.labels.shape, grid.resolution, grid.origin, grid.classes)).encode())
@@ -131,9 +144,10 @@ class PlanningSession:
     """
 
     def __init__(self, keep: int = KEEP_BASES) -> None:
-        self._bases: OrderedDict[tuple[object, ...], _Base] = OrderedDict()
+        self._bases: OrderedDict[_Key, _Base] = OrderedDict()
         self._keep = keep
-        self.builds = 0  # bases built (the rest of the calls reused one)
+        self.builds = 0  # bases built from scratch
+        self.updates = 0  # bases derived from another by blocking areas on it
 
     def cost_model(
         self,
@@ -160,9 +174,9 @@ class PlanningSession:
         built = 0.0
         for key in groups:
             areas = tuple((i, blocks[i]) for i in key)
-            before = self.builds
+            before = self.builds + self.updates
             base = self._base(grid, digest, areas, targets, team, method, safety_distance)
-            if self.builds > before:
+            if self.builds + self.updates > before:
                 built += base.build_ms
             models[key] = _with_leaves(base, grid, team, targets, method, tuple(starts))
         first = next(iter(models.values()))
@@ -202,17 +216,38 @@ class PlanningSession:
         built with are still there unchanged and few have been added since (they join it as
         leaves); otherwise a new one with every target."""
         kinds = tuple(sorted({_path_key(r) for r in team.robots}, key=repr))
-        key = (digest, areas, kinds, method, safety_distance, team.safety_weight, team.safety_scale)
-        base = self._bases.get(key)
+        key = _Key(digest, areas, (kinds, method, safety_distance, team.safety_weight, team.safety_scale))
         now = {t.id: (t.inspect_xy, t.kind.value) for t in targets}
-        if base is not None:
-            kept = all(now.get(i) == v for i, v in base.targets.items())
-            added = len(now) - len(base.targets)
-            if kept and added <= max(MAX_LEAF_TARGETS, len(base.targets) // 10):
-                self._bases.move_to_end(key)
-                return base
-        base = _build_base(block_grid(grid, [a for _, a in areas]), targets, team, method, safety_distance)
-        self.builds += 1
+
+        def usable(b: _Base) -> bool:
+            kept = all(now.get(i) == v for i, v in b.targets.items())
+            return kept and len(now) - len(b.targets) <= max(MAX_LEAF_TARGETS, len(b.targets) // 10)
+
+        base = self._bases.get(key)
+        if base is not None and usable(base):
+            self._bases.move_to_end(key)
+            return base
+        # A base with some of these areas blocked already: block the others on it, locally.
+        wanted = dict(areas)
+        fewer = [
+            (k, b)
+            for k, b in self._bases.items()
+            if k.digest == digest
+            and k.rest == key.rest
+            and set(dict(k.areas)) < set(wanted)
+            and all(wanted[i] == a for i, a in k.areas)
+            and usable(b)
+        ]
+        if fewer:
+            k, older = max(fewer, key=lambda kb: len(kb[0].areas))
+            added = [a for i, a in areas if i not in dict(k.areas)]
+            base = _with_blocks(older, added, team, method)
+            self.updates += 1
+        else:
+            base = _build_base(
+                block_grid(grid, [a for _, a in areas]), targets, team, method, safety_distance
+            )
+            self.builds += 1
         self._bases[key] = base
         self._bases.move_to_end(key)
         while len(self._bases) > self._keep:
@@ -471,6 +506,214 @@ class _SessionPaths:
             return int(self.pairs.roadmap.terminal_nodes[terminal])
         assert self.trees is not None
         return self.trees.n_nodes + terminal - self.n_base
+
+
+#: Collision rates fall under about 3e-4 per metre this many d_half + 8 / beta metres from an
+#: obstacle: farther, a change of the distance field changes no edge's risk.
+def _risk_reach(team: Team) -> float:
+    return max((r.collision.d_half + 8.0 / r.collision.beta for r in team.robots if r.collision), default=0.0)
+
+
+#: Points around a blocked circle that new paths may bend at (like the corners of obstacles).
+RING_POINTS = 12
+
+
+def _ring(area: BlockedArea, offset: float) -> FloatArray:
+    """Bend points around ``area``, ``offset`` metres out: on a circle around a circle, and at
+    each vertex of a polygon pushed out along its bisector."""
+    if area.centre is not None:
+        a = np.linspace(0.0, 2.0 * np.pi, RING_POINTS, endpoint=False)
+        r = area.radius + offset
+        out: FloatArray = np.stack([area.centre[0] + r * np.cos(a), area.centre[1] + r * np.sin(a)], axis=1)
+        return out
+    poly = np.asarray(area.polygon, dtype=np.float64)
+    centre = poly.mean(axis=0)
+    away = poly - centre
+    norm = np.hypot(away[:, 0], away[:, 1])
+    out = poly + away / np.maximum(norm, 1e-9)[:, None] * offset * math.sqrt(2.0)
+    return out
+
+
+def _blocked_locally(grid: SemanticGrid, areas: Sequence[BlockedArea], window: float) -> SemanticGrid:
+    """``grid`` with ``areas`` blocked, its distance field updated only within ``window`` metres of
+    them (the distance to the new obstacle cells, where it is the smaller): exact wherever the
+    new distance is under ``window``; farther away, where no safety or risk can change, it
+    keeps the old values."""
+    blocked = block_grid_labels(grid, areas)
+    new = blocked.obstacle_mask & ~grid.obstacle_mask
+    ys, xs = np.nonzero(new)
+    if ys.size == 0:
+        return replace(blocked, distance=grid.distance)
+    pad = math.ceil(window / grid.resolution) + 1
+    y0, y1 = max(int(ys.min()) - pad, 0), min(int(ys.max()) + pad + 1, grid.height)
+    x0, x1 = max(int(xs.min()) - pad, 0), min(int(xs.max()) + pad + 1, grid.width)
+    local = ndimage.distance_transform_edt(~new[y0:y1, x0:x1]) * grid.resolution
+    distance = grid.distance.copy()
+    distance[y0:y1, x0:x1] = np.minimum(distance[y0:y1, x0:x1], local)
+    distance.setflags(write=False)
+    return replace(blocked, distance=distance)
+
+
+def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: Method) -> _Base:
+    """``base`` with more areas blocked, changing only what they touch: the edges that cross
+    them are dropped, the edges whose risk the new obstacle changes are weighed again, bend
+    points around each area join the roadmap, and only the targets whose best paths used a
+    changed edge are searched again (the others' paths cost what they did, and no path got
+    cheaper)."""
+    import time
+
+    t0 = time.perf_counter()
+    old = base.grid
+    s = base.safety_distance
+    rm = base.roadmap
+    res = old.resolution
+    reach = _risk_reach(team)
+    grid = _blocked_locally(old, areas, max(s, reach) + 2.0 * res)
+    f = _make_field(grid, s)
+    # Cells whose safety or whose risk can have changed.
+    touched = (grid.distance != old.distance) & ((grid.distance < max(reach, s)) | (old.distance >= s))
+    ys, xs = np.nonzero(touched)
+    edges = rm.edges
+    p, q = rm.node_cells[edges[:, 0]], rm.node_cells[edges[:, 1]]
+    if ys.size:
+        near = _segments_hit_box(
+            p, q, float(xs.min()) - 1, float(xs.max()) + 2, float(ys.min()) - 1, float(ys.max()) + 2
+        )
+    else:
+        near = np.zeros(len(edges), dtype=bool)
+    recheck = np.nonzero(near)[0]
+    valid = np.ones(len(edges), dtype=bool)
+    valid[recheck] = _check_segments(f, p[recheck], q[recheck])
+    # Bend points around the new areas, and their edges to every node they see within reach.
+    margin = 2.0 * res
+    ring = np.concatenate([_ring(a, s + margin) for a in areas]) if areas else np.zeros((0, 2))
+    ring_u = _to_cells(grid, ring)
+    inside = (
+        (ring_u[:, 0] >= 0) & (ring_u[:, 0] < grid.width) & (ring_u[:, 1] >= 0) & (ring_u[:, 1] < grid.height)
+    )
+    ring_u = ring_u[inside]
+    ring_u = ring_u[_box_min(f, ring_u[:, 0], ring_u[:, 1]) >= 0] if len(ring_u) else ring_u
+    n_old = rm.nodes.shape[0]
+    node_cells = np.concatenate([rm.node_cells, ring_u])
+    nodes = np.concatenate([rm.nodes, np.asarray(grid.origin) + ring_u * res])
+    node_kind = np.concatenate([rm.node_kind, np.full(len(ring_u), NODE_CORNER, np.uint8)])
+    clear = _box_min(f, node_cells[:, 0], node_cells[:, 1]) >= 0
+    new_pairs = []
+    for k in range(len(ring_u)):
+        v = n_old + k
+        others = np.nonzero(clear & (np.arange(len(node_cells)) < v))[0]
+        dist = np.hypot(*(node_cells[others] - node_cells[v]).T)
+        others = others[(dist > 0) & (dist <= (base.reach_cells or np.inf))]
+        new_pairs.append(np.stack([others, np.full(len(others), v)], axis=1))
+    cand = np.concatenate(new_pairs) if new_pairs else np.zeros((0, 2), dtype=np.intp)
+    ok = (
+        _check_segments(f, node_cells[cand[:, 0]], node_cells[cand[:, 1]]) if len(cand) else np.zeros(0, bool)
+    )
+    added = cand[ok].astype(np.intp)
+    kept = np.nonzero(valid)[0]
+    edges2 = np.concatenate([edges[kept], added])
+    length2 = np.concatenate(
+        [rm.edge_length[kept], np.hypot(*(node_cells[added[:, 1]] - node_cells[added[:, 0]]).T) * res]
+    )
+    m = len(edges2)
+    rm2 = replace(
+        rm,
+        nodes=nodes,
+        node_cells=node_cells,
+        node_kind=node_kind,
+        edges=edges2,
+        edge_length=length2,
+        component=_components(len(nodes), edges2),
+        grid=grid,
+        candidates=edges2,
+        candidate_kind=np.zeros(m, np.uint8),
+        candidate_length=length2,
+        candidate_valid=np.ones(m, bool),
+        edge_candidate=np.arange(m, dtype=np.intp),
+        candidate_redundant=np.zeros(m, bool),
+    )
+    # Edges to weigh again: those near the change among the kept ones, and the new ones.
+    old_index = np.concatenate([kept, np.full(len(added), -1)])
+    redo = np.nonzero(near[kept])[0].tolist() + list(range(len(kept), m))
+    redo_idx = np.asarray(redo, dtype=np.intp)
+    kinds: dict[tuple[object, ...], _Kind] = {}
+    robots = [k.robot for k in base.kinds.values()]
+    if method is Method.HOMOGENEOUS:
+        lam_redo = np.zeros((len(redo_idx), len(robots)))
+    else:
+        a, b = nodes[edges2[redo_idx, 0]], nodes[edges2[redo_idx, 1]]
+        pts, seg, ds = sample_segments(a, b, res)
+        lam_redo = edge_risk_integrals(grid, robots, pts, seg, ds, len(redo_idx))
+    for col, (key, kind) in enumerate(base.kinds.items()):
+        robot = kind.robot
+        lam = np.zeros(m)
+        lam[: len(kept)] = kind.risk[kept]
+        lam[redo_idx] = lam_redo[:, col]
+        if method is Method.HOMOGENEOUS:
+            weight = length2.copy()
+        else:
+            weight = length2 / robot.speed + base.alpha * lam
+            weight = _search_weight(rm2, weight, terrain_matters(grid, robot), robot.collision is not None)
+        # Edges whose weight changed (or that are gone): the targets whose trees used one search again.
+        old_w = kind.weight
+        changed_old = np.ones(len(edges), dtype=bool)
+        changed_old[kept] = ~np.isclose(weight[: len(kept)], old_w[kept], rtol=0, atol=1e-12) & (
+            np.isfinite(weight[: len(kept)]) | np.isfinite(old_w[kept])
+        )
+        pairs = _patched_pairs(kind.pairs, rm2, weight, changed_old, old_index)
+        d = pairs.accumulate(length2)
+        c = (
+            d.copy()
+            if method is Method.HOMOGENEOUS
+            else search_arc_cost(pairs.weight, d, speed=robot.speed, safety_weight=base.alpha)
+        )
+        kinds[key] = _Kind(robot, weight, lam, pairs, d, c, _graph(rm2, weight))
+    return replace(base, grid=grid, roadmap=rm2, kinds=kinds, build_ms=(time.perf_counter() - t0) * 1000.0)
+
+
+def _patched_pairs(
+    pairs: PairPaths,
+    rm2: Roadmap,
+    weight: FloatArray,
+    changed_old: npt.NDArray[np.bool_],
+    old_index: IntArray,
+) -> PairPaths:
+    """``pairs`` on the updated roadmap: rows whose tree used a changed (old) edge searched again,
+    the others kept as they were (their paths cost what they did and are still best)."""
+    edge, _ = pairs._tree()
+    t, m_old = pairs.predecessors.shape
+    e_old = pairs.roadmap.edges.shape[0]
+    used = edge.reshape(t, m_old)
+    flags = np.append(changed_old, False)  # the "no edge" row E
+    redo_rows = np.nonzero(flags[np.minimum(used, e_old)].any(axis=1))[0]
+    n2 = rm2.nodes.shape[0]
+    pred = np.full((t, n2), -9999, dtype=np.int32)
+    active = pairs.active
+    old_pred = pairs.predecessors
+    has = old_pred >= 0
+    full = np.where(has, active[np.maximum(old_pred, 0)], -9999).astype(np.int32)
+    pred[:, active] = full
+    w = pairs.weight.copy()
+    if redo_rows.size:
+        graph = _graph(rm2, weight)
+        src = rm2.terminal_nodes[redo_rows]
+        dist, pr = csgraph.dijkstra(graph, directed=True, indices=src, return_predecessors=True)
+        pred[redo_rows] = np.asarray(pr, dtype=np.int32).reshape(len(redo_rows), n2)
+        w[redo_rows] = np.asarray(dist, dtype=np.float64).reshape(len(redo_rows), n2)[:, rm2.terminal_nodes]
+        w[:, redo_rows] = w[redo_rows].T  # the same best paths, the other way round
+    np.fill_diagonal(w, 0.0)
+    for arr in (w,):
+        arr.setflags(write=False)
+    ro = weight.copy()
+    ro.setflags(write=False)
+    return PairPaths(
+        weight=w,
+        roadmap=rm2,
+        edge_weight=ro,
+        active=np.arange(n2, dtype=np.intp),
+        source=np.asarray(rm2.terminal_nodes, dtype=np.intp),
+        predecessors=pred,
+    )
 
 
 def _build_base(

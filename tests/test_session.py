@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from choral_daemon.plan_report import plan_document
-from planners.blocking import BlockedArea
+from planners.blocking import BlockedArea, block_grid
 from planners.costs import Method
 from planners.grid import make_grid
 from planners.planning import build_cost_model, solve_plan
@@ -83,7 +83,9 @@ def test_only_what_changed_is_built_again() -> None:
     assert any(added.id in r.targets for r in plan.robots), "the new target is served"
     wall = BlockedArea(centre=(10.0, 10.0), radius=1.0, platform=Platform.GROUND)
     model = session.cost_model(grid, team, one_more, safety_distance=safety, starts=moved, blocks={1: wall})
-    assert session.builds == 2, "the drone reuses its base; the ground robots plan on the blocked map"
+    assert (session.builds, session.updates) == (1, 1), (
+        "the drone keeps its base; the ground robots block on theirs"
+    )
     plan = solve_plan(model, time_limit_s=0.5)
     for r in plan.robots:
         if r.robot.platform is Platform.GROUND and len(r.path) > 1:
@@ -122,3 +124,33 @@ def test_a_start_the_roadmap_does_not_reach_asks_for_a_full_build() -> None:
         session.cost_model(grid, team, targets, safety_distance=0.4, starts=[inside])
     full = build_cost_model(grid, team, targets, safety_distance=0.4, starts=[inside])
     assert np.isinf(full.cost[0, full.start_terminals[0], full.terminal_of_target[0]])
+
+
+def test_an_area_blocked_later_is_applied_to_the_kept_roadmap() -> None:
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    session = PlanningSession()
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    area = BlockedArea(centre=(14.0, 6.0), radius=1.0)
+    model = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks={1: area})
+    assert (session.builds, session.updates) == (1, 1), "blocked on the kept roadmap, not built again"
+    plan = solve_plan(model, time_limit_s=0.5, seed=0)
+    blocked = block_grid(grid, [area])
+    check_plan(plan_document(plan, blocked), blocked)  # clear of the area and its margin
+    fresh = PlanningSession().cost_model(
+        grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks={1: area}
+    )
+    ids = [t.id for t in TARGETS if t.id in fresh.terminal_of_target]
+    a = model.cost[:, [model.terminal_of_target[t] for t in ids]][
+        :, :, [model.terminal_of_target[t] for t in ids]
+    ]
+    b = fresh.cost[:, [fresh.terminal_of_target[t] for t in ids]][
+        :, :, [fresh.terminal_of_target[t] for t in ids]
+    ]
+    assert np.array_equal(np.isfinite(a), np.isfinite(b))
+    ok = np.isfinite(a) & (b > 0)
+    assert (
+        abs(float(np.median(a[ok] / b[ok])) - 1.0) < 0.01 and float(np.percentile(a[ok] / b[ok], 95)) < 1.05
+    )
+    # Unblocked again, the session still has the map without it.
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks={})
+    assert (session.builds, session.updates) == (1, 1)
