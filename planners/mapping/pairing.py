@@ -8,18 +8,19 @@ later one, a depth image whose colour image never comes, a pose stream at its ow
 (:class:`FrameParts`) in stamp order:
 
 - a colour image is paired with the nearest unused message of every other image role within
-  ``max_dt_s``; a role is settled for it once that role has an exact match, or has sent a
-  message at least ``max_dt_s`` newer (in order, nothing nearer can come), or the colour image
-  has waited ``window_s`` of newer colour stamps, or the stream ends (:meth:`FramePairer.flush`);
-- its pose is the pose of the same stamp, or interpolated between the poses on either side of
-  it (linear position, spherical rotation) when they are at most ``pose_gap_s`` apart, or the
-  nearest within ``max_dt_s``; the camera info is the nearest one;
+  ``max_dt_s``; a role is settled for it once that role has a message of the very same stamp,
+  or, once ``patience`` newer colour images have arrived, has sent one at least ``max_dt_s``
+  newer (nothing nearer is still on its way); or when the colour image has waited ``window_s``
+  of newer colour stamps, or the stream ends (:meth:`FramePairer.flush`);
+- its pose is the pose of the same stamp, or (settled as above) interpolated between the poses
+  on either side of it (linear position, spherical rotation) when they are at most
+  ``pose_gap_s`` apart, or the nearest within ``max_dt_s``; the camera info is the nearest one;
 - a colour image that cannot be paired is counted with the reason, and so is every other
   message that no frame used.
 
 Frames come out in stamp order: one that completes before an older one waits for it. A colour
-image older than one already paired (a frame delivered late) is paired at once with what has
-arrived and comes out of order; it is counted as late. Buffers are bounded by ``max_pending``
+image older than one already paired (a frame delivered late) is paired as the others are and
+comes out of order; it is counted as late. Buffers are bounded by ``max_pending``
 messages per role (the oldest goes first). Offline (a bag) the same pairer runs over the
 messages sorted by stamp, so that a survey received live and its recording pair alike.
 """
@@ -164,6 +165,7 @@ class FramePairer:
         pose_gap_s: float = 0.5,
         window_s: float = 1.0,
         max_pending: int = 64,
+        patience: int = 2,
     ) -> None:
         unknown = [r for r in needs if r not in PARTNER_ROLES]
         if unknown:
@@ -178,6 +180,7 @@ class FramePairer:
         self.pose_gap = round(pose_gap_s * 1e9)
         self.window = round(window_s * 1e9)
         self.max_pending = max_pending
+        self.patience = patience
         self.counts = PairingCounts(received={r: 0 for r in ("color", *self.needs, "info", "pose")})
         self._color = _Stream()
         self._partners = {r: _Stream() for r in self.needs}
@@ -249,13 +252,9 @@ class FramePairer:
         out: list[FrameParts] = []
         while len(self._color):
             t = self._color.stamps[0]
-            expired = (
-                final
-                or t <= self._emitted
-                or self._color.newest - t > self.window
-                or len(self._color) > self.max_pending
-            )
-            if not (expired or self._settled(t)):
+            expired = final or self._color.newest - t > self.window or len(self._color) > self.max_pending
+            since = self._color.seq - self._color.items[0][1] - 1  # colour images arrived after it
+            if not (expired or self._settled(t, since >= self.patience)):
                 break
             color = self._color.pop(0)
             parts = self._pair(t, color)
@@ -265,15 +264,15 @@ class FramePairer:
         self._forget()
         return out
 
-    def _settled(self, t: int) -> bool:
+    def _settled(self, t: int, waited: bool) -> bool:
         for stream in self._partners.values():
-            if not (stream.has(t) or stream.newest >= t + self.tol):
+            if not (stream.has(t) or (waited and stream.newest >= t + self.tol)):
                 return False
-        if not len(self._info):
+        if not (self._info.has(t) or (waited and len(self._info))):
             return False
         i = bisect.bisect_left(self._pose_stamps, t)
         exact = i < len(self._pose_stamps) and self._pose_stamps[i] == t
-        return exact or self._newest_pose >= t
+        return exact or (waited and self._newest_pose >= t)
 
     def _pose_at(self, t: int) -> Pose | None:
         stamps = self._pose_stamps

@@ -68,6 +68,10 @@ class CarriedSegmenter:
 MODEL_OUTPUTS = ("probabilities", "logits", "embeddings")
 
 
+#: Channels OpenCV resizes at once (its limit is 128 in OpenCV 5, 512 in OpenCV 4).
+_CV_CHANNELS = 128
+
+
 def _fixed(dim: Any) -> int | None:
     return dim if isinstance(dim, int) and dim > 0 else None
 
@@ -84,12 +88,12 @@ def resize(image: npt.NDArray[Any], width: int, height: int, *, nearest: bool = 
     mode = cv2.INTER_NEAREST if nearest else cv2.INTER_AREA if shrink else cv2.INTER_LINEAR
     src = np.ascontiguousarray(image)
     channels = 1 if src.ndim == 2 else src.shape[2]
-    if channels <= 512:  # OpenCV's limit on channels
+    if channels <= _CV_CHANNELS:
         out = cv2.resize(src, (width, height), interpolation=mode)
         return out.reshape(height, width, channels) if src.ndim == 3 else out
     parts = [
-        cv2.resize(src[:, :, k : k + 512], (width, height), interpolation=mode)
-        for k in range(0, channels, 512)
+        cv2.resize(np.ascontiguousarray(src[:, :, k : k + _CV_CHANNELS]), (width, height), interpolation=mode)
+        for k in range(0, channels, _CV_CHANNELS)
     ]
     return np.concatenate([p.reshape(height, width, -1) for p in parts], axis=2)
 
