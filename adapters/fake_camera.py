@@ -7,7 +7,8 @@ listens; both directions are forwarded untouched), and it reads the drone's posi
 autopilot's GLOBAL_POSITION_INT (component 1; ``--origin`` is the planning frame's geodetic
 origin, the height the one above home). ``--rate`` times a mission second (``--time-scale``
 mission seconds per wall second), while it is in the air and someone listens, it renders a
-nadir frame at the drone's last reported position (a gimballed camera: image top to the north)
+nadir frame where the drone is (its last reported position, flown on at the reported velocity
+since; a gimballed camera: image top to the north)
 and publishes it, every message with the same header stamp (wall clock), on the keys
 zenoh-bridge-ros2dds gives the topics under ``--namespace`` (the names of
 :data:`adapters.zenoh_camera.DEFAULT_TOPICS`):
@@ -60,6 +61,10 @@ from .zenoh_camera import DEFAULT_TOPICS, topic_name
 
 #: The optical frame of a nadir camera, image top to the north, as a quaternion (x, y, z, w).
 NADIR_QUATERNION = (1.0, 0.0, 0.0, 0.0)
+#: Wall seconds: a position report older than this is no position; one is flown on (at its
+#: velocity) for at most AHEAD_S, about two of the autopilot's report periods.
+STALE_S = 0.5
+AHEAD_S = 0.1
 
 
 class Scene(Protocol):
@@ -202,10 +207,30 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 @dataclass(frozen=True, slots=True)
 class Position:
+    """The drone's reported position and velocity (planning frame; metres, mission m/s) and
+    when the report arrived (monotonic wall seconds)."""
+
     x: float
     y: float
     z: float
     seq: int
+    ve: float = 0.0
+    vn: float = 0.0
+    vu: float = 0.0
+    at: float = 0.0
+
+    def ahead(self, wall_s: float, time_scale: float) -> Position:
+        """Where it is ``wall_s`` wall seconds after the report, flying on as it was."""
+        t = max(0.0, wall_s) * time_scale
+        return Position(
+            self.x + self.ve * t,
+            self.y + self.vn * t,
+            self.z + self.vu * t,
+            self.seq,
+            self.ve,
+            self.vn,
+            self.vu,
+        )
 
 
 class MavlinkPassThrough:
@@ -268,7 +293,17 @@ class MavlinkPassThrough:
             if m.get_type() == "GLOBAL_POSITION_INT" and m.get_srcComponent() == 1:
                 x, y, _ = to_planning(self.origin, m.lat * 1e-7, m.lon * 1e-7)
                 self._seq += 1
-                self.position = Position(x, y, m.relative_alt / 1000.0, self._seq)
+                # MAVLink's velocities are north, east and down, in cm/s.
+                self.position = Position(
+                    x,
+                    y,
+                    m.relative_alt / 1000.0,
+                    self._seq,
+                    m.vy / 100,
+                    m.vx / 100,
+                    -m.vz / 100,
+                    time.monotonic(),
+                )
 
 
 # -- the messages -------------------------------------------------------------------------
@@ -463,22 +498,22 @@ class FakeCamera:
         period = 1.0 / (self.args.rate * self.args.time_scale)
         deadline = None if self.args.exit_after is None else time.monotonic() + self.args.exit_after
         print(f"READY camera={self.args.namespace}", flush=True)
-        last_seq = -1
         next_wake = time.monotonic()
         try:
             while not stop.is_set():
                 next_wake = max(next_wake + period, time.monotonic() - period)
                 if stop.wait(max(0.0, next_wake - time.monotonic())):
                     break
-                if deadline is not None and time.monotonic() >= deadline:
+                now = time.monotonic()
+                if deadline is not None and now >= deadline:
                     break
                 position = self.router.position
-                if position is None or position.seq == last_seq:
-                    continue
+                if position is None or now - position.at > STALE_S:
+                    continue  # no position, or none lately: no idea where it looks
                 if not self.pub["color"].matching_status.matching:
                     continue  # nobody listens: render nothing
-                if self.take(position):
-                    last_seq = position.seq
+                # Between two reports, where the drone has flown on to since the last one.
+                self.take(position.ahead(min(now - position.at, AHEAD_S), self.args.time_scale))
         finally:
             stop.set()
             router.join(timeout=2.0)

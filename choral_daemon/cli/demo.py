@@ -38,7 +38,7 @@ DEMO_SURVEY_SPEED = 4.0
 #: Camera faults ``--inject`` takes (``camera_stop:uav1:60``): the drone's camera stops.
 CAMERA_FAULTS = {"camera_stop": "stop", "camera_no_depth": "no_depth"}
 #: The demo camera's frames per metre of the coverage pattern's frame spacing (above 1: overlap).
-CAMERA_OVERSAMPLING = 1.25
+CAMERA_OVERSAMPLING = 1.2
 SURVEYS = ("camera", "simulated", "none")
 
 
@@ -89,6 +89,7 @@ def demo_camera(
         hfov_deg=params.hfov_deg,
         height_threshold_m=params.height_threshold * sc.grid.resolution,
         silence_s=2.0,
+        settle_s=0.3,
         score=True,
     )
     return sim, settings

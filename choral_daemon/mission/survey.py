@@ -391,17 +391,10 @@ class CameraSurvey:
             raise
 
     async def drain(self) -> None:
-        """The flight is over: take the frames still on their way for ``settle_s``, and until
-        the queue is empty (at most four times as long)."""
+        """The flight is over: take the frames still on their way for ``settle_s`` (those
+        queued are fused before the map is made)."""
         self._clock.flown = time.monotonic()
-        settle = self.settings.settle_s
-        await asyncio.sleep(settle)
-        deadline = time.monotonic() + 3 * settle
-        while time.monotonic() < deadline:
-            quiet = self.mapper.quiet_s
-            if self.mapper.stats().queued == 0 and (quiet is None or quiet >= 0.2):
-                break
-            await asyncio.sleep(0.05)
+        await asyncio.sleep(self.settings.settle_s)
 
     async def close(self, *, abandon: bool = False) -> None:
         """Unsubscribe, then let the worker fuse what it has (or, ``abandon``, stop it)."""
