@@ -12,18 +12,31 @@
    targets recovered within 0.5 m and spurious ones, against the issue's targets; and the
    worst-case time of the (G,A) team's heterogeneous plan on the surveyed map against the plan
    on the true map (the paper's parameters, the same solver time limit).
+3. The live path: frames a second fused from a camera's ROS 2 topics over loopback Zenoh (a
+   publisher process sends rendered orchard frames, JPEG CompressedImage colour, 32FC1 depth,
+   CameraInfo, PoseStamped and 32FC4 class probabilities, as fast as the receiver's back-pressure
+   lets it; the receiver decodes, pairs and fuses them as the daemon's camera survey does) at
+   320x240 and 640x480, beside the same frames fused directly (no transport, no decoding): the
+   median of three runs each, and the ratio.
 
     python -m benchmarks.mapping_bench [--frames 40] [--maps orchard,forest,park,cave] [--no-survey]
-                                       [--plan-time-limit 10]
+                                       [--plan-time-limit 10] [--live-frames 30] [--no-live]
 """
 
 from __future__ import annotations
 
 import argparse
+import multiprocessing
+import pickle
+import socket
+import statistics
 import sys
+import tempfile
+import threading
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -167,6 +180,164 @@ def survey_rows(maps: Sequence[str], plan_time_limit_s: float) -> list[str]:
     return lines
 
 
+# -- 3. the live path ----------------------------------------------------------------------------
+
+LIVE_SIZES = (320, 640)
+LIVE_TOPICS = {
+    "color": "cam/color/image_raw/compressed",
+    "depth": "cam/depth",
+    "info": "cam/info",
+    "pose": "cam/pose",
+    "probs": "cam/probs",
+}
+
+
+def live_frames(width: int, n: int) -> list[list[tuple[str, bytes]]]:
+    """``n`` orchard frames of ``width`` x 3/4 ``width`` pixels as each frame's (role, CDR) messages,
+    from the demo survey's altitude (6.65 m: finer pixels, the same footprint)."""
+    from adapters.fake_camera import NADIR_QUATERNION, CameraMessages
+    from planners.mapping.simulate import CameraScene
+
+    base = SurveyParams()
+    params = SurveyParams(image_width=width, gsd=base.gsd * base.image_width / width)
+    scene = CameraScene.of(orchard_grid(), params, np.random.default_rng(0))
+    alt = params.altitude(0.1)
+    m = CameraMessages()
+    out = []
+    for i in range(n):
+        x, y = 4.0 + 28.0 * i / max(n - 1, 1), 6.0 + 12.0 * (i % 3) / 2.0
+        seen = scene.view(x, y, alt)
+        assert seen is not None
+        rgb, depth, probs = seen
+        t = 1_000_000_000 + i * 100_000_000
+        out.append(
+            [
+                ("depth", m.image(t, depth, "32FC1")),
+                ("info", m.info(t, scene.width, scene.height, scene.intrinsics)),
+                ("pose", m.pose(t, (x, y, alt), NADIR_QUATERNION)),
+                ("probs", m.image(t, probs, f"32FC{probs.shape[2]}")),
+                ("color", m.compressed(t, rgb, "jpeg")),
+            ]
+        )
+    return out
+
+
+def _publish(endpoint: str, path: str) -> None:
+    """The camera: once the receiver listens, send every frame as fast as it takes them."""
+    import zenoh
+
+    from adapters.zenoh_ground import ZenohSession
+
+    frames = pickle.loads(Path(path).read_bytes())
+    session = zenoh.open(ZenohSession(listen=(endpoint,)).zenoh_config())
+    pubs = {
+        r: session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK)
+        for r, k in LIVE_TOPICS.items()
+    }
+    deadline = time.monotonic() + 30.0
+    while not all(p.matching_status.matching for p in pubs.values()) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    for frame in frames:
+        for role, payload in frame:
+            pubs[role].put(payload)
+    time.sleep(1.0)
+    for p in pubs.values():
+        p.undeclare()
+    session.close()
+
+
+def live_run(frames: list[list[tuple[str, bytes]]]) -> tuple[float, int]:
+    """Frames a second fused from Zenoh (from the first colour image received to the last frame
+    fused), and frames dropped."""
+    from adapters.sitl import free_port
+    from adapters.zenoh_camera import CameraSubscription
+    from planners.mapping.bag import frame_of, message_types, pairer_for, pose_of, stamp_ns
+    from planners.mapping.live import LiveMapper
+
+    endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
+    topics = {r: "/" + k for r, k in LIVE_TOPICS.items()}
+    vmap = VoxelMap(0.1, n_classes=len(orchard_grid().classes))
+    mapper = LiveMapper(
+        vmap, pairer_for(topics, None), lambda p: frame_of(p, topics), queue_frames=8, block_s=30.0
+    )
+    done = threading.Event()
+    last_fused = [0.0]
+
+    def on_message(role: str, msg: Any) -> None:
+        if role == "pose":
+            mapper.offer_pose(stamp_ns(msg), pose_of(msg))
+        else:
+            mapper.offer(role, stamp_ns(msg), msg)
+
+    def work() -> None:
+        mapper.run()
+        last_fused[0] = time.monotonic()
+        done.set()
+
+    sub = CameraSubscription(topics, message_types(compressed=True), on_message, listen=())
+    sub.connect = (endpoint,)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "frames.pickle"
+        path.write_bytes(pickle.dumps(frames))
+        camera = multiprocessing.get_context("spawn").Process(target=_publish, args=(endpoint, str(path)))
+        camera.start()
+        worker = threading.Thread(target=work, daemon=True)
+        worker.start()
+        sub.open()
+        deadline = time.monotonic() + 120.0
+        while mapper.stats().received < len(frames) and time.monotonic() < deadline:
+            time.sleep(0.01)
+        sub.close()
+        mapper.finish()
+        done.wait(120.0)
+        camera.join(10.0)
+        if camera.is_alive():
+            camera.terminate()
+    s = mapper.stats()
+    first = s.first_s or last_fused[0]
+    return s.fused / max(last_fused[0] - first, 1e-9), s.dropped
+
+
+def direct_run(frames: list[list[tuple[str, bytes]]]) -> float:
+    """Frames a second fused from the same (decoded, paired) frames, no transport."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from planners.mapping.bag import frames_from_messages, message_types
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    types = message_types(compressed=True)
+    msgs: dict[str, list[Any]] = {}
+    for frame in frames:
+        for role, raw in frame:
+            msgs.setdefault(role, []).append(store.deserialize_cdr(raw, types[role]))
+    topics = {r: "/" + k for r, k in LIVE_TOPICS.items()}
+    decoded = list(frames_from_messages(msgs, topics))
+    vmap = VoxelMap(0.1, n_classes=len(orchard_grid().classes))
+    start = time.perf_counter()
+    for f in decoded:
+        vmap.integrate(f)
+    return len(decoded) / (time.perf_counter() - start)
+
+
+def live_rows(n: int, repeats: int = 3) -> list[str]:
+    lines = [
+        f"{'image':>9} {'frames':>6} {'live fused/s':>12} {'direct fused/s':>14} {'ratio':>6} {'dropped':>7}"
+    ]
+    for width in LIVE_SIZES:
+        frames = live_frames(width, n)
+        live, direct, dropped = [], [], 0
+        for _ in range(repeats):
+            rate, lost = live_run(frames)
+            live.append(rate)
+            dropped += lost
+            direct.append(direct_run(frames))
+        lv, dr = statistics.median(live), statistics.median(direct)
+        lines.append(
+            f"{width:>5}x{width * 3 // 4:<3} {n:>6} {lv:>12.2f} {dr:>14.2f} {lv / dr:>6.3f} {dropped:>7}"
+        )
+    return lines
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--frames", type=int, default=40, help="clouds per set for the throughput table")
@@ -175,8 +346,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap.add_argument(
         "--plan-time-limit", type=float, default=10.0, help="solver time limit of each plan, s (default 10)"
     )
+    ap.add_argument("--live-frames", type=int, default=30, help="frames per run of the live table")
+    ap.add_argument("--no-live", action="store_true", help="skip the live table")
+    ap.add_argument("--only-live", action="store_true", help="only the live table")
     args = ap.parse_args(argv)
-    print(f"machine: {machine_line(('numpy', 'pyoctomap'))}")
+    print(f"machine: {machine_line(('numpy', 'pyoctomap', 'eclipse-zenoh', 'opencv-python-headless'))}")
+    if args.only_live:
+        print("\nlive path: frames fused from Zenoh (JPEG colour, depth, info, pose, 4 classes) vs directly")
+        for line in live_rows(args.live_frames):
+            print(line)
+        return 0
     rng = np.random.default_rng(0)
     rows = fusion_rows("survey 0.1 m", survey_clouds(args.frames, rng), 0.1, None)
     rows += fusion_rows("scan 0.1 m, 8 m range", scan_clouds(max(1, args.frames // 4), rng), 0.1, 8.0)
@@ -196,6 +375,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             "map within 5% of the plan's on the true map)"
         )
         for line in survey_rows(maps, args.plan_time_limit):
+            print(line)
+    if not args.no_live:
+        print("\nlive path: frames fused from Zenoh (JPEG colour, depth, info, pose, 4 classes) vs directly")
+        for line in live_rows(args.live_frames):
             print(line)
     return 0
 
