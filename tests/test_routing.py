@@ -604,6 +604,7 @@ def test_a_warm_replan_stops_once_out_of_patience_and_keeps_the_repaired_warm_st
     # The default patience of a warm-started solve is a share of the limit; a cold one has none.
     assert RoutingOptions(time_limit_s=2.0).patience(True) == pytest.approx(2.0 * PATIENCE_SHARE)
     assert RoutingOptions(time_limit_s=2.0).patience(False) == math.inf
+    assert RoutingOptions(time_limit_s=2.0, iterations=5).patience(True) == math.inf
 
 
 @pytest.mark.parametrize("engine", ENGINES)
