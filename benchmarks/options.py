@@ -7,10 +7,21 @@ from collections.abc import Sequence
 
 from .paper_data import MAPS, PARAMETER_SETS, TEAMS
 
-TABLES = ("I", "II", "convergence", "paths")
+#: Every table; ``replan`` (minutes of cold solves on park and cave) only when asked for.
+TABLES = ("I", "II", "convergence", "paths", "replan")
+DEFAULT_TABLES = ("I", "II", "convergence", "paths")
 MAP_NAMES = tuple(MAPS)
 TEAM_KEYS = tuple(TEAMS)
-__all__ = ["MAP_NAMES", "PARAMETER_SETS", "TABLES", "TEAM_KEYS", "map_list", "table_list", "team_list"]
+__all__ = [
+    "DEFAULT_TABLES",
+    "MAP_NAMES",
+    "PARAMETER_SETS",
+    "TABLES",
+    "TEAM_KEYS",
+    "map_list",
+    "table_list",
+    "team_list",
+]
 
 
 def _names(text: str, allowed: Sequence[str], what: str) -> tuple[str, ...]:
@@ -37,7 +48,7 @@ def map_list(text: str) -> tuple[str, ...]:
 
 
 def table_list(text: str) -> tuple[str, ...]:
-    """``--tables``: comma-separated table names (I, II, convergence, paths)."""
+    """``--tables``: comma-separated table names (I, II, convergence, paths, replan)."""
     return _names(text, TABLES, "table")
 
 

@@ -51,6 +51,7 @@ from planners.routing import RoutingOptions, RoutingProblem, solve_routing
 from planners.targets import Target, TargetKind, TargetParams, find_targets
 
 from .machine import machine_info
+from .options import DEFAULT_TABLES as DEFAULT_TABLES
 from .options import MAP_NAMES as MAP_NAMES
 from .options import TABLES as TABLES
 from .options import TEAM_KEYS as TEAM_KEYS
@@ -115,7 +116,7 @@ class BenchOptions:
     maps_dir: Path
     reference_dir: Path
     only: tuple[str, ...] = tuple(MAPS)
-    tables: tuple[str, ...] = TABLES
+    tables: tuple[str, ...] = DEFAULT_TABLES
     teams: tuple[str, ...] = tuple(TEAMS)
     time_limit_s: float = 10.0
     repeat: int = 5
@@ -909,6 +910,24 @@ def run_bench(opts: BenchOptions, emit: Callable[[str], None] = print) -> dict[s
         sections.append(table_convergence_text(runs, curves, opts.time_limit_s))
     if "paths" in opts.tables:
         sections.append(table_paths_text(runs))
+    replans: dict[str, Any] = {}
+    if "replan" in opts.tables:
+        from . import replan
+
+        for pmap, _ in maps:
+            if pmap.name in replan.REPLAN_MAPS:
+                _progress(f"{pmap.name}: replanning after {replan.EVENT_COUNT} events")
+                replans[pmap.name] = replan.run_map(
+                    pmap.name,
+                    opts.maps_dir,
+                    events=replan.EVENT_COUNT,
+                    cold_s=10.0,
+                    replan_s=1.0,
+                    seed=opts.seed,
+                )
+        sections.append(
+            replan.table_text(replans) if replans else "Replanning: runs on park and cave (--only)"
+        )
     checks = [c for r in runs for c in checks_for(r, opts.teams, opts.time_limit_s)]
     checks += solver_summary(runs)
     sections.append(checks_text(checks))
@@ -931,6 +950,8 @@ def run_bench(opts: BenchOptions, emit: Callable[[str], None] = print) -> dict[s
         "maps": {r.pmap.name: map_json(r, curves) for r in runs},
         "checks": [c.as_dict() for c in checks],
     }
+    if replans:
+        doc["replan"] = replans
     if opts.json_path is not None:
         opts.json_path.parent.mkdir(parents=True, exist_ok=True)
         opts.json_path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")

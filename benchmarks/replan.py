@@ -44,6 +44,9 @@ from planners.targets import TargetKind, TargetParams, find_targets
 from planners.team import Platform, Team
 
 EVENTS = ("robot_lost", "target_added", "target_removed", "area_blocked")
+#: The maps and number of events of ``choral bench --tables replan``.
+REPLAN_MAPS = ("park", "cave")
+EVENT_COUNT = 20
 DRIVE_S = (20.0, 60.0)  # mission seconds the robots drive between two events
 
 
@@ -100,11 +103,13 @@ class Situation:
                     break
                 left -= step
                 here = np.asarray(nxt, dtype=float)
-                while (
-                    targets and points[targets[0]] is not None and math.dist(here, points[targets[0]]) < 1e-6
-                ):
+                while targets and _at(here, points[targets[0]]):
                     self.open.discard(targets.pop(0))
             self.positions[name] = (float(here[0]), float(here[1]))
+
+
+def _at(here: Any, point: tuple[float, float] | None) -> bool:
+    return point is not None and math.dist(here, point) < 1e-6
 
 
 def _cost(plan: Plan) -> float:
@@ -171,7 +176,9 @@ def run_map(
     rng = random.Random(seed)
     first = compute_plan(sit.request(safety=pmap.safety_distance, time_limit_s=10.0, warm=False))
     sit.adopt(first)
-    rows = []
+    rows: list[dict[str, Any]] = []
+    lat: list[float] = []
+    gaps: list[float] = []
     for i in range(events):
         sit.drive(rng.uniform(*DRIVE_S))
         kind = EVENTS[i % len(EVENTS)]
@@ -184,15 +191,69 @@ def run_map(
         gap = _cost(plan) / _cost(cold) - 1.0 if _cost(cold) > 0 else 0.0
         rows.append({"event": kind, "what": what, "latency_ms": latency_ms, "objective_gap": gap,
                      "timings_ms": dict(plan.timings_ms)})  # fmt: skip
+        lat.append(latency_ms)
+        gaps.append(gap)
         print(f"  {name} {i + 1:>2}: {what:<48} {latency_ms:7.0f} ms  gap {gap:+.1%}", flush=True)
         sit.adopt(plan)
-    lat = [r["latency_ms"] for r in rows]
-    gaps = [r["objective_gap"] for r in rows]
+    ratios = incremental_ratios(sit, spec, rng)
     return {
         "latency_ms": {"median": statistics.median(lat), "p95": float(np.percentile(lat, 95))},
         "objective_gap": {"median": statistics.median(gaps), "max": max(gaps)},
+        "incremental_ratio": statistics.median(ratios),
+        "incremental_ratios": ratios,
         "events": rows,
     }
+
+
+def incremental_ratios(sit: Situation, spec: MissionSpec, rng: random.Random, places: int = 5) -> list[float]:
+    """For a 1 m radius block at ``places`` random free places: the planning session's local
+    update of its roadmap and paths, over building them afresh on the blocked map."""
+    from planners.session import PlanningSession
+
+    grid = sit.world.grid
+    targets = sit.world.targets
+    starts = [sit.positions[r.name] for r in sit.team.robots]
+    free = np.argwhere(grid.distance >= spec.safety_distance + 1.5)
+    out = []
+    for _ in range(places):
+        iy, ix = free[rng.randrange(len(free))]
+        x, y = (float(v) for v in grid.centres(ix, iy))
+        area = {1: BlockedArea(centre=(x, y), radius=1.0)}
+        kept = PlanningSession()
+        kept.cost_model(grid, sit.team, targets, safety_distance=spec.safety_distance, starts=starts)
+        t0 = time.perf_counter()
+        kept.cost_model(
+            grid, sit.team, targets, safety_distance=spec.safety_distance, starts=starts, blocks=area
+        )
+        local = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        PlanningSession().cost_model(
+            grid, sit.team, targets, safety_distance=spec.safety_distance, starts=starts, blocks=area
+        )
+        fresh = time.perf_counter() - t0
+        out.append(local / fresh)
+    return out
+
+
+def table_text(results: dict[str, dict[str, Any]]) -> str:
+    """The replan table: latency from an event to new routes, the objective against a cold
+    solve, and the roadmap's local update for a block against a fresh build."""
+    lines = [
+        "Replanning: from an event to new routes (the daemon's planning call, 1 s budget), the replan's "
+        "objective against a cold solve of the same situation, and a 1 m block applied to the kept roadmap "
+        "against a fresh build",
+        "| map | events | latency median ms | latency p95 ms | objective gap median | gap max "
+        "| block update / fresh build |",
+        "|-----|-------:|------------------:|---------------:|---------------------:|--------:"
+        "|--------------------------:|",
+    ]
+    for name, r in results.items():
+        lat, gap = r["latency_ms"], r["objective_gap"]
+        lines.append(
+            f"| {name} | {len(r['events'])} | {lat['median']:.0f} | {lat['p95']:.0f} | "
+            f"{gap['median']:+.1%} | {gap['max']:+.1%} | {r['incremental_ratio']:.2f} |"
+        )
+    return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -220,14 +281,8 @@ def main(argv: list[str] | None = None) -> int:
             replan_s=args.replan_s,
             seed=args.seed,
         )
-    print("\n| map | events | latency median ms | latency p95 ms | objective gap median | gap max |")
-    print("|-----|-------:|------------------:|---------------:|---------------------:|--------:|")
-    for name, r in out.items():
-        lat, gap = r["latency_ms"], r["objective_gap"]
-        print(
-            f"| {name} | {len(r['events'])} | {lat['median']:.0f} | {lat['p95']:.0f} | "
-            f"{gap['median']:+.1%} | {gap['max']:+.1%} |"
-        )
+    print()
+    print(table_text(out))
     if args.json:
         args.json.write_text(json.dumps({"replan": out}, indent=1))
     return 0

@@ -54,7 +54,7 @@ class PlanParams:
     safety_distance: float = 0.4
     time_limit_s: float = 5.0
     seed: int = 0
-    engine: Literal["ortools", "pyvrp"] = "ortools"
+    engine: Literal["ortools", "pyvrp"] = "pyvrp"
     eps: float | None = None
     min_samples: int = 1
     standoff: float = 0.0

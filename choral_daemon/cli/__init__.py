@@ -25,7 +25,9 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     p.add_argument("--team", type=Path, help="team file (TOML); default: the scenario's team")
     p.add_argument("--resolution", type=_positive, help="metres per pixel (paper .pgm maps)")
     p.add_argument("--method", choices=["het", "hom"], default="het")
-    p.add_argument("--engine", choices=["ortools", "pyvrp"], default="ortools")
+    p.add_argument(
+        "--engine", choices=["ortools", "pyvrp"], default="pyvrp", help="routing engine (default: pyvrp)"
+    )
     p.add_argument("--time-limit", type=_positive, default=5.0, help="solver time limit, seconds")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--safety-distance", type=_non_negative, help="metres; default 0.4")
@@ -245,9 +247,9 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--tables",
         type=paper.table_list,
-        default=paper.TABLES,
-        metavar="I,II,convergence,paths",
-        help="tables to produce (default: all)",
+        default=paper.DEFAULT_TABLES,
+        metavar="I,II,convergence,paths,replan",
+        help="tables to produce (default: all but replan, minutes of cold solves on park and cave)",
     )
     p.add_argument(
         "--teams",
