@@ -57,7 +57,7 @@ class RobotConfig:
 
 def _listen_address(value: str) -> str:
     if value and parse_listen(value) is None:
-        raise ValueError(f"expected HOST:PORT (port 0 to 65535) or \"\" for no live view, got {shown(value)}")
+        raise ValueError(f'expected HOST:PORT (port 0 to 65535) or "" for no live view, got {shown(value)}')
     return value
 
 

@@ -163,7 +163,8 @@ async def test_a_camera_survey_with_poses_from_telemetry_maps_the_world_and_the_
     tmp_path: Path,
 ) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    daemon = sim_daemon(tmp_path, scale=10.0)
+    # Telemetry poses are stamped on arrival: at 5x a millisecond of delay is 2 cm of flight.
+    daemon = sim_daemon(tmp_path, scale=5.0)
     async with daemon:
         with InProcessCamera(endpoint, daemon):
             spec = camera_spec(world_file(tmp_path), endpoint, pose_source="telemetry")

@@ -49,7 +49,7 @@ def test_example_config_and_mission_load() -> None:
         ),
         (
             'name = "m"\nscenario = "orchard"\nsurvey = "lidar"\n',
-            "survey: expected one of 'none', 'simulated', got 'lidar'",
+            "survey: expected one of 'none', 'simulated', 'camera', got 'lidar'",
         ),
         (
             'name = "m"\nscenario = "orchard"\nsurvey_noise = 1.5\n',

@@ -35,6 +35,8 @@ TELEMETRY_PERIOD_S = 0.5  # the simulated robots' report period, mission seconds
 def demo(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dict[str, Any]]:
     out = tmp_path_factory.mktemp("demo")
     args = ["demo", "--out", str(out), "--time-scale", "30", "--time-limit", "1", "--record"]
+    # The in-process robots and camera: reports at a fixed mission-time period.
+    args += ["--survey", "simulated", "--drones", "sim"]
     assert main([*args, "--inject", "failed_leg:ugv2:10"]) == 0
     return out / "mission.mcap", json.loads((out / "report.json").read_text())
 
