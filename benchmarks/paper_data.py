@@ -91,24 +91,26 @@ METRIC_LABELS = {
 #: Decimals the paper prints each metric with (its figures are compared at that precision).
 METRIC_DECIMALS = {"distance_m": 0, "time_s": 0, "traversability_risk": 2, "collision_risk": 2}
 
+#: The paper's printed Table II in its corrected layout: columns orchard, forest, park, cave,
+#: each under the map it was measured on (the print has the orchard and forest columns swapped).
 _ORDER = ("orchard", "forest", "park", "cave")
 _ROWS: dict[tuple[str, str, str], tuple[float, float, float, float]] = {
-    ("distance_m", "ga", "hom"): (80, 86, 148, 1542),
-    ("distance_m", "ga", "het"): (115, 116, 233, 1989),
-    ("distance_m", "2g2a", "hom"): (45, 43, 75, 696),
-    ("distance_m", "2g2a", "het"): (66, 63, 120, 1195),
-    ("time_s", "ga", "hom"): (160, 172, 295, 3083),
-    ("time_s", "ga", "het"): (115, 163, 237, 2098),
-    ("time_s", "2g2a", "hom"): (90, 86, 149, 1391),
-    ("time_s", "2g2a", "het"): (68, 75, 126, 1195),
-    ("traversability_risk", "ga", "hom"): (0.16, 0.61, 0.91, 1.00),
-    ("traversability_risk", "ga", "het"): (0.07, 0.00, 0.11, 0.04),
-    ("traversability_risk", "2g2a", "hom"): (0.24, 0.40, 0.68, 0.97),
-    ("traversability_risk", "2g2a", "het"): (0.10, 0.00, 0.11, 0.01),
-    ("collision_risk", "ga", "hom"): (0.37, 0.67, 0.45, 0.70),
-    ("collision_risk", "ga", "het"): (0.05, 0.29, 0.12, 0.12),
-    ("collision_risk", "2g2a", "hom"): (0.24, 0.63, 0.22, 0.64),
-    ("collision_risk", "2g2a", "het"): (0.02, 0.12, 0.06, 0.09),
+    ("distance_m", "ga", "hom"): (86, 80, 148, 1542),
+    ("distance_m", "ga", "het"): (116, 115, 233, 1989),
+    ("distance_m", "2g2a", "hom"): (43, 45, 75, 696),
+    ("distance_m", "2g2a", "het"): (63, 66, 120, 1195),
+    ("time_s", "ga", "hom"): (172, 160, 295, 3083),
+    ("time_s", "ga", "het"): (163, 115, 237, 2098),
+    ("time_s", "2g2a", "hom"): (86, 90, 149, 1391),
+    ("time_s", "2g2a", "het"): (75, 68, 126, 1195),
+    ("traversability_risk", "ga", "hom"): (0.61, 0.16, 0.91, 1.00),
+    ("traversability_risk", "ga", "het"): (0.00, 0.07, 0.11, 0.04),
+    ("traversability_risk", "2g2a", "hom"): (0.40, 0.24, 0.68, 0.97),
+    ("traversability_risk", "2g2a", "het"): (0.00, 0.10, 0.11, 0.01),
+    ("collision_risk", "ga", "hom"): (0.67, 0.37, 0.45, 0.70),
+    ("collision_risk", "ga", "het"): (0.29, 0.05, 0.12, 0.12),
+    ("collision_risk", "2g2a", "hom"): (0.63, 0.24, 0.22, 0.64),
+    ("collision_risk", "2g2a", "het"): (0.12, 0.02, 0.06, 0.09),
 }
 
 #: Table II of the paper: map -> team -> method -> metric -> worst case over the team.
