@@ -7,8 +7,9 @@ from collections.abc import Sequence
 
 from .paper_data import MAPS, PARAMETER_SETS, TEAMS
 
-#: Every table; ``replan`` (minutes of cold solves on park and cave) only when asked for.
-TABLES = ("I", "II", "convergence", "paths", "replan")
+#: Every table; ``replan`` (minutes of cold solves on park and cave) and ``pareto`` (a solve per
+#: safety weight on every map) only when asked for.
+TABLES = ("I", "II", "convergence", "paths", "replan", "pareto")
 DEFAULT_TABLES = ("I", "II", "convergence", "paths")
 MAP_NAMES = tuple(MAPS)
 TEAM_KEYS = tuple(TEAMS)
@@ -48,7 +49,7 @@ def map_list(text: str) -> tuple[str, ...]:
 
 
 def table_list(text: str) -> tuple[str, ...]:
-    """``--tables``: comma-separated table names (I, II, convergence, paths, replan)."""
+    """``--tables``: comma-separated table names (I, II, convergence, paths, replan, pareto)."""
     return _names(text, TABLES, "table")
 
 

@@ -50,6 +50,8 @@ from planners.planning import CostModel, build_cost_model, solve_plan
 from planners.routing import RoutingOptions, RoutingProblem, solve_routing
 from planners.targets import Target, TargetKind, TargetParams, find_targets
 
+from . import paper_plans
+from . import pareto as weight_sweep
 from .machine import machine_info
 from .options import DEFAULT_TABLES as DEFAULT_TABLES
 from .options import MAP_NAMES as MAP_NAMES
@@ -247,7 +249,7 @@ class MapRun:
     find_targets_ms: float = 0.0
     timings: dict[str, list[float]] = field(default_factory=dict)
     path_ratio: dict[str, Any] | None = None
-    results: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
+    results: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
     # team -> engine -> budget key -> objective (inf: a visit left out), and the seconds used
     objectives: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
     used_s: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
@@ -256,6 +258,9 @@ class MapRun:
     reference_s: float = 0.0
     lower_bound: dict[str, float] = field(default_factory=dict)
     reused: list[str] = field(default_factory=list)
+    # team -> method -> the paper code's plan on our evaluator (its Table II cell and more)
+    paper_code: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
+    pareto: weight_sweep.ParetoResult | None = None
 
     def best(self, team: str) -> float | None:
         """The reference objective: the best long reference run (none of the judged runs)."""
@@ -332,18 +337,21 @@ class MapBench:
 
     def table_ii(self) -> None:
         for team in self.opts.teams:
-            per: dict[str, dict[str, float]] = {}
+            per: dict[str, dict[str, Any]] = {}
             for method in METHODS:
                 model = self.model(team, method)
                 plan = solve_plan(
                     model, time_limit_s=self.opts.time_limit_s, seed=self.opts.seed, engine=DEFAULT_ENGINE
                 )
                 w = plan.worst
+                cell = paper_plans.our_cell(plan, self.grid)
                 per[method] = {
                     "distance_m": w.distance_m,
                     "time_s": w.time_s,
                     "traversability_risk": w.traversability_risk,
                     "collision_risk": w.collision_risk,
+                    "closest_m": cell.score.closest_m,
+                    "open_edge": cell.open_edge.as_dict(),
                     "objective": plan.objective,
                     "unserved": float(len(plan.unserved)),
                     "solve_ms": float(plan.timings_ms.get("solve", 0.0)),
@@ -354,6 +362,46 @@ class MapBench:
                     f"objective {plan.objective:.2f}"
                 )
             self.out.results[team] = per
+        self.paper_code()
+
+    def paper_code(self) -> None:
+        """The paper code's plans on this map, scored on our evaluator (Table II's middle column)."""
+        folder = self.opts.reference_dir / paper_plans.PAPER_CODE_PLANS
+        if not folder.is_dir():
+            _progress(f"{self.pmap.name}: no paper code column, {folder} is absent")
+            return
+        teams = {t: paper_team(t, self.pmap, self.opts.parameters) for t in self.opts.teams}
+        cells = paper_plans.paper_code_cells(
+            folder, self.pmap.name, self.grid, teams, safety_distance=self.pmap.safety_distance
+        )
+        if not cells:
+            _progress(f"{self.pmap.name}: no paper code column, {folder} has no plan of these teams")
+        self.out.paper_code = {t: {m: c.as_dict() for m, c in per.items()} for t, per in cells.items()}
+
+    def pareto(self) -> None:
+        """Our (G,A) Het plans over the safety weight, against the paper code's Het plan."""
+        team = paper_team("ga", self.pmap, self.opts.parameters)
+        points = weight_sweep.sweep(
+            self.grid,
+            team,
+            self.target_list,
+            safety_distance=self.pmap.safety_distance,
+            time_limit_s=self.opts.time_limit_s,
+            seed=self.opts.seed,
+            progress=lambda msg: _progress(f"{self.pmap.name} pareto: {msg}"),
+        )
+        folder = self.opts.reference_dir / paper_plans.PAPER_CODE_PLANS
+        reference = None
+        if folder.is_dir():
+            cells = paper_plans.paper_code_cells(
+                folder, self.pmap.name, self.grid, {"ga": team}, safety_distance=self.pmap.safety_distance
+            )
+            reference = cells["ga"]["het"].score if "het" in cells.get("ga", {}) else None
+        if reference is None:
+            _progress(f"{self.pmap.name}: pareto without the paper code's point, no het plan in {folder}")
+        self.out.pareto = weight_sweep.ParetoResult(
+            self.pmap.name, tuple(points), self.opts.time_limit_s, reference
+        )
 
     def _solve(
         self, team: str, cfg: EngineConfig, budget: float, *, patience_s: float | None = None
@@ -507,26 +555,74 @@ def _fmt_paper(metric: str, v: float) -> str:
     return f"{v:.{METRIC_DECIMALS[metric]}f}"
 
 
+def _closest_cell(cell: dict[str, Any] | None, safety: float) -> str:
+    if cell is None or "closest_m" not in cell:
+        return "—"
+    v = float(cell["closest_m"])
+    return f"{v:.3f}" + (" !" if v < safety - 1e-9 else "")
+
+
 def table_ii_text(runs: Sequence[MapRun], teams: Sequence[str], time_limit_s: float) -> str:
     present = [r for r in runs if r.results]
+    with_code = any(r.paper_code for r in present)
     head = ["metric", "team", "method"]
     for r in present:
-        head += [f"{r.pmap.name}", "paper"]
+        head += [f"{r.pmap.name}", *(["paper code"] if with_code else []), "paper"]
     rows = []
-    for metric in METRICS:
+    for metric in (*METRICS, "closest_m"):
         for team in teams:
             for method in METHODS:
-                row = [METRIC_LABELS[metric], TEAMS[team][0], method.capitalize()]
+                label = METRIC_LABELS.get(metric, "closest approach m")
+                row = [label, TEAMS[team][0], method.capitalize()]
                 for r in present:
                     ours = r.results.get(team, {}).get(method)
+                    code = r.paper_code.get(team, {}).get(method)
+                    if metric == "closest_m":
+                        safety = r.pmap.safety_distance
+                        row.append(_closest_cell(ours, safety))
+                        row += [_closest_cell(code, safety)] if with_code else []
+                        row.append("—")
+                        continue
                     row.append("—" if ours is None else _fmt_metric(metric, ours[metric]))
+                    if with_code:
+                        row.append("—" if code is None else _fmt_metric(metric, code[metric]))
                     row.append(_fmt_paper(metric, PAPER_TABLE_II[r.pmap.name][team][method][metric]))
                 rows.append(row)
     title = (
-        f"Table II: worst case over the team, ours ({DEFAULT_ENGINE}, {time_limit_s:g} s limit) beside the "
-        "paper's (120 s solve); Hom = distance-only, Het = traversal-aware"
+        f"Table II: worst case over the team, ours ({DEFAULT_ENGINE}, {time_limit_s:g} s limit) beside "
+        + ("the paper code's own plans (60 s solve) scored on our evaluator, and " if with_code else "")
+        + "the paper's printed table (120 s solve, its own evaluator; corrected layout); Hom = "
+        "distance-only, Het = traversal-aware; closest approach: the least distance to an obstacle "
+        "along the paths, '!' where it is under the map's safety distance"
     )
-    return title + "\n" + format_table(head, rows, left=3)
+    notes = _open_edge_notes(present, teams)
+    return title + "\n" + format_table(head, rows, left=3) + ("\n" + "\n".join(notes) if notes else "")
+
+
+def _open_edge_notes(runs: Sequence[MapRun], teams: Sequence[str]) -> list[str]:
+    """Cells whose figures change when the map's edge is not an obstacle (maps without a wall there)."""
+    notes: list[str] = []
+    for r in runs:
+        for team in teams:
+            for method in METHODS:
+                sides = {
+                    "ours": r.results.get(team, {}).get(method),
+                    "paper code": r.paper_code.get(team, {}).get(method),
+                }
+                changed = [
+                    f"{who} {METRIC_LABELS[m].split()[0]} {_fmt_metric(m, c[m])} -> "
+                    f"{_fmt_metric(m, c['open_edge'][m])}"
+                    for who, c in sides.items()
+                    if c is not None and "open_edge" in c
+                    for m in ("traversability_risk", "collision_risk")
+                    if abs(c["open_edge"][m] - c[m]) >= 0.0005
+                ]
+                if changed:
+                    notes.append(
+                        f"  {r.pmap.name} {TEAMS[team][0]} {method.capitalize()}, the map's edge not counted "
+                        f"as an obstacle: {'; '.join(changed)}"
+                    )
+    return notes
 
 
 def _gap_cell(gaps: dict[str, float], used: dict[str, float], key: str) -> str:
@@ -681,6 +777,7 @@ def checks_for(r: MapRun, teams: Sequence[str], time_limit_s: float) -> list[Che
                     f"{_fmt_paper(metric, shown)}) vs {_fmt_paper(metric, paper[metric])}",
                 )
             )
+        out += _paper_code_checks(r, team)
         for metric in ("time_s", "traversability_risk", "collision_risk"):
             het, hom = res["het"][metric], res["hom"][metric]
             out.append(
@@ -709,6 +806,38 @@ def checks_for(r: MapRun, teams: Sequence[str], time_limit_s: float) -> list[Che
                     f"the best of {r.n_runs(team)} runs of {r.reference_s:g} s)",
                 )
             )
+    return out
+
+
+def _paper_code_checks(r: MapRun, team: str) -> list[Check]:
+    """Our Het plan against the paper code's on one evaluator, and the safety distance kept."""
+    label = TEAMS[team][0]
+    res = r.results[team]
+    out: list[Check] = []
+    code = r.paper_code.get(team, {}).get("het")
+    if code is not None:
+        for metric in ("time_s", "traversability_risk", "collision_risk"):
+            ours = res["het"][metric]
+            out.append(
+                Check(
+                    f"Table II {label}: het {METRIC_LABELS[metric]} <= the paper code's het, one evaluator",
+                    r.pmap.name,
+                    ours <= code[metric],
+                    f"{_fmt_metric(metric, ours)} vs {_fmt_metric(metric, code[metric])}",
+                )
+            )
+    for method in METHODS:
+        closest = res[method].get("closest_m")
+        if closest is None:
+            continue
+        out.append(
+            Check(
+                f"Table II {label}: {method} keeps the safety distance",
+                r.pmap.name,
+                closest >= r.pmap.safety_distance - 1e-9,
+                f"closest approach {closest:.3f} m vs {r.pmap.safety_distance:g} m",
+            )
+        )
     return out
 
 
@@ -792,6 +921,8 @@ def map_json(r: MapRun, curves: dict[str, dict[float, float]]) -> dict[str, Any]
         doc["reused_table_ii_solves"] = list(r.reused)
         if r.pmap.name in curves:
             doc["paper_convergence"] = {_budget_key(b): g for b, g in paper_gaps(curves[r.pmap.name]).items()}
+    if r.paper_code:
+        doc["paper_code"] = r.paper_code
     doc["paper"] = {
         "timings_ms": dict(zip(STAGES, PAPER_TABLE_I[r.pmap.name][1:], strict=True)),
         "results": PAPER_TABLE_II[r.pmap.name],
@@ -858,10 +989,17 @@ def _resolve_maps(opts: BenchOptions) -> list[tuple[PaperMap, Path]]:
     return found
 
 
+def pareto_plot_path(plot_path: Path) -> Path:
+    """Where the Pareto plot goes: beside ``--plot``'s, ``NAME-pareto.png``."""
+    return plot_path.with_name(f"{plot_path.stem}-pareto{plot_path.suffix or '.png'}")
+
+
 def estimated_solver_s(opts: BenchOptions, n_maps: int) -> float:
     per_map = 0.0
     if "II" in opts.tables:
         per_map += len(opts.teams) * len(METHODS) * opts.time_limit_s
+    if "pareto" in opts.tables:
+        per_map += len(weight_sweep.WEIGHTS) * opts.time_limit_s
     if "convergence" in opts.tables:
         budgets = budgets_for(opts.time_limit_s)
         at = min(SOLVER_TARGET_S, opts.time_limit_s)
@@ -898,6 +1036,8 @@ def run_bench(opts: BenchOptions, emit: Callable[[str], None] = print) -> dict[s
             bench.table_ii()
         if "convergence" in opts.tables:
             bench.convergence()
+        if "pareto" in opts.tables:
+            bench.pareto()
         runs.append(bench.out)
     curves = paper_curve(opts.reference_dir)
 
@@ -928,6 +1068,9 @@ def run_bench(opts: BenchOptions, emit: Callable[[str], None] = print) -> dict[s
         sections.append(
             replan.table_text(replans) if replans else "Replanning: runs on park and cave (--only)"
         )
+    fronts = [r.pareto for r in runs if r.pareto is not None]
+    if fronts:
+        sections.append(weight_sweep.table_text(fronts))
     checks = [c for r in runs for c in checks_for(r, opts.teams, opts.time_limit_s)]
     checks += solver_summary(runs)
     sections.append(checks_text(checks))
@@ -952,6 +1095,8 @@ def run_bench(opts: BenchOptions, emit: Callable[[str], None] = print) -> dict[s
     }
     if replans:
         doc["replan"] = replans
+    if fronts:
+        doc["pareto"] = {f.map: f.as_dict() for f in fronts}
     if opts.json_path is not None:
         opts.json_path.parent.mkdir(parents=True, exist_ok=True)
         opts.json_path.write_text(json.dumps(doc, indent=2, allow_nan=False) + "\n")
@@ -959,4 +1104,8 @@ def run_bench(opts: BenchOptions, emit: Callable[[str], None] = print) -> dict[s
     if opts.plot_path is not None and "convergence" in opts.tables:
         write_plot(opts.plot_path, runs, curves)
         _progress(f"wrote {opts.plot_path}")
+    if opts.plot_path is not None and fronts:
+        pareto_png = pareto_plot_path(opts.plot_path)
+        weight_sweep.write_plot(pareto_png, fronts)
+        _progress(f"wrote {pareto_png}")
     return doc

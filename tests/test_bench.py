@@ -98,7 +98,7 @@ def test_bench_tables_and_json_on_tiny_maps(
     assert [r[0] for r in t1[1:]] == list(MAPS)
     t2 = printed["Table II"]
     assert t2[0] == ["metric", "team", "method", "park", "paper", "cave", "paper"]
-    assert len(t2) == 1 + 4 * 2 * 2  # metrics x teams x methods
+    assert len(t2) == 1 + 5 * 2 * 2  # (metrics, closest approach) x teams x methods
     assert {(r[1], r[2]) for r in t2[1:]} == {
         ("G,A", "Hom"),
         ("G,A", "Het"),

@@ -1,0 +1,264 @@
+"""The Pareto front of our heterogeneous plans over the safety weight, against another plan's point.
+
+:func:`sweep` plans the (G,A) team on one map at each safety weight (the rest of the team as
+the paper has it), scores every plan on our evaluator (:func:`benchmarks.paper_plans.score_plan`)
+and :func:`pareto_front` keeps the plans no other one beats in every figure (worst time,
+traversability and collision accident probabilities over the team, all minimised).
+:func:`table_text` prints them beside the paper code's plan and says which of ours
+dominate it; :func:`write_plot` draws the three projections.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from planners.costs import Method
+from planners.grid import SemanticGrid
+from planners.planning import build_cost_model, solve_plan
+from planners.targets import Target
+from planners.team import Team
+
+from .paper_plans import PlanScore, score_plan
+
+#: The figures a front is over, all minimised.
+OBJECTIVES = ("time_s", "traversability_risk", "collision_risk")
+#: The safety weights swept (the paper's is 3), geometric from 0.5 to 100, and 0 (time only).
+WEIGHTS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 15.0, 30.0, 100.0)
+
+Point = tuple[float, ...]
+
+
+def dominates(a: Sequence[float], b: Sequence[float]) -> bool:
+    """Whether ``a`` is at least as good as ``b`` in every figure and better in one (minimising)."""
+    return all(x <= y for x, y in zip(a, b, strict=True)) and any(x < y for x, y in zip(a, b, strict=True))
+
+
+def weakly_dominates(a: Sequence[float], b: Sequence[float]) -> bool:
+    """Whether ``a`` is at least as good as ``b`` in every figure."""
+    return all(x <= y for x, y in zip(a, b, strict=True))
+
+
+def pareto_front(points: Sequence[Sequence[float]]) -> list[int]:
+    """Indices of the points no other point dominates, in their order; of equal points, the first."""
+    front: list[int] = []
+    for i, p in enumerate(points):
+        beaten = any(dominates(q, p) for q in points)
+        repeated = any(tuple(points[j]) == tuple(p) for j in front)
+        if not beaten and not repeated:
+            front.append(i)
+    return front
+
+
+@dataclass(frozen=True, slots=True)
+class SweepPoint:
+    """One safety weight's plan on our evaluator."""
+
+    safety_weight: float
+    score: PlanScore
+    objective: float
+    unserved: int
+    solve_s: float
+
+    @property
+    def figures(self) -> Point:
+        w = self.score.as_dict()
+        return tuple(w[k] for k in OBJECTIVES)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "safety_weight": self.safety_weight,
+            **self.score.as_dict(),
+            "objective": self.objective,
+            "unserved": self.unserved,
+            "solve_s": self.solve_s,
+        }
+
+
+def sweep(
+    grid: SemanticGrid,
+    team: Team,
+    targets: Sequence[Target],
+    *,
+    safety_distance: float,
+    weights: Sequence[float] = WEIGHTS,
+    time_limit_s: float = 10.0,
+    seed: int = 0,
+    progress: Callable[[str], None] = lambda _: None,
+) -> list[SweepPoint]:
+    """Our heterogeneous plan of ``team`` at each safety weight, scored on our evaluator."""
+    out: list[SweepPoint] = []
+    for w in weights:
+        model = build_cost_model(
+            grid,
+            replace(team, safety_weight=w),
+            targets,
+            method=Method.HETEROGENEOUS,
+            safety_distance=safety_distance,
+            seed=seed,
+        )
+        t0 = time.perf_counter()
+        plan = solve_plan(model, time_limit_s=time_limit_s, seed=seed)
+        point = SweepPoint(
+            w, score_plan(plan, grid), plan.objective, len(plan.unserved), time.perf_counter() - t0
+        )
+        out.append(point)
+        t, trav, coll = point.figures
+        progress(f"safety weight {w:g}: time {t:.1f} s, trav {trav:.3f}, coll {coll:.3f}")
+    return out
+
+
+@dataclass(frozen=True, slots=True)
+class ParetoResult:
+    """A sweep on one map, and the plan it is held against (None where its file is absent)."""
+
+    map: str
+    points: tuple[SweepPoint, ...]
+    time_limit_s: float
+    reference: PlanScore | None = None
+    reference_label: str = "paper code"
+
+    def front(self) -> list[int]:
+        return pareto_front([p.figures for p in self.points])
+
+    def reference_figures(self) -> Point | None:
+        if self.reference is None:
+            return None
+        w = self.reference.as_dict()
+        return tuple(w[k] for k in OBJECTIVES)
+
+    def dominating(self) -> list[int]:
+        """Indices of our plans at least as good as the reference plan in every figure."""
+        ref = self.reference_figures()
+        if ref is None:
+            return []
+        return [i for i, p in enumerate(self.points) if weakly_dominates(p.figures, ref)]
+
+    def reference_on_front(self) -> bool | None:
+        """Whether none of our plans dominates the reference plan (None without one)."""
+        ref = self.reference_figures()
+        if ref is None:
+            return None
+        return not any(dominates(p.figures, ref) for p in self.points)
+
+    def as_dict(self) -> dict[str, Any]:
+        front = set(self.front())
+        return {
+            "objectives": list(OBJECTIVES),
+            "time_limit_s": self.time_limit_s,
+            "points": [{**p.as_dict(), "on_front": i in front} for i, p in enumerate(self.points)],
+            "reference": None if self.reference is None else self.reference.as_dict(),
+            "reference_label": self.reference_label,
+            "dominating_reference": [self.points[i].safety_weight for i in self.dominating()],
+            "reference_undominated": self.reference_on_front(),
+        }
+
+
+def table_text(results: Sequence[ParetoResult]) -> str:
+    from .paper import format_table
+
+    head = [
+        "map",
+        "plan",
+        "safety weight",
+        "time s",
+        "trav P",
+        "coll P",
+        "closest m",
+        "front",
+        "vs paper code",
+    ]
+    rows: list[list[str]] = []
+    for r in results:
+        front = set(r.front())
+        ref = r.reference_figures()
+        for i, p in enumerate(r.points):
+            t, trav, coll = p.figures
+            if ref is None:
+                verdict = "—"
+            elif weakly_dominates(p.figures, ref):
+                verdict = "dominates"
+            else:
+                verdict = "worse in " + ", ".join(
+                    name for name, x, y in zip(("time", "trav", "coll"), p.figures, ref, strict=True) if x > y
+                )
+            rows.append(
+                [
+                    r.map,
+                    "ours",
+                    f"{p.safety_weight:g}",
+                    f"{t:.1f}",
+                    f"{trav:.3f}",
+                    f"{coll:.3f}",
+                    f"{p.score.closest_m:.3f}",
+                    "yes" if i in front else "",
+                    verdict,
+                ]
+            )
+        if r.reference is not None and ref is not None:
+            rows.append(
+                [
+                    r.map,
+                    r.reference_label,
+                    "3",
+                    f"{ref[0]:.1f}",
+                    f"{ref[1]:.3f}",
+                    f"{ref[2]:.3f}",
+                    f"{r.reference.closest_m:.3f}",
+                    "yes" if r.reference_on_front() else "",
+                    "",
+                ]
+            )
+    limit = results[0].time_limit_s if results else math.nan
+    title = (
+        "Pareto front over the safety weight: our (G,A) heterogeneous plans (each solved for "
+        f"{limit:g} s on a shared CPU) on our evaluator, worst over the team, beside the paper code's plan "
+        "(safety weight 3, 60 s); 'front': no plan in the table beats it in every figure"
+    )
+    return title + "\n" + format_table(head, rows, left=2)
+
+
+def write_plot(path: Path, results: Sequence[ParetoResult]) -> None:
+    """One row of three projections per map: time against each risk, and the risks together."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    shown = [r for r in results if r.points]
+    if not shown:
+        return
+    pairs = ((0, 1), (0, 2), (1, 2))
+    labels = ("worst time, s", "worst traversability P", "worst collision P")
+    fig, axes = plt.subplots(len(shown), 3, figsize=(15, 4.2 * len(shown)), squeeze=False)
+    for row, r in zip(axes, shown, strict=True):
+        front = set(r.front())
+        ref = r.reference_figures()
+        for ax, (a, b) in zip(row, pairs, strict=True):
+            for i, p in enumerate(r.points):
+                f = p.figures
+                ax.plot(f[a], f[b], "o", color="C0" if i in front else "0.6")
+                ax.annotate(
+                    f"{p.safety_weight:g}",
+                    (f[a], f[b]),
+                    fontsize=7,
+                    xytext=(3, 3),
+                    textcoords="offset points",
+                )
+            if ref is not None:
+                ax.plot(ref[a], ref[b], "*", color="C3", markersize=14, label="paper code (weight 3)")
+            ax.plot([], [], "o", color="C0", label="ours, on the front (safety weight)")
+            ax.plot([], [], "o", color="0.6", label="ours, dominated")
+            ax.set_xlabel(labels[a])
+            ax.set_ylabel(labels[b])
+            ax.grid(True, alpha=0.3)
+        row[0].set_title(f"{r.map}, (G,A): our plans over the safety weight ({r.time_limit_s:g} s solves)")
+        row[0].legend(fontsize=7)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
