@@ -35,7 +35,7 @@ import statistics
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Literal
 
@@ -381,27 +381,36 @@ class MapBench:
     def pareto(self) -> None:
         """Our (G,A) Het plans over the safety weight, against the paper code's Het plan."""
         team = paper_team("ga", self.pmap, self.opts.parameters)
+        safety = self.pmap.safety_distance
+        at_weight = self.model("ga", "het")  # the paper's weight: the objective the others are costed by
         points = weight_sweep.sweep(
             self.grid,
             team,
             self.target_list,
-            safety_distance=self.pmap.safety_distance,
+            safety_distance=safety,
             time_limit_s=self.opts.time_limit_s,
             seed=self.opts.seed,
+            reference=at_weight,
             progress=lambda msg: _progress(f"{self.pmap.name} pareto: {msg}"),
         )
-        folder = self.opts.reference_dir / paper_plans.PAPER_CODE_PLANS
-        reference = None
-        if folder.is_dir():
-            cells = paper_plans.paper_code_cells(
-                folder, self.pmap.name, self.grid, {"ga": team}, safety_distance=self.pmap.safety_distance
-            )
-            reference = cells["ga"]["het"].score if "het" in cells.get("ga", {}) else None
-        if reference is None:
-            _progress(f"{self.pmap.name}: pareto without the paper code's point, no het plan in {folder}")
-        self.out.pareto = weight_sweep.ParetoResult(
-            self.pmap.name, tuple(points), self.opts.time_limit_s, reference
+        result = weight_sweep.ParetoResult(
+            self.pmap.name, tuple(points), self.opts.time_limit_s, reference_weight=team.safety_weight
         )
+        path = paper_plans.plan_paths(self.opts.reference_dir / paper_plans.PAPER_CODE_PLANS, self.pmap.name)
+        if "het" not in path:
+            _progress(f"{self.pmap.name}: pareto without the paper code's point, its het plan is absent")
+        else:
+            plan = paper_plans.load_plan_file(path["het"])
+            score = paper_plans.score_plan_file(
+                plan, self.grid, team, safety_distance=safety, source=str(path["het"])
+            )
+            routes = paper_plans.routes_in_team_order(
+                plan, team, self.target_list, tolerance=0.5 * self.pmap.resolution
+            )
+            result = replace(
+                result, reference=score, reference_objective=weight_sweep.route_objective(at_weight, routes)
+            )
+        self.out.pareto = result
 
     def _solve(
         self, team: str, cfg: EngineConfig, budget: float, *, patience_s: float | None = None

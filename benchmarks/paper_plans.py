@@ -28,6 +28,7 @@ from planners.geometry import sample_segments
 from planners.grid import SemanticGrid
 from planners.planning import Plan
 from planners.schema import FILE_CONFIG, Problem, one_of, report, validate
+from planners.targets import Target
 from planners.team import Platform, RobotSpec, Team
 
 PLAN_SCHEMA_NAME = "choral.plan/1"
@@ -326,3 +327,24 @@ def paper_code_cells(
 def our_cell(plan: Plan, grid: SemanticGrid) -> PlanCell:
     """Our plan's Table II cell, scored as :func:`paper_code_cells` scores the paper code's."""
     return PlanCell(score_plan(plan, grid), score_plan(plan, open_edge(grid)))
+
+
+def routes_in_team_order(
+    plan: PlanFile, team: Team, targets: Sequence[Target], *, tolerance: float
+) -> list[list[int]]:
+    """Each of ``team``'s robots' targets in ``plan``'s visiting order, as ids of ``targets``
+    (matched by position within ``tolerance`` metres); a target without a match is left out."""
+    ours = np.array([t.xy for t in targets], dtype=np.float64).reshape(-1, 2)
+    ids: dict[int, int] = {}
+    for t in plan.targets:
+        if len(ours) == 0:
+            break
+        d = np.hypot(ours[:, 0] - t.xy[0], ours[:, 1] - t.xy[1])
+        j = int(np.argmin(d))
+        if d[j] <= tolerance:
+            ids[t.id] = targets[j].id
+    by_name = {r.name: r for r in plan.robots}
+    return [
+        [ids[t] for t in by_name[r.name].targets if t in ids] if r.name in by_name else []
+        for r in team.robots
+    ]

@@ -4,12 +4,17 @@
 the paper has it), scores every plan on our evaluator (:func:`benchmarks.paper_plans.score_plan`)
 and :func:`pareto_front` keeps the plans no other one beats in every figure (worst time,
 traversability and collision accident probabilities over the team, all minimised).
-:func:`table_text` prints them beside the paper code's plan and says which of ours
-dominate it; :func:`write_plot` draws the three projections.
+Every plan's routes are also costed by the objective at the paper's safety weight
+(:func:`route_objective`), the paper code's plan too: the plan the solver returns at that
+weight should cost the least there, and a plan that dominates the paper code's but costs
+more shows that the weight, not the solver, makes the trade. :func:`table_text` prints them
+beside the paper code's plan and says which of ours dominate it; :func:`write_plot` draws the
+three projections.
 """
 
 from __future__ import annotations
 
+import itertools
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -19,7 +24,7 @@ from typing import Any
 
 from planners.costs import Method
 from planners.grid import SemanticGrid
-from planners.planning import build_cost_model, solve_plan
+from planners.planning import CostModel, build_cost_model, solve_plan
 from planners.targets import Target
 from planners.team import Team
 
@@ -63,6 +68,8 @@ class SweepPoint:
     objective: float
     unserved: int
     solve_s: float
+    #: The routes' min-max objective at the reference safety weight (the paper's).
+    reference_objective: float = math.nan
 
     @property
     def figures(self) -> Point:
@@ -74,9 +81,33 @@ class SweepPoint:
             "safety_weight": self.safety_weight,
             **self.score.as_dict(),
             "objective": self.objective,
+            "objective_at_reference_weight": _finite(self.reference_objective),
             "unserved": self.unserved,
             "solve_s": self.solve_s,
         }
+
+
+def _finite(x: float) -> float | None:
+    return x if math.isfinite(x) else None
+
+
+def route_objective(model: CostModel, orders: Sequence[Sequence[int]]) -> float:
+    """The min-max objective of routes given as target ids per robot (the team's order) on
+    ``model``'s costs: the largest route cost, each robot from its start through its targets.
+
+    Targets the model has no terminal for are passed by; ``inf`` if an arc is impossible.
+    """
+    if len(orders) != len(model.team.robots):
+        raise ValueError(f"expected {len(model.team.robots)} routes, got {len(orders)}")
+    worst = 0.0
+    for k, order in enumerate(orders):
+        stops = [
+            model.start_terminals[k],
+            *(model.terminal_of_target[t] for t in order if t in model.terminal_of_target),
+        ]
+        cost = float(sum(model.cost[k, a, b] for a, b in itertools.pairwise(stops)))
+        worst = max(worst, cost)
+    return worst
 
 
 def sweep(
@@ -88,28 +119,49 @@ def sweep(
     weights: Sequence[float] = WEIGHTS,
     time_limit_s: float = 10.0,
     seed: int = 0,
+    reference: CostModel | None = None,
     progress: Callable[[str], None] = lambda _: None,
 ) -> list[SweepPoint]:
-    """Our heterogeneous plan of ``team`` at each safety weight, scored on our evaluator."""
+    """Our heterogeneous plan of ``team`` at each safety weight, scored on our evaluator, and
+    its routes costed on ``reference`` (the cost model at the reference weight) if given."""
     out: list[SweepPoint] = []
     for w in weights:
-        model = build_cost_model(
-            grid,
-            replace(team, safety_weight=w),
-            targets,
-            method=Method.HETEROGENEOUS,
-            safety_distance=safety_distance,
-            seed=seed,
+        model = cost_model_at(
+            grid, team, targets, safety_weight=w, safety_distance=safety_distance, seed=seed
         )
         t0 = time.perf_counter()
         plan = solve_plan(model, time_limit_s=time_limit_s, seed=seed)
+        solve_s = time.perf_counter() - t0
+        at_reference = (
+            math.nan if reference is None else route_objective(reference, [r.targets for r in plan.robots])
+        )
         point = SweepPoint(
-            w, score_plan(plan, grid), plan.objective, len(plan.unserved), time.perf_counter() - t0
+            w, score_plan(plan, grid), plan.objective, len(plan.unserved), solve_s, at_reference
         )
         out.append(point)
         t, trav, coll = point.figures
         progress(f"safety weight {w:g}: time {t:.1f} s, trav {trav:.3f}, coll {coll:.3f}")
     return out
+
+
+def cost_model_at(
+    grid: SemanticGrid,
+    team: Team,
+    targets: Sequence[Target],
+    *,
+    safety_weight: float,
+    safety_distance: float,
+    seed: int = 0,
+) -> CostModel:
+    """The heterogeneous cost model of ``team`` with its safety weight replaced."""
+    return build_cost_model(
+        grid,
+        replace(team, safety_weight=safety_weight),
+        targets,
+        method=Method.HETEROGENEOUS,
+        safety_distance=safety_distance,
+        seed=seed,
+    )
 
 
 @dataclass(frozen=True, slots=True)
@@ -121,6 +173,9 @@ class ParetoResult:
     time_limit_s: float
     reference: PlanScore | None = None
     reference_label: str = "paper code"
+    #: The reference plan's safety weight, and its routes' objective on our costs at that weight.
+    reference_weight: float = 3.0
+    reference_objective: float = math.nan
 
     def front(self) -> list[int]:
         return pareto_front([p.figures for p in self.points])
@@ -153,50 +208,50 @@ class ParetoResult:
             "points": [{**p.as_dict(), "on_front": i in front} for i, p in enumerate(self.points)],
             "reference": None if self.reference is None else self.reference.as_dict(),
             "reference_label": self.reference_label,
+            "reference_weight": self.reference_weight,
+            "reference_objective_at_its_weight": _finite(self.reference_objective),
             "dominating_reference": [self.points[i].safety_weight for i in self.dominating()],
             "reference_undominated": self.reference_on_front(),
         }
 
 
+def _verdict(figures: Point, ref: Point | None) -> str:
+    if ref is None:
+        return "—"
+    if weakly_dominates(figures, ref):
+        return "dominates"
+    worse = [name for name, x, y in zip(("time", "trav", "coll"), figures, ref, strict=True) if x > y]
+    return "worse in " + ", ".join(worse)
+
+
+def _objective_cell(x: float) -> str:
+    return "—" if math.isnan(x) else "inf" if math.isinf(x) else f"{x:.1f}"
+
+
 def table_text(results: Sequence[ParetoResult]) -> str:
     from .paper import format_table
 
-    head = [
-        "map",
-        "plan",
-        "safety weight",
-        "time s",
-        "trav P",
-        "coll P",
-        "closest m",
-        "front",
-        "vs paper code",
-    ]
+    weight = results[0].reference_weight if results else math.nan
+    head = ["map", "plan", "safety weight", "time s", "trav P", "coll P", "closest m"]
+    head += ["front", "vs paper code", f"objective at weight {weight:g}"]
     rows: list[list[str]] = []
     for r in results:
         front = set(r.front())
         ref = r.reference_figures()
         for i, p in enumerate(r.points):
             t, trav, coll = p.figures
-            if ref is None:
-                verdict = "—"
-            elif weakly_dominates(p.figures, ref):
-                verdict = "dominates"
-            else:
-                verdict = "worse in " + ", ".join(
-                    name for name, x, y in zip(("time", "trav", "coll"), p.figures, ref, strict=True) if x > y
-                )
             rows.append(
                 [
                     r.map,
                     "ours",
                     f"{p.safety_weight:g}",
                     f"{t:.1f}",
-                    f"{trav:.3f}",
+                    f"{trav:.4f}",
                     f"{coll:.3f}",
                     f"{p.score.closest_m:.3f}",
                     "yes" if i in front else "",
-                    verdict,
+                    _verdict(p.figures, ref),
+                    _objective_cell(p.reference_objective),
                 ]
             )
         if r.reference is not None and ref is not None:
@@ -204,20 +259,22 @@ def table_text(results: Sequence[ParetoResult]) -> str:
                 [
                     r.map,
                     r.reference_label,
-                    "3",
+                    f"{r.reference_weight:g}",
                     f"{ref[0]:.1f}",
-                    f"{ref[1]:.3f}",
+                    f"{ref[1]:.4f}",
                     f"{ref[2]:.3f}",
                     f"{r.reference.closest_m:.3f}",
                     "yes" if r.reference_on_front() else "",
                     "",
+                    _objective_cell(r.reference_objective),
                 ]
             )
     limit = results[0].time_limit_s if results else math.nan
     title = (
         "Pareto front over the safety weight: our (G,A) heterogeneous plans (each solved for "
         f"{limit:g} s on a shared CPU) on our evaluator, worst over the team, beside the paper code's plan "
-        "(safety weight 3, 60 s); 'front': no plan in the table beats it in every figure"
+        "(60 s); 'front': no plan of the map beats it in every figure; the last column costs each plan's "
+        f"routes with our objective at the paper's weight {weight:g} (the least: what that weight asks for)"
     )
     return title + "\n" + format_table(head, rows, left=2)
 
