@@ -234,8 +234,8 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
     p.add_argument(
         "--reference",
         type=Path,
-        help="folder with paper_cost_vs_solver_time.csv and peer_matrices_<map>.npz "
-        "(default: MAPS/../../reference)",
+        help="folder with paper_cost_vs_solver_time.csv, peer_matrices_<map>.npz and "
+        "paper_code_plans/<map>_<het|hom>.plan.json (default: MAPS/../../reference)",
     )
     p.add_argument(
         "--only",
@@ -248,8 +248,9 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "--tables",
         type=paper.table_list,
         default=paper.DEFAULT_TABLES,
-        metavar="I,II,convergence,paths,replan",
-        help="tables to produce (default: all but replan, minutes of cold solves on park and cave)",
+        metavar="I,II,convergence,paths,replan,pareto",
+        help="tables to produce (default: all but replan, minutes of cold solves on park and cave, and "
+        "pareto, a solve per safety weight on every map)",
     )
     p.add_argument(
         "--teams",
@@ -274,7 +275,13 @@ def _add_bench(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None
         "recorded in the paper's raw results (d_0.5 0.1 m, safety weight 2)",
     )
     p.add_argument("--json", type=Path, metavar="FILE", help="write every figure to FILE")
-    p.add_argument("--plot", type=Path, metavar="FILE", help="write the convergence plot (PNG) to FILE")
+    p.add_argument(
+        "--plot",
+        type=Path,
+        metavar="FILE",
+        help="write the convergence plot (PNG) to FILE, and the Pareto plot beside it "
+        "(-pareto before its suffix)",
+    )
     p.set_defaults(run=_run_bench)
 
 
