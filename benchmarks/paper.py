@@ -350,7 +350,7 @@ class MapBench:
                     "time_s": w.time_s,
                     "traversability_risk": w.traversability_risk,
                     "collision_risk": w.collision_risk,
-                    "closest_m": cell.score.closest_m,
+                    "closest_m": cell.score.as_dict()["closest_m"],
                     "open_edge": cell.open_edge.as_dict(),
                     "objective": plan.objective,
                     "unserved": float(len(plan.unserved)),
@@ -565,7 +565,7 @@ def _fmt_paper(metric: str, v: float) -> str:
 
 
 def _closest_cell(cell: dict[str, Any] | None, safety: float) -> str:
-    if cell is None or "closest_m" not in cell:
+    if cell is None or cell.get("closest_m") is None:
         return "—"
     v = float(cell["closest_m"])
     return f"{v:.3f}" + (" !" if v < safety - 1e-9 else "")

@@ -185,9 +185,15 @@ class PlanScore:
 
     @property
     def closest_m(self) -> float:
+        """The least clearance over the team; ``inf`` if no path left its start's margin."""
         return min((r.closest_m for r in self.robots), default=float("inf"))
 
-    def as_dict(self) -> dict[str, float]:
+    def figures(self) -> tuple[float, float, float]:
+        """The worst time, traversability and collision probabilities over the team."""
+        w = self.worst
+        return (w.time_s, w.traversability_risk, w.collision_risk)
+
+    def as_dict(self) -> dict[str, float | None]:
         """The figures of a Table II cell: the worst over the team, and the closest approach."""
         w = self.worst
         return {
@@ -195,7 +201,7 @@ class PlanScore:
             "time_s": w.time_s,
             "traversability_risk": w.traversability_risk,
             "collision_risk": w.collision_risk,
-            "closest_m": self.closest_m,
+            "closest_m": self.closest_m if np.isfinite(self.closest_m) else None,
         }
 
 
@@ -210,7 +216,7 @@ def closest_approach(grid: SemanticGrid, path: npt.ArrayLike, *, safety_distance
     """
     p = np.asarray(path, dtype=np.float64).reshape(-1, 2)
     if len(p) == 0:
-        return float("inf")
+        return float("inf")  # JSON: None
     points = p
     if len(p) > 1:
         between, _, _ = sample_segments(p[:-1], p[1:], grid.resolution / CLEARANCE_SAMPLES_PER_CELL)

@@ -30,7 +30,7 @@ from planners.team import Team
 
 from .paper_plans import PlanScore, score_plan
 
-#: The figures a front is over, all minimised.
+#: The figures a front is over, all minimised (``PlanScore.figures``).
 OBJECTIVES = ("time_s", "traversability_risk", "collision_risk")
 #: The safety weights swept (the paper's is 3), geometric from 0.5 to 100, and 0 (time only).
 WEIGHTS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 15.0, 30.0, 100.0)
@@ -73,8 +73,7 @@ class SweepPoint:
 
     @property
     def figures(self) -> Point:
-        w = self.score.as_dict()
-        return tuple(w[k] for k in OBJECTIVES)
+        return self.score.figures()
 
     def as_dict(self) -> dict[str, Any]:
         return {
@@ -183,8 +182,7 @@ class ParetoResult:
     def reference_figures(self) -> Point | None:
         if self.reference is None:
             return None
-        w = self.reference.as_dict()
-        return tuple(w[k] for k in OBJECTIVES)
+        return self.reference.figures()
 
     def dominating(self) -> list[int]:
         """Indices of our plans at least as good as the reference plan in every figure."""

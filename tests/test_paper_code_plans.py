@@ -253,6 +253,20 @@ def test_closest_approach_skips_a_start_inside_the_margin(wall_south: SemanticGr
     assert 0.5 - 0.1 <= stepped <= 1.5
 
 
+def test_a_robot_that_never_leaves_its_start_has_no_closest_approach(wall_south: SemanticGrid) -> None:
+    from benchmarks.paper_plans import PlanScore, RobotScore
+    from planners.costs import RouteMetrics
+
+    edge = open_edge(wall_south)
+    idle = closest_approach(edge, np.array([[1.0, 0.25]]), safety_distance=0.5)
+    assert idle == math.inf
+    moving = closest_approach(edge, np.array([[1.0, 2.0], [9.0, 2.0]]), safety_distance=0.5)
+    zero = RouteMetrics(0.0, 0.0, 0.0, 0.0)
+    team = PlanScore((RobotScore("ugv1", zero, idle), RobotScore("uav1", zero, moving)))
+    assert team.closest_m == moving
+    assert PlanScore((RobotScore("ugv1", zero, idle),)).as_dict()["closest_m"] is None  # JSON has no inf
+
+
 def test_open_edge_only_drops_the_outside(wall_south: SemanticGrid) -> None:
     edge = open_edge(wall_south)
     assert np.all(edge.distance >= wall_south.distance - 1e-12)
