@@ -112,6 +112,9 @@ _PASSAGE_BLOCK = 3.0  # passage nodes: at most one per block of this many spacin
 _PAIR_CHUNK = 1 << 20  # node pairs generated per batch in the corner graph
 _TRACE_STEP = 0.5  # outlines are traced from distance samples this many (s + margin) apart
 _GAP_SLOPE = 0.7  # gap nodes: how steeply the clearance must fall off across the gap
+_CORNER_OFFSET = 0.02  # cells: how far beyond an outline corner its node lies (survives rounding to 0.1 mm)
+_PEEL_ROUNDS = 12  # rounds of peeling the outline's staircase
+_STAIR_RECESS = 1.0  # cells: staircase corners this far inside their neighbours' chord are left out
 
 # Lattice offsets (dx, dy), one of each +- pair, by reach.
 _OFFSETS: dict[int, tuple[tuple[int, int], ...]] = {
@@ -133,17 +136,23 @@ class RoadmapParams:
     terrain regions, joined where they see each other) or ``"lattice"`` (a regular waypoint
     lattice); giving ``waypoint_spacing`` implies the lattice.
 
-    Corner graph: ``corner_margin`` is how far beyond the safety distance obstacle corners
-    lie, in metres (``None``: two cells); it is also the tolerance to which the obstacles'
-    outlines are simplified. ``terrain_corners`` adds the corners of terrain-class regions
-    (where a ground robot bends to go around rough ground). ``clearance_rings``: distances
-    from obstacles, in metres beyond the safety distance, at which further rings of corners
-    are traced, with the medial-axis points of the gaps narrower than the ring (where a
-    robot that fears collisions passes between obstacles at its middle); their nodes have
-    kind ``NODE_CLEARANCE``. ``edge_reach``: longest
-    candidate edge, in multiples of the nodes' mean spacing ``sqrt(safe area / nodes)``
-    (``None``: any length). ``prune_tolerance``: an edge is left out when two shorter edges
-    through another node are at most this much (relative) longer.
+    Corner graph: its bend points (``NODE_CORNER``) are the convex corners of the unsafe
+    cells' outline, exactly (each a hair inside the safe cell beyond it), less the corners of
+    the cells' staircase that lie within a cell inside the chord of their neighbours, which
+    shortest paths never touch; joined where they see each other, a shortest path between
+    terminals bends only at them, so the graph's paths are the shortest safe ones.
+    ``corner_margin`` is how far beyond the safety distance the corners of terrain regions
+    and clearance rings lie, in metres (``None``: two cells); it is also the tolerance to
+    which those outlines are simplified. ``terrain_corners`` adds the corners of
+    terrain-class regions (where a ground robot bends to go around rough ground).
+    ``clearance_rings``: distances from obstacles, in metres beyond the safety distance, at
+    which further rings of corners are traced, with the medial-axis points of the gaps
+    narrower than the ring (where a robot that fears collisions passes between obstacles at
+    its middle); their nodes have kind ``NODE_CLEARANCE``. ``edge_reach``: longest candidate
+    edge, in multiples of the nodes' mean spacing ``sqrt(safe area / nodes)`` (``None``, the
+    default: any length; a limit makes paths longer than the shortest). ``prune_tolerance``:
+    an edge is left out when two shorter edges through another node are at most this much
+    (relative) longer (paths may be that much longer per level of nesting).
 
     Lattice: ``waypoint_spacing``: metres between lattice waypoints; ``None`` picks it so
     that the lattice has about ``target_waypoints`` safe points (never finer than two
@@ -169,8 +178,8 @@ class RoadmapParams:
     corner_margin: float | None = None
     terrain_corners: bool = True
     clearance_rings: tuple[float, ...] = ()
-    prune_tolerance: float = 0.01
-    edge_reach: float | None = 8.0
+    prune_tolerance: float = 1e-6
+    edge_reach: float | None = None
 
     @property
     def uses_lattice(self) -> bool:
@@ -715,6 +724,173 @@ def _obstacle_corners(
     return _convex_vertices(_contours(sub, level, stride, 0.0), margin if tol is None else tol)
 
 
+def _outline_loops(safe: BoolArray) -> list[FloatArray]:
+    """The corners of the boundary of the safe cells (cell coordinates, cells as closed unit
+    squares), one closed loop each, walked with the unsafe side (and beyond the grid) on the
+    right; a loop does not repeat its first corner."""
+    from skimage.measure import find_contours
+
+    # On a 0/1 image, marching squares puts every contour point at the middle of a cell side
+    # and cuts each corner of the outline by one diagonal step: the corner is where the two
+    # points' whole coordinates meet.
+    padded = np.pad(safe, 1, constant_values=False).astype(np.float32)
+    out: list[FloatArray] = []
+    for c in find_contours(padded, 0.5, positive_orientation="low"):  # type: ignore[no-untyped-call]
+        x = c[:-1, 1] - 0.5
+        y = c[:-1, 0] - 0.5
+        x2, y2 = np.roll(x, -1), np.roll(y, -1)
+        turn = (x != x2) & (y != y2)
+        if not turn.any():
+            continue
+        wx = np.where(x == np.floor(x), x, x2)[turn]
+        wy = np.where(y == np.floor(y), y, y2)[turn]
+        out.append(np.stack([wx, wy], axis=1))
+    return out
+
+
+def _outline_corners(
+    safe: BoolArray, terminals_u: FloatArray, recess: float
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Bend points of shortest safe paths: the convex corners of the unsafe cells (where a
+    taut path can wrap around them), each moved ``_CORNER_OFFSET`` cells into the safe cell
+    diagonally beyond it, with its neighbours along the outline: ``(v, prev, next)``.
+
+    Corners of the cell staircase that a chord between their neighbours passes at most
+    ``recess`` cells outside are left out (shortest paths bend at the staircase's convex
+    hull), unless a terminal lies between that chord and the outline.
+    """
+    empty = np.zeros((0, 2), dtype=np.float64)
+    loops = _outline_loops(safe)
+    if not loops:
+        return empty, empty, empty
+    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.intp)
+    pts = np.concatenate(loops)
+    loop_of = np.repeat(np.arange(sizes.size, dtype=np.intp), sizes)
+    first = np.cumsum(sizes) - sizes
+    pos = np.arange(pts.shape[0], dtype=np.intp) - first[loop_of]
+    ol = _Outline(pts, loop_of, sizes, first, pos)
+    prev = first[loop_of] + (pos - 1) % sizes[loop_of]
+    nxt = first[loop_of] + (pos + 1) % sizes[loop_of]
+    convex = _cross(pts[prev], pts, pts[nxt]) < 0  # a right turn: the unsafe side is convex there
+    kept = np.nonzero(_staircase_hull(ol, convex, terminals_u, recess))[0]
+    p_i, n_i = _chain_neighbours(kept, loop_of[kept])
+    # A corner's sides for the tangent test: its neighbour on the peeled outline where the
+    # outline between them is staircase, else the next corner of the outline itself.
+    back_deep, back_shallow = ol.between_depths(kept[p_i], kept)
+    fwd_deep, fwd_shallow = ol.between_depths(kept, kept[n_i])
+    stair_back = (back_deep <= recess) & (back_shallow >= -1e-9)
+    stair_fwd = (fwd_deep <= recess) & (fwd_shallow >= -1e-9)
+    side_p = np.where(stair_back, kept[p_i], prev[kept])
+    side_n = np.where(stair_fwd, kept[n_i], nxt[kept])
+    v = pts[kept]
+    # Into the safe cell beyond the corner: away from both of its outline sides.
+    away = np.sign(v - pts[prev[kept]]) + np.sign(v - pts[nxt[kept]])
+    node = v + _CORNER_OFFSET * np.sign(away)
+    return node, pts[side_p], pts[side_n]
+
+
+def _cross(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
+    """z of ``(b - a) x (c - b)``: negative where ``a -> b -> c`` turns right."""
+    out: FloatArray = (b[:, 0] - a[:, 0]) * (c[:, 1] - b[:, 1]) - (b[:, 1] - a[:, 1]) * (c[:, 0] - b[:, 0])
+    return out
+
+
+def _chain_neighbours(kept: IntArray, loop: IntArray) -> tuple[IntArray, IntArray]:
+    """Positions in ``kept`` (sorted, grouped by ``loop``) of each one's cyclic neighbours."""
+    n = kept.size
+    at = np.arange(n, dtype=np.intp)
+    head = np.r_[True, loop[1:] != loop[:-1]] if n else np.zeros(0, dtype=bool)
+    tail = np.r_[loop[1:] != loop[:-1], True] if n else np.zeros(0, dtype=bool)
+    head_of = np.maximum.accumulate(np.where(head, at, 0)) if n else at
+    tail_at = np.empty_like(at)
+    tail_at[head_of[tail]] = at[tail]
+    tail_of = tail_at[head_of]
+    return np.where(head, tail_of, at - 1), np.where(tail, head_of, at + 1)
+
+
+@dataclass(frozen=True, slots=True)
+class _Outline:
+    """Outline corners of all loops, concatenated: ``pts[first[l] + k]`` is corner ``k`` of loop ``l``."""
+
+    pts: FloatArray
+    loop_of: IntArray
+    sizes: IntArray
+    first: IntArray
+    pos: IntArray
+
+    def between_depths(self, a: IntArray, b: IntArray) -> tuple[FloatArray, FloatArray]:
+        """Deepest and shallowest depth, beyond the chord ``a[k] -> b[k]`` (corner indices of
+        one loop) on its right-hand (unsafe) side, of the corners strictly between them
+        (``-inf``, ``inf`` where there are none)."""
+        pts, loop = self.pts, self.loop_of[a]
+        m = self.sizes[loop]
+        inner = (self.pos[b] - self.pos[a] - 1) % m
+        owner = np.repeat(np.arange(a.size, dtype=np.intp), inner)
+        starts = np.cumsum(inner) - inner
+        step = np.arange(owner.size, dtype=np.intp) - starts[owner]
+        at = self.first[loop[owner]] + (self.pos[a[owner]] + 1 + step) % m[owner]
+        chord = pts[b] - pts[a]
+        norm = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-12)
+        rel = pts[at] - pts[a[owner]]
+        ch = chord[owner]
+        depth = -(ch[:, 0] * rel[:, 1] - ch[:, 1] * rel[:, 0]) / norm[owner]
+        has = inner > 0
+        deepest = np.full(a.size, -np.inf)
+        shallowest = np.full(a.size, np.inf)
+        deepest[has] = np.maximum.reduceat(depth, starts[has])
+        shallowest[has] = np.minimum.reduceat(depth, starts[has])
+        return deepest, shallowest
+
+
+def _staircase_hull(ol: _Outline, convex: BoolArray, terminals_u: FloatArray, recess: float) -> BoolArray:
+    """Convex corners left after peeling those whose neighbours' chord keeps the whole outline
+    between them within ``recess`` cells on its unsafe side (see :func:`_outline_corners`)."""
+    keep = convex.copy()
+    for _ in range(_PEEL_ROUNDS):
+        kept = np.nonzero(keep)[0]
+        if kept.size < 4:
+            break
+        lk = ol.loop_of[kept]
+        p_i, n_i = _chain_neighbours(kept, lk)
+        deepest, shallowest = ol.between_depths(kept[p_i], kept[n_i])
+        cand = (deepest <= recess) & (shallowest >= -1e-9) & (ol.sizes[lk] >= 4)
+        cand &= np.bincount(lk, minlength=ol.sizes.size)[lk] >= 4
+        # Not two neighbours at once: the deeper of two goes first.
+        prev_first = cand[p_i] & (deepest[p_i] >= deepest)
+        next_deeper = cand[n_i] & (deepest[n_i] > deepest)
+        drop = cand & ~prev_first & ~next_deeper
+        if terminals_u.shape[0] and drop.any():
+            a, b = ol.pts[kept[p_i]], ol.pts[kept[n_i]]
+            norm = np.hypot(*(b - a).T)
+            drop &= ~_pocket_holds_terminal(a, b, norm, recess, terminals_u, drop)
+        if not drop.any():
+            break
+        keep[kept[drop]] = False
+    return keep
+
+
+def _pocket_holds_terminal(
+    a: FloatArray, b: FloatArray, norm: FloatArray, recess: float, terminals_u: FloatArray, which: BoolArray
+) -> BoolArray:
+    """Whether a terminal lies within ``recess + 1`` cells on the unsafe side of chord ``a -> b``."""
+    out = np.zeros(a.shape[0], dtype=bool)
+    idx = np.nonzero(which)[0]
+    from scipy.spatial import cKDTree
+
+    mid = 0.5 * (a[idx] + b[idx])
+    tree = cKDTree(terminals_u)
+    near = tree.query_ball_point(mid, 0.5 * norm[idx] + recess + 1.0)
+    for k, ts in zip(idx.tolist(), near, strict=True):
+        if not ts:
+            continue
+        t = terminals_u[ts]
+        d = b[k] - a[k]
+        along = ((t[:, 0] - a[k, 0]) * d[0] + (t[:, 1] - a[k, 1]) * d[1]) / (norm[k] ** 2)
+        side = -(d[0] * (t[:, 1] - a[k, 1]) - d[1] * (t[:, 0] - a[k, 0])) / norm[k]
+        out[k] = bool(((along >= 0) & (along <= 1) & (side >= -1.0) & (side <= recess + 1.0)).any())
+    return out
+
+
 def _terrain_corners(
     grid: SemanticGrid, margin: float, stride: int
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
@@ -980,10 +1156,8 @@ def _build_corner_graph(
     margin, stride = _corner_stride(grid, params)
     tu = _to_cells(grid, pts)
     parts = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
-    cv, cp, cq = _obstacle_corners(grid, s, margin, stride)
+    cv, cp, cq = _outline_corners(grid.distance >= s, tu, _STAIR_RECESS)
     parts.append((cv, cp, cq, NODE_CORNER))
-    gv = _gap_points(grid, s, margin, 2 * stride)
-    parts.append((gv, np.full_like(gv, np.nan), np.full_like(gv, np.nan), NODE_PASSAGE))
     if params.terrain_corners:
         tv, tp, tq = _terrain_corners(grid, margin, stride)
         parts.append((tv, tp, tq, NODE_TERRAIN))

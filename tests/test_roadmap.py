@@ -141,7 +141,9 @@ def test_corner_graph_edges_are_safe_and_join_corners_of_the_obstacles() -> None
         assert detours and min(detours) <= (1 + tol) * whole + 1e-12
 
 
-def test_corner_graph_paths_are_near_the_fine_lattice_ones() -> None:
+def test_corner_graph_paths_are_no_longer_than_the_fine_lattice_ones() -> None:
+    """The corner graph bends at the outline's corners, where shortest paths bend: no path of
+    a fine lattice (whose edges keep the same safety distance) is shorter."""
     grid = cluttered()
     s = 0.25
     terms = safe_points(grid, s, 12, seed=5)
@@ -153,8 +155,8 @@ def test_corner_graph_paths_are_near_the_fine_lattice_ones() -> None:
     b = shortest_paths(fine, fine.edge_length).weight
     off = ~np.eye(len(terms), dtype=bool)
     ratio = a[off] / b[off]
-    assert np.median(ratio) < 1.03
-    assert ratio.min() > 0.97
+    assert ratio.max() <= 1.0 + 1e-6
+    assert np.median(ratio) < 1.0
 
 
 def test_segment_check_is_exact_at_cell_corners() -> None:
