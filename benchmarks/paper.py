@@ -19,7 +19,10 @@ Four tables, all by default (``--tables`` picks some):
   budget are interleaved, and all reuse the same cost matrices.
 * **paths**: per map, the ratio of our shortest pair path lengths (the homogeneous
   model) to the paper code's (``distance_m`` of ``peer_matrices_<map>.npz``), targets
-  matched by coordinates, at the same safety distance.
+  matched by coordinates, at the same safety distance; and the ratio of the same pair paths
+  (every leg a distance-only plan can take) to the shortest path on the 16-connected grid of
+  the cells that keep the safety distance (``planners.grid_paths``), over every ordered pair
+  of terminals: a shortest path scores at most 1.
 
 Then every target of the issue is checked and listed, and ``--json`` / ``--plot`` write
 every figure and the convergence plot. Parameters are the paper's (``paper_data``); none
@@ -45,6 +48,7 @@ import numpy.typing as npt
 from planners.costs import Method
 from planners.errors import PlanningError
 from planners.grid import SemanticGrid
+from planners.grid_paths import grid_paths
 from planners.maps import load_map
 from planners.planning import CostModel, build_cost_model, solve_plan
 from planners.routing import RoutingOptions, RoutingProblem, solve_routing
@@ -239,6 +243,35 @@ def path_ratios(model: CostModel, ref_xy: FloatArray, ref_dist: FloatArray, tol:
     return out
 
 
+#: The issue's goal for distance-only legs against the fine grid's shortest safe path.
+LEG_MAX_TARGET = 1.02
+
+
+def leg_ratios(model: CostModel) -> dict[str, Any]:
+    """Our pair path lengths over the fine grid's shortest safe paths (:mod:`planners.grid_paths`),
+    over every ordered pair of distinct terminals either one joins."""
+    rm = model.roadmap
+    pts = rm.terminals
+    ref = grid_paths(model.grid, rm.params.safety_distance).lengths(pts, pts)
+    ours = model.distance[0]
+    off = ~np.eye(len(pts), dtype=bool)
+    both = off & np.isfinite(ref) & np.isfinite(ours) & (ref > 0)
+    ratio = ours[both] / ref[both]
+    out: dict[str, Any] = {
+        "pairs": int(ratio.size),
+        "ours_only_pairs": int(np.count_nonzero(off & np.isfinite(ours) & ~np.isfinite(ref))),
+        "grid_only_pairs": int(np.count_nonzero(off & ~np.isfinite(ours) & np.isfinite(ref))),
+    }
+    if ratio.size:
+        out.update(
+            median=float(np.median(ratio)),
+            p95=float(np.percentile(ratio, 95)),
+            max=float(ratio.max()),
+            over_1=int(np.count_nonzero(ratio > 1.0 + 1e-6)),
+        )
+    return out
+
+
 @dataclass(slots=True)
 class MapRun:
     """Everything measured on one map."""
@@ -249,6 +282,7 @@ class MapRun:
     find_targets_ms: float = 0.0
     timings: dict[str, list[float]] = field(default_factory=dict)
     path_ratio: dict[str, Any] | None = None
+    leg_ratio: dict[str, Any] | None = None
     results: dict[str, dict[str, dict[str, Any]]] = field(default_factory=dict)
     # team -> engine -> budget key -> objective (inf: a visit left out), and the seconds used
     objectives: dict[str, dict[str, dict[str, float]]] = field(default_factory=dict)
@@ -326,6 +360,7 @@ class MapBench:
         self.out.timings = runs
 
     def paths(self) -> None:
+        self.out.leg_ratio = leg_ratios(self.model("ga", "hom"))
         ref_path = self.opts.reference_dir / f"peer_matrices_{self.pmap.name}.npz"
         if not ref_path.exists():
             _progress(f"{self.pmap.name}: no path table, {ref_path} is absent")
@@ -718,6 +753,25 @@ def table_paths_text(runs: Sequence[MapRun]) -> str:
         "pairs matched by coordinates, at the paper's safety distance ('moved points': targets whose "
         "inspection point was moved to keep the safety distance)"
     )
+    return title + "\n" + format_table(head, rows) + "\n\n" + table_legs_text(runs)
+
+
+def table_legs_text(runs: Sequence[MapRun]) -> str:
+    head = ["map", "safety m", "pairs", "median", "p95", "max", "over 1", "joined by one only"]
+    rows = []
+    for r in runs:
+        p = r.leg_ratio
+        if p is None:
+            continue
+        vals = [f"{p[k]:.4f}" if k in p else "—" for k in ("median", "p95", "max")]
+        one_only = p["ours_only_pairs"] + p["grid_only_pairs"]
+        row = [r.pmap.name, f"{r.pmap.safety_distance:g}", str(p["pairs"]), *vals]
+        rows.append([*row, str(p.get("over_1", 0)), str(one_only)])
+    title = (
+        "Leg length: our distance-only pair path / the shortest path on the 16-connected grid of the "
+        "cells that keep the safety distance (at most 2.7% longer than the shortest), over every "
+        f"ordered pair of terminals; goal: max <= {LEG_MAX_TARGET:g} ('over 1': pairs above 1 + 1e-6)"
+    )
     return title + "\n" + format_table(head, rows)
 
 
@@ -766,6 +820,16 @@ def checks_for(r: MapRun, teams: Sequence[str], time_limit_s: float) -> list[Che
                 name,
                 p["p95"] <= PATH_P95_TARGET,
                 f"{p['p95']:.4f} vs <= {PATH_P95_TARGET:g}",
+            )
+        )
+    legs = r.leg_ratio
+    if legs is not None and "max" in legs:
+        out.append(
+            Check(
+                "Leg length / fine-grid shortest: max",
+                name,
+                legs["max"] <= LEG_MAX_TARGET,
+                f"{legs['max']:.4f} vs <= {LEG_MAX_TARGET:g}",
             )
         )
     for team in teams:
@@ -905,6 +969,8 @@ def map_json(r: MapRun, curves: dict[str, dict[float, float]]) -> dict[str, Any]
         doc["timings_ms"] = {s: _stats(v) for s, v in r.timings.items()}
     if r.path_ratio is not None:
         doc["path_ratio"] = r.path_ratio
+    if r.leg_ratio is not None:
+        doc["leg_ratio"] = r.leg_ratio
     if r.results:
         doc["results"] = r.results
     if r.objectives:
