@@ -223,7 +223,8 @@ def live_frames(width: int, n: int) -> list[list[tuple[str, bytes]]]:
 
 
 def _publish(endpoint: str, path: str) -> None:
-    """The camera: once the receiver listens, send every frame as fast as it takes them."""
+    """The camera: once the receiver listens, send every frame as fast as it takes them, and
+    stay until the receiver leaves."""
     import zenoh
 
     from adapters.zenoh_ground import ZenohSession
@@ -240,7 +241,11 @@ def _publish(endpoint: str, path: str) -> None:
     for frame in frames:
         for role, payload in frame:
             pubs[role].put(payload)
-    time.sleep(1.0)
+    # What was put may still be on its way (the receiver holds it back): stay until it has
+    # everything and leaves, or the session's close would discard the rest.
+    deadline = time.monotonic() + 120.0
+    while any(p.matching_status.matching for p in pubs.values()) and time.monotonic() < deadline:
+        time.sleep(0.05)
     for p in pubs.values():
         p.undeclare()
     session.close()
