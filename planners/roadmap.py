@@ -113,8 +113,8 @@ _PAIR_CHUNK = 1 << 20  # node pairs generated per batch in the corner graph
 _TRACE_STEP = 0.5  # outlines are traced from distance samples this many (s + margin) apart
 _GAP_SLOPE = 0.7  # gap nodes: how steeply the clearance must fall off across the gap
 _CORNER_OFFSET = 0.02  # cells: how far beyond an outline corner its node lies (survives rounding to 0.1 mm)
-_PEEL_ROUNDS = 12  # rounds of peeling the outline's staircase
-_STAIR_RECESS = 1.0  # cells: staircase corners this far inside their neighbours' chord are left out
+_PEEL_ROUNDS = 16  # rounds of peeling the outline's staircase
+_STAIR_RECESS = math.inf  # cells: how far inside its neighbours' chord a corner may be left out
 
 # Lattice offsets (dx, dy), one of each +- pair, by reach.
 _OFFSETS: dict[int, tuple[tuple[int, int], ...]] = {
@@ -749,7 +749,7 @@ def _outline_loops(safe: BoolArray) -> list[FloatArray]:
 
 
 def _outline_corners(
-    safe: BoolArray, terminals_u: FloatArray, recess: float
+    safe: BoolArray, f: _Field, terminals_u: FloatArray, recess: float
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Bend points of shortest safe paths: the convex corners of the unsafe cells (where a
     taut path can wrap around them), each moved ``_CORNER_OFFSET`` cells into the safe cell
@@ -772,21 +772,34 @@ def _outline_corners(
     prev = first[loop_of] + (pos - 1) % sizes[loop_of]
     nxt = first[loop_of] + (pos + 1) % sizes[loop_of]
     convex = _cross(pts[prev], pts, pts[nxt]) < 0  # a right turn: the unsafe side is convex there
-    kept = np.nonzero(_staircase_hull(ol, convex, terminals_u, recess))[0]
+    # Into the safe cell beyond each corner: away from both of its outline sides.
+    away = np.sign(pts - pts[prev]) + np.sign(pts - pts[nxt])
+    node = pts + _CORNER_OFFSET * np.sign(away)
+    kept = np.nonzero(_staircase_hull(ol, f, node, convex, terminals_u, recess))[0]
     p_i, n_i = _chain_neighbours(kept, loop_of[kept])
-    # A corner's sides for the tangent test: its neighbour on the peeled outline where the
-    # outline between them is staircase, else the next corner of the outline itself.
-    back_deep, back_shallow = ol.between_depths(kept[p_i], kept)
-    fwd_deep, fwd_shallow = ol.between_depths(kept, kept[n_i])
-    stair_back = (back_deep <= recess) & (back_shallow >= -1e-9)
-    stair_fwd = (fwd_deep <= recess) & (fwd_shallow >= -1e-9)
+    # A corner's sides for the tangent test: its neighbour on the peeled outline where their
+    # chord stands for the outline between them, else the next corner of the outline itself.
+    stair_back = _chord_side(ol, f, node, kept[p_i], kept, terminals_u)
+    stair_fwd = _chord_side(ol, f, node, kept, kept[n_i], terminals_u)
     side_p = np.where(stair_back, kept[p_i], prev[kept])
     side_n = np.where(stair_fwd, kept[n_i], nxt[kept])
-    v = pts[kept]
-    # Into the safe cell beyond the corner: away from both of its outline sides.
-    away = np.sign(v - pts[prev[kept]]) + np.sign(v - pts[nxt[kept]])
-    node = v + _CORNER_OFFSET * np.sign(away)
-    return node, pts[side_p], pts[side_n]
+    return node[kept], pts[side_p], pts[side_n]
+
+
+def _chord_side(
+    ol: _Outline, f: _Field, node: FloatArray, a: IntArray, b: IntArray, terminals_u: FloatArray
+) -> BoolArray:
+    """Whether the chord between corners ``a[k]`` and ``b[k]`` can stand for the outline
+    between them in the tangent test: the outline lies beyond it on the unsafe side, the
+    chord between their nodes is clear and no terminal lies near that stretch of outline,
+    so no shortest path between terminals passes between the chord and the outline."""
+    _, shallow, box = ol.between_depths(a, b)
+    out: BoolArray = shallow >= -1e-9
+    if terminals_u.shape[0] and out.any():
+        out[out] = ~_boxes_hold_points(box[out], terminals_u, 1.0)
+    if out.any():
+        out[out] = _check_segments(f, node[a[out]], node[b[out]])
+    return out
 
 
 def _cross(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
@@ -818,10 +831,11 @@ class _Outline:
     first: IntArray
     pos: IntArray
 
-    def between_depths(self, a: IntArray, b: IntArray) -> tuple[FloatArray, FloatArray]:
-        """Deepest and shallowest depth, beyond the chord ``a[k] -> b[k]`` (corner indices of
-        one loop) on its right-hand (unsafe) side, of the corners strictly between them
-        (``-inf``, ``inf`` where there are none)."""
+    def between_depths(self, a: IntArray, b: IntArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """For each chord ``a[k] -> b[k]`` (corner indices of one loop): the deepest and the
+        shallowest depth beyond it on its right-hand (unsafe) side of the corners strictly
+        between its ends (``-inf``, ``inf`` where there are none), and the bounding box
+        ``(x0, y0, x1, y1)`` of the outline from ``a[k]`` to ``b[k]``."""
         pts, loop = self.pts, self.loop_of[a]
         m = self.sizes[loop]
         inner = (self.pos[b] - self.pos[a] - 1) % m
@@ -831,20 +845,32 @@ class _Outline:
         at = self.first[loop[owner]] + (self.pos[a[owner]] + 1 + step) % m[owner]
         chord = pts[b] - pts[a]
         norm = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-12)
-        rel = pts[at] - pts[a[owner]]
+        q = pts[at]
+        rel = q - pts[a[owner]]
         ch = chord[owner]
         depth = -(ch[:, 0] * rel[:, 1] - ch[:, 1] * rel[:, 0]) / norm[owner]
         has = inner > 0
         deepest = np.full(a.size, -np.inf)
         shallowest = np.full(a.size, np.inf)
-        deepest[has] = np.maximum.reduceat(depth, starts[has])
-        shallowest[has] = np.minimum.reduceat(depth, starts[has])
-        return deepest, shallowest
+        box = np.concatenate([np.minimum(pts[a], pts[b]), np.maximum(pts[a], pts[b])], axis=1)
+        if has.any():
+            sh = starts[has]
+            deepest[has] = np.maximum.reduceat(depth, sh)
+            shallowest[has] = np.minimum.reduceat(depth, sh)
+            box[has, 0] = np.minimum(box[has, 0], np.minimum.reduceat(q[:, 0], sh))
+            box[has, 1] = np.minimum(box[has, 1], np.minimum.reduceat(q[:, 1], sh))
+            box[has, 2] = np.maximum(box[has, 2], np.maximum.reduceat(q[:, 0], sh))
+            box[has, 3] = np.maximum(box[has, 3], np.maximum.reduceat(q[:, 1], sh))
+        return deepest, shallowest, box
 
 
-def _staircase_hull(ol: _Outline, convex: BoolArray, terminals_u: FloatArray, recess: float) -> BoolArray:
-    """Convex corners left after peeling those whose neighbours' chord keeps the whole outline
-    between them within ``recess`` cells on its unsafe side (see :func:`_outline_corners`)."""
+def _staircase_hull(
+    ol: _Outline, f: _Field, node: FloatArray, convex: BoolArray, terminals_u: FloatArray, recess: float
+) -> BoolArray:
+    """Convex corners left after peeling those whose neighbours' chord (between their nodes
+    ``node``) is clear and keeps the whole outline between them within ``recess`` cells on its
+    unsafe side, unless a terminal lies within a cell of that stretch of outline's bounding
+    box (see :func:`_outline_corners`)."""
     keep = convex.copy()
     for _ in range(_PEEL_ROUNDS):
         kept = np.nonzero(keep)[0]
@@ -852,7 +878,7 @@ def _staircase_hull(ol: _Outline, convex: BoolArray, terminals_u: FloatArray, re
             break
         lk = ol.loop_of[kept]
         p_i, n_i = _chain_neighbours(kept, lk)
-        deepest, shallowest = ol.between_depths(kept[p_i], kept[n_i])
+        deepest, shallowest, box = ol.between_depths(kept[p_i], kept[n_i])
         cand = (deepest <= recess) & (shallowest >= -1e-9) & (ol.sizes[lk] >= 4)
         cand &= np.bincount(lk, minlength=ol.sizes.size)[lk] >= 4
         # Not two neighbours at once: the deeper of two goes first.
@@ -860,34 +886,27 @@ def _staircase_hull(ol: _Outline, convex: BoolArray, terminals_u: FloatArray, re
         next_deeper = cand[n_i] & (deepest[n_i] > deepest)
         drop = cand & ~prev_first & ~next_deeper
         if terminals_u.shape[0] and drop.any():
-            a, b = ol.pts[kept[p_i]], ol.pts[kept[n_i]]
-            norm = np.hypot(*(b - a).T)
-            drop &= ~_pocket_holds_terminal(a, b, norm, recess, terminals_u, drop)
+            drop[drop] = ~_boxes_hold_points(box[drop], terminals_u, 1.0)
+        if drop.any():
+            drop[drop] = _check_segments(f, node[kept[p_i[drop]]], node[kept[n_i[drop]]])
         if not drop.any():
             break
         keep[kept[drop]] = False
     return keep
 
 
-def _pocket_holds_terminal(
-    a: FloatArray, b: FloatArray, norm: FloatArray, recess: float, terminals_u: FloatArray, which: BoolArray
-) -> BoolArray:
-    """Whether a terminal lies within ``recess + 1`` cells on the unsafe side of chord ``a -> b``."""
-    out = np.zeros(a.shape[0], dtype=bool)
-    idx = np.nonzero(which)[0]
-    from scipy.spatial import cKDTree
-
-    mid = 0.5 * (a[idx] + b[idx])
-    tree = cKDTree(terminals_u)
-    near = tree.query_ball_point(mid, 0.5 * norm[idx] + recess + 1.0)
-    for k, ts in zip(idx.tolist(), near, strict=True):
-        if not ts:
-            continue
-        t = terminals_u[ts]
-        d = b[k] - a[k]
-        along = ((t[:, 0] - a[k, 0]) * d[0] + (t[:, 1] - a[k, 1]) * d[1]) / (norm[k] ** 2)
-        side = -(d[0] * (t[:, 1] - a[k, 1]) - d[1] * (t[:, 0] - a[k, 0])) / norm[k]
-        out[k] = bool(((along >= 0) & (along <= 1) & (side >= -1.0) & (side <= recess + 1.0)).any())
+def _boxes_hold_points(box: FloatArray, pts: FloatArray, grow: float) -> BoolArray:
+    """Whether any point lies in each box ``(x0, y0, x1, y1)`` grown by ``grow``."""
+    out = np.zeros(box.shape[0], dtype=bool)
+    order = np.argsort(pts[:, 0])
+    xs, ys = pts[order, 0], pts[order, 1]
+    lo = np.searchsorted(xs, box[:, 0] - grow, side="left")
+    hi = np.searchsorted(xs, box[:, 2] + grow, side="right")
+    cnt = hi - lo
+    owner = np.repeat(np.arange(box.shape[0], dtype=np.intp), cnt)
+    at = np.repeat(lo, cnt) + np.arange(owner.size, dtype=np.intp) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    inside = (ys[at] >= box[owner, 1] - grow) & (ys[at] <= box[owner, 3] + grow)
+    out[owner[inside]] = True
     return out
 
 
@@ -1156,7 +1175,7 @@ def _build_corner_graph(
     margin, stride = _corner_stride(grid, params)
     tu = _to_cells(grid, pts)
     parts = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
-    cv, cp, cq = _outline_corners(grid.distance >= s, tu, _STAIR_RECESS)
+    cv, cp, cq = _outline_corners(grid.distance >= s, f, tu, _STAIR_RECESS)
     parts.append((cv, cp, cq, NODE_CORNER))
     if params.terrain_corners:
         tv, tp, tq = _terrain_corners(grid, margin, stride)

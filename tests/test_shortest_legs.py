@@ -172,7 +172,7 @@ def test_legs_between_rooms_with_one_door_are_shortest(seed: int) -> None:
     assert_shortest(distance_only(rooms_with_one_door(seed), 0.3))
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.parametrize("seed", range(6))
 def test_legs_to_targets_close_to_walls_are_shortest(seed: int) -> None:
     assert_shortest(distance_only(targets_near_walls(seed), 0.3))
 
