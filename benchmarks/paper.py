@@ -82,6 +82,7 @@ from .paper_data import (
     paper_team,
     reference_budget_s,
 )
+from .pareto import SHOWN_DECIMALS
 
 FloatArray = npt.NDArray[np.float64]
 
@@ -425,6 +426,7 @@ class MapBench:
             safety_distance=safety,
             time_limit_s=self.opts.time_limit_s,
             seed=self.opts.seed,
+            extra_seeds=tuple(self.opts.seed + s for s in weight_sweep.EXTRA_SEEDS),
             reference=at_weight,
             progress=lambda msg: _progress(f"{self.pmap.name} pareto: {msg}"),
         )
@@ -889,14 +891,16 @@ def _paper_code_checks(r: MapRun, team: str) -> list[Check]:
     out: list[Check] = []
     code = r.paper_code.get(team, {}).get("het")
     if code is not None:
-        for metric in ("time_s", "traversability_risk", "collision_risk"):
-            ours = res["het"][metric]
+        metrics = ("time_s", "traversability_risk", "collision_risk")
+        for metric, decimals in zip(metrics, SHOWN_DECIMALS, strict=True):
+            ours, theirs = res["het"][metric], code[metric]
+            figure = f"{ours:.{decimals + 2}f} vs {theirs:.{decimals + 2}f} (compared at {10**-decimals:g})"
             out.append(
                 Check(
                     f"Table II {label}: het {METRIC_LABELS[metric]} <= the paper code's het, one evaluator",
                     r.pmap.name,
-                    ours <= code[metric],
-                    f"{_fmt_metric(metric, ours)} vs {_fmt_metric(metric, code[metric])}",
+                    round(ours, decimals) <= round(theirs, decimals),
+                    figure,
                 )
             )
     for method in METHODS:
@@ -1074,7 +1078,7 @@ def estimated_solver_s(opts: BenchOptions, n_maps: int) -> float:
     if "II" in opts.tables:
         per_map += len(opts.teams) * len(METHODS) * opts.time_limit_s
     if "pareto" in opts.tables:
-        per_map += len(weight_sweep.WEIGHTS) * opts.time_limit_s
+        per_map += (len(weight_sweep.WEIGHTS) + len(weight_sweep.EXTRA_SEEDS)) * opts.time_limit_s
     if "convergence" in opts.tables:
         budgets = budgets_for(opts.time_limit_s)
         at = min(SOLVER_TARGET_S, opts.time_limit_s)

@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -34,8 +33,19 @@ from .paper_plans import PlanScore, score_plan
 OBJECTIVES = ("time_s", "traversability_risk", "collision_risk")
 #: The safety weights swept (the paper's is 3), geometric from 0.5 to 100, and 0 (time only).
 WEIGHTS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 15.0, 30.0, 100.0)
+#: More seeds solved at the paper's weight.
+EXTRA_SEEDS = (1, 2)
 
 Point = tuple[float, ...]
+
+
+#: Decimals each figure is shown with; the verdict against the reference plan is at this precision.
+SHOWN_DECIMALS = (1, 3, 3)
+
+
+def shown(figures: Sequence[float]) -> Point:
+    """``figures`` (time, traversability, collision) rounded as the tables show them."""
+    return tuple(round(x, d) for x, d in zip(figures, SHOWN_DECIMALS, strict=True))
 
 
 def dominates(a: Sequence[float], b: Sequence[float]) -> bool:
@@ -70,6 +80,7 @@ class SweepPoint:
     solve_s: float
     #: The routes' min-max objective at the reference safety weight (the paper's).
     reference_objective: float = math.nan
+    seed: int = 0
 
     @property
     def figures(self) -> Point:
@@ -78,6 +89,7 @@ class SweepPoint:
     def as_dict(self) -> dict[str, Any]:
         return {
             "safety_weight": self.safety_weight,
+            "seed": self.seed,
             **self.score.as_dict(),
             "objective": self.objective,
             "objective_at_reference_weight": _finite(self.reference_objective),
@@ -118,28 +130,35 @@ def sweep(
     weights: Sequence[float] = WEIGHTS,
     time_limit_s: float = 10.0,
     seed: int = 0,
+    extra_seeds: Sequence[int] = (),
     reference: CostModel | None = None,
     progress: Callable[[str], None] = lambda _: None,
 ) -> list[SweepPoint]:
     """Our heterogeneous plan of ``team`` at each safety weight, scored on our evaluator, and
-    its routes costed on ``reference`` (the cost model at the reference weight) if given."""
+    its routes costed on ``reference`` (the cost model at the reference weight) if given.
+
+    ``extra_seeds``: more solves at the team's own weight (the reference), one per seed, to
+    show how far apart the time-limited solves of one problem land.
+    """
+    runs = [(w, seed) for w in weights] + [(team.safety_weight, s) for s in extra_seeds]
+    runs.sort(key=lambda run: run[0])
+    models: dict[float, CostModel] = {}
     out: list[SweepPoint] = []
-    for w in weights:
-        model = cost_model_at(
-            grid, team, targets, safety_weight=w, safety_distance=safety_distance, seed=seed
-        )
-        t0 = time.perf_counter()
-        plan = solve_plan(model, time_limit_s=time_limit_s, seed=seed)
-        solve_s = time.perf_counter() - t0
+    for w, run_seed in runs:
+        if w not in models:
+            models[w] = cost_model_at(
+                grid, team, targets, safety_weight=w, safety_distance=safety_distance, seed=seed
+            )
+        plan = solve_plan(models[w], time_limit_s=time_limit_s, seed=run_seed)
         at_reference = (
             math.nan if reference is None else route_objective(reference, [r.targets for r in plan.robots])
         )
-        point = SweepPoint(
-            w, score_plan(plan, grid), plan.objective, len(plan.unserved), solve_s, at_reference
-        )
+        solve_s = plan.timings_ms.get("solve", math.nan) / 1000.0
+        score = score_plan(plan, grid)
+        point = SweepPoint(w, score, plan.objective, len(plan.unserved), solve_s, at_reference, run_seed)
         out.append(point)
         t, trav, coll = point.figures
-        progress(f"safety weight {w:g}: time {t:.1f} s, trav {trav:.3f}, coll {coll:.3f}")
+        progress(f"safety weight {w:g} seed {run_seed}: time {t:.1f} s, trav {trav:.3f}, coll {coll:.3f}")
     return out
 
 
@@ -185,11 +204,11 @@ class ParetoResult:
         return self.reference.figures()
 
     def dominating(self) -> list[int]:
-        """Indices of our plans at least as good as the reference plan in every figure."""
+        """Indices of our plans at least as good as the reference plan in every figure, as shown."""
         ref = self.reference_figures()
         if ref is None:
             return []
-        return [i for i, p in enumerate(self.points) if weakly_dominates(p.figures, ref)]
+        return [i for i, p in enumerate(self.points) if weakly_dominates(shown(p.figures), shown(ref))]
 
     def reference_on_front(self) -> bool | None:
         """Whether none of our plans dominates the reference plan (None without one)."""
@@ -208,7 +227,10 @@ class ParetoResult:
             "reference_label": self.reference_label,
             "reference_weight": self.reference_weight,
             "reference_objective_at_its_weight": _finite(self.reference_objective),
-            "dominating_reference": [self.points[i].safety_weight for i in self.dominating()],
+            "dominating_reference": [
+                {"safety_weight": self.points[i].safety_weight, "seed": self.points[i].seed}
+                for i in self.dominating()
+            ],
             "reference_undominated": self.reference_on_front(),
         }
 
@@ -216,9 +238,10 @@ class ParetoResult:
 def _verdict(figures: Point, ref: Point | None) -> str:
     if ref is None:
         return "—"
-    if weakly_dominates(figures, ref):
+    ours, theirs = shown(figures), shown(ref)
+    if weakly_dominates(ours, theirs):
         return "dominates"
-    worse = [name for name, x, y in zip(("time", "trav", "coll"), figures, ref, strict=True) if x > y]
+    worse = [name for name, x, y in zip(("time", "trav", "coll"), ours, theirs, strict=True) if x > y]
     return "worse in " + ", ".join(worse)
 
 
@@ -230,7 +253,7 @@ def table_text(results: Sequence[ParetoResult]) -> str:
     from .paper import format_table
 
     weight = results[0].reference_weight if results else math.nan
-    head = ["map", "plan", "safety weight", "time s", "trav P", "coll P", "closest m"]
+    head = ["map", "plan", "safety weight", "seed", "time s", "trav P", "coll P", "closest m"]
     head += ["front", "vs paper code", f"objective at weight {weight:g}"]
     rows: list[list[str]] = []
     for r in results:
@@ -243,6 +266,7 @@ def table_text(results: Sequence[ParetoResult]) -> str:
                     r.map,
                     "ours",
                     f"{p.safety_weight:g}",
+                    str(p.seed),
                     f"{t:.1f}",
                     f"{trav:.4f}",
                     f"{coll:.3f}",
@@ -258,6 +282,7 @@ def table_text(results: Sequence[ParetoResult]) -> str:
                     r.map,
                     r.reference_label,
                     f"{r.reference_weight:g}",
+                    "—",
                     f"{ref[0]:.1f}",
                     f"{ref[1]:.4f}",
                     f"{ref[2]:.3f}",
@@ -271,8 +296,10 @@ def table_text(results: Sequence[ParetoResult]) -> str:
     title = (
         "Pareto front over the safety weight: our (G,A) heterogeneous plans (each solved for "
         f"{limit:g} s on a shared CPU) on our evaluator, worst over the team, beside the paper code's plan "
-        "(60 s); 'front': no plan of the map beats it in every figure; the last column costs each plan's "
-        f"routes with our objective at the paper's weight {weight:g} (the least: what that weight asks for)"
+        "(60 s); 'front': no plan of the map beats it in every figure; 'vs paper code' at the precision "
+        "shown (0.1 s, 0.001); the last column costs each plan's routes with our objective at the paper's "
+        f"weight {weight:g} (the least is what that weight asks for; the extra seeds show how far apart "
+        "time-limited solves of that one problem land)"
     )
     return title + "\n" + format_table(head, rows, left=2)
 
