@@ -243,18 +243,32 @@ def score_plan(plan: Plan, grid: SemanticGrid) -> PlanScore:
     return PlanScore(tuple(score_path(grid, r.robot, r.path, safety_distance=s) for r in plan.robots))
 
 
-def _robot_for(entry: PlanRobot, team: Team, source: str) -> RobotSpec:
+def _robot_for(index: int, entry: PlanRobot, team: Team, source: str) -> RobotSpec:
     try:
         robot = team.robot(entry.name)
     except KeyError:
         names = ", ".join(r.name for r in team.robots)
-        raise PlanFileError(f"{source}: robots: {entry.name!r} is not in the team ({names})") from None
+        raise PlanFileError(
+            f"{source}: robots[{index}].name: {entry.name!r} is not in the team ({names})"
+        ) from None
     if robot.platform is not entry.platform or not np.isclose(robot.speed, entry.speed):
         raise PlanFileError(
-            f"{source}: robots.{entry.name}: a {entry.platform.value} robot at {entry.speed:g} m/s, "
-            f"expected the team's {robot.platform.value} robot at {robot.speed:g} m/s"
+            f"{source}: robots[{index}]: a {entry.platform.value} robot at {entry.speed:g} m/s, "
+            f"expected the team's {robot.platform.value} robot {robot.name!r} at {robot.speed:g} m/s"
         )
     return robot
+
+
+def _check_map(plan: PlanFile, grid: SemanticGrid, source: str) -> None:
+    """A plan that says which grid it was made on must be scored on that grid."""
+    m = plan.map
+    if m is None:
+        return
+    if (m.width, m.height) != (grid.width, grid.height) or not np.isclose(m.resolution, grid.resolution):
+        raise PlanFileError(
+            f"{source}: map: planned on {m.width} x {m.height} cells of {m.resolution:g} m, expected "
+            f"{grid.source}'s {grid.width} x {grid.height} cells of {grid.resolution:g} m"
+        )
 
 
 def score_plan_file(
@@ -264,10 +278,11 @@ def score_plan_file(
 
     The file's own figures are ignored: the path alone is scored.
     """
+    _check_map(plan, grid, source)
     return PlanScore(
         tuple(
-            score_path(grid, _robot_for(r, team, source), r.path, safety_distance=safety_distance)
-            for r in plan.robots
+            score_path(grid, _robot_for(i, r, team, source), r.path, safety_distance=safety_distance)
+            for i, r in enumerate(plan.robots)
         )
     )
 

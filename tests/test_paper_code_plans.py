@@ -213,10 +213,22 @@ def test_a_plan_of_another_team_is_refused_by_name(field_with_rough: SemanticGri
     doc["robots"][1]["name"] = "rover7"  # type: ignore[index]
     path = _write(tmp_path / "other.plan.json", doc)
     team = paper_team("ga", MAPS["park"])
-    with pytest.raises(PlanFileError, match=r"other.plan.json: robots: 'rover7' is not in the team"):
+    with pytest.raises(
+        PlanFileError, match=r"other.plan.json: robots\[1\].name: 'rover7' is not in the team"
+    ):
         score_plan_file(
             load_plan_file(path), field_with_rough, team, safety_distance=SAFETY, source=str(path)
         )
+
+
+def test_a_plan_made_on_another_grid_is_refused(field_with_rough: SemanticGrid, tmp_path: Path) -> None:
+    doc = _plan_doc(field_with_rough)
+    doc["map"]["width"] += 1  # type: ignore[index]
+    path = _write(tmp_path / "elsewhere.plan.json", doc)
+    team = paper_team("ga", MAPS["park"])
+    with pytest.raises(PlanFileError, match=r"elsewhere.plan.json: map: planned on 49 x 32 cells"):
+        plan = load_plan_file(path)
+        score_plan_file(plan, field_with_rough, team, safety_distance=SAFETY, source=str(path))
 
 
 # --------------------------------------------------------------------------------------
