@@ -304,6 +304,12 @@ def table_text(results: Sequence[ParetoResult]) -> str:
     return title + "\n" + format_table(head, rows, left=2)
 
 
+def _point_label(p: SweepPoint, points: Sequence[SweepPoint]) -> str:
+    """The safety weight, and the seed where the weight was solved more than once."""
+    repeated = sum(q.safety_weight == p.safety_weight for q in points) > 1
+    return f"{p.safety_weight:g} (seed {p.seed})" if repeated else f"{p.safety_weight:g}"
+
+
 def write_plot(path: Path, results: Sequence[ParetoResult]) -> None:
     """One row of three projections per map: time against each risk, and the risks together."""
     import matplotlib
@@ -325,7 +331,7 @@ def write_plot(path: Path, results: Sequence[ParetoResult]) -> None:
                 f = p.figures
                 ax.plot(f[a], f[b], "o", color="C0" if i in front else "0.6")
                 ax.annotate(
-                    f"{p.safety_weight:g}",
+                    _point_label(p, r.points),
                     (f[a], f[b]),
                     fontsize=7,
                     xytext=(3, 3),
