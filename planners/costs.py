@@ -92,6 +92,59 @@ def edge_risk_integrals(
     return out
 
 
+def rate_map(grid: SemanticGrid, robot: RobotSpec) -> FloatArray:
+    """(H * W + 1,) ``lambda_trav + lambda_coll`` of ``robot`` in each cell (row-major), and
+    off the map last: the rates of :func:`rates_at`, cell by cell."""
+    by_class = np.append(terrain_rates(grid, robot), robot.terrain_rate("default"))
+    out = np.empty(grid.height * grid.width + 1, dtype=np.float64)
+    if np.ptp(by_class[:-1]) > 0:
+        out[:-1] = by_class[grid.labels.ravel()]
+    else:
+        out[:-1] = by_class[0]
+    out[-1] = by_class[-1]
+    if robot.collision is not None:
+        c = robot.collision
+        out[:-1] += expit(-c.beta * (grid.distance.ravel() - c.d_half))
+        out[-1] += expit(c.beta * c.d_half)
+    return out
+
+
+def segment_risk_integrals(
+    grid: SemanticGrid, robots: Sequence[RobotSpec], a: FloatArray, b: FloatArray, step: float
+) -> FloatArray:
+    """(E, K): for each segment ``a[e] -> b[e]`` (world xy) and robot, the integral of
+    ``lambda_trav + lambda_coll`` along it by the midpoint rule over equal pieces no longer
+    than ``step`` (the pieces of :func:`planners.geometry.sample_segments`), reading each
+    piece's cell from per-cell rate maps (:func:`rate_map`)."""
+    res = grid.resolution
+    origin = np.asarray(grid.origin, dtype=np.float64)
+    d = b - a
+    length = np.hypot(d[:, 0], d[:, 1])
+    pieces = np.where(length > 0, np.ceil(length / step), 0).astype(np.intp)
+    some = np.nonzero(pieces)[0]
+    out = np.zeros((a.shape[0], len(robots)), dtype=np.float64)
+    if some.size == 0:
+        return out
+    cnt = pieces[some]
+    starts = np.cumsum(cnt) - cnt
+    total = int(cnt.sum())
+    k = np.arange(total, dtype=np.float64) - np.repeat(starts, cnt)
+    frac = (k + 0.5) / np.repeat(cnt, cnt)
+    # The pieces' midpoints in world coordinates first, as sample_segments and cells_of
+    # compute them, so that a midpoint on a cell boundary falls in the same cell.
+    x = np.repeat(a[some, 0], cnt) + frac * np.repeat(d[some, 0], cnt)
+    y = np.repeat(a[some, 1], cnt) + frac * np.repeat(d[some, 1], cnt)
+    ix = np.floor((x - origin[0]) / res).astype(np.intp)
+    iy = np.floor((y - origin[1]) / res).astype(np.intp)
+    inside = (ix >= 0) & (ix < grid.width) & (iy >= 0) & (iy < grid.height)
+    flat = np.where(inside, iy * grid.width + ix, grid.height * grid.width)
+    ds = length[some] / cnt
+    for j, robot in enumerate(robots):
+        lam = rate_map(grid, robot)[flat]
+        out[some, j] = np.add.reduceat(lam, starts) * ds
+    return out
+
+
 @dataclass(frozen=True, slots=True)
 class RouteMetrics:
     """What a route costs in the evaluation's terms; risks are accident probabilities."""

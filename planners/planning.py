@@ -21,10 +21,10 @@ import numpy.typing as npt
 from .costs import (
     Method,
     RouteMetrics,
-    edge_risk_integrals,
     route_metrics,
     safety_cost,
     search_arc_cost,
+    segment_risk_integrals,
     terrain_matters,
 )
 from .errors import TeamError
@@ -36,7 +36,6 @@ from .roadmap import (
     Roadmap,
     RoadmapParams,
     build_roadmap,
-    sample_edges,
     shortest_paths,
 )
 from .routing import RoutingOptions, RoutingProblem, solve_routing
@@ -286,9 +285,9 @@ def build_cost_model(
             first.setdefault(_path_key(robot), i)
         reps = list(first.values())
         with _stopwatch(timings, "costs"):
-            samples, edge_of_sample, ds = sample_edges(roadmap, grid.resolution)
-            lam = edge_risk_integrals(
-                grid, [team.robots[i] for i in reps], samples, edge_of_sample, ds, len(length)
+            ends = roadmap.nodes[roadmap.edges]
+            lam = segment_risk_integrals(
+                grid, [team.robots[i] for i in reps], ends[:, 0], ends[:, 1], grid.resolution
             )
         alpha = team.safety_weight
         if team.safety_scale == "normalised" and alpha > 0:

@@ -5,7 +5,14 @@ import math
 import numpy as np
 import pytest
 
-from planners.costs import arc_cost, edge_risk_integrals, rates_at, route_metrics, terrain_matters
+from planners.costs import (
+    arc_cost,
+    edge_risk_integrals,
+    rates_at,
+    route_metrics,
+    segment_risk_integrals,
+    terrain_matters,
+)
 from planners.geometry import sample_segments
 from planners.grid import make_grid
 from planners.team import CollisionModel, Platform, RobotSpec
@@ -71,6 +78,20 @@ def test_edge_risk_integrals_match_rates_at_for_every_robot() -> None:
         want = np.bincount(edge, (terrain + collision) * ds, minlength=4)
         assert np.allclose(got[:, k], want, rtol=1e-12, atol=0.0)
     assert got[3].tolist() == [0.0, 0.0]  # an edge without samples
+
+
+def test_segment_risk_integrals_equal_the_sampled_ones_on_and_off_the_map() -> None:
+    g = corridor()
+    rng = np.random.default_rng(4)
+    a = rng.uniform([-1.0, -0.5], [11.0, 3.5], (40, 2))
+    b = rng.uniform([-1.0, -0.5], [11.0, 3.5], (40, 2))
+    a[5] = b[5]  # a zero-length segment
+    a[6], b[6] = [1.0, 1.0], [3.0, 1.0]  # pieces whose midpoints lie on cell sides
+    points, edge, ds = sample_segments(a, b, g.resolution)
+    want = edge_risk_integrals(g, [GROUND, DRONE], points, edge, ds, len(a))
+    got = segment_risk_integrals(g, [GROUND, DRONE], a, b, g.resolution)
+    assert np.allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert got[5].tolist() == [0.0, 0.0]
 
 
 def test_terrain_matters_only_for_robots_whose_rates_differ() -> None:
