@@ -154,3 +154,41 @@ def test_an_area_blocked_later_is_applied_to_the_kept_roadmap() -> None:
     # Unblocked again, the session still has the map without it.
     session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks={})
     assert (session.builds, session.updates) == (1, 1)
+
+
+def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadmap() -> None:
+    """After areas are blocked one after the other, each kind's kept paths are paths of the
+    updated roadmap (their edges add up to their weight, so never cheaper than its best) and
+    within 1% of what a full search of it finds (bend points around an area can shorten a path
+    that kept its tree)."""
+    from scipy.sparse import csgraph
+
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    session = PlanningSession()
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    areas = {1: BlockedArea(centre=(14.0, 6.0), radius=1.0), 2: BlockedArea(centre=(8.0, 10.0), radius=0.8)}
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks={1: areas[1]})
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=areas)
+    assert (session.builds, session.updates) == (1, 2)
+    base = next(reversed(session._bases.values()))
+    rm = base.roadmap
+    for kind in base.kinds.values():
+        pairs = kind.pairs
+        full = csgraph.dijkstra(kind.graph, directed=True, indices=rm.terminal_nodes)[:, rm.terminal_nodes]
+        assert np.array_equal(np.isfinite(pairs.weight), np.isfinite(full))
+        ok = np.isfinite(full)
+        assert (pairs.weight[ok] >= full[ok] * (1 - 1e-9) - 1e-9).all()
+        assert (pairs.weight[ok] <= full[ok] * 1.01 + 1e-9).all()
+        edge_of = {(int(a), int(b)): k for k, (a, b) in enumerate(rm.edges)}
+        rng = np.random.default_rng(0)
+        for i, j in rng.integers(0, len(rm.terminal_nodes), size=(40, 2)):
+            if i == j or not ok[i, j]:
+                continue
+            nodes = pairs.node_path(int(i), int(j))
+            assert nodes[0] == rm.terminal_nodes[i] and nodes[-1] == rm.terminal_nodes[j]
+            ids = [
+                edge_of.get((int(a), int(b)), edge_of.get((int(b), int(a))))
+                for a, b in itertools.pairwise(nodes)
+            ]
+            assert None not in ids
+            assert sum(kind.weight[k] for k in ids) == pytest.approx(pairs.weight[i, j], rel=1e-9)
