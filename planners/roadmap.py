@@ -113,7 +113,7 @@ _PAIR_CHUNK = 1 << 20  # node pairs generated per batch in the corner graph
 _TRACE_STEP = 0.5  # outlines are traced from distance samples this many (s + margin) apart
 _GAP_SLOPE = 0.7  # gap nodes: how steeply the clearance must fall off across the gap
 _CORNER_OFFSET = 0.02  # cells: how far beyond an outline corner its node lies (survives rounding to 0.1 mm)
-_PEEL_ROUNDS = 16  # rounds of peeling the outline's staircase
+_PEEL_ROUNDS = 64  # rounds of peeling the outline's staircase (at most)
 _STAIR_RECESS = math.inf  # cells: how far inside its neighbours' chord a corner may be left out
 
 # Lattice offsets (dx, dy), one of each +- pair, by reach.
@@ -724,28 +724,99 @@ def _obstacle_corners(
     return _convex_vertices(_contours(sub, level, stride, 0.0), margin if tol is None else tol)
 
 
-def _outline_loops(safe: BoolArray) -> list[FloatArray]:
+def _outline_loops(safe: BoolArray) -> tuple[FloatArray, IntArray]:
     """The corners of the boundary of the safe cells (cell coordinates, cells as closed unit
-    squares), one closed loop each, walked with the unsafe side (and beyond the grid) on the
-    right; a loop does not repeat its first corner."""
-    from skimage.measure import find_contours
+    squares; beyond the grid is unsafe), loop after loop, each walked with the unsafe side on
+    the right and not repeating its first corner: ``(corners (C, 2), loop sizes)``.
 
-    # On a 0/1 image, marching squares puts every contour point at the middle of a cell side
-    # and cuts each corner of the outline by one diagonal step: the corner is where the two
-    # points' whole coordinates meet.
-    padded = np.pad(safe, 1, constant_values=False).astype(np.float32)
-    out: list[FloatArray] = []
-    for c in find_contours(padded, 0.5, positive_orientation="low"):  # type: ignore[no-untyped-call]
-        x = c[:-1, 1] - 0.5
-        y = c[:-1, 0] - 0.5
-        x2, y2 = np.roll(x, -1), np.roll(y, -1)
-        turn = (x != x2) & (y != y2)
-        if not turn.any():
-            continue
-        wx = np.where(x == np.floor(x), x, x2)[turn]
-        wy = np.where(y == np.floor(y), y, y2)[turn]
-        out.append(np.stack([wx, wy], axis=1))
-    return out
+    A point where two unsafe cells meet diagonally is two corners, one of each loop through
+    it (a loop turns right there). Each corner's successor is the next corner along the side
+    it leaves by; loops and their order come from pointer jumping over the successors.
+    """
+    h, w = safe.shape
+    unsafe = np.ones((h + 2, w + 2), dtype=np.uint8)
+    unsafe[1:-1, 1:-1] = ~safe
+    # The four cells around each lattice point (x, y), x in 0..w, y in 0..h, as a 4-bit code.
+    code = unsafe[:-1, :-1] + (unsafe[:-1, 1:] << 1) + (unsafe[1:, :-1] << 2) + (unsafe[1:, 1:] << 3)
+    came_lut, go_lut = _CORNER_TURNS
+    at = np.flatnonzero(np.take(came_lut[:, 0] >= 0, code))
+    yy, xx = np.divmod(at, w + 1)
+    c = code.ravel()[at]
+    two = came_lut[c, 1] >= 0
+    y = np.concatenate([yy, yy[two]]).astype(np.int64)
+    x = np.concatenate([xx, xx[two]]).astype(np.int64)
+    came = np.concatenate([came_lut[c, 0], came_lut[c[two], 1]])
+    go = np.concatenate([go_lut[c, 0], go_lut[c[two], 1]])
+    n = y.size
+    if n == 0:
+        return np.zeros((0, 2), dtype=np.float64), np.zeros(0, dtype=np.intp)
+    succ = np.empty(n, dtype=np.intp)
+    span = int(max(h, w)) + 2
+    for o_dir in range(4):
+        mine = np.nonzero(go == o_dir)[0]
+        there = np.nonzero(came == o_dir)[0]
+        horizontal = o_dir < 2
+        key_there = (y[there] * span + x[there]) if horizontal else (x[there] * span + y[there])
+        order = np.argsort(key_there, kind="stable")
+        sorted_keys = key_there[order]
+        key_mine = (y[mine] * span + x[mine]) if horizontal else (x[mine] * span + y[mine])
+        if o_dir in (0, 2):  # east, north: the next corner along the line
+            at = np.searchsorted(sorted_keys, key_mine, side="right")
+        else:  # west, south: the previous one
+            at = np.searchsorted(sorted_keys, key_mine, side="left") - 1
+        succ[mine] = there[order[at]]
+    loop, pos, _ = _cycles(succ)
+    order = np.lexsort((pos, loop))
+    pts = np.stack([x[order], y[order]], axis=1).astype(np.float64)
+    _, sizes = np.unique(loop[order], return_counts=True)
+    return pts, sizes.astype(np.intp)
+
+
+def _corner_turns() -> tuple[IntArray, IntArray]:
+    """For each 4-bit code of the unsafe cells around a lattice point (bit 0 south-west, 1
+    south-east, 2 north-west, 3 north-east): the directions (0 east, 1 west, 2 north, 3 south)
+    the outline arrives by and leaves by at each corner there, -1 where there is none. Where
+    two unsafe cells meet diagonally there are two corners, each turning right."""
+    came = np.full((16, 2), -1, dtype=np.intp)
+    go = np.full((16, 2), -1, dtype=np.intp)
+    right = {(0, 3), (3, 1), (1, 2), (2, 0)}  # east->south, south->west, west->north, north->east
+    for code in range(16):
+        sw, se, nw, ne = (bool(code >> k & 1) for k in range(4))
+        leave = [se and not ne, nw and not sw, ne and not nw, sw and not se]
+        arrive = [sw and not nw, ne and not se, se and not sw, nw and not ne]
+        turns = [
+            (a, o)
+            for a in range(4)
+            for o in range(4)
+            if arrive[a] and leave[o] and a != o and a ^ 1 != o and (sum(arrive) == 1 or (a, o) in right)
+        ]
+        for k, (a, o) in enumerate(turns):
+            came[code, k], go[code, k] = a, o
+    return came, go
+
+
+_CORNER_TURNS = _corner_turns()
+
+
+def _cycles(succ: IntArray) -> tuple[IntArray, IntArray, IntArray]:
+    """For a permutation made of cycles: each element's cycle (its smallest member), its
+    position along the cycle from that member, and the cycle's length (pointer jumping)."""
+    n = succ.size
+    rounds = max(1, int(n).bit_length())
+    rep = np.arange(n, dtype=np.intp)
+    jump = succ.copy()
+    for _ in range(rounds):  # the smallest member within 2^k steps ahead
+        rep = np.minimum(rep, rep[jump])
+        jump = jump[jump]
+    # Cut each cycle before its smallest member and rank what is left by pointer jumping.
+    last = succ == rep
+    nxt = np.where(last, np.arange(n, dtype=np.intp), succ)
+    rank = (~last).astype(np.intp)
+    for _ in range(rounds):
+        rank = rank + rank[nxt]
+        nxt = nxt[nxt]
+    length = rank[rep] + 1
+    return rep, length - 1 - rank, length
 
 
 def _outline_corners(
@@ -760,11 +831,9 @@ def _outline_corners(
     hull), unless a terminal lies between that chord and the outline.
     """
     empty = np.zeros((0, 2), dtype=np.float64)
-    loops = _outline_loops(safe)
-    if not loops:
+    pts, sizes = _outline_loops(safe)
+    if pts.shape[0] == 0:
         return empty, empty, empty
-    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.intp)
-    pts = np.concatenate(loops)
     loop_of = np.repeat(np.arange(sizes.size, dtype=np.intp), sizes)
     first = np.cumsum(sizes) - sizes
     pos = np.arange(pts.shape[0], dtype=np.intp) - first[loop_of]
@@ -872,26 +941,37 @@ def _staircase_hull(
     unsafe side, unless a terminal lies within a cell of that stretch of outline's bounding
     box (see :func:`_outline_corners`)."""
     keep = convex.copy()
+    dirty = convex.copy()  # kept corners whose neighbours changed: only they can go next
     for _ in range(_PEEL_ROUNDS):
         kept = np.nonzero(keep)[0]
         if kept.size < 4:
             break
         lk = ol.loop_of[kept]
         p_i, n_i = _chain_neighbours(kept, lk)
-        deepest, shallowest, box = ol.between_depths(kept[p_i], kept[n_i])
-        cand = (deepest <= recess) & (shallowest >= -1e-9) & (ol.sizes[lk] >= 4)
-        cand &= np.bincount(lk, minlength=ol.sizes.size)[lk] >= 4
+        look = np.nonzero(dirty[kept])[0]
+        deepest = np.full(kept.size, np.inf)
+        d_look, shallowest, box = ol.between_depths(kept[p_i[look]], kept[n_i[look]])
+        deepest[look] = d_look
+        cand = np.zeros(kept.size, dtype=bool)
+        cand[look] = (d_look <= recess) & (shallowest >= -1e-9)
+        cand &= (ol.sizes[lk] >= 4) & (np.bincount(lk, minlength=ol.sizes.size)[lk] >= 4)
         # Not two neighbours at once: the deeper of two goes first.
         prev_first = cand[p_i] & (deepest[p_i] >= deepest)
         next_deeper = cand[n_i] & (deepest[n_i] > deepest)
         drop = cand & ~prev_first & ~next_deeper
+        box_of = np.full(kept.size, -1, dtype=np.intp)
+        box_of[look] = np.arange(look.size)
         if terminals_u.shape[0] and drop.any():
-            drop[drop] = ~_boxes_hold_points(box[drop], terminals_u, 1.0)
+            drop[drop] = ~_boxes_hold_points(box[box_of[drop]], terminals_u, 1.0)
         if drop.any():
             drop[drop] = _check_segments(f, node[kept[p_i[drop]]], node[kept[n_i[drop]]])
         if not drop.any():
             break
         keep[kept[drop]] = False
+        dirty[:] = False
+        dirty[kept[p_i[drop]]] = True
+        dirty[kept[n_i[drop]]] = True
+        dirty &= keep
     return keep
 
 
