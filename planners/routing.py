@@ -28,20 +28,25 @@ it always spends the whole limit) stalls well above the best plans, so the drive
 instead on a cap on every route:
 
 1. an upper bound: the visits the warm start lacks (all of them without one) inserted
-   where they raise the largest route least; if some do not fit, a min-sum run that stops
-   at the first plan serving every visit it can; then (OR-Tools, without a warm start) a
-   short span-cost run from it;
+   where they raise the largest route least; a warm start is then rebalanced (visits moved
+   off its longest route while that lowers the route costs, largest first), and if a robot
+   that could serve visits has none in it (it joined or came back), one attempt from
+   scratch at a cap below it; if some visits do not fit, a min-sum run that stops at the
+   first plan serving every visit it can; then (OR-Tools, without a warm start) a short
+   span-cost run from it;
 2. an LP relaxation: a proven lower bound (``RoutingSolution.lower_bound``);
 3. steps: min-sum with every robot capped at a target below the best plan so far,
    warm-started from that plan cut back to fit, and (first plans only) once more from
    scratch if that fails; each stops at the first plan serving as many visits. The target
-   gallops down after a success and bisects after a failure; a closed bracket is reopened
-   with longer steps;
+   gallops down after a success and bisects after a failure (a warm-started solve keeps
+   what a failed step found, completed and rebalanced, when it beats the incumbent); a
+   closed bracket is reopened with longer steps;
 4. a last min-sum run under the final cap for the total cost (the tie-breaker).
 
 Everything runs within ``options.time_limit_s``, and ends earlier when the plan is proven
 optimal (solved exactly, or the lower bound met) or, for a warm-started solve, once it has
-not improved for a patience (:data:`PATIENCE_SHARE` of the limit by default).
+not improved for a patience (by default :data:`PATIENCE_SHARE` of the limit per
+:data:`PATIENCE_VISITS` visits, at least one share and at most :data:`PATIENCE_MAX_SHARE`).
 ``RoutingSolution.stopped`` says which.
 
 Costs are scaled to integers with a factor chosen from the largest finite arc cost and
@@ -75,6 +80,10 @@ import numpy.typing as npt
 import pyvrp
 from ortools.constraint_solver import pywrapcp, routing_enums_pb2
 from pyvrp.exceptions import PenaltyBoundWarning
+from pyvrp.IteratedLocalSearch import IteratedLocalSearch
+from pyvrp.PenaltyManager import PenaltyManager
+from pyvrp.search import LocalSearch, PerturbationManager, compute_neighbours
+from pyvrp.solve import SolveParams
 from scipy.optimize import linprog
 from scipy.sparse import coo_matrix
 
@@ -109,6 +118,13 @@ _TOL = 2e-3
 # solve against 2.0% from 5%, and a little sooner).
 _GAP_REOPEN = 4 * _TOL
 _GAP0_WARM = 0.02
+# A warm start in which a robot that could serve visits has none (it joined, or came back
+# after it was lost) is far from the plans a search from scratch finds: one attempt from
+# scratch, with this share of the limit, at a cap this much below the repaired warm start.
+# Measured on such replans on cave (one drone, two ground robots, 1 s): the worst of five
+# fell from 24% to 11% above a cold 10 s solve, the mean from 8.7% to 6.0%.
+_SCRATCH_GAP = 0.1
+_SCRATCH_SHARE = 0.15
 #: Early stop: a warm-started search ends once it has not improved for this share of the
 #: time limit (unless ``RoutingOptions.patience_s`` says otherwise). Measured on warm
 #: replans after robot-lost, target-added, target-removed and area-blocked events on park
@@ -117,6 +133,12 @@ _GAP0_WARM = 0.02
 #: 0.15 in 0.35 s at 0.0% (mean 0.03%); spending the whole second: 0.0%
 #: (benchmarks/routing_bench.py).
 PATIENCE_SHARE = 0.1
+#: ... for this many visits; a larger problem's steps take longer and it waits in proportion,
+#: up to PATIENCE_MAX_SHARE of the limit. Measured on the replans of cave (266 targets; one
+#: drone, two ground robots; 1 s): 0.2 s of patience returns 0.9 to 1.2 points closer to a
+#: cold 10 s solve than 0.1 s (median of 20, two sets), at a median 0.8 s instead of 0.46 s.
+PATIENCE_VISITS = 130
+PATIENCE_MAX_SHARE = 0.2
 # Problems whose exact programme touches at most this many array elements are solved
 # exactly (see routing_exact.exact_work): up to 11 visits for 2 to 4 robots, 12 for one.
 # Measured on 2 shared cores under load: 11 visits take 9 to 22 ms (2 to 4 robots), 12 up
@@ -326,9 +348,9 @@ class RoutingOptions:
     small enough are solved exactly by a subset dynamic programme, see
     :mod:`planners.routing_exact`; or the lower bound is met) and when it has not improved
     for ``patience_s`` seconds (``math.inf``: never; ``None``, the default: a share of the
-    limit, :data:`PATIENCE_SHARE`, for a warm-started solve, whose routes should go out as
-    soon as they are good, and never for a first plan, which is judged by its quality at
-    the limit). The patience is measured on the clock, so it is not used when
+    limit that grows with the visits, see :meth:`patience`, for a warm-started solve, whose
+    routes should go out as soon as they are good, and never for a first plan, which is
+    judged by its quality at the limit). The patience is measured on the clock, so it is not used when
     ``iterations`` is set.
     """
 
@@ -368,13 +390,18 @@ class RoutingOptions:
         if not isinstance(self.exact, bool):
             raise RoutingError(f"options.exact must be True or False, got {self.exact!r}")
 
-    def patience(self, warm: bool) -> float:
-        """Seconds without improvement after which a (``warm``-started) search stops."""
+    def patience(self, warm: bool, visits: int = 0) -> float:
+        """Seconds without improvement after which a (``warm``-started) search of ``visits``
+        visits stops: by default :data:`PATIENCE_SHARE` of the limit per
+        :data:`PATIENCE_VISITS` visits (at least one share), at most :data:`PATIENCE_MAX_SHARE`."""
         if self.iterations is not None or (self.objective == "minmax" and self.minmax_search == "span"):
             return math.inf
         if self.patience_s is not None:
             return float(self.patience_s)
-        return PATIENCE_SHARE * self.time_limit_s if warm else math.inf
+        if not warm:
+            return math.inf
+        share = PATIENCE_SHARE * max(1.0, visits / PATIENCE_VISITS)
+        return min(PATIENCE_MAX_SHARE, share) * self.time_limit_s
 
 
 def route_cost(problem: RoutingProblem, robot: int, route: Sequence[int]) -> float:
@@ -611,7 +638,7 @@ def _make_plan(problem: RoutingProblem, routes: Sequence[Sequence[int]]) -> _Pla
             if v in seen:
                 continue
             step = float(c[prev, v])
-            if total + step <= cap:
+            if math.isfinite(step) and total + step <= cap:
                 kept.append(v)
                 seen.add(v)
                 total += step
@@ -619,6 +646,40 @@ def _make_plan(problem: RoutingProblem, routes: Sequence[Sequence[int]]) -> _Pla
         out.append(tuple(kept))
         costs.append(route_cost(problem, k, kept))
     return _Plan(tuple(out), tuple(costs), len(seen))
+
+
+def _insertion_costs(
+    problem: RoutingProblem, robot: int, route: Sequence[int], visits: IntArray
+) -> tuple[FloatArray, IntArray]:
+    """Per visit of ``visits``: the least increase of robot ``robot``'s route cost when it is
+    inserted into ``route`` (``inf`` where every arc to or from it is impossible), and the
+    position that gives it."""
+    c = problem.costs[robot]
+    prev = np.array([problem.starts[robot], *route], dtype=np.intp)
+    # Between consecutive nodes: c[p, v] + c[v, n] - c[p, n]; after the last: c[last, v].
+    delta = c[np.ix_(prev, visits)]  # [position, visit]
+    if len(prev) > 1:
+        nxt = prev[1:]
+        with np.errstate(invalid="ignore"):
+            delta[:-1] += c[np.ix_(visits, nxt)].T - c[prev[:-1], nxt][:, None]
+        delta[np.isnan(delta)] = np.inf
+    pos = np.argmin(delta, axis=0)
+    return delta[pos, np.arange(len(visits))], pos.astype(np.int64)
+
+
+def _removal_savings(problem: RoutingProblem, robot: int, route: Sequence[int]) -> FloatArray:
+    """Per position of ``route``: how much robot ``robot``'s route cost falls when that visit
+    is taken out (``-inf`` where its neighbours cannot be joined)."""
+    c = problem.costs[robot]
+    nodes = np.array([problem.starts[robot], *route], dtype=np.intp)
+    prev, here = nodes[:-1], nodes[1:]
+    saving = c[prev, here].copy()
+    if len(here) > 1:
+        nxt = here[1:]
+        with np.errstate(invalid="ignore"):
+            saving[:-1] += c[here[:-1], nxt] - c[prev[:-1], nxt]
+    saving[~np.isfinite(saving)] = -np.inf
+    return np.asarray(saving, dtype=np.float64)
 
 
 def _insert_missing(problem: RoutingProblem, inst: _Instance, plan: _Plan) -> _Plan:
@@ -644,17 +705,9 @@ def _insert_missing(problem: RoutingProblem, inst: _Instance, plan: _Plan) -> _P
     def best_insertion(k: int) -> tuple[FloatArray, IntArray]:
         """Per pending visit: the least cost increase of inserting it in robot k's route
         (inf where it breaks the capacity or the robot cannot serve it), and where."""
-        c = problem.costs[k]
-        prev = np.array([problem.starts[k], *routes[k]], dtype=np.intp)
-        # Between consecutive nodes: c[p, v] + c[v, n] - c[p, n]; after the last: c[last, v].
-        delta = c[np.ix_(prev, pending)]  # [position, visit]
-        if len(prev) > 1:
-            nxt = prev[1:]
-            delta[:-1] += c[np.ix_(pending, nxt)].T - c[prev[:-1], nxt][:, None]
-        pos = np.argmin(delta, axis=0)
-        d = delta[pos, np.arange(len(pending))]
+        d, pos = _insertion_costs(problem, k, routes[k], pending)
         d[~(np.isfinite(d) & (costs[k] + d <= caps[k]) & can[k])] = np.inf
-        return d, pos.astype(np.int64)
+        return d, pos
 
     cached = [best_insertion(k) for k in range(n_robots)]
     while len(pending):
@@ -679,6 +732,83 @@ def _insert_missing(problem: RoutingProblem, inst: _Instance, plan: _Plan) -> _P
         if len(pending):
             cached[k] = best_insertion(k)
     return _make_plan(problem, routes)
+
+
+def _rebalance(problem: RoutingProblem, inst: _Instance, plan: _Plan, *, moves: int | None = None) -> _Plan:
+    """``plan`` with visits moved off its longest route, one at a time, while that lowers the
+    route costs sorted from the largest (lexicographically): each move takes the visit of
+    the longest route, and the robot and position to take it, that leave the largest route
+    cost (then the next largest) least. At most ``moves`` moves (default: one per visit).
+
+    A warm start is the previous plan repaired to a new situation: a robot that joined with
+    nothing to do, or one that took a lost robot's visits, leaves it far from balanced, and
+    a cap search from there would need many steps to close the gap.
+    """
+    n_robots = problem.n_robots
+    if n_robots < 2 or plan.served == 0:
+        return plan
+    routes = [list(r) for r in plan.routes]
+    costs = np.array(plan.costs, dtype=np.float64)
+    caps = problem.capacities * (1 + _CAP_RTOL)
+    column = {v: i for i, v in enumerate(inst.solvable)}
+    budget = plan.served if moves is None else moves
+    for _ in range(budget):
+        move = _best_relocation(problem, inst, routes, costs, caps, column)
+        if move is None:
+            break
+        src, i, dst, pos = move
+        v = routes[src].pop(i)
+        routes[dst].insert(pos, v)
+        costs[src] = route_cost(problem, src, routes[src])
+        costs[dst] = route_cost(problem, dst, routes[dst])
+    return _make_plan(problem, routes)
+
+
+def _best_relocation(
+    problem: RoutingProblem,
+    inst: _Instance,
+    routes: Sequence[Sequence[int]],
+    costs: FloatArray,
+    caps: FloatArray,
+    column: dict[int, int],
+) -> tuple[int, int, int, int] | None:
+    """The move of one visit off the longest route that lowers the sorted route costs most:
+    (from robot, index in its route, to robot, position), or None if no move lowers them."""
+    src = int(np.argmax(costs))
+    route = routes[src]
+    if not route:
+        return None
+    visits = np.array(route, dtype=np.intp)
+    after_src = costs[src] - _removal_savings(problem, src, route)
+    current = np.sort(costs)[::-1]
+    best: tuple[float, float, float] | None = None
+    found: tuple[int, int, int, int] | None = None
+    for dst in range(problem.n_robots):
+        if dst == src:
+            continue
+        delta, pos = _insertion_costs(problem, dst, routes[dst], visits)
+        able = inst.can[dst, [column[int(v)] for v in visits]]
+        after_dst = costs[dst] + delta
+        ok = able & np.isfinite(after_dst) & (after_dst <= caps[dst]) & np.isfinite(after_src)
+        if not ok.any():
+            continue
+        rest = np.sort(np.delete(costs, [src, dst]))[::-1][:2]
+        rest = np.concatenate([rest, np.full(2 - len(rest), -np.inf)])
+        after = np.column_stack([after_src, after_dst, np.broadcast_to(rest, (len(visits), 2))])
+        after = -np.sort(-after, axis=1)  # per move: the route costs it leaves, largest first
+        top, second = after[:, 0], after[:, 1]
+        total = after_dst - costs[dst] + after_src - costs[src]
+        top = np.where(ok, top, np.inf)
+        i = int(np.lexsort((total, second, top))[0])
+        key = (float(top[i]), float(second[i]), float(total[i]))
+        if best is None or key < best:
+            best, found = key, (src, i, dst, int(pos[i]))
+    if best is None:
+        return None
+    first, runner_up = float(current[0]), float(current[1])
+    lower = best[0] < first * (1 - 1e-9)
+    level = best[0] <= first and best[1] < runner_up * (1 - 1e-9)
+    return found if lower or level else None
 
 
 def _read_warm_start(
@@ -946,6 +1076,30 @@ class _PyVrpStop:
         return now >= self.deadline
 
 
+def _pyvrp_search(
+    data: pyvrp.ProblemData,
+    stop: _PyVrpStop,
+    *,
+    seed: int,
+    neighbours: Any,
+    initial: pyvrp.Solution | None,
+) -> pyvrp.Result:
+    """PyVRP's iterated local search with its default parameters, as ``pyvrp.solve`` runs it,
+    but on given neighbourhoods (computing them is a fixed cost per run)."""
+    params = SolveParams()
+    rng = pyvrp.RandomNumberGenerator(seed=seed)
+    search = LocalSearch(data, rng, neighbours, PerturbationManager(params.perturbation))
+    for operator in params.operators:
+        if operator.supports(data):
+            search.add_operator(operator(data))
+    penalties = PenaltyManager(params.penalty.midpoint_penalties(data), params.penalty)
+    if initial is None:
+        random_start = pyvrp.Solution.make_random(data, rng)
+        initial = search(random_start, penalties.max_cost_evaluator(), exhaustive=True)
+    ils = IteratedLocalSearch(data, penalties, search, initial, params.ils)
+    return ils.run(stop, collect_stats=False, display=False)
+
+
 class _PyVrpEngine(_Engine):
     name = "pyvrp"
 
@@ -962,6 +1116,7 @@ class _PyVrpEngine(_Engine):
         )
         super().__init__(inst, budget)
         self.seed = seed
+        self.neighbours: dict[bool, Any] = {}
         self.penalty = n_robots * self.route_bound + 1
         mat = self.mat.copy()
         idx = np.arange(inst.m)
@@ -1021,12 +1176,17 @@ class _PyVrpEngine(_Engine):
         threshold = None if stop_drops is None else (stop_drops + 1) * self.penalty
         stop = _PyVrpStop(time.perf_counter() + time_s, iterations, threshold, patience_s)
         seed = (self.seed + 7919 * run_no) % 2**32
+        required = stop_drops == 0
+        if required not in self.neighbours:
+            # They depend on the matrices and the clients only, not on the caps: computed once
+            # per client kind, not at every run of the bisection (half of a short run's time).
+            self.neighbours[required] = compute_neighbours(data)
         with warnings.catch_warnings():
             # Steps below the optimum are infeasible by design; PyVRP warns when its penalties
             # saturate on them.
             warnings.simplefilter("ignore", PenaltyBoundWarning)
-            result = pyvrp.solve(
-                data, stop, seed=seed, collect_stats=False, display=False, initial_solution=initial
+            result = _pyvrp_search(
+                data, stop, seed=seed, neighbours=self.neighbours[required], initial=initial
             )
         routes: list[list[int]] = [[] for _ in vts]
         for route in result.best.routes():
@@ -1127,7 +1287,7 @@ class _Driver:
         problem, inst, opts = self.problem, self.inst, self.options
         n_robots = problem.n_robots
         self.improved_at = time.perf_counter()
-        self.patience = patience = opts.patience(warm is not None)
+        self.patience = patience = opts.patience(warm is not None, len(inst.solvable))
         best = _Plan(tuple(() for _ in range(n_robots)), tuple(0.0 for _ in range(n_robots)), 0)
         best = self.improve(best, warm)
         if not inst.solvable:
@@ -1164,6 +1324,8 @@ class _Driver:
         # it can; then (OR-Tools, without a warm start) a short span-cost search from it.
         if best.served < len(inst.solvable):
             best = self.improve(best, _insert_missing(problem, inst, best))
+        if warm is not None:
+            best = self.improve(best, _rebalance(problem, inst, best))
         if best.served < len(inst.solvable):
             found = self.run(
                 caps=robot_caps,
@@ -1183,6 +1345,8 @@ class _Driver:
                 patience_s=0.5 * patience,
             )
             best = self.improve(best, found)
+        if warm is not None and self.idle_robot(warm):
+            best = self.from_scratch(best, robot_caps, time_s=_SCRATCH_SHARE * total)
         polish_s = _POLISH_FRAC * total
         best = self.bisect(best, robot_caps, step_s=max(0.04, _STEP_FRAC * total), reserve_s=polish_s)
         if self.optimal:
@@ -1282,7 +1446,38 @@ class _Driver:
             else:
                 failed = target
                 gap = 0.5 * gap
+                if self.patience < math.inf and found is not None:
+                    # A replan in a hurry keeps what the failed step found, completed and
+                    # rebalanced, when that beats the incumbent.
+                    best = self.improve(best, self.salvage(found))
+                    hi = best.max
+                    if failed >= hi:
+                        failed = None
         return best
+
+    def idle_robot(self, warm: _Plan) -> bool:
+        """Whether a robot that can serve some visit has none in the warm start."""
+        return any(not route and self.inst.can[k].any() for k, route in enumerate(warm.routes))
+
+    def from_scratch(self, best: _Plan, robot_caps: Sequence[float], *, time_s: float) -> _Plan:
+        """One attempt from scratch at a cap :data:`_SCRATCH_GAP` below ``best``: its plan if it
+        fits the cap and serves as many visits, else ``best``."""
+        target = best.max * (1 - _SCRATCH_GAP)
+        found = self.run(
+            caps=[min(c, target) for c in robot_caps],
+            mode="sum",
+            init=None,
+            time_s=time_s,
+            stop_drops=len(self.inst.solvable) - best.served,
+        )
+        if found is None or found.served < best.served or found.max > target * (1 + _CAP_RTOL):
+            return best
+        return self.improve(best, found)
+
+    def salvage(self, found: _Plan) -> _Plan:
+        """``found`` with the visits it leaves out inserted, then rebalanced."""
+        plan = _insert_missing(self.problem, self.inst, found)
+        return _rebalance(self.problem, self.inst, plan)
 
     def finish(self, best: _Plan) -> RoutingSolution:
         inst, problem = self.inst, self.problem
