@@ -328,22 +328,36 @@ def _make_field(grid: SemanticGrid, safety: float) -> _Field:
     return _Field(padded, padded.ravel(), grid.width, grid.height)
 
 
-def _box_min(f: _Field, ux: FloatArray, uy: FloatArray) -> F32Array:
-    """Smallest jump over the cells within ``_EPS`` of each point (cell coordinates)."""
+def _box_min(f: _Field, ux: FloatArray, uy: FloatArray, *, inside: bool = False) -> F32Array:
+    """Smallest jump over the cells within ``_EPS`` of each point (cell coordinates).
+
+    ``inside``: every point is known to lie within the grid's box ``[0, W] x [0, H]``, so its
+    cells are within the padded field without clipping.
+    """
     w2 = f.width + 2
-    x0 = np.clip(np.floor(ux - _EPS).astype(np.intp), -1, f.width) + 1
-    x1 = np.clip(np.floor(ux + _EPS).astype(np.intp), -1, f.width) + 1
-    y0 = (np.clip(np.floor(uy - _EPS).astype(np.intp), -1, f.height) + 1) * w2
-    y1 = (np.clip(np.floor(uy + _EPS).astype(np.intp), -1, f.height) + 1) * w2
+    if inside:
+        x0 = np.floor(ux - _EPS).astype(np.intp) + 1
+        x1 = np.floor(ux + _EPS).astype(np.intp) + 1
+        y0 = (np.floor(uy - _EPS).astype(np.intp) + 1) * w2
+        y1 = (np.floor(uy + _EPS).astype(np.intp) + 1) * w2
+    else:
+        x0 = np.clip(np.floor(ux - _EPS).astype(np.intp), -1, f.width) + 1
+        x1 = np.clip(np.floor(ux + _EPS).astype(np.intp), -1, f.width) + 1
+        y0 = (np.clip(np.floor(uy - _EPS).astype(np.intp), -1, f.height) + 1) * w2
+        y1 = (np.clip(np.floor(uy + _EPS).astype(np.intp), -1, f.height) + 1) * w2
     g = f.flat
     out: F32Array = np.minimum(np.minimum(g[y0 + x0], g[y0 + x1]), np.minimum(g[y1 + x0], g[y1 + x1]))
     return out
 
 
-def _cell_jump(f: _Field, ux: FloatArray, uy: FloatArray) -> F32Array:
-    """Jump of the cell holding each point (no tolerance)."""
-    x = np.clip(np.floor(ux).astype(np.intp), -1, f.width) + 1
-    y = np.clip(np.floor(uy).astype(np.intp), -1, f.height) + 1
+def _cell_jump(f: _Field, ux: FloatArray, uy: FloatArray, *, inside: bool = False) -> F32Array:
+    """Jump of the cell holding each point (no tolerance); ``inside`` as for :func:`_box_min`."""
+    if inside:
+        x = np.floor(ux).astype(np.intp) + 1
+        y = np.floor(uy).astype(np.intp) + 1
+    else:
+        x = np.clip(np.floor(ux).astype(np.intp), -1, f.width) + 1
+        y = np.clip(np.floor(uy).astype(np.intp), -1, f.height) + 1
     out: F32Array = f.flat[y * (f.width + 2) + x]
     return out
 
@@ -412,7 +426,16 @@ def _crossings_clear(
 def _check_batch(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
     d = q - p
     length = np.hypot(d[:, 0], d[:, 1])
-    ok = (_box_min(f, p[:, 0], p[:, 1]) >= 0) & (_box_min(f, q[:, 0], q[:, 1]) >= 0)
+    # Segments between points of the grid's box stay in it: no clipping needed.
+    ins = bool(
+        p.size == 0
+        or (
+            min(p.min(), q.min()) >= 0.0
+            and max(p[:, 0].max(), q[:, 0].max()) <= f.width
+            and max(p[:, 1].max(), q[:, 1].max()) <= f.height
+        )
+    )
+    ok = (_box_min(f, p[:, 0], p[:, 1], inside=ins) >= 0) & (_box_min(f, q[:, 0], q[:, 1], inside=ins) >= 0)
     idx = np.nonzero(ok & (length > 0))[0]
     if idx.size == 0:
         return ok
@@ -421,7 +444,7 @@ def _check_batch(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
     if long.size:
         frac = (np.arange(_PREFILTER_SAMPLES) + 0.5) / _PREFILTER_SAMPLES
         sxy = p[long, None, :] + frac[None, :, None] * d[long, None, :]
-        blocked = (_cell_jump(f, sxy[..., 0], sxy[..., 1]) < 0).any(axis=1)
+        blocked = (_cell_jump(f, sxy[..., 0], sxy[..., 1], inside=ins) < 0).any(axis=1)
         ok[long[blocked]] = False
         idx = np.nonzero(ok & (length > 0))[0]
     if idx.size == 0:
@@ -443,7 +466,7 @@ def _check_batch(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
         steps += 1
         x = px + t * ux
         y = py + t * uy
-        j = _box_min(f, x, y)
+        j = _box_min(f, x, y, inside=ins)
         ex = (np.floor(x + sgx) + ofx - x) * ivx
         ey = (np.floor(y + sgy) + ofy - y) * ivy
         t = t + np.maximum(j, np.minimum(ex, ey))
@@ -1023,24 +1046,25 @@ def _gap_points(grid: SemanticGrid, safety: float, margin: float, block: int) ->
     """
     d = grid.distance
     h, w = d.shape
-    iy, ix = np.nonzero((d >= safety) & (d < safety + margin * grid.resolution))
-    if iy.size == 0:
-        return np.zeros((0, 2), dtype=np.float64)
-    flat = d.ravel()
-    c = flat[iy * w + ix]
     # A gap's ridge: the clearance falls off almost as fast as the distance on both sides
     # (walls facing each other), r cells away; dents in one wall fall off more slowly.
     r = math.ceil(margin) + 1
-    ridge = np.zeros(iy.size, dtype=bool)
+    padded = np.zeros((h + 2 * r, w + 2 * r), dtype=np.float64)  # beyond the grid: 0
+    padded[r:-r, r:-r] = d
+    pw = w + 2 * r
+    at = np.flatnonzero(((padded >= safety) & (padded < safety + margin * grid.resolution)).ravel())
+    if at.size == 0:
+        return np.zeros((0, 2), dtype=np.float64)
+    flat = padded.ravel()
+    c = flat[at]
+    ridge = np.zeros(at.size, dtype=bool)
     for ox, oy in ((1, 0), (0, 1), (1, 1), (1, -1)):
         drop = _GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution
-        ax, ay, bx, by = ix + r * ox, iy + r * oy, ix - r * ox, iy - r * oy
-        pv = flat[np.clip(ay, 0, h - 1) * w + np.clip(ax, 0, w - 1)]
-        qv = flat[np.clip(by, 0, h - 1) * w + np.clip(bx, 0, w - 1)]
-        pv = np.where((ax >= 0) & (ax < w) & (ay >= 0) & (ay < h), pv, 0.0)
-        qv = np.where((bx >= 0) & (bx < w) & (by >= 0) & (by < h), qv, 0.0)
-        ridge |= (c - pv >= drop) & (c - qv >= drop)
-    iy, ix, c = iy[ridge], ix[ridge], c[ridge]
+        off = r * (oy * pw + ox)
+        ridge |= (c - flat[at + off] >= drop) & (c - flat[at - off] >= drop)
+    at, c = at[ridge], c[ridge]
+    iy, ix = np.divmod(at, pw)
+    iy, ix = iy - r, ix - r
     if iy.size == 0:
         return np.zeros((0, 2), dtype=np.float64)
     cell = (iy // block) * (w // block + 1) + ix // block
@@ -1063,17 +1087,31 @@ def _visibility_pairs(
     ids = np.nonzero(usable)[0].astype(np.intp)
     if ids.size < 2:
         return np.zeros((0, 2), dtype=np.intp)
+    x, y = nodes_u[ids, 0], nodes_u[ids, 1]
+    pxr, pyr = np.nan_to_num(prev[ids, 0] - x), np.nan_to_num(prev[ids, 1] - y)
+    qxr, qyr = np.nan_to_num(nxt[ids, 0] - x), np.nan_to_num(nxt[ids, 1] - y)
     if reach is None:
-        i, j = np.triu_indices(ids.size, 1)
+        # Every pair: the test at each end for whole rows at once (it is the same either way
+        # along a segment), then both ends.
+        m = ids.size
+        tangent = np.empty((m, m), dtype=bool)
+        rows = max(1, _PAIR_CHUNK // m)
+        for r0 in range(0, m, rows):
+            r = slice(r0, r0 + rows)
+            dx = x[None, :] - x[r, None]
+            dy = y[None, :] - y[r, None]
+            tangent[r] = (dx * pyr[r, None] - dy * pxr[r, None]) * (
+                dx * qyr[r, None] - dy * qxr[r, None]
+            ) >= 0
+        both = np.triu(tangent & tangent.T, 1)
+        a, b = np.nonzero(both)
+        return np.stack([ids[a], ids[b]], axis=1)
     else:
         from scipy.spatial import cKDTree
 
         found = np.asarray(cKDTree(nodes_u[ids]).query_pairs(reach, output_type="ndarray"), dtype=np.intp)
         found = found.reshape(-1, 2)
         i, j = np.minimum(found[:, 0], found[:, 1]), np.maximum(found[:, 0], found[:, 1])
-    x, y = nodes_u[ids, 0], nodes_u[ids, 1]
-    pxr, pyr = np.nan_to_num(prev[ids, 0] - x), np.nan_to_num(prev[ids, 1] - y)
-    qxr, qyr = np.nan_to_num(nxt[ids, 0] - x), np.nan_to_num(nxt[ids, 1] - y)
     out: list[IntArray] = []
     for start in range(0, i.size, _PAIR_CHUNK):
         a, b = i[start : start + _PAIR_CHUNK], j[start : start + _PAIR_CHUNK]
