@@ -152,7 +152,10 @@ class RoadmapParams:
     edge, in multiples of the nodes' mean spacing ``sqrt(safe area / nodes)`` (``None``, the
     default: any length; a limit makes paths longer than the shortest). ``prune_tolerance``:
     an edge is left out when two shorter edges through another node are at most this much
-    (relative) longer (paths may be that much longer per level of nesting).
+    (relative) longer (paths may be that much longer per level of nesting). Edges with a
+    terrain-corner or clearance-ring end (which only some robots' searches use) are at most
+    ``optional_reach`` mean spacings long (``None``: any length) and pruned at
+    ``optional_prune_tolerance``: distance-only paths never use them.
 
     Lattice: ``waypoint_spacing``: metres between lattice waypoints; ``None`` picks it so
     that the lattice has about ``target_waypoints`` safe points (never finer than two
@@ -180,6 +183,8 @@ class RoadmapParams:
     clearance_rings: tuple[float, ...] = ()
     prune_tolerance: float = 1e-6
     edge_reach: float | None = None
+    optional_reach: float | None = 8.0
+    optional_prune_tolerance: float = 0.01
 
     @property
     def uses_lattice(self) -> bool:
@@ -233,9 +238,15 @@ class RoadmapParams:
             isinstance(er, bool) or not isinstance(er, int | float) or not (math.isfinite(er) and er > 0)
         ):
             raise RoadmapError(f"edge_reach must be a positive number or None, got {er!r}")
-        pt = self.prune_tolerance
-        if isinstance(pt, bool) or not isinstance(pt, int | float) or not (math.isfinite(pt) and pt >= 0):
-            raise RoadmapError(f"prune_tolerance must be a number >= 0, got {pt!r}")
+        for name in ("prune_tolerance", "optional_prune_tolerance"):
+            pt = getattr(self, name)
+            if isinstance(pt, bool) or not isinstance(pt, int | float) or not (math.isfinite(pt) and pt >= 0):
+                raise RoadmapError(f"{name} must be a number >= 0, got {pt!r}")
+        orr = self.optional_reach
+        if orr is not None and (
+            isinstance(orr, bool) or not isinstance(orr, int | float) or not (math.isfinite(orr) and orr > 0)
+        ):
+            raise RoadmapError(f"optional_reach must be a positive number or None, got {orr!r}")
 
 
 @dataclass(frozen=True, slots=True)
@@ -1131,17 +1142,23 @@ def _optional_class(node_kind: U8Array) -> U8Array:
 
 
 def _redundant(
-    n: int, cand: IntArray, length: FloatArray, valid: BoolArray, tol: float, optional: U8Array
+    n: int, cand: IntArray, length: FloatArray, valid: BoolArray, params: RoadmapParams, optional: U8Array
 ) -> BoolArray:
     """Valid candidates that two strictly shorter valid candidates through another node
-    replace at most ``tol`` (relative) longer. Replacements only use shorter candidates, so
-    dropping them all at once keeps every pair within ``(1 + tol)`` per level of nesting.
-    A replacement may pass through an optional node (``optional`` > 0: one that some
-    searches leave out) only when an end of the candidate is of the same optional class.
+    replace at most ``prune_tolerance`` (relative) longer, ``optional_prune_tolerance`` for
+    candidates with an optional end. Replacements only use shorter candidates, so dropping
+    them all at once keeps every pair within ``(1 + tolerance)`` per level of nesting. A
+    replacement may pass through an optional node (``optional`` > 0: one that some searches
+    leave out) only when an end of the candidate is of the same optional class.
     """
     red = np.zeros(cand.shape[0], dtype=bool)
     vi = np.nonzero(valid)[0]
-    if vi.size < 3 or tol <= 0:
+    tol_of = np.where(
+        (optional[cand[:, 0]] > 0) | (optional[cand[:, 1]] > 0),
+        params.optional_prune_tolerance,
+        params.prune_tolerance,
+    )
+    if vi.size < 3 or not (tol_of > 0).any():
         return red
     a, b, ln = cand[vi, 0], cand[vi, 1], length[vi]
     # Directed adjacency sorted by (from, to), for neighbour lists and (from, to) look-ups.
@@ -1169,7 +1186,7 @@ def _redundant(
     le = ln[e]
     ow = optional[w]
     usable = (ow == 0) | (ow == optional[a[e]]) | (ow == optional[b[e]])
-    hit = found & usable & (luw < le) & (lwv < le) & (luw + lwv <= (1.0 + tol) * le)
+    hit = found & usable & (luw < le) & (lwv < le) & (luw + lwv <= (1.0 + tol_of[vi[e]]) * le)
     red[vi[np.unique(e[hit])]] = True
     return red
 
@@ -1314,17 +1331,22 @@ def _build_corner_graph(
     clear = _box_min(f, nodes_u[:, 0], nodes_u[:, 1]) >= 0
     keep = clear | (np.arange(nodes_u.shape[0]) < n_term)  # corners that are not clear are dropped
     nodes_u, prev, nxt, node_kind, clear = nodes_u[keep], prev[keep], nxt[keep], node_kind[keep], clear[keep]
-    reach = None
-    if params.edge_reach is not None:
-        area = float(np.count_nonzero(grid.distance >= s))
-        reach = params.edge_reach * math.sqrt(area / max(int(np.count_nonzero(clear)), 1))
-    cand = _visibility_pairs(nodes_u, prev, nxt, clear, reach)
+    # Terminals and outline corners see each other at any distance (within edge_reach);
+    # terrain corners and clearance rings, for some searches only, within optional_reach.
+    spacing = math.sqrt(float(np.count_nonzero(grid.distance >= s)) / max(int(np.count_nonzero(clear)), 1))
+    reach = None if params.edge_reach is None else params.edge_reach * spacing
+    reach_opt = None if params.optional_reach is None else params.optional_reach * spacing
+    optional = _optional_class(node_kind)
+    cand = _visibility_pairs(nodes_u, prev, nxt, clear & (optional == 0), reach)
+    if (clear & (optional > 0)).any():
+        more = _visibility_pairs(nodes_u, prev, nxt, clear, reach_opt)
+        more = more[(optional[more[:, 0]] > 0) | (optional[more[:, 1]] > 0)]
+        cand = np.concatenate([cand, more])
+        cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
     kind = np.full(cand.shape[0], CANDIDATE_VISIBLE, np.uint8)
     valid = _check_segments(f, nodes_u[cand[:, 0]], nodes_u[cand[:, 1]])
     length = np.hypot(*(nodes_u[cand[:, 1]] - nodes_u[cand[:, 0]]).T) * res
-    redundant = _redundant(
-        nodes_u.shape[0], cand, length, valid, params.prune_tolerance, _optional_class(node_kind)
-    )
+    redundant = _redundant(nodes_u.shape[0], cand, length, valid, params, optional)
     g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant)
     safe = grid.distance >= s
     return _assemble(grid, params, f, safe, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
@@ -2017,7 +2039,7 @@ def update_roadmap(roadmap: Roadmap, grid: SemanticGrid, changed_cells: npt.Arra
     )
     if not params.uses_lattice:
         g.redundant = _redundant(
-            nodes_u.shape[0], g.cand, g.length, valid, params.prune_tolerance, _optional_class(g.node_kind)
+            nodes_u.shape[0], g.cand, g.length, valid, params, _optional_class(g.node_kind)
         )
     return _assemble(
         grid,
