@@ -863,6 +863,8 @@ def checks_for(r: MapRun, teams: Sequence[str], time_limit_s: float) -> list[Che
                     f"het {_fmt_metric(metric, het)} vs hom {_fmt_metric(metric, hom)}",
                 )
             )
+    if r.pareto is not None and r.pareto.reference is not None:
+        out.append(_pareto_check(r.pareto))
     for team in r.objectives:
         gaps = r.gaps(team, DEFAULT_ENGINE)
         for at, target in ((SOLVER_TARGET_S, SOLVER_TARGET_GAP), (SOLVER_SHORT_S, SOLVER_SHORT_GAP)):
@@ -916,6 +918,19 @@ def _paper_code_checks(r: MapRun, team: str) -> list[Check]:
             )
         )
     return out
+
+
+def _pareto_check(result: weight_sweep.ParetoResult) -> Check:
+    """Whether our plans at the paper's safety weight dominate the paper code's, seed by seed."""
+    at_weight = [i for i, p in enumerate(result.points) if p.safety_weight == result.reference_weight]
+    dominating = [i for i in result.dominating() if i in at_weight]
+    seeds = ", ".join(str(result.points[i].seed) for i in dominating) or "none"
+    return Check(
+        f"Pareto G,A: het at the paper's weight {result.reference_weight:g} dominates the paper code's",
+        result.map,
+        len(dominating) == len(at_weight) > 0,
+        f"{len(dominating)} of {len(at_weight)} seeds do ({seeds}), at the precision shown",
+    )
 
 
 def solver_summary(runs: Sequence[MapRun]) -> list[Check]:

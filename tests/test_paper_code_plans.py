@@ -442,3 +442,7 @@ def test_bench_pareto_table_json_and_plot(
     assert at_three["objective_at_reference_weight"] == pytest.approx(at_three["objective"])
     assert sweep["reference"] is not None and math.isfinite(sweep["reference_objective_at_its_weight"])
     assert (tmp_path / "conv-pareto.png").stat().st_size > 0
+    check = next(c for c in doc["checks"] if c["target"].startswith("Pareto G,A"))
+    at_weight = [p for p in sweep["points"] if p["safety_weight"] == sweep["reference_weight"]]
+    dominating = [d for d in sweep["dominating_reference"] if d["safety_weight"] == sweep["reference_weight"]]
+    assert check["holds"] == (len(dominating) == len(at_weight))
