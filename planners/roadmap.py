@@ -1123,14 +1123,26 @@ def _visibility_pairs(
         found = np.asarray(cKDTree(nodes_u[ids]).query_pairs(reach, output_type="ndarray"), dtype=np.intp)
         found = found.reshape(-1, 2)
         i, j = np.minimum(found[:, 0], found[:, 1]), np.maximum(found[:, 0], found[:, 1])
-    out: list[IntArray] = []
+    ok = _tangent_at_both(nodes_u[ids], prev[ids], nxt[ids], i, j)
+    return np.stack([ids[i[ok]], ids[j[ok]]], axis=1)
+
+
+def _tangent_at_both(
+    nodes_u: FloatArray, prev: FloatArray, nxt: FloatArray, i: IntArray, j: IntArray
+) -> BoolArray:
+    """Whether the segment between nodes ``i[k]`` and ``j[k]`` is tangent at both ends (see
+    :func:`_visibility_pairs`)."""
+    x, y = nodes_u[:, 0], nodes_u[:, 1]
+    pxr, pyr = np.nan_to_num(prev[:, 0] - x), np.nan_to_num(prev[:, 1] - y)
+    qxr, qyr = np.nan_to_num(nxt[:, 0] - x), np.nan_to_num(nxt[:, 1] - y)
+    out = np.zeros(i.size, dtype=bool)
     for start in range(0, i.size, _PAIR_CHUNK):
         a, b = i[start : start + _PAIR_CHUNK], j[start : start + _PAIR_CHUNK]
         dx, dy = x[b] - x[a], y[b] - y[a]
         ok = (dx * pyr[a] - dy * pxr[a]) * (dx * qyr[a] - dy * qxr[a]) >= 0
         ok &= (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0
-        out.append(np.stack([ids[a[ok]], ids[b[ok]]], axis=1))
-    return np.concatenate(out) if out else np.zeros((0, 2), dtype=np.intp)
+        out[start : start + _PAIR_CHUNK] = ok
+    return out
 
 
 def _optional_class(node_kind: U8Array) -> U8Array:
@@ -1338,10 +1350,19 @@ def _build_corner_graph(
     reach_opt = None if params.optional_reach is None else params.optional_reach * spacing
     optional = _optional_class(node_kind)
     cand = _visibility_pairs(nodes_u, prev, nxt, clear & (optional == 0), reach)
-    if (clear & (optional > 0)).any():
-        more = _visibility_pairs(nodes_u, prev, nxt, clear, reach_opt)
-        more = more[(optional[more[:, 0]] > 0) | (optional[more[:, 1]] > 0)]
-        cand = np.concatenate([cand, more])
+    opt = np.nonzero(clear & (optional > 0))[0]
+    if opt.size:
+        every = np.nonzero(clear)[0]
+        if reach_opt is None:
+            oi, ei = np.repeat(opt, every.size), np.tile(every, opt.size)
+        else:
+            oi, ei = _near_pairs(nodes_u[opt], nodes_u[every], reach_opt)
+            oi, ei = opt[oi], every[ei]
+        # Each pair once: an optional node with any other, or two optional ones in order.
+        once = (oi != ei) & ((optional[ei] == 0) | (oi < ei))
+        i, j = np.minimum(oi[once], ei[once]), np.maximum(oi[once], ei[once])
+        ok = _tangent_at_both(nodes_u, prev, nxt, i, j)
+        cand = np.concatenate([cand, np.stack([i[ok], j[ok]], axis=1)])
         cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
     kind = np.full(cand.shape[0], CANDIDATE_VISIBLE, np.uint8)
     valid = _check_segments(f, nodes_u[cand[:, 0]], nodes_u[cand[:, 1]])
