@@ -407,6 +407,16 @@ def test_bench_table_ii_scores_the_paper_code_plans_beside_ours(
     assert "Table II G,A: het keeps the safety distance" in targets
 
 
+def test_bench_without_the_paper_code_plans_leaves_their_column_out(
+    shared: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    args = ["bench", "--maps", str(shared), "--only", "park", "--tables", "II", "--teams", "ga"]
+    assert main([*args, "--time-limit", "0.2"]) == 0
+    out = capsys.readouterr()
+    assert tables(out.out)["Table II"][0] == ["metric", "team", "method", "park", "paper"]
+    assert f"park: no paper code column, {shared / '..' / '..' / 'reference' / PAPER_CODE_PLANS}" in out.err
+
+
 def test_bench_names_a_bad_paper_code_plan(shared: Path, capsys: pytest.CaptureFixture[str]) -> None:
     folder = _paper_code_folder(shared)
     bad = folder / "park_het.plan.json"
