@@ -7,7 +7,9 @@ Four tables, all by default (``--tables`` picks some):
   (G,A) team, mean and standard deviation over ``--repeat`` runs after one warm-up run.
 * **II**: per map and team, the worst case over the team (distance, time, traversability
   and collision accident probabilities) of homogeneous and heterogeneous plans solved for
-  ``--time-limit`` seconds, beside the paper's Table II.
+  ``--time-limit`` seconds, and each plan's closest approach to an obstacle, beside the paper
+  code's own plans (``paper_code_plans/``, :mod:`benchmarks.paper_plans`) scored by the same
+  evaluator, and beside the paper's printed Table II (corrected layout).
 * **convergence**: the min-max objective of the heterogeneous problem against the time
   budget, as the gap to a long reference run of the same problem (the best of one run of
   each engine with the cap bisection for :func:`reference_budget_s`, never stopping
@@ -23,6 +25,10 @@ Four tables, all by default (``--tables`` picks some):
   (every leg a distance-only plan can take) to the shortest path on the 16-connected grid of
   the cells that keep the safety distance (``planners.grid_paths``), over every ordered pair
   of terminals: a shortest path scores at most 1.
+
+Not by default: **replan** (:mod:`benchmarks.replan`) and **pareto** (:mod:`benchmarks.pareto`:
+our (G,A) heterogeneous plans over the safety weight, their Pareto front against the paper
+code's plan).
 
 Then every target of the issue is checked and listed, and ``--json`` / ``--plot`` write
 every figure and the convergence plot. Parameters are the paper's (``paper_data``); none
