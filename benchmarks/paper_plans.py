@@ -23,6 +23,7 @@ from pydantic import Field, TypeAdapter
 from scipy import ndimage
 
 from planners.costs import RouteMetrics, route_metrics
+from planners.errors import PlanningError
 from planners.files import FileProblem, read_text
 from planners.geometry import sample_segments
 from planners.grid import SemanticGrid
@@ -41,8 +42,11 @@ Point = Annotated[tuple[float, float], Field(description="[x, y] in metres")]
 NonNegative = Annotated[float, Field(ge=0)]
 
 
-class PlanFileError(ValueError):
-    """A plan file that cannot be read or does not fit the map and team; names the file."""
+class PlanFileError(PlanningError, ValueError):
+    """A plan file that cannot be read or does not fit the map and team; names the file.
+
+    A :class:`~planners.errors.PlanningError`, so that ``choral bench`` reports it and exits 2.
+    """
 
 
 @dataclass(frozen=True, slots=True)

@@ -424,8 +424,10 @@ def test_bench_names_a_bad_paper_code_plan(shared: Path, capsys: pytest.CaptureF
     doc["robots"][0]["speeed"] = 1.0
     _write(bad, doc)
     args = ["bench", "--maps", str(shared), "--tables", "II", "--teams", "ga", "--time-limit", "0.2"]
-    with pytest.raises(PlanFileError, match=r"park_het.plan.json: robots\[0\].speeed: unknown key"):
-        main([*args, "--only", "park"])
+    assert main([*args, "--only", "park"]) == 2
+    err = capsys.readouterr().err
+    assert "choral bench: error: " in err
+    assert f"{bad.name}: robots[0].speeed: unknown key; did you mean 'speed'?" in err
 
 
 def test_bench_pareto_table_json_and_plot(
