@@ -29,10 +29,11 @@ instead on a cap on every route:
 
 1. an upper bound: the visits the warm start lacks (all of them without one) inserted
    where they raise the largest route least; a warm start is then rebalanced (visits moved
-   off its longest route while that lowers the route costs, largest first), and if a robot
-   that could serve visits has none in it (it joined or came back), one attempt from
-   scratch at a cap below it; if some visits do not fit, a min-sum run that stops at the
-   first plan serving every visit it can; then (OR-Tools, without a warm start) a short
+   off its longest route while that lowers the route costs, largest first) unless a robot
+   that could serve visits has none in it (it joined or came back): then the steps below
+   run twice, half the time each, from the repaired start and from it rebalanced, and the
+   better plan is kept; if some visits do not fit, a min-sum run that stops at the first
+   plan serving every visit it can; then (OR-Tools, without a warm start) a short
    span-cost run from it;
 2. an LP relaxation: a proven lower bound (``RoutingSolution.lower_bound``);
 3. steps: min-sum with every robot capped at a target below the best plan so far,
@@ -118,13 +119,6 @@ _TOL = 2e-3
 # solve against 2.0% from 5%, and a little sooner).
 _GAP_REOPEN = 4 * _TOL
 _GAP0_WARM = 0.02
-# A warm start in which a robot that could serve visits has none (it joined, or came back
-# after it was lost) is far from the plans a search from scratch finds: one attempt from
-# scratch, with this share of the limit, at a cap this much below the repaired warm start.
-# Measured on such replans on cave (one drone, two ground robots, 1 s): the worst of five
-# fell from 24% to 11% above a cold 10 s solve, the mean from 8.7% to 6.0%.
-_SCRATCH_GAP = 0.1
-_SCRATCH_SHARE = 0.15
 #: Early stop: a warm-started search ends once it has not improved for this share of the
 #: time limit (unless ``RoutingOptions.patience_s`` says otherwise). Measured on warm
 #: replans after robot-lost, target-added, target-removed and area-blocked events on park
@@ -135,8 +129,8 @@ _SCRATCH_SHARE = 0.15
 PATIENCE_SHARE = 0.1
 #: ... for this many visits; a larger problem's steps take longer and it waits in proportion,
 #: up to PATIENCE_MAX_SHARE of the limit. Measured on the replans of cave (266 targets; one
-#: drone, two ground robots; 1 s): 0.2 s of patience returns 0.9 to 1.2 points closer to a
-#: cold 10 s solve than 0.1 s (median of 20, two sets), at a median 0.8 s instead of 0.46 s.
+#: drone, two ground robots; 1 s): 0.2 s of patience came back 3.4% above a cold 10 s solve
+#: (median of 20) in a median 0.81 s, 0.1 s 4.4% in 0.46 s.
 PATIENCE_VISITS = 130
 PATIENCE_MAX_SHARE = 0.2
 # Problems whose exact programme touches at most this many array elements are solved
@@ -1211,6 +1205,7 @@ class _Driver:
     overhead_s: float = 0.02
     lb: float = 0.0
     improved_at: float = 0.0
+    record: _Plan | None = None
     patience: float = math.inf
     optimal: bool = False
     stopped: StopReason = "time"
@@ -1237,11 +1232,14 @@ class _Driver:
         return b if b is not None and self.key(b) < self.key(a) else a
 
     def improve(self, best: _Plan, found: _Plan | None) -> _Plan:
+        """The better of ``best`` and ``found``; the history records the best of the call."""
         new = self.better(best, found)
         if new is not best:
             now = time.perf_counter()
-            self.history.append((now - self.t0, new.max))
             self.improved_at = now
+            if self.record is None or self.key(new) < self.key(self.record):
+                self.record = new
+                self.history.append((now - self.t0, new.max))
         return new
 
     def at_bound(self, plan: _Plan) -> bool:
@@ -1324,8 +1322,10 @@ class _Driver:
         # it can; then (OR-Tools, without a warm start) a short span-cost search from it.
         if best.served < len(inst.solvable):
             best = self.improve(best, _insert_missing(problem, inst, best))
-        if warm is not None:
-            best = self.improve(best, _rebalance(problem, inst, best))
+        rebalanced = None if warm is None else _rebalance(problem, inst, best)
+        two_lines = warm is not None and self.idle_robot(warm)
+        if rebalanced is not None and not two_lines:
+            best = self.improve(best, rebalanced)
         if best.served < len(inst.solvable):
             found = self.run(
                 caps=robot_caps,
@@ -1345,10 +1345,24 @@ class _Driver:
                 patience_s=0.5 * patience,
             )
             best = self.improve(best, found)
-        if warm is not None and self.idle_robot(warm):
-            best = self.from_scratch(best, robot_caps, time_s=_SCRATCH_SHARE * total)
         polish_s = _POLISH_FRAC * total
-        best = self.bisect(best, robot_caps, step_s=max(0.04, _STEP_FRAC * total), reserve_s=polish_s)
+        step_s = max(0.04, _STEP_FRAC * total)
+        if two_lines and rebalanced is not None:
+            # Two searches, from the repaired warm start and from it rebalanced: each falls
+            # into a basin of its own, and neither is reliably the better (measured on the
+            # replans after a robot came back on cave, 1 s: from the rebalanced start alone
+            # 2.8% to 31% above a cold 10 s solve, from the repaired one 5.8% to 31%, the
+            # better of both halves 2.0% to 16%).
+            first = self.bisect(
+                best, robot_caps, step_s=step_s, reserve_s=0.5 * (self.remaining() + polish_s)
+            )
+            if self.optimal:
+                return first
+            self.improved_at, self.stopped = time.perf_counter(), "time"
+            second = self.bisect(rebalanced, robot_caps, step_s=step_s, reserve_s=polish_s)
+            best = self.better(first, second)
+        else:
+            best = self.bisect(best, robot_caps, step_s=step_s, reserve_s=polish_s)
         if self.optimal:
             return best
         # Polish: the least total cost under the best cap found.
@@ -1458,21 +1472,6 @@ class _Driver:
     def idle_robot(self, warm: _Plan) -> bool:
         """Whether a robot that can serve some visit has none in the warm start."""
         return any(not route and self.inst.can[k].any() for k, route in enumerate(warm.routes))
-
-    def from_scratch(self, best: _Plan, robot_caps: Sequence[float], *, time_s: float) -> _Plan:
-        """One attempt from scratch at a cap :data:`_SCRATCH_GAP` below ``best``: its plan if it
-        fits the cap and serves as many visits, else ``best``."""
-        target = best.max * (1 - _SCRATCH_GAP)
-        found = self.run(
-            caps=[min(c, target) for c in robot_caps],
-            mode="sum",
-            init=None,
-            time_s=time_s,
-            stop_drops=len(self.inst.solvable) - best.served,
-        )
-        if found is None or found.served < best.served or found.max > target * (1 + _CAP_RTOL):
-            return best
-        return self.improve(best, found)
 
     def salvage(self, found: _Plan) -> _Plan:
         """``found`` with the visits it leaves out inserted, then rebalanced."""
