@@ -33,6 +33,8 @@ from .paper_plans import PlanScore, score_plan
 OBJECTIVES = ("time_s", "traversability_risk", "collision_risk")
 #: The safety weights swept (the paper's is 3), geometric from 0.5 to 100, and 0 (time only).
 WEIGHTS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 8.0, 15.0, 30.0, 100.0)
+#: The plot's probability axes are logarithmic above this.
+PROBABILITY_LINTHRESH = 1e-4
 #: More seeds solved at the paper's weight.
 EXTRA_SEEDS = (1, 2)
 
@@ -343,6 +345,11 @@ def write_plot(path: Path, results: Sequence[ParetoResult]) -> None:
             ax.plot([], [], "o", color="0.6", label="ours, dominated")
             ax.set_xlabel(labels[a])
             ax.set_ylabel(labels[b])
+            # probabilities on a log scale (linear near 0): a plan that never touches rough
+            # ground (1e-3) stands apart from one that crosses a little of it (1e-2)
+            if a > 0:
+                ax.set_xscale("symlog", linthresh=PROBABILITY_LINTHRESH)
+            ax.set_yscale("symlog", linthresh=PROBABILITY_LINTHRESH)
             ax.grid(True, alpha=0.3)
         row[0].set_title(f"{r.map}, (G,A): our plans over the safety weight ({r.time_limit_s:g} s solves)")
         row[0].legend(fontsize=7)
