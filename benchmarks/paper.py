@@ -1170,7 +1170,8 @@ def run_bench(opts: BenchOptions, emit: Callable[[str], None] = print) -> dict[s
         )
     fronts = [r.pareto for r in runs if r.pareto is not None]
     if fronts:
-        sections.append(weight_sweep.table_text(fronts))
+        cpu = f"{machine['cpu']}, {machine['cores']} cores"
+        sections.append(weight_sweep.table_text(fronts, machine=cpu))
     checks = [c for r in runs for c in checks_for(r, opts.teams, opts.time_limit_s)]
     checks += solver_summary(runs)
     sections.append(checks_text(checks))

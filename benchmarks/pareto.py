@@ -251,7 +251,7 @@ def _objective_cell(x: float) -> str:
     return "—" if math.isnan(x) else "inf" if math.isinf(x) else f"{x:.1f}"
 
 
-def table_text(results: Sequence[ParetoResult]) -> str:
+def table_text(results: Sequence[ParetoResult], *, machine: str = "") -> str:
     from .paper import format_table
 
     weight = results[0].reference_weight if results else math.nan
@@ -295,13 +295,14 @@ def table_text(results: Sequence[ParetoResult]) -> str:
                 ]
             )
     limit = results[0].time_limit_s if results else math.nan
+    where = f" on {machine}" if machine else ""
     title = (
         "Pareto front over the safety weight: our (G,A) heterogeneous plans (each solved for "
-        f"{limit:g} s on a shared CPU) on our evaluator, worst over the team, beside the paper code's plan "
-        "(60 s); 'front': no plan of the map beats it in every figure; 'vs paper code' at the precision "
-        "shown (0.1 s, 0.001); the last column costs each plan's routes with our objective at the paper's "
-        f"weight {weight:g} (the least is what that weight asks for; the extra seeds show how far apart "
-        "time-limited solves of that one problem land)"
+        f"{limit:g} s{where}, shared with other work) on our evaluator, worst over the team, beside the "
+        "paper code's plan (60 s); 'front': no plan of the map beats it in every figure; 'vs paper code' "
+        "at the precision shown (0.1 s, 0.001); the last column costs each plan's routes with our objective "
+        f"at the paper's weight {weight:g} (the least is what that weight asks for; the extra seeds show how "
+        "far apart time-limited solves of that one problem land)"
     )
     return title + "\n" + format_table(head, rows, left=2)
 
