@@ -1235,12 +1235,15 @@ class _Driver:
         """The better of ``best`` and ``found``; the history records the best of the call."""
         new = self.better(best, found)
         if new is not best:
-            now = time.perf_counter()
-            self.improved_at = now
-            if self.record is None or self.key(new) < self.key(self.record):
-                self.record = new
-                self.history.append((now - self.t0, new.max))
+            self.improved_at = time.perf_counter()
+            self.note(new)
         return new
+
+    def note(self, plan: _Plan) -> None:
+        """Records ``plan`` in the history if it is the best of the call so far."""
+        if self.record is None or self.key(plan) < self.key(self.record):
+            self.record = plan
+            self.history.append((time.perf_counter() - self.t0, plan.max))
 
     def at_bound(self, plan: _Plan) -> bool:
         """The plan serves every visit and meets the lower bound: min-max optimal."""
@@ -1349,9 +1352,9 @@ class _Driver:
         step_s = max(0.04, _STEP_FRAC * total)
         if two_lines and rebalanced is not None:
             # Two searches, from the repaired warm start and from it rebalanced: each falls
-            # into a basin of its own, and neither is reliably the better (measured on the
+            # into a basin of its own, and neither is reliably the better (measured on five
             # replans after a robot came back on cave, 1 s: from the rebalanced start alone
-            # 2.8% to 31% above a cold 10 s solve, from the repaired one 5.8% to 31%, the
+            # 2.8% to 29.5% above a cold 10 s solve, from the repaired one 3.3% to 31%, the
             # better of both halves 2.0% to 16%).
             first = self.bisect(
                 best, robot_caps, step_s=step_s, reserve_s=0.5 * (self.remaining() + polish_s)
@@ -1359,6 +1362,7 @@ class _Driver:
             if self.optimal:
                 return first
             self.improved_at, self.stopped = time.perf_counter(), "time"
+            self.note(rebalanced)
             second = self.bisect(rebalanced, robot_caps, step_s=step_s, reserve_s=polish_s)
             best = self.better(first, second)
         else:

@@ -117,6 +117,10 @@ def test_a_replan_with_a_robot_back_is_no_worse_than_its_rebalanced_start(engine
     assert not sol.unserved
     assert sol.objective <= start.max * (1 + 1e-12) < first.objective
     assert sol.routes[2], "the robot that came back is given nothing"
+    # Searched from two starts, the history still tells the call's best plans only.
+    tops = [top for _, top in sol.history]
+    assert tops == sorted(tops, reverse=True)
+    assert tops[-1] == pytest.approx(sol.objective)
 
 
 def test_the_patience_of_a_warm_replan_grows_with_its_visits_up_to_a_bound() -> None:
