@@ -414,7 +414,7 @@ class MapBench:
             return
         teams = {t: paper_team(t, self.pmap, self.opts.parameters) for t in self.opts.teams}
         cells = paper_plans.paper_code_cells(
-            folder, self.pmap.name, self.grid, teams, safety_distance=self.pmap.safety_distance
+            folder, self.pmap.name, self.grid, teams=teams, safety_distance=self.pmap.safety_distance
         )
         if not cells:
             _progress(f"{self.pmap.name}: no paper code column, {folder} has no plan of these teams")

@@ -327,8 +327,8 @@ def paper_code_cells(
     folder: Path,
     map_name: str,
     grid: SemanticGrid,
-    teams: Mapping[str, Team],
     *,
+    teams: Mapping[str, Team],
     safety_distance: float,
 ) -> dict[str, dict[str, PlanCell]]:
     """Team -> method -> the paper code's plan on ``map_name`` scored on our evaluator, for the

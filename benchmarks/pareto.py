@@ -157,7 +157,15 @@ def sweep(
         )
         solve_s = plan.timings_ms.get("solve", math.nan) / 1000.0
         score = score_plan(plan, grid)
-        point = SweepPoint(w, score, plan.objective, len(plan.unserved), solve_s, at_reference, run_seed)
+        point = SweepPoint(
+            w,
+            score,
+            plan.objective,
+            unserved=len(plan.unserved),
+            solve_s=solve_s,
+            reference_objective=at_reference,
+            seed=run_seed,
+        )
         out.append(point)
         t, trav, coll = point.figures
         progress(f"safety weight {w:g} seed {run_seed}: time {t:.1f} s, trav {trav:.3f}, coll {coll:.3f}")

@@ -157,7 +157,7 @@ def test_paper_code_plans_load_and_score_on_our_evaluator(name: str) -> None:
     grid = load_map(paper_map(name), resolution=pmap.resolution)
     folder = _paper_code_plan(name, "het").parent
     teams = {"ga": paper_team("ga", pmap)}
-    cells = paper_code_cells(folder, name, grid, teams, safety_distance=pmap.safety_distance)
+    cells = paper_code_cells(folder, name, grid, teams=teams, safety_distance=pmap.safety_distance)
     assert set(cells["ga"]) == {"het", "hom"}
     for cell in cells["ga"].values():
         w = cell.score.worst
