@@ -167,14 +167,15 @@ def clearance_rings(team: Team, safety_distance: float) -> tuple[float, ...]:
     return tuple(sorted(rings))
 
 
-def _normaliser(shortest: PairPaths, length: FloatArray, lam: FloatArray) -> float:
+def _normaliser(shortest: PairPaths, lam: FloatArray) -> float:
     """Safety in the units of the longest pair, as the paper's code normalises its matrices.
 
     With the longest shortest-path distance D and the largest accident probability S of any
     robot along those paths, a safety weight alpha means alpha * D / S seconds per unit of
     probability: a pair as risky as the riskiest weighs alpha times the longest pair.
+    ``shortest`` is a search on edge lengths, so its weights are the distances.
     """
-    d = shortest.accumulate(length)
+    d = shortest.weight
     risk = shortest.accumulate(lam).reshape(d.shape[0], d.shape[1], -1)
     finite = np.isfinite(d)
     if not finite.any():
@@ -292,7 +293,7 @@ def build_cost_model(
         alpha = team.safety_weight
         if team.safety_scale == "normalised" and alpha > 0:
             with _stopwatch(timings, "distances"):
-                alpha *= _normaliser(search(length, True), length, lam)
+                alpha *= _normaliser(search(length, True), lam)
         by_rep: dict[int, tuple[PairPaths, FloatArray, FloatArray]] = {}
         for col, i in enumerate(reps):
             robot = team.robots[i]

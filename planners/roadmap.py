@@ -137,10 +137,10 @@ class RoadmapParams:
     lattice); giving ``waypoint_spacing`` implies the lattice.
 
     Corner graph: its bend points (``NODE_CORNER``) are the convex corners of the unsafe
-    cells' outline, exactly (each a hair inside the safe cell beyond it), less the corners of
-    the cells' staircase that lie within a cell inside the chord of their neighbours, which
-    shortest paths never touch; joined where they see each other, a shortest path between
-    terminals bends only at them, so the graph's paths are the shortest safe ones.
+    cells' outline, exactly (each a hair inside the safe cell beyond it), less those that
+    lie inside a clear chord between two others with no terminal between chord and outline,
+    which shortest paths never touch; joined where they see each other, a shortest path
+    between terminals bends only at them, so the graph's paths are the shortest safe ones.
     ``corner_margin`` is how far beyond the safety distance the corners of terrain regions
     and clearance rings lie, in metres (``None``: two cells); it is also the tolerance to
     which those outlines are simplified. ``terrain_corners`` adds the corners of
@@ -860,9 +860,10 @@ def _outline_corners(
     taut path can wrap around them), each moved ``_CORNER_OFFSET`` cells into the safe cell
     diagonally beyond it, with its neighbours along the outline: ``(v, prev, next)``.
 
-    Corners of the cell staircase that a chord between their neighbours passes at most
-    ``recess`` cells outside are left out (shortest paths bend at the staircase's convex
-    hull), unless a terminal lies between that chord and the outline.
+    A corner is left out when the chord between its neighbours is clear and the outline
+    between them (at most ``recess`` cells) lies beyond it on the unsafe side with no
+    terminal near it: a shortest path between terminals would take the chord instead of
+    bending there (the staircase of cells is peeled down to its relative convex hull).
     """
     empty = np.zeros((0, 2), dtype=np.float64)
     pts, sizes = _outline_loops(safe)

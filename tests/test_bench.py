@@ -91,7 +91,14 @@ def test_bench_tables_and_json_on_tiny_maps(
     args += ["--json", str(out_json), "--plot", str(out_png)]
     assert main(args) == 0
     printed = tables(capsys.readouterr().out)
-    assert set(printed) == {"Table I", "Table II", "Solver convergence", "Path quality", "Targets"}
+    assert set(printed) == {
+        "Table I",
+        "Table II",
+        "Solver convergence",
+        "Path quality",
+        "Leg length",
+        "Targets",
+    }
 
     t1 = printed["Table I"]
     assert t1[0][:2] == ["map", "targets"] and len(t1) == 1 + len(MAPS)
@@ -113,6 +120,9 @@ def test_bench_tables_and_json_on_tiny_maps(
     assert all("(default)" in r[2] for r in conv[1:] if r[2].startswith(RoutingOptions().engine))
     paths = printed["Path quality"]
     assert len(paths) == 1 + len(MAPS) and paths[0][3] == "median"
+    legs = printed["Leg length"]
+    assert len(legs) == 1 + len(MAPS) and legs[0][3:6] == ["median", "p95", "max"]
+    assert all(float(r[5]) <= 1.0 + 1e-6 for r in legs[1:]), "distance-only legs are shortest"
     assert all(len(r) == len(tbl[0]) for tbl in printed.values() for r in tbl)
 
     doc = json.loads(out_json.read_text())
@@ -124,6 +134,7 @@ def test_bench_tables_and_json_on_tiny_maps(
         assert all({"mean", "std"} <= set(v) for v in entry["timings_ms"].values())
         assert set(entry["path_ratio"]) >= {"median", "p05", "p95"}
         assert entry["path_ratio"]["median"] >= 1.0 - 1e-9  # no path beats the straight line
+        assert entry["leg_ratio"]["max"] <= 1.0 + 1e-6 and entry["leg_ratio"]["over_1"] == 0
         assert set(entry["results"]) == {"ga", "2g2a"}
         for team in entry["results"].values():
             assert set(team) == {"hom", "het"}
