@@ -119,6 +119,9 @@ _TOL = 2e-3
 # solve against 2.0% from 5%, and a little sooner).
 _GAP_REOPEN = 4 * _TOL
 _GAP0_WARM = 0.02
+# A warm start's rebalancing stops moving visits after this share of the limit (it takes
+# 25 ms for 255 visits; a huge problem must leave its search time).
+_REBALANCE_SHARE = 0.25
 #: Early stop: a warm-started search ends once it has not improved for this share of the
 #: time limit (unless ``RoutingOptions.patience_s`` says otherwise). Measured on warm
 #: replans after robot-lost, target-added, target-removed and area-blocked events on park
@@ -728,11 +731,19 @@ def _insert_missing(problem: RoutingProblem, inst: _Instance, plan: _Plan) -> _P
     return _make_plan(problem, routes)
 
 
-def _rebalance(problem: RoutingProblem, inst: _Instance, plan: _Plan, *, moves: int | None = None) -> _Plan:
+def _rebalance(
+    problem: RoutingProblem,
+    inst: _Instance,
+    plan: _Plan,
+    *,
+    moves: int | None = None,
+    deadline: float = math.inf,
+) -> _Plan:
     """``plan`` with visits moved off its longest route, one at a time, while that lowers the
     route costs sorted from the largest (lexicographically): each move takes the visit of
     the longest route, and the robot and position to take it, that leave the largest route
-    cost (then the next largest) least. At most ``moves`` moves (default: one per visit).
+    cost (then the next largest) least. At most ``moves`` moves (default: one per visit), and
+    none after ``deadline`` (``time.perf_counter()``).
 
     A warm start is the previous plan repaired to a new situation: a robot that joined with
     nothing to do, or one that took a lost robot's visits, leaves it far from balanced, and
@@ -747,6 +758,8 @@ def _rebalance(problem: RoutingProblem, inst: _Instance, plan: _Plan, *, moves: 
     column = {v: i for i, v in enumerate(inst.solvable)}
     budget = plan.served if moves is None else moves
     for _ in range(budget):
+        if time.perf_counter() > deadline:
+            break
         move = _best_relocation(problem, inst, routes, costs, caps, column)
         if move is None:
             break
@@ -1325,7 +1338,8 @@ class _Driver:
         # it can; then (OR-Tools, without a warm start) a short span-cost search from it.
         if best.served < len(inst.solvable):
             best = self.improve(best, _insert_missing(problem, inst, best))
-        rebalanced = None if warm is None else _rebalance(problem, inst, best)
+        rebalance_by = self.t0 + _REBALANCE_SHARE * opts.time_limit_s
+        rebalanced = None if warm is None else _rebalance(problem, inst, best, deadline=rebalance_by)
         two_lines = warm is not None and self.idle_robot(warm)
         if rebalanced is not None and not two_lines:
             best = self.improve(best, rebalanced)
@@ -1480,7 +1494,8 @@ class _Driver:
     def salvage(self, found: _Plan) -> _Plan:
         """``found`` with the visits it leaves out inserted, then rebalanced."""
         plan = _insert_missing(self.problem, self.inst, found)
-        return _rebalance(self.problem, self.inst, plan)
+        by = min(self.deadline, time.perf_counter() + _REBALANCE_SHARE * self.options.time_limit_s)
+        return _rebalance(self.problem, self.inst, plan, deadline=by)
 
     def finish(self, best: _Plan) -> RoutingSolution:
         inst, problem = self.inst, self.problem

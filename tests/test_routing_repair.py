@@ -157,3 +157,10 @@ def test_pyvrp_runs_on_kept_neighbourhoods_find_what_pyvrp_solve_finds() -> None
     for route in result.best.routes():
         theirs[route.vehicle_type()] = [inst.nodes[first + a.idx] for a in route if a.is_client()]
     assert ours[0] == ours[1] == theirs
+
+
+def test_rebalancing_moves_nothing_after_its_deadline() -> None:
+    problem = random_problem(10, 20, (1.0, 0.5))
+    start = plan_of(problem, [list(problem.visits), []])
+    out = _rebalance(problem, _Instance(problem), start, deadline=0.0)
+    assert out.routes == start.routes
