@@ -44,7 +44,8 @@ instead on a cap on every route:
    closed bracket is reopened with longer steps;
 4. a last min-sum run under the final cap for the total cost (the tie-breaker).
 
-Everything runs within ``options.time_limit_s``, and ends earlier when the plan is proven
+Everything runs within ``options.time_limit_s`` (a warm-started replan of fewer than
+``_WARM_FULL_VISITS`` visits within a share of it in proportion), and ends earlier when the plan is proven
 optimal (solved exactly, or the lower bound met) or, for a warm-started solve, once it has
 not improved for a patience (by default :data:`PATIENCE_SHARE` of the limit per
 :data:`PATIENCE_VISITS` visits, at least one share and at most :data:`PATIENCE_MAX_SHARE`).
@@ -122,6 +123,13 @@ _GAP0_WARM = 0.02
 # A warm start's rebalancing stops moving visits after this share of the limit (it takes
 # 25 ms for 255 visits; a huge problem must leave its search time).
 _REBALANCE_SHARE = 0.25
+# A warm-started replan (one with a patience) may use the whole limit from this many visits
+# on, a share in proportion below (at least the minimum): a smaller problem's search has
+# settled sooner, and its routes should go out. Measured on park (94 targets; one drone, two
+# ground robots; 1 s): the replan after a robot came back took 0.85 s with the whole limit,
+# 0.38 s with 0.47 of it, both at the cold 10 s solve's objective.
+_WARM_FULL_VISITS = 200
+_WARM_MIN_SHARE = 0.4
 #: Early stop: a warm-started search ends once it has not improved for this share of the
 #: time limit (unless ``RoutingOptions.patience_s`` says otherwise). Measured on warm
 #: replans after robot-lost, target-added, target-removed and area-blocked events on park
@@ -1206,6 +1214,11 @@ class _PyVrpEngine(_Engine):
 # --------------------------------------------------------------------------------------
 
 
+def _warm_share(visits: int) -> float:
+    """The share of the limit a warm-started replan of ``visits`` visits may use."""
+    return min(1.0, max(_WARM_MIN_SHARE, visits / _WARM_FULL_VISITS))
+
+
 @dataclass(slots=True)
 class _Driver:
     problem: RoutingProblem
@@ -1219,6 +1232,7 @@ class _Driver:
     lb: float = 0.0
     improved_at: float = 0.0
     record: _Plan | None = None
+    limit_s: float = 0.0  # the time this call may use (0: the options' limit)
     patience: float = math.inf
     optimal: bool = False
     stopped: StopReason = "time"
@@ -1226,7 +1240,7 @@ class _Driver:
     @property
     def deadline(self) -> float:
         # Leave a little for checking the result and building the answer.
-        t = self.options.time_limit_s
+        t = self.limit_s or self.options.time_limit_s
         return self.t0 + t - min(0.08, 0.04 * t)
 
     def remaining(self) -> float:
@@ -1302,6 +1316,8 @@ class _Driver:
         n_robots = problem.n_robots
         self.improved_at = time.perf_counter()
         self.patience = patience = opts.patience(warm is not None, len(inst.solvable))
+        if warm is not None and math.isfinite(patience):
+            self.limit_s = opts.time_limit_s * _warm_share(len(inst.solvable))
         best = _Plan(tuple(() for _ in range(n_robots)), tuple(0.0 for _ in range(n_robots)), 0)
         best = self.improve(best, warm)
         if not inst.solvable:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import time
 
 import numpy as np
 import pytest
@@ -164,3 +165,18 @@ def test_rebalancing_moves_nothing_after_its_deadline() -> None:
     start = plan_of(problem, [list(problem.visits), []])
     out = _rebalance(problem, _Instance(problem), start, deadline=0.0)
     assert out.routes == start.routes
+
+
+def test_a_warm_replan_of_a_smaller_problem_uses_a_share_of_the_limit() -> None:
+    problem = random_problem(11, 40, (1.0, 0.5, 0.7))
+    warm = [list(problem.visits[:20]), list(problem.visits[20:]), []]
+    limit = 4.0
+    opts = RoutingOptions(time_limit_s=limit, patience_s=2 * limit)  # never out of patience
+    t = time.perf_counter()
+    sol = solve_routing(problem, opts, warm_start=warm)
+    wall = time.perf_counter() - t
+    check_solution(problem, sol)
+    assert not sol.unserved
+    assert wall < 0.6 * limit
+    # A first plan of the same problem has the whole limit.
+    assert solve_routing(problem, RoutingOptions(time_limit_s=0.5, exact=False)).solve_ms > 0.3 * 1000
