@@ -20,7 +20,9 @@ def test_demo_inspects_every_target_and_writes_report(
     assert {t["status"] for t in report["targets"]} == {"inspected"}
     assert all(t["by"] in ("uav1", "ugv1", "ugv2") and t["at_s"] > 0 for t in report["targets"])
     assert sum(r["targets_inspected"] for r in report["robots"]) == len(report["targets"])
-    assert any("robot_lost" in r["trigger"] for r in report["replans"])
+    # Its targets were planned again: once it was counted lost, or, on a busy machine, once it
+    # refused a route sent before that (its link was down).
+    assert any("robot_lost" in r["trigger"] or "leg_failed" in r["trigger"] for r in report["replans"])
     assert [p["phase"] for p in report["phases"]][:3] == ["SURVEY", "MAP", "PLAN"]
     assert (tmp_path / "mission.png").stat().st_size > 10_000
     # The mission planned on the map its simulated survey made of the orchard.

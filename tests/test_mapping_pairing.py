@@ -224,6 +224,46 @@ def test_a_full_queue_holds_the_producer_back_then_drops_and_counts() -> None:
     assert s.dropped >= 1 and s.fused + s.dropped == 4 and held >= 0.05
 
 
+def test_counts_are_read_at_once_while_a_producer_waits_for_room() -> None:
+    """A receiving thread held back by a full queue must not hold back whoever reads the counts
+    (the daemon's event loop watches the camera with them)."""
+    release = threading.Event()
+
+    def slow(parts: FrameParts) -> Frame:
+        release.wait(10.0)
+        return frame_of(parts, TOPIC_OF)
+
+    mapper = LiveMapper(
+        VoxelMap(0.1, n_classes=4), FramePairer(("depth", "probs")), slow, queue_frames=1, block_s=5.0
+    )
+    worker = threading.Thread(target=mapper.run)
+    worker.start()
+
+    def produce() -> None:
+        for role, msg in decoded():
+            if role == "pose":
+                mapper.offer_pose(stamp_ns(msg), pose_of(msg))
+            else:
+                mapper.offer(role, stamp_ns(msg), msg)
+        mapper.finish()  # the last frames are paired here, and wait for room
+
+    producer = threading.Thread(target=produce)
+    producer.start()
+    deadline = time.monotonic() + 5.0
+    while mapper.stats().queued < 1 and time.monotonic() < deadline:  # one fusing, one queued
+        time.sleep(0.01)
+    time.sleep(0.2)  # the producer is now waiting for room with the next frame
+    assert producer.is_alive()
+    start = time.monotonic()
+    s = mapper.stats()
+    assert time.monotonic() - start < 1.0, "stats() waited for room in the queue"
+    assert s.queued == 1 and s.fused == 0
+    release.set()
+    producer.join(timeout=30)
+    worker.join(timeout=30)
+    assert mapper.stats().fused == 4 and mapper.stats().dropped == 0
+
+
 def test_frames_that_cannot_be_built_are_counted_with_the_first_reason() -> None:
     def broken(parts: FrameParts) -> Frame:
         raise BagError("cannot decode a CompressedImage of format 'jpeg'")

@@ -332,9 +332,9 @@ async def run_demo(
                 state_dir=Path(state),
                 time_scale=time_scale,
                 robots=robot_configs,
-                # Half a wall second of silence at least: at a fast time scale a busy machine's
+                # A wall second of silence at least: at a fast time scale a busy machine's
                 # hiccup is not a lost robot.
-                policy=ReplanPolicy(lost_after_s=max(5.0, 0.5 * time_scale), replan_time_limit_s=1.0),
+                policy=ReplanPolicy(lost_after_s=max(5.0, 1.0 * time_scale), replan_time_limit_s=1.0),
                 source="choral demo",
                 origin=GeoOrigin(*DEMO_ORIGIN),
             )

@@ -91,6 +91,10 @@ class LiveMapper:
         self.block_s = block_s
         self.clock = clock
         self._queue: queue.Queue[Any] = queue.Queue(maxsize=queue_frames)
+        # Producers take _put_lock, then _lock to pair, and wait for room in the queue with
+        # _put_lock alone (frames queued in the order they were paired); readers take _lock
+        # only, so that reading the counts never waits for room in the queue.
+        self._put_lock = threading.Lock()
         self._lock = threading.Lock()  # the pairer and the producers' counts
         self._stats_lock = threading.Lock()  # the worker's counts
         self._stopped = threading.Event()
@@ -109,25 +113,29 @@ class LiveMapper:
 
     def offer(self, role: str, stamp_ns: int, msg: Any) -> None:
         """A message of ``role`` (color, depth, info, probs, embeddings) stamped ``stamp_ns``."""
-        with self._lock:
-            if self._finished:
-                return
-            now = self.clock()
-            self._last_message = now
-            if role == "color":
-                self._first = now if self._first is None else self._first
-                self._last = now
-            self._enqueue(self.pairer.add(role, stamp_ns, msg))
+        with self._put_lock:
+            with self._lock:
+                if self._finished:
+                    return
+                now = self.clock()
+                self._last_message = now
+                if role == "color":
+                    self._first = now if self._first is None else self._first
+                    self._last = now
+                frames = self.pairer.add(role, stamp_ns, msg)
+            self._enqueue(frames)
 
     def offer_pose(self, stamp_ns: int, pose: Pose) -> None:
-        with self._lock:
-            if self._finished:
-                return
-            self._last_message = self.clock()
-            self._enqueue(self.pairer.add_pose(stamp_ns, pose))
+        with self._put_lock:
+            with self._lock:
+                if self._finished:
+                    return
+                self._last_message = self.clock()
+                frames = self.pairer.add_pose(stamp_ns, pose)
+            self._enqueue(frames)
 
     def _enqueue(self, frames: list[FrameParts]) -> None:
-        """Queue complete frames (lock held): wait up to ``block_s`` for room, then drop."""
+        """Queue complete frames (``_put_lock`` held): wait up to ``block_s`` for room, then drop."""
         for parts in frames:
             if self._stopped.is_set():
                 return
@@ -137,15 +145,18 @@ class LiveMapper:
                 else:
                     self._queue.put_nowait(parts)
             except queue.Full:
-                self._dropped += 1
+                with self._lock:
+                    self._dropped += 1
 
     def finish(self) -> None:
         """No more messages: pair what is left, and let :meth:`run` end once it has fused it all."""
-        with self._lock:
-            if self._finished:
-                return
-            self._enqueue(self.pairer.flush())
-            self._finished = True
+        with self._put_lock:
+            with self._lock:
+                if self._finished:
+                    return
+                frames = self.pairer.flush()
+                self._finished = True
+            self._enqueue(frames)
         while not self._stopped.is_set():
             try:
                 self._queue.put(_END, timeout=0.1)
