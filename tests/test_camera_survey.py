@@ -207,7 +207,9 @@ async def test_a_camera_that_stops_halfway_cuts_the_survey_and_the_mission_plans
     tmp_path: Path,
 ) -> None:
     endpoint = f"tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}"
-    daemon = sim_daemon(tmp_path, scale=10.0)
+    # At 5x, as above: poses stamped on arrival blur less (at 10x on a busy machine one task's
+    # cells came apart into three targets).
+    daemon = sim_daemon(tmp_path, scale=5.0)
     async with daemon:
         with InProcessCamera(endpoint, daemon, stop_after=25):
             spec = camera_spec(
