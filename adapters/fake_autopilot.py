@@ -41,6 +41,7 @@ from enum import Enum, StrEnum
 from types import FrameType
 from typing import TYPE_CHECKING, Any
 
+from .argtypes import lat_lon_alt
 from .argtypes import non_negative as _non_negative
 from .argtypes import positive as _positive
 from .sim import split_fault
@@ -177,19 +178,6 @@ def parse_fault(text: str) -> AutopilotFault:
         raise argparse.ArgumentTypeError(f"fault {text!r}: {e}") from None
 
 
-def _home(text: str) -> tuple[float, float, float]:
-    parts = text.split(",")
-    try:
-        lat, lon, alt = (float(p) for p in parts)
-    except ValueError:
-        raise argparse.ArgumentTypeError(
-            f"home {text!r}: expected LAT,LON,ALT in degrees and metres"
-        ) from None
-    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
-        raise argparse.ArgumentTypeError(f"home {text!r}: latitude or longitude out of range")
-    return lat, lon, alt
-
-
 def _sysid(text: str) -> int:
     try:
         value = int(text)
@@ -217,7 +205,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--sysid", type=_sysid, default=1, help="MAVLink system id (default 1)")
     parser.add_argument(
         "--home",
-        type=_home,
+        type=lat_lon_alt("home"),
         default=(47.397742, 8.545594, 488.0),
         metavar="LAT,LON,ALT",
         help="home and start position: degrees, metres above the ellipsoid (default PX4's Zurich)",

@@ -37,10 +37,8 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import math
 import random
 import select
-import signal
 import socket
 import sys
 import threading
@@ -48,15 +46,16 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from enum import StrEnum
-from types import FrameType
 from typing import Any, Protocol
 
 import numpy as np
 import numpy.typing as npt
 
+from .argtypes import lat_lon_alt
 from .argtypes import positive as _positive
 from .ros_messages import ros_key
 from .sim import split_fault
+from .sitl import serve_until_signalled
 from .zenoh_camera import DEFAULT_TOPICS, topic_name
 
 #: The optical frame of a nadir camera, image top to the north, as a quaternion (x, y, z, w).
@@ -123,16 +122,6 @@ def _udp(prefix: str) -> Callable[[str], tuple[str, int]]:
     return parse
 
 
-def _origin(text: str) -> tuple[float, float, float]:
-    try:
-        lat, lon, alt = (float(p) for p in text.split(","))
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected LAT,LON,ALT, got {text!r}") from None
-    if not (-90 <= lat <= 90 and -180 <= lon <= 180 and math.isfinite(alt)):
-        raise argparse.ArgumentTypeError(f"origin {text!r}: latitude or longitude out of range")
-    return lat, lon, alt
-
-
 def _endpoint(text: str) -> str:
     if "/" not in text or not text.split("/", 1)[1]:
         raise argparse.ArgumentTypeError(f"expected a Zenoh endpoint like tcp/127.0.0.1:7447, got {text!r}")
@@ -163,7 +152,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--origin",
-        type=_origin,
+        type=lat_lon_alt("origin"),
         default=(47.397742, 8.545594, 488.0),
         metavar="LAT,LON,ALT",
         help="the planning frame's geodetic origin (default PX4's Zurich)",
@@ -521,19 +510,9 @@ class FakeCamera:
 
 def run(args: argparse.Namespace, scene: Scene) -> int:
     camera = FakeCamera(args, scene)
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
     try:
-        camera.open()
-        camera.serve(stop)
+        serve_until_signalled(camera)
     finally:
-        camera.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
         print(
             f"fake camera {args.namespace}: {camera.published} frames published", file=sys.stderr, flush=True
         )

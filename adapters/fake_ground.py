@@ -52,13 +52,11 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import signal
 import sys
 import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from types import FrameType
 from typing import Any
 
 from .argtypes import positive as _positive
@@ -78,6 +76,7 @@ from .ros_messages import (
 )
 from .sim import Fault, FaultKind
 from .sim import parse_fault as sim_fault
+from .sitl import serve_until_signalled
 
 PUBLISH_HZ = 20.0  # odometry, wall time
 FEEDBACK_EVERY = 2  # ticks between feedback messages (10 Hz)
@@ -566,20 +565,7 @@ class FakeNav2Robot:
 
 
 def run(args: argparse.Namespace) -> int:
-    robot = FakeNav2Robot(args)
-    stop = threading.Event()
-
-    def on_signal(signum: int, frame: FrameType | None) -> None:
-        stop.set()
-
-    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
-    try:
-        robot.open()
-        robot.serve(stop)
-    finally:
-        robot.close()
-        for sig, handler in previous.items():
-            signal.signal(sig, handler)
+    serve_until_signalled(FakeNav2Robot(args))
     return 0
 
 

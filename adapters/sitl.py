@@ -2,7 +2,8 @@
 
 A fake robot is a module with a ``main(argv)``; it prints one line starting with ``READY``
 on stdout once it is serving, and exits on SIGTERM. :class:`SitlProcess` starts it with
-this interpreter, waits for that line, and stops it (terminate, then kill) on ``stop()``.
+this interpreter, waits for that line, and stops it (terminate, then kill) on ``stop()``;
+:func:`serve_until_signalled` is the fake's side: it serves until SIGTERM or SIGINT.
 """
 
 from __future__ import annotations
@@ -12,8 +13,37 @@ import contextlib
 import signal
 import socket
 import sys
+import threading
 from collections.abc import Sequence
-from types import TracebackType
+from types import FrameType, TracebackType
+from typing import Protocol
+
+
+class Fake(Protocol):
+    """A fake robot or camera: opens its sockets, serves until ``stop`` is set, closes them."""
+
+    def open(self) -> None: ...
+
+    def serve(self, stop: threading.Event) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def serve_until_signalled(fake: Fake) -> None:
+    """Open ``fake`` and serve until SIGTERM or SIGINT, then close it and restore the handlers."""
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: FrameType | None) -> None:
+        stop.set()
+
+    previous = {sig: signal.signal(sig, on_signal) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        fake.open()
+        fake.serve(stop)
+    finally:
+        fake.close()
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class SitlError(Exception):
