@@ -160,6 +160,15 @@ def decoded(shuffle: int | None = None) -> Iterator[tuple[str, Any]]:
         yield from f
 
 
+def offer_all(mapper: LiveMapper, messages: Iterator[tuple[str, Any]]) -> None:
+    """Offer each message to the mapper as a camera's receiving thread does."""
+    for role, msg in messages:
+        if role == "pose":
+            mapper.offer_pose(stamp_ns(msg), pose_of(msg))
+        else:
+            mapper.offer(role, stamp_ns(msg), msg)
+
+
 def live_map(messages: Iterator[tuple[str, Any]], **kw: Any) -> tuple[VoxelMap, LiveMapper]:
     vmap = VoxelMap(0.1, n_classes=4)
     mapper = LiveMapper(
@@ -170,11 +179,7 @@ def live_map(messages: Iterator[tuple[str, Any]], **kw: Any) -> tuple[VoxelMap, 
     )
     worker = threading.Thread(target=mapper.run)
     worker.start()
-    for role, msg in messages:
-        if role == "pose":
-            mapper.offer_pose(stamp_ns(msg), pose_of(msg))
-        else:
-            mapper.offer(role, stamp_ns(msg), msg)
+    offer_all(mapper, messages)
     mapper.finish()
     worker.join(timeout=30)
     assert not worker.is_alive()
@@ -206,11 +211,7 @@ def test_a_full_queue_holds_the_producer_back_then_drops_and_counts() -> None:
     mapper = LiveMapper(vmap, FramePairer(("depth", "probs")), slow, queue_frames=1, block_s=0.05)
     worker = threading.Thread(target=mapper.run)
     worker.start()
-    for role, msg in decoded():
-        if role == "pose":
-            mapper.offer_pose(stamp_ns(msg), pose_of(msg))
-        else:
-            mapper.offer(role, stamp_ns(msg), msg)
+    offer_all(mapper, decoded())
     start = time.monotonic()
     finishing = threading.Thread(target=mapper.finish)  # the last frames are paired here
     finishing.start()
@@ -240,11 +241,7 @@ def test_counts_are_read_at_once_while_a_producer_waits_for_room() -> None:
     worker.start()
 
     def produce() -> None:
-        for role, msg in decoded():
-            if role == "pose":
-                mapper.offer_pose(stamp_ns(msg), pose_of(msg))
-            else:
-                mapper.offer(role, stamp_ns(msg), msg)
+        offer_all(mapper, decoded())
         mapper.finish()  # the last frames are paired here, and wait for room
 
     producer = threading.Thread(target=produce)
@@ -271,11 +268,7 @@ def test_frames_that_cannot_be_built_are_counted_with_the_first_reason() -> None
     mapper = LiveMapper(VoxelMap(0.1, n_classes=4), FramePairer(("depth", "probs")), broken)
     worker = threading.Thread(target=mapper.run)
     worker.start()
-    for role, msg in decoded():
-        if role == "pose":
-            mapper.offer_pose(stamp_ns(msg), pose_of(msg))
-        else:
-            mapper.offer(role, stamp_ns(msg), msg)
+    offer_all(mapper, decoded())
     mapper.finish()
     worker.join(timeout=30)
     s = mapper.stats()

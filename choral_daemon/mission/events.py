@@ -477,16 +477,17 @@ assert not NOTICES & set(FACTS)
 
 def encode(fact: Fact) -> dict[str, Any]:
     """A fact's journal ``data``: its fields but ``at_s``, as JSON-ready values."""
-    return {f.name: _plain(getattr(fact, f.name)) for f in dataclasses.fields(fact) if f.name != "at_s"}
+    return {f.name: plain(getattr(fact, f.name)) for f in dataclasses.fields(fact) if f.name != "at_s"}
 
 
-def _plain(value: Any) -> Any:
+def plain(value: Any) -> Any:
+    """Dataclasses, mappings and sequences as JSON-ready dicts and lists, recursively."""
     if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
     if isinstance(value, Mapping):
-        return {k: _plain(v) for k, v in value.items()}
+        return {k: plain(v) for k, v in value.items()}
     if isinstance(value, tuple | list):
-        return [_plain(v) for v in value]
+        return [plain(v) for v in value]
     return value
 
 

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Annotated, Any
@@ -13,6 +12,8 @@ from adapters.zenoh_config import check_endpoint
 from planners.blocking import BlockedArea
 from planners.schema import FILE_CONFIG, one_of
 from planners.team import SAFETY_SCALES
+
+from .events import plain
 
 #: How a mission gets its map: ``none`` takes the mission's map (or scenario) as surveyed;
 #: ``simulated`` flies the first drone over it with a simulated camera and maps what it sees;
@@ -150,16 +151,6 @@ class SegmentationSettings:
             raise ValueError("semantics = 'embeddings' needs class_embeddings: a text embedding per class")
 
 
-def _plain(value: Any) -> Any:
-    if dataclasses.is_dataclass(value) and not isinstance(value, type):
-        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
-    if isinstance(value, Mapping):
-        return {k: _plain(v) for k, v in value.items()}
-    if isinstance(value, tuple | list):
-        return [_plain(v) for v in value]
-    return value
-
-
 @dataclass(frozen=True, slots=True)
 class MissionSpec:
     """What to inspect, where, with which robots and how to plan it.
@@ -246,7 +237,7 @@ class MissionSpec:
             "survey_noise": self.survey_noise,
             "survey_seed": self.survey_seed,
             "on_camera_loss": self.on_camera_loss,
-            "camera": {k: v for k, v in _plain(self.camera).items() if v is not None},
-            "segmentation": {k: v for k, v in _plain(self.segmentation).items() if v is not None},
+            "camera": {k: v for k, v in plain(self.camera).items() if v is not None},
+            "segmentation": {k: v for k, v in plain(self.segmentation).items() if v is not None},
             "blocked": [a.to_dict() for a in self.blocked],
         }
