@@ -62,7 +62,7 @@ MAX_LEAF_TARGETS = 16
 
 
 class StartNotJoined(Exception):
-    """A start sees no node of the session's roadmap: build the cost model in full."""
+    """A point (a start) sees no node of the session's roadmap: build the cost model in full."""
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -271,6 +271,7 @@ def _with_leaves(
     terminal_of_target = dict(base.terminal_of_target)
     unserved = list(base.unserved)
     leaves: list[Point] = []
+    added: list[int] = []
     for t in targets:
         if t.id in base.targets:
             continue
@@ -280,6 +281,7 @@ def _with_leaves(
             continue
         terminal_of_target[t.id] = n_base + len(leaves)
         leaves.append(t.inspect_xy)
+        added.append(t.id)
     n_targets = n_base + len(leaves)
     # The terminal each robot starts from: the depot's own, or a leaf of its own.
     depot = next((t for t in targets if t.kind is TargetKind.DEPOT and t.id in base.terminal_of_target), None)
@@ -296,8 +298,18 @@ def _with_leaves(
         if p not in start_leaves:
             start_leaves.append(p)
         start_terminals.append(n_targets + start_leaves.index(p))
+    # A target added since the base was built may lie where the base's map is now blocked, or
+    # see none of its nodes: it stays a terminal (the layout is shared between robot groups)
+    # that no path reaches, and is unserved here; a start that cannot join raises.
+    joins = []
+    for t_id, p in zip(added, leaves, strict=True):
+        try:
+            joins.append(_join(base, p))
+        except StartNotJoined as err:
+            unserved.append(UnservedTarget(t_id, f"its inspection point {err}"))
+            joins.append(_Join(p, np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.float64)))
     leaves += start_leaves
-    joins = [_join(base, p) for p in leaves]
+    joins += [_join(base, p) for p in start_leaves]
     n = n_base + len(leaves)
     distance = np.full((len(team.robots), n, n), np.inf)
     cost = np.full((len(team.robots), n, n), np.inf)
@@ -380,10 +392,10 @@ def _join(base: _Base, p: Point) -> _Join:
     near = np.hypot(*(cells - pu).T)
     candidates = np.nonzero(clear & (near > 0) & (near <= (base.reach_cells or np.inf)))[0]
     if candidates.size == 0 or _box_min(f, pu[:, 0], pu[:, 1])[0] < 0:
-        raise StartNotJoined(f"the start ({p[0]:.2f}, {p[1]:.2f}) keeps no safety distance on the roadmap")
+        raise StartNotJoined(f"({p[0]:.2f}, {p[1]:.2f}) keeps no safety distance on the roadmap")
     ok = _check_segments(f, np.repeat(pu, candidates.size, axis=0), cells[candidates])
     if not ok.any():
-        raise StartNotJoined(f"the start ({p[0]:.2f}, {p[1]:.2f}) sees no node of the roadmap")
+        raise StartNotJoined(f"({p[0]:.2f}, {p[1]:.2f}) sees no node of the roadmap")
     seen = candidates[ok]
     return _Join(p, seen.astype(np.intp), near[candidates][ok] * grid.resolution)
 

@@ -126,6 +126,39 @@ def test_a_start_the_roadmap_does_not_reach_asks_for_a_full_build() -> None:
     assert np.isinf(full.cost[0, full.start_terminals[0], full.terminal_of_target[0]])
 
 
+def test_a_target_added_and_then_blocked_over_keeps_the_roadmap_and_only_the_drone_visits_it() -> None:
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    session = PlanningSession()
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    added = Target(len(TARGETS), (12.0, 6.0), (12.0, 5.6), TargetKind.TASK)
+    one_more = (*TARGETS, added)
+    session.cost_model(grid, team, one_more, safety_distance=safety, starts=STARTS)
+    over = BlockedArea(centre=(12.0, 5.6), radius=1.0, platform=Platform.GROUND)
+    model = session.cost_model(
+        grid, team, one_more, safety_distance=safety, starts=STARTS, blocks={1: over}
+    )
+    assert session.builds == 1, "a block over an added target is applied to the kept roadmap"
+    leaf = model.terminal_of_target[added.id]
+    kinds = [r.platform for r in team.robots]
+    for k, platform in enumerate(kinds):
+        reach = np.isfinite(model.cost[k, model.start_terminals[k], leaf])
+        assert reach == (platform is Platform.AERIAL), f"{team.robots[k].name} reaches the blocked target"
+    assert added.id not in {u.id for u in model.unserved}, "the drone can still inspect it"
+    plan = solve_plan(model, time_limit_s=0.5, seed=0)
+    by = {r.robot.name: r for r in plan.robots}
+    visitors = [n for n, r in by.items() if added.id in r.targets]
+    assert len(visitors) == 1 and by[visitors[0]].robot.platform is Platform.AERIAL
+    everywhere = BlockedArea(centre=(12.0, 5.6), radius=1.0)
+    model = session.cost_model(
+        grid, team, one_more, safety_distance=safety, starts=STARTS, blocks={2: everywhere}
+    )
+    assert session.builds == 1
+    reasons = {u.id: u.reason for u in model.unserved}
+    assert "keeps no safety distance" in reasons[added.id]
+    plan = solve_plan(model, time_limit_s=0.5, seed=0)
+    assert all(added.id not in r.targets for r in plan.robots)
+
+
 def test_an_area_blocked_later_is_applied_to_the_kept_roadmap() -> None:
     grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
     session = PlanningSession()
