@@ -44,6 +44,7 @@ from .roadmap import (
     _components,
     _make_field,
     _segments_hit_box,
+    _tangent_at_both,
     _to_cells,
     build_roadmap,
     sample_edges,
@@ -51,6 +52,7 @@ from .roadmap import (
 )
 from .targets import Target, TargetKind, inspection_point
 from .team import RobotSpec, Team
+from .tree_repair import Trees, grow, repair
 
 Point = tuple[float, float]
 
@@ -73,6 +75,7 @@ class _Kind:
     robot: RobotSpec
     weight: FloatArray
     risk: FloatArray
+    trees: Trees  # best-path trees from every target over the whole roadmap
     pairs: PairPaths
     distance: FloatArray  # (T, T) along its paths
     cost: FloatArray  # (T, T) arc costs
@@ -122,6 +125,30 @@ def _search_weight(roadmap: Roadmap, weight: FloatArray, use_terrain: bool, use_
         return weight
     out: FloatArray = np.where(skip, np.inf, weight)
     return out
+
+
+def _kind(robot: RobotSpec, roadmap: Roadmap, weight: FloatArray, risk: FloatArray, trees: Trees,
+          alpha: float | None) -> _Kind:
+    """A kind's paths between the targets from its trees (``alpha`` None: distances only)."""
+    terminals = roadmap.terminal_nodes
+    w = trees.cost[:, terminals].copy()
+    np.fill_diagonal(w, 0.0)
+    w.setflags(write=False)
+    d = trees.length[:, terminals].copy()
+    np.fill_diagonal(d, 0.0)
+    ro = weight.copy()
+    ro.setflags(write=False)
+    n = roadmap.nodes.shape[0]
+    pairs = PairPaths(
+        weight=w,
+        roadmap=roadmap,
+        edge_weight=ro,
+        active=np.arange(n, dtype=np.intp),
+        source=np.asarray(terminals, dtype=np.intp),
+        predecessors=trees.parent,
+    )
+    c = d.copy() if alpha is None else search_arc_cost(w, d, speed=robot.speed, safety_weight=alpha)
+    return _Kind(robot, weight, risk, trees, pairs, d, c, _graph(roadmap, weight))
 
 
 def _graph(roadmap: Roadmap, weight: FloatArray) -> sparse.csr_array:
@@ -598,18 +625,30 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
     valid[recheck] = _check_segments(f, p[recheck], q[recheck])
     # Bend points around the new areas, and their edges to every node they see within reach.
     margin = 2.0 * res
-    ring = np.concatenate([_ring(a, s + margin) for a in areas]) if areas else np.zeros((0, 2))
+    rings = [_ring(a, s + margin) for a in areas]
+    ring = np.concatenate(rings) if rings else np.zeros((0, 2))
+    # Each bend point's neighbours around its own area, for the tangent test.
+    first = np.repeat(np.cumsum([0, *map(len, rings)])[:-1], [len(r) for r in rings]).astype(np.intp)
+    size = np.repeat([len(r) for r in rings], [len(r) for r in rings]).astype(np.intp)
+    at = np.arange(len(ring), dtype=np.intp) - first
+    ring_prev = _to_cells(grid, ring[first + (at - 1) % np.maximum(size, 1)]) if len(ring) else ring
+    ring_next = _to_cells(grid, ring[first + (at + 1) % np.maximum(size, 1)]) if len(ring) else ring
     ring_u = _to_cells(grid, ring)
     inside = (
         (ring_u[:, 0] >= 0) & (ring_u[:, 0] < grid.width) & (ring_u[:, 1] >= 0) & (ring_u[:, 1] < grid.height)
     )
-    ring_u = ring_u[inside]
-    ring_u = ring_u[_box_min(f, ring_u[:, 0], ring_u[:, 1]) >= 0] if len(ring_u) else ring_u
+    if len(ring_u):
+        inside[inside] = _box_min(f, ring_u[inside, 0], ring_u[inside, 1]) >= 0
+    ring_u, ring_prev, ring_next = ring_u[inside], ring_prev[inside], ring_next[inside]
     n_old = rm.nodes.shape[0]
     node_cells = np.concatenate([rm.node_cells, ring_u])
     nodes = np.concatenate([rm.nodes, np.asarray(grid.origin) + ring_u * res])
     node_kind = np.concatenate([rm.node_kind, np.full(len(ring_u), NODE_CORNER, np.uint8)])
     clear = _box_min(f, node_cells[:, 0], node_cells[:, 1]) >= 0
+    # Sides at every node for the tangent test: NaN (any direction) but at the bend points.
+    side_p = np.full_like(node_cells, np.nan)
+    side_n = np.full_like(node_cells, np.nan)
+    side_p[n_old:], side_n[n_old:] = ring_prev, ring_next
     new_pairs = []
     for k in range(len(ring_u)):
         v = n_old + k
@@ -618,6 +657,8 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
         others = others[(dist > 0) & (dist <= (base.reach_cells or np.inf))]
         new_pairs.append(np.stack([others, np.full(len(others), v)], axis=1))
     cand = np.concatenate(new_pairs) if new_pairs else np.zeros((0, 2), dtype=np.intp)
+    if len(cand):  # a best path bends at a bend point only along a tangent of its area
+        cand = cand[_tangent_at_both(node_cells, side_p, side_n, cand[:, 0], cand[:, 1])]
     ok = (
         _check_segments(f, node_cells[cand[:, 0]], node_cells[cand[:, 1]]) if len(cand) else np.zeros(0, bool)
     )
@@ -645,7 +686,8 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
         candidate_redundant=np.zeros(m, bool),
     )
     # Edges to weigh again: those near the change among the kept ones, and the new ones.
-    old_index = np.concatenate([kept, np.full(len(added), -1)])
+    new_index = np.full(len(edges), -1, dtype=np.intp)
+    new_index[kept] = np.arange(len(kept), dtype=np.intp)
     redo = np.nonzero(near[kept])[0].tolist() + list(range(len(kept), m))
     redo_idx = np.asarray(redo, dtype=np.intp)
     kinds: dict[tuple[object, ...], _Kind] = {}
@@ -666,66 +708,17 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
         else:
             weight = length2 / robot.speed + base.alpha * lam
             weight = _search_weight(rm2, weight, terrain_matters(grid, robot), robot.collision is not None)
-        # Edges whose weight changed (or that are gone): the targets whose trees used one search again.
-        old_w = kind.weight
-        changed_old = np.ones(len(edges), dtype=bool)
-        changed_old[kept] = ~np.isclose(weight[: len(kept)], old_w[kept], rtol=0, atol=1e-12) & (
-            np.isfinite(weight[: len(kept)]) | np.isfinite(old_w[kept])
+        # Edges whose weight changed (or that are new, or gone): the trees are searched again
+        # below them.
+        old_w = kind.weight[kept]
+        changed = np.ones(m, dtype=bool)
+        changed[: len(kept)] = ~np.isclose(weight[: len(kept)], old_w, rtol=0, atol=1e-12) & (
+            np.isfinite(weight[: len(kept)]) | np.isfinite(old_w)
         )
-        pairs = _patched_pairs(kind.pairs, rm2, weight, changed_old, old_index)
-        d = pairs.accumulate(length2)
-        c = (
-            d.copy()
-            if method is Method.HOMOGENEOUS
-            else search_arc_cost(pairs.weight, d, speed=robot.speed, safety_weight=base.alpha)
-        )
-        kinds[key] = _Kind(robot, weight, lam, pairs, d, c, _graph(rm2, weight))
+        trees = repair(kind.trees, len(nodes), edges2, weight, length2, new_index, changed)
+        alpha = None if method is Method.HOMOGENEOUS else base.alpha
+        kinds[key] = _kind(robot, rm2, weight, lam, trees, alpha)
     return replace(base, grid=grid, roadmap=rm2, kinds=kinds, build_ms=(time.perf_counter() - t0) * 1000.0)
-
-
-def _patched_pairs(
-    pairs: PairPaths,
-    rm2: Roadmap,
-    weight: FloatArray,
-    changed_old: npt.NDArray[np.bool_],
-    old_index: IntArray,
-) -> PairPaths:
-    """``pairs`` on the updated roadmap: rows whose tree used a changed (old) edge searched again,
-    the others kept as they were (their paths cost what they did and are still best)."""
-    edge, _ = pairs._tree()
-    t, m_old = pairs.predecessors.shape
-    e_old = pairs.roadmap.edges.shape[0]
-    used = edge.reshape(t, m_old)
-    flags = np.append(changed_old, False)  # the "no edge" row E
-    redo_rows = np.nonzero(flags[np.minimum(used, e_old)].any(axis=1))[0]
-    n2 = rm2.nodes.shape[0]
-    pred = np.full((t, n2), -9999, dtype=np.int32)
-    active = pairs.active
-    old_pred = pairs.predecessors
-    has = old_pred >= 0
-    full = np.where(has, active[np.maximum(old_pred, 0)], -9999).astype(np.int32)
-    pred[:, active] = full
-    w = pairs.weight.copy()
-    if redo_rows.size:
-        graph = _graph(rm2, weight)
-        src = rm2.terminal_nodes[redo_rows]
-        dist, pr = csgraph.dijkstra(graph, directed=True, indices=src, return_predecessors=True)
-        pred[redo_rows] = np.asarray(pr, dtype=np.int32).reshape(len(redo_rows), n2)
-        w[redo_rows] = np.asarray(dist, dtype=np.float64).reshape(len(redo_rows), n2)[:, rm2.terminal_nodes]
-        w[:, redo_rows] = w[redo_rows].T  # the same best paths, the other way round
-    np.fill_diagonal(w, 0.0)
-    for arr in (w,):
-        arr.setflags(write=False)
-    ro = weight.copy()
-    ro.setflags(write=False)
-    return PairPaths(
-        weight=w,
-        roadmap=rm2,
-        edge_weight=ro,
-        active=np.arange(n2, dtype=np.intp),
-        source=np.asarray(rm2.terminal_nodes, dtype=np.intp),
-        predecessors=pred,
-    )
 
 
 def _build_base(
@@ -755,10 +748,9 @@ def _build_base(
     kinds: dict[tuple[object, ...], _Kind] = {}
     alpha = team.safety_weight
     if method is Method.HOMOGENEOUS:
-        pairs = shortest_paths(roadmap, length)
-        graph = _graph(roadmap, length)
+        trees = grow(len(roadmap.nodes), roadmap.edges, length, length, roadmap.terminal_nodes)
         for key, robot in reps.items():
-            kinds[key] = _Kind(robot, length, np.zeros_like(length), pairs, pairs.weight, pairs.weight, graph)
+            kinds[key] = _kind(robot, roadmap, length, np.zeros_like(length), trees, None)
     else:
         samples, edge_of, ds = sample_edges(roadmap, grid.resolution)
         robots = list(reps.values())
@@ -776,10 +768,8 @@ def _build_base(
             search = _search_weight(
                 roadmap, weight, terrain_matters(grid, robot), robot.collision is not None
             )
-            pairs = shortest_paths(roadmap, search)
-            d = pairs.accumulate(length)
-            c = search_arc_cost(pairs.weight, d, speed=robot.speed, safety_weight=alpha)
-            kinds[key] = _Kind(robot, search, lam[:, col], pairs, d, c, _graph(roadmap, search))
+            trees = grow(len(roadmap.nodes), roadmap.edges, search, length, roadmap.terminal_nodes)
+            kinds[key] = _kind(robot, roadmap, search, lam[:, col], trees, alpha)
     area = float(np.count_nonzero(grid.distance >= safety_distance))
     reach = None
     if params.edge_reach is not None:

@@ -1,0 +1,289 @@
+"""Best-path trees from many sources over an undirected graph, grown once and repaired after
+edges change.
+
+A :class:`Trees` holds, for every source, each node's cost, its parent, the edge it is reached
+by and the summed edge length along the way. :func:`grow` searches from scratch (Dijkstra with
+a binary heap); :func:`repair` takes the trees of a graph whose edges were removed, re-weighed
+or added and searches again only below what changed: the nodes whose tree path used a removed
+or re-weighed edge lose their costs, are offered again by their unchanged neighbours and by
+the changed edges, and a Dijkstra from those offers settles them (and anything that got
+cheaper). The result is a best-path tree of the new graph, as :func:`grow` would find it up to
+ties between paths of equal cost.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numba
+import numpy as np
+import numpy.typing as npt
+
+from .grid import FloatArray, IntArray
+
+Int32Array = npt.NDArray[np.int32]
+
+__all__ = ["Trees", "grow", "repair"]
+
+
+@dataclass(frozen=True, slots=True, eq=False)
+class Trees:
+    """Best-path trees, one row per source: ``cost[r, v]`` (``inf``: unreached), ``parent[r, v]``
+    and ``edge[r, v]`` (the edge from the parent; ``-1`` at the source and unreached nodes), and
+    ``length[r, v]``, the sum of the edges' lengths along the tree path."""
+
+    sources: IntArray
+    cost: FloatArray
+    parent: Int32Array
+    edge: Int32Array
+    length: FloatArray
+
+
+def _csr(
+    n_nodes: int, edges: IntArray, weight: FloatArray
+) -> tuple[IntArray, IntArray, FloatArray, IntArray]:
+    """Both directions of every edge of finite weight, grouped by their tail."""
+    ok = np.nonzero(np.isfinite(weight))[0]
+    tail = np.concatenate([edges[ok, 0], edges[ok, 1]]).astype(np.int64)
+    head = np.concatenate([edges[ok, 1], edges[ok, 0]]).astype(np.int64)
+    eid = np.concatenate([ok, ok]).astype(np.int64)
+    order = np.argsort(tail, kind="stable")
+    indptr = np.zeros(n_nodes + 1, dtype=np.int64)
+    np.cumsum(np.bincount(tail, minlength=n_nodes), out=indptr[1:])
+    arc_w = np.ascontiguousarray(weight[eid[order]], dtype=np.float64)
+    return indptr, np.ascontiguousarray(head[order]), arc_w, np.ascontiguousarray(eid[order])
+
+
+@numba.njit(cache=True, nogil=True)
+def _push(keys: FloatArray, vals: IntArray, size: int, key: float, val: int) -> int:
+    i = size
+    keys[i] = key
+    vals[i] = val
+    while i > 0:
+        up = (i - 1) >> 1
+        if keys[up] <= key:
+            break
+        keys[i] = keys[up]
+        vals[i] = vals[up]
+        i = up
+    keys[i] = key
+    vals[i] = val
+    return size + 1
+
+
+@numba.njit(cache=True, nogil=True)
+def _pop(keys: FloatArray, vals: IntArray, size: int) -> int:
+    """Removes the smallest entry (moved to index ``size - 1``); returns the new size."""
+    size -= 1
+    k, v = keys[size], vals[size]
+    top_k, top_v = keys[0], vals[0]
+    i = 0
+    while True:
+        c = 2 * i + 1
+        if c >= size:
+            break
+        if c + 1 < size and keys[c + 1] < keys[c]:
+            c += 1
+        if keys[c] >= k:
+            break
+        keys[i] = keys[c]
+        vals[i] = vals[c]
+        i = c
+    if size > 0:
+        keys[i] = k
+        vals[i] = v
+    keys[size] = top_k
+    vals[size] = top_v
+    return size
+
+
+@numba.njit(cache=True, nogil=True)
+def _search(
+    indptr: IntArray,
+    head: IntArray,
+    arc_w: FloatArray,
+    arc_e: IntArray,
+    edge_len: FloatArray,
+    ends: IntArray,
+    new_w: FloatArray,
+    invalid: npt.NDArray[np.bool_],
+    offered: IntArray,
+    sources: IntArray,
+    cost: FloatArray,
+    parent: Int32Array,
+    edge: Int32Array,
+    length: FloatArray,
+) -> None:
+    n = indptr.size - 1
+    rows = sources.size
+    state = np.zeros(n, dtype=np.int8)  # 0 unknown, 1 to search again, 2 kept
+    stack = np.empty(n, dtype=np.int64)
+    cap = head.size + n + 2 * offered.size + 1
+    keys = np.empty(cap, dtype=np.float64)
+    vals = np.empty(cap, dtype=np.int64)
+    for r in range(rows):
+        s = sources[r]
+        state[:] = 0
+        state[s] = 2
+        cost[r, s] = 0.0
+        length[r, s] = 0.0
+        parent[r, s] = -1
+        edge[r, s] = -1
+        # A node keeps its cost when its tree path uses no invalid edge.
+        for v in range(n):
+            if state[v] != 0:
+                continue
+            top = 0
+            u = v
+            while state[u] == 0:
+                p = parent[r, u]
+                e = edge[r, u]
+                if p < 0 or e < 0 or invalid[e]:
+                    state[u] = 1
+                    break
+                stack[top] = u
+                top += 1
+                u = p
+            res = state[u]
+            while top > 0:
+                top -= 1
+                state[stack[top]] = res
+        size = 0
+        for v in range(n):
+            if state[v] != 1:
+                continue
+            best = np.inf
+            bp = -1
+            be = -1
+            for a in range(indptr[v], indptr[v + 1]):
+                u = head[a]
+                if state[u] == 2:
+                    c = cost[r, u] + arc_w[a]
+                    if c < best:
+                        best, bp, be = c, u, arc_e[a]
+            cost[r, v] = best
+            parent[r, v] = bp
+            edge[r, v] = be
+            length[r, v] = length[r, bp] + edge_len[be] if bp >= 0 else np.inf
+            if bp >= 0:
+                size = _push(keys, vals, size, best, v)
+        # Edges that changed between kept nodes may make something cheaper.
+        for k in range(offered.size):
+            e = offered[k]
+            w = new_w[e]
+            for side in range(2):
+                a_, b_ = ends[e, side], ends[e, 1 - side]
+                if state[a_] == 2 and state[b_] == 2 and cost[r, a_] + w < cost[r, b_]:
+                    cost[r, b_] = cost[r, a_] + w
+                    parent[r, b_] = a_
+                    edge[r, b_] = e
+                    length[r, b_] = length[r, a_] + edge_len[e]
+                    size = _push(keys, vals, size, cost[r, b_], b_)
+        while size > 0:
+            size = _pop(keys, vals, size)
+            c = keys[size]
+            v = vals[size]
+            if c > cost[r, v]:
+                continue
+            for a in range(indptr[v], indptr[v + 1]):
+                u = head[a]
+                nc = c + arc_w[a]
+                if nc < cost[r, u]:
+                    cost[r, u] = nc
+                    parent[r, u] = v
+                    edge[r, u] = arc_e[a]
+                    length[r, u] = length[r, v] + edge_len[arc_e[a]]
+                    size = _push(keys, vals, size, nc, u)
+
+
+def _run(
+    n_nodes: int,
+    edges: IntArray,
+    weight: FloatArray,
+    edge_len: FloatArray,
+    trees: Trees,
+    invalid: npt.NDArray[np.bool_],
+    offered: IntArray,
+) -> Trees:
+    indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
+    ends = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
+    _search(
+        indptr,
+        head,
+        arc_w,
+        arc_e,
+        np.ascontiguousarray(edge_len, dtype=np.float64),
+        ends,
+        np.ascontiguousarray(weight, dtype=np.float64),
+        np.ascontiguousarray(invalid, dtype=np.bool_),
+        np.ascontiguousarray(offered, dtype=np.int64),
+        np.ascontiguousarray(trees.sources, dtype=np.int64),
+        trees.cost,
+        trees.parent,
+        trees.edge,
+        trees.length,
+    )
+    return trees
+
+
+def _check(n_nodes: int, edges: IntArray, weight: FloatArray, edge_len: FloatArray) -> None:
+    if edges.ndim != 2 or edges.shape[1] != 2 or weight.shape != (edges.shape[0],):
+        raise ValueError(f"expected (E, 2) edges and (E,) weights, got {edges.shape} and {weight.shape}")
+    if edge_len.shape != weight.shape:
+        raise ValueError(f"expected one length per edge, got {edge_len.shape} for {weight.shape[0]} edges")
+    if edges.size and (edges.min() < 0 or edges.max() >= n_nodes):
+        raise ValueError(f"edge ends must be node indices in 0..{n_nodes - 1}")
+    if np.isnan(weight).any() or (weight < 0).any():
+        raise ValueError("edge weights must be non-negative numbers (inf: no edge)")
+
+
+def grow(
+    n_nodes: int, edges: IntArray, weight: FloatArray, edge_len: FloatArray, sources: IntArray
+) -> Trees:
+    """Best-path trees from each of ``sources`` over the undirected ``edges`` of ``weight``
+    (``inf``: left out), with ``edge_len`` summed along them."""
+    _check(n_nodes, edges, weight, edge_len)
+    r = len(sources)
+    trees = Trees(
+        sources=np.asarray(sources, dtype=np.intp),
+        cost=np.full((r, n_nodes), np.inf),
+        parent=np.full((r, n_nodes), -1, dtype=np.int32),
+        edge=np.full((r, n_nodes), -1, dtype=np.int32),
+        length=np.full((r, n_nodes), np.inf),
+    )
+    none = np.zeros(edges.shape[0], dtype=np.bool_)
+    return _run(n_nodes, edges, weight, edge_len, trees, none, np.zeros(0, dtype=np.int64))
+
+
+def repair(
+    trees: Trees,
+    n_nodes: int,
+    edges: IntArray,
+    weight: FloatArray,
+    edge_len: FloatArray,
+    new_index: IntArray,
+    changed: npt.NDArray[np.bool_],
+) -> Trees:
+    """The trees on a changed graph: ``edges``/``weight``/``edge_len`` describe the new graph,
+    whose nodes are the old ones (same indices) followed by new ones; ``new_index[e]`` is old
+    edge ``e``'s index among the new edges (``-1``: removed) and ``changed[e']`` marks new edges
+    whose weight is not what it was (new edges included). ``trees`` is not modified."""
+    _check(n_nodes, edges, weight, edge_len)
+    r, n_old = trees.cost.shape
+    if n_old > n_nodes:
+        raise ValueError(f"the new graph has {n_nodes} nodes, fewer than the trees' {n_old}")
+    grow_by = n_nodes - n_old
+
+    pad_f = np.full((r, grow_by), np.inf)
+    pad_i = np.full((r, grow_by), -1, dtype=np.int32)
+    old_edge = trees.edge
+    remapped = np.where(old_edge >= 0, new_index[np.maximum(old_edge, 0)], -1).astype(np.int32)
+    out = Trees(
+        sources=trees.sources,
+        cost=np.concatenate([trees.cost, pad_f], axis=1),
+        parent=np.concatenate([trees.parent, pad_i], axis=1),
+        edge=np.concatenate([remapped, pad_i], axis=1),
+        length=np.concatenate([trees.length, pad_f], axis=1),
+    )
+    offered = np.nonzero(changed & np.isfinite(weight))[0]
+    return _run(n_nodes, edges, weight, edge_len, out, changed, offered)

@@ -1,0 +1,104 @@
+"""Best-path trees grown and repaired: costs equal a fresh search's, and every tree is a real
+path of the graph whose lengths add up."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy import sparse
+from scipy.sparse import csgraph
+
+from planners.tree_repair import Trees, grow, repair
+
+
+def _graph(rng: np.random.Generator, n: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    a = rng.integers(0, n, size=m)
+    b = rng.integers(0, n, size=m)
+    keep = a != b
+    edges = np.stack([a[keep], b[keep]], axis=1)
+    length = rng.uniform(0.0, 5.0, size=len(edges))
+    length[rng.random(len(edges)) < 0.05] = 0.0  # some zero-length edges
+    weight = length * rng.uniform(1.0, 3.0, size=len(edges))
+    return edges, weight, length
+
+
+def _reference(n: int, edges: np.ndarray, weight: np.ndarray, sources: np.ndarray) -> np.ndarray:
+    ok = np.isfinite(weight)
+    e, w = edges[ok], weight[ok]
+    # Parallel edges: a sparse matrix would add them up; keep the lightest of each pair.
+    key = np.minimum(e[:, 0], e[:, 1]) * n + np.maximum(e[:, 0], e[:, 1])
+    order = np.lexsort((w, key))
+    first = np.r_[True, key[order][1:] != key[order][:-1]]
+    e, w = e[order][first], w[order][first]
+    # Zero weights are explicit entries that scipy would drop: nudge them.
+    w = np.maximum(w, 1e-300)
+    g = sparse.csr_array(
+        (np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
+    )
+    return np.asarray(csgraph.dijkstra(g, directed=True, indices=sources))
+
+
+def _check_trees(t: Trees, edges: np.ndarray, weight: np.ndarray, length: np.ndarray) -> None:
+    """Each reached node's parent edge joins it to its parent, and cost and length are the
+    parent's plus the edge's."""
+    for r, s in enumerate(t.sources):
+        reached = np.isfinite(t.cost[r])
+        assert t.cost[r, s] == 0.0 and t.parent[r, s] == -1
+        v = np.nonzero(reached & (np.arange(t.cost.shape[1]) != s))[0]
+        p, e = t.parent[r, v], t.edge[r, v]
+        assert (p >= 0).all() and (e >= 0).all()
+        ends = np.sort(edges[e], axis=1)
+        assert np.array_equal(ends, np.sort(np.stack([p, v], axis=1), axis=1))
+        assert np.allclose(t.cost[r, v], t.cost[r, p] + weight[e], rtol=1e-12, atol=1e-12)
+        assert np.allclose(t.length[r, v], t.length[r, p] + length[e], rtol=1e-12, atol=1e-12)
+        assert (t.parent[r, ~reached] == -1).all()
+
+
+@pytest.mark.parametrize("seed", range(8))
+def test_grown_trees_cost_what_dijkstra_finds(seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    n = 60
+    edges, weight, length = _graph(rng, n, 150)  # sparse enough to leave some nodes unreached
+    weight[rng.random(len(weight)) < 0.1] = np.inf
+    sources = rng.choice(n, size=12, replace=False)
+    t = grow(n, edges, weight, length, sources)
+    assert np.allclose(t.cost, _reference(n, edges, weight, sources), rtol=1e-12, atol=1e-9)
+    _check_trees(t, edges, weight, length)
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_repaired_trees_cost_what_a_fresh_search_finds(seed: int) -> None:
+    rng = np.random.default_rng(100 + seed)
+    n_old, n_new = 70, 76
+    edges, weight, length = _graph(rng, n_old, 260)
+    sources = rng.choice(n_old, size=15, replace=False)
+    t = grow(n_old, edges, weight, length, sources)
+    # Remove some edges, re-weigh others up and down, add new nodes and edges.
+    kept = np.nonzero(rng.random(len(edges)) > 0.15)[0]
+    extra, extra_w, extra_len = _graph(rng, n_new, 40)
+    touches_new = (extra >= n_old).any(axis=1) | (rng.random(len(extra)) < 0.5)
+    extra, extra_w, extra_len = extra[touches_new], extra_w[touches_new], extra_len[touches_new]
+    edges2 = np.concatenate([edges[kept], extra])
+    length2 = np.concatenate([length[kept], extra_len])
+    weight2 = np.concatenate([weight[kept], extra_w])
+    redo = rng.random(len(kept)) < 0.2
+    weight2[: len(kept)][redo] *= rng.uniform(0.3, 3.0, size=int(redo.sum()))
+    weight2[: len(kept)][rng.random(len(kept)) < 0.03] = np.inf
+    new_index = np.full(len(edges), -1, dtype=np.intp)
+    new_index[kept] = np.arange(len(kept))
+    changed = np.ones(len(edges2), dtype=bool)
+    changed[: len(kept)] = weight2[: len(kept)] != weight[kept]
+    before = t.cost.copy()
+    fixed = repair(t, n_new, edges2, weight2, length2, new_index, changed)
+    assert np.array_equal(t.cost, before), "the old trees are left as they were"
+    ref = _reference(n_new, edges2, weight2, sources)
+    assert np.allclose(fixed.cost, ref, rtol=1e-12, atol=1e-9)
+    _check_trees(fixed, edges2, weight2, length2)
+
+
+def test_bad_graphs_are_named() -> None:
+    edges = np.array([[0, 1], [1, 5]])
+    with pytest.raises(ValueError, match=r"node indices in 0\.\.2"):
+        grow(3, edges, np.ones(2), np.ones(2), np.array([0]))
+    with pytest.raises(ValueError, match="non-negative"):
+        grow(6, edges, np.array([1.0, -1.0]), np.ones(2), np.array([0]))
