@@ -82,22 +82,38 @@ class BlockedArea:
     def cells(self, grid: SemanticGrid) -> npt.NDArray[np.bool_]:
         """The cells the area touches: every cell whose square meets the circle or the polygon
         (for a polygon, also those whose centre is within half a diagonal of its outline)."""
-        ix = np.arange(grid.width)
-        iy = np.arange(grid.height)
-        cx = grid.origin[0] + (ix + 0.5) * grid.resolution
-        cy = grid.origin[1] + (iy + 0.5) * grid.resolution
-        half = 0.5 * grid.resolution
+        out = np.zeros(grid.labels.shape, dtype=bool)
+        (y0, x0), box = self.cells_in_box(grid)
+        out[y0 : y0 + box.shape[0], x0 : x0 + box.shape[1]] = box
+        return out
+
+    def cells_in_box(self, grid: SemanticGrid) -> tuple[tuple[int, int], npt.NDArray[np.bool_]]:
+        """:meth:`cells` within the area's bounding box on the grid: ``((row, column) of the
+        box's first cell, the box's mask)``; an empty box for an area off the map."""
+        res = grid.resolution
+        if self.centre is not None:
+            lo = (self.centre[0] - self.radius, self.centre[1] - self.radius)
+            hi = (self.centre[0] + self.radius, self.centre[1] + self.radius)
+        else:
+            poly = np.asarray(self.polygon, dtype=np.float64)
+            lo, hi = tuple(poly.min(axis=0) - res), tuple(poly.max(axis=0) + res)
+        x0 = min(max(math.floor((lo[0] - grid.origin[0]) / res) - 1, 0), grid.width)
+        y0 = min(max(math.floor((lo[1] - grid.origin[1]) / res) - 1, 0), grid.height)
+        x1 = min(max(math.floor((hi[0] - grid.origin[0]) / res) + 2, x0), grid.width)
+        y1 = min(max(math.floor((hi[1] - grid.origin[1]) / res) + 2, y0), grid.height)
+        cx = grid.origin[0] + (np.arange(x0, x1) + 0.5) * res
+        cy = grid.origin[1] + (np.arange(y0, y1) + 0.5) * res
+        half = 0.5 * res
         if self.centre is not None:
             # Distance from the centre to the nearest point of each cell's square.
             dx = np.maximum(np.abs(cx - self.centre[0]) - half, 0.0)
             dy = np.maximum(np.abs(cy - self.centre[1]) - half, 0.0)
-            out: npt.NDArray[np.bool_] = dy[:, None] ** 2 + dx[None, :] ** 2 <= self.radius**2
-            return out
+            return (y0, x0), dy[:, None] ** 2 + dx[None, :] ** 2 <= self.radius**2
         px, py = np.meshgrid(cx, cy)
         inside = _inside_polygon(px, py, self.polygon)
         # Cells the outline comes within half a cell's diagonal of count too (a little more
         # than the squares the outline crosses: a blocked area errs on the safe side).
-        return inside | _near_outline(px, py, self.polygon, half)
+        return (y0, x0), inside | _near_outline(px, py, self.polygon, half)
 
 
 def _inside_polygon(
@@ -146,9 +162,6 @@ def block_grid_labels(grid: SemanticGrid, areas: Sequence[BlockedArea]) -> Seman
     callers that update it themselves, as :func:`block_grid` does in full)."""
     if not areas:
         return grid
-    mask = np.zeros(grid.labels.shape, dtype=bool)
-    for area in areas:
-        mask |= area.cells(grid)
     classes = list(grid.classes)
     try:
         index = grid.class_index(BLOCKED_CLASS)
@@ -158,7 +171,9 @@ def block_grid_labels(grid: SemanticGrid, areas: Sequence[BlockedArea]) -> Seman
         classes.append(GridClass(value, BLOCKED_CLASS, CellKind.OBSTACLE))
         index = len(classes) - 1
     labels = grid.labels.copy()
-    labels[mask] = index
+    for area in areas:
+        (y0, x0), box = area.cells_in_box(grid)
+        labels[y0 : y0 + box.shape[0], x0 : x0 + box.shape[1]][box] = index
     labels.setflags(write=False)
     return replace(grid, labels=labels, classes=tuple(classes))
 

@@ -30,7 +30,7 @@ from scipy.sparse import csgraph
 from .blocking import BlockedArea, block_grid, block_grid_labels
 from .costs import Method, edge_risk_integrals, safety_cost, search_arc_cost, terrain_matters
 from .geometry import sample_segments
-from .grid import FloatArray, IntArray, SemanticGrid
+from .grid import CellKind, FloatArray, IntArray, SemanticGrid
 from .planning import CostModel, UnservedTarget, _path_key, clearance_rings
 from .roadmap import (
     NODE_CLEARANCE,
@@ -573,24 +573,37 @@ def _ring(area: BlockedArea, offset: float) -> FloatArray:
     return out
 
 
-def _blocked_locally(grid: SemanticGrid, areas: Sequence[BlockedArea], window: float) -> SemanticGrid:
+def _blocked_locally(
+    grid: SemanticGrid, areas: Sequence[BlockedArea], window: float
+) -> tuple[SemanticGrid, tuple[slice, slice]]:
     """``grid`` with ``areas`` blocked, its distance field updated only within ``window`` metres of
     them (the distance to the new obstacle cells, where it is the smaller): exact wherever the
     new distance is under ``window``; farther away, where no safety or risk can change, it
-    keeps the old values."""
+    keeps the old values. Also the rows and columns of the cells that may have changed."""
     blocked = block_grid_labels(grid, areas)
-    new = blocked.obstacle_mask & ~grid.obstacle_mask
-    ys, xs = np.nonzero(new)
-    if ys.size == 0:
-        return replace(blocked, distance=grid.distance)
+    obstacle = np.array([c.kind is CellKind.OBSTACLE for c in grid.classes], dtype=bool)
+    cuts = []  # (row, column, mask) of the cells each area turns into obstacles
+    for area in areas:
+        (by, bx), box = area.cells_in_box(grid)
+        h, w = box.shape
+        cut = box & ~obstacle[grid.labels[by : by + h, bx : bx + w]]
+        if cut.any():
+            cuts.append((by, bx, cut))
+    if not cuts:
+        return replace(blocked, distance=grid.distance), (slice(0, 0), slice(0, 0))
     pad = math.ceil(window / grid.resolution) + 1
-    y0, y1 = max(int(ys.min()) - pad, 0), min(int(ys.max()) + pad + 1, grid.height)
-    x0, x1 = max(int(xs.min()) - pad, 0), min(int(xs.max()) + pad + 1, grid.width)
-    local = ndimage.distance_transform_edt(~new[y0:y1, x0:x1]) * grid.resolution
+    y0 = max(min(by for by, _, _ in cuts) - pad, 0)
+    y1 = min(max(by + c.shape[0] for by, _, c in cuts) + pad, grid.height)
+    x0 = max(min(bx for _, bx, _ in cuts) - pad, 0)
+    x1 = min(max(bx + c.shape[1] for _, bx, c in cuts) + pad, grid.width)
+    new = np.zeros((y1 - y0, x1 - x0), dtype=bool)
+    for by, bx, cut in cuts:
+        new[by - y0 : by - y0 + cut.shape[0], bx - x0 : bx - x0 + cut.shape[1]] |= cut
+    local = ndimage.distance_transform_edt(~new) * grid.resolution
     distance = grid.distance.copy()
     distance[y0:y1, x0:x1] = np.minimum(distance[y0:y1, x0:x1], local)
     distance.setflags(write=False)
-    return replace(blocked, distance=distance)
+    return replace(blocked, distance=distance), (slice(y0, y1), slice(x0, x1))
 
 
 def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: Method) -> _Base:
@@ -607,11 +620,12 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
     rm = base.roadmap
     res = old.resolution
     reach = _risk_reach(team)
-    grid = _blocked_locally(old, areas, max(s, reach) + 2.0 * res)
+    grid, (wy, wx) = _blocked_locally(old, areas, max(s, reach) + 2.0 * res)
     f = _make_field(grid, s)
     # Cells whose safety or whose risk can have changed.
-    touched = (grid.distance != old.distance) & ((grid.distance < max(reach, s)) | (old.distance >= s))
-    ys, xs = np.nonzero(touched)
+    now, before = grid.distance[wy, wx], old.distance[wy, wx]
+    ys, xs = np.nonzero((now != before) & ((now < max(reach, s)) | (before >= s)))
+    ys, xs = ys + (wy.start or 0), xs + (wx.start or 0)
     edges = rm.edges
     p, q = rm.node_cells[edges[:, 0]], rm.node_cells[edges[:, 1]]
     if ys.size:
