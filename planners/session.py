@@ -75,7 +75,7 @@ class _Kind:
     robot: RobotSpec
     weight: FloatArray
     risk: FloatArray
-    trees: Trees  # best-path trees from every target over the whole roadmap
+    trees: Trees  # best-path trees from every target to the others (other nodes may be left out)
     pairs: PairPaths
     distance: FloatArray  # (T, T) along its paths
     cost: FloatArray  # (T, T) arc costs
@@ -729,7 +729,9 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
         changed[: len(kept)] = ~np.isclose(weight[: len(kept)], old_w, rtol=0, atol=1e-12) & (
             np.isfinite(weight[: len(kept)]) | np.isfinite(old_w)
         )
-        trees = repair(kind.trees, len(nodes), edges2, weight, length2, new_index, changed)
+        trees = repair(
+            kind.trees, len(nodes), edges2, weight, length2, new_index, changed, rm2.terminal_nodes
+        )
         alpha = None if method is Method.HOMOGENEOUS else base.alpha
         kinds[key] = _kind(robot, rm2, weight, lam, trees, alpha)
     return replace(base, grid=grid, roadmap=rm2, kinds=kinds, build_ms=(time.perf_counter() - t0) * 1000.0)
@@ -762,7 +764,8 @@ def _build_base(
     kinds: dict[tuple[object, ...], _Kind] = {}
     alpha = team.safety_weight
     if method is Method.HOMOGENEOUS:
-        trees = grow(len(roadmap.nodes), roadmap.edges, length, length, roadmap.terminal_nodes)
+        ends = roadmap.terminal_nodes
+        trees = grow(len(roadmap.nodes), roadmap.edges, length, length, ends, ends)
         for key, robot in reps.items():
             kinds[key] = _kind(robot, roadmap, length, np.zeros_like(length), trees, None)
     else:
@@ -782,7 +785,8 @@ def _build_base(
             search = _search_weight(
                 roadmap, weight, terrain_matters(grid, robot), robot.collision is not None
             )
-            trees = grow(len(roadmap.nodes), roadmap.edges, search, length, roadmap.terminal_nodes)
+            ends = roadmap.terminal_nodes
+            trees = grow(len(roadmap.nodes), roadmap.edges, search, length, ends, ends)
             kinds[key] = _kind(robot, roadmap, search, lam[:, col], trees, alpha)
     area = float(np.count_nonzero(grid.distance >= safety_distance))
     reach = None

@@ -8,7 +8,8 @@ or added and searches again only below what changed: the nodes whose tree path u
 or re-weighed edge lose their costs, are offered again by their unchanged neighbours and by
 the changed edges, and a Dijkstra from those offers settles them (and anything that got
 cheaper). The result is a best-path tree of the new graph, as :func:`grow` would find it up to
-ties between paths of equal cost.
+ties between paths of equal cost. Searches can be limited to the nodes that matter (the
+targets of a roadmap): they stop once those are settled, and leave the rest unreached.
 """
 
 from __future__ import annotations
@@ -98,6 +99,132 @@ def _pop(keys: FloatArray, vals: IntArray, size: int) -> int:
 
 
 @numba.njit(cache=True, nogil=True)
+def _search_row(
+    r: int,
+    indptr: IntArray,
+    head: IntArray,
+    arc_w: FloatArray,
+    arc_e: IntArray,
+    edge_len: FloatArray,
+    ends: IntArray,
+    new_w: FloatArray,
+    invalid: npt.NDArray[np.bool_],
+    offered: IntArray,
+    wanted: npt.NDArray[np.bool_],
+    s: int,
+    cost: FloatArray,
+    parent: Int32Array,
+    edge: Int32Array,
+    length: FloatArray,
+) -> None:
+    n = indptr.size - 1
+    state = np.zeros(n, dtype=np.int8)  # 0 unknown, 1 to search again, 2 kept, 3 settled again
+    stack = np.empty(n, dtype=np.int64)
+    cap = head.size + n + 2 * offered.size + 1
+    keys = np.empty(cap, dtype=np.float64)
+    vals = np.empty(cap, dtype=np.int64)
+    state[s] = 2
+    cost[r, s] = 0.0
+    length[r, s] = 0.0
+    parent[r, s] = -1
+    edge[r, s] = -1
+    # A node keeps its cost when its tree path uses no invalid edge.
+    for v in range(n):
+        if state[v] != 0:
+            continue
+        top = 0
+        u = v
+        while state[u] == 0:
+            p = parent[r, u]
+            e = edge[r, u]
+            if p < 0 or e < 0 or invalid[e]:
+                state[u] = 1
+                break
+            stack[top] = u
+            top += 1
+            u = p
+        res = state[u]
+        while top > 0:
+            top -= 1
+            state[stack[top]] = res
+    need = 0
+    for v in range(n):
+        if state[v] == 1:
+            cost[r, v] = np.inf
+            parent[r, v] = -1
+            edge[r, v] = -1
+            length[r, v] = np.inf
+            if wanted[v]:
+                need += 1
+    size = 0
+    # Edges that changed between kept nodes may make a kept node cheaper: then the search
+    # runs to the end (everything below it may change).
+    to_the_end = False
+    for k in range(offered.size):
+        e = offered[k]
+        w = new_w[e]
+        for side in range(2):
+            a_, b_ = ends[e, side], ends[e, 1 - side]
+            if state[a_] == 2 and state[b_] == 2 and cost[r, a_] + w < cost[r, b_]:
+                cost[r, b_] = cost[r, a_] + w
+                parent[r, b_] = a_
+                edge[r, b_] = e
+                length[r, b_] = length[r, a_] + edge_len[e]
+                size = _push(keys, vals, size, cost[r, b_], b_)
+                to_the_end = True
+    if need == 0 and not to_the_end:
+        return  # every wanted node keeps its path; the others below a change stay unreached
+    for v in range(n):
+        if state[v] != 1:
+            continue
+        best = np.inf
+        bp = -1
+        be = -1
+        for a in range(indptr[v], indptr[v + 1]):
+            u = head[a]
+            if state[u] == 2:
+                c = cost[r, u] + arc_w[a]
+                if c < best:
+                    best, bp, be = c, u, arc_e[a]
+        if bp >= 0:
+            cost[r, v] = best
+            parent[r, v] = bp
+            edge[r, v] = be
+            length[r, v] = length[r, bp] + edge_len[be]
+            size = _push(keys, vals, size, best, v)
+    while size > 0:
+        size = _pop(keys, vals, size)
+        c = keys[size]
+        v = vals[size]
+        if c > cost[r, v]:
+            continue
+        if state[v] == 1:
+            state[v] = 3
+            if wanted[v]:
+                need -= 1
+                if need == 0 and not to_the_end:
+                    break
+        for a in range(indptr[v], indptr[v + 1]):
+            u = head[a]
+            nc = c + arc_w[a]
+            if nc < cost[r, u]:
+                if state[u] == 2:
+                    to_the_end = True  # a kept node got cheaper
+                cost[r, u] = nc
+                parent[r, u] = v
+                edge[r, u] = arc_e[a]
+                length[r, u] = length[r, v] + edge_len[arc_e[a]]
+                size = _push(keys, vals, size, nc, u)
+    # Stopped once every wanted node was settled: what was not settled stays unreached.
+    for v in range(n):
+        if state[v] == 1:
+            cost[r, v] = np.inf
+            parent[r, v] = -1
+            edge[r, v] = -1
+            length[r, v] = np.inf
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
 def _search(
     indptr: IntArray,
     head: IntArray,
@@ -108,92 +235,18 @@ def _search(
     new_w: FloatArray,
     invalid: npt.NDArray[np.bool_],
     offered: IntArray,
+    wanted: npt.NDArray[np.bool_],
     sources: IntArray,
     cost: FloatArray,
     parent: Int32Array,
     edge: Int32Array,
     length: FloatArray,
 ) -> None:
-    n = indptr.size - 1
-    rows = sources.size
-    state = np.zeros(n, dtype=np.int8)  # 0 unknown, 1 to search again, 2 kept
-    stack = np.empty(n, dtype=np.int64)
-    cap = head.size + n + 2 * offered.size + 1
-    keys = np.empty(cap, dtype=np.float64)
-    vals = np.empty(cap, dtype=np.int64)
-    for r in range(rows):
-        s = sources[r]
-        state[:] = 0
-        state[s] = 2
-        cost[r, s] = 0.0
-        length[r, s] = 0.0
-        parent[r, s] = -1
-        edge[r, s] = -1
-        # A node keeps its cost when its tree path uses no invalid edge.
-        for v in range(n):
-            if state[v] != 0:
-                continue
-            top = 0
-            u = v
-            while state[u] == 0:
-                p = parent[r, u]
-                e = edge[r, u]
-                if p < 0 or e < 0 or invalid[e]:
-                    state[u] = 1
-                    break
-                stack[top] = u
-                top += 1
-                u = p
-            res = state[u]
-            while top > 0:
-                top -= 1
-                state[stack[top]] = res
-        size = 0
-        for v in range(n):
-            if state[v] != 1:
-                continue
-            best = np.inf
-            bp = -1
-            be = -1
-            for a in range(indptr[v], indptr[v + 1]):
-                u = head[a]
-                if state[u] == 2:
-                    c = cost[r, u] + arc_w[a]
-                    if c < best:
-                        best, bp, be = c, u, arc_e[a]
-            cost[r, v] = best
-            parent[r, v] = bp
-            edge[r, v] = be
-            length[r, v] = length[r, bp] + edge_len[be] if bp >= 0 else np.inf
-            if bp >= 0:
-                size = _push(keys, vals, size, best, v)
-        # Edges that changed between kept nodes may make something cheaper.
-        for k in range(offered.size):
-            e = offered[k]
-            w = new_w[e]
-            for side in range(2):
-                a_, b_ = ends[e, side], ends[e, 1 - side]
-                if state[a_] == 2 and state[b_] == 2 and cost[r, a_] + w < cost[r, b_]:
-                    cost[r, b_] = cost[r, a_] + w
-                    parent[r, b_] = a_
-                    edge[r, b_] = e
-                    length[r, b_] = length[r, a_] + edge_len[e]
-                    size = _push(keys, vals, size, cost[r, b_], b_)
-        while size > 0:
-            size = _pop(keys, vals, size)
-            c = keys[size]
-            v = vals[size]
-            if c > cost[r, v]:
-                continue
-            for a in range(indptr[v], indptr[v + 1]):
-                u = head[a]
-                nc = c + arc_w[a]
-                if nc < cost[r, u]:
-                    cost[r, u] = nc
-                    parent[r, u] = v
-                    edge[r, u] = arc_e[a]
-                    length[r, u] = length[r, v] + edge_len[arc_e[a]]
-                    size = _push(keys, vals, size, nc, u)
+    for r in numba.prange(sources.size):
+        _search_row(
+            r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, invalid, offered, wanted,
+            sources[r], cost, parent, edge, length,
+        )  # fmt: skip
 
 
 def _run(
@@ -204,8 +257,13 @@ def _run(
     trees: Trees,
     invalid: npt.NDArray[np.bool_],
     offered: IntArray,
+    wanted: IntArray | None,
 ) -> Trees:
     indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
+    want = np.ones(n_nodes, dtype=np.bool_)
+    if wanted is not None:
+        want[:] = False
+        want[wanted] = True
     ends = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
     _search(
         indptr,
@@ -217,6 +275,7 @@ def _run(
         np.ascontiguousarray(weight, dtype=np.float64),
         np.ascontiguousarray(invalid, dtype=np.bool_),
         np.ascontiguousarray(offered, dtype=np.int64),
+        want,
         np.ascontiguousarray(trees.sources, dtype=np.int64),
         trees.cost,
         trees.parent,
@@ -238,10 +297,16 @@ def _check(n_nodes: int, edges: IntArray, weight: FloatArray, edge_len: FloatArr
 
 
 def grow(
-    n_nodes: int, edges: IntArray, weight: FloatArray, edge_len: FloatArray, sources: IntArray
+    n_nodes: int,
+    edges: IntArray,
+    weight: FloatArray,
+    edge_len: FloatArray,
+    sources: IntArray,
+    wanted: IntArray | None = None,
 ) -> Trees:
     """Best-path trees from each of ``sources`` over the undirected ``edges`` of ``weight``
-    (``inf``: left out), with ``edge_len`` summed along them."""
+    (``inf``: left out), with ``edge_len`` summed along them. With ``wanted`` nodes, each search
+    stops once it has settled them all: nodes it had not settled by then are left unreached."""
     _check(n_nodes, edges, weight, edge_len)
     r = len(sources)
     trees = Trees(
@@ -252,7 +317,7 @@ def grow(
         length=np.full((r, n_nodes), np.inf),
     )
     none = np.zeros(edges.shape[0], dtype=np.bool_)
-    return _run(n_nodes, edges, weight, edge_len, trees, none, np.zeros(0, dtype=np.int64))
+    return _run(n_nodes, edges, weight, edge_len, trees, none, np.zeros(0, dtype=np.int64), wanted)
 
 
 def repair(
@@ -263,11 +328,17 @@ def repair(
     edge_len: FloatArray,
     new_index: IntArray,
     changed: npt.NDArray[np.bool_],
+    wanted: IntArray | None = None,
 ) -> Trees:
     """The trees on a changed graph: ``edges``/``weight``/``edge_len`` describe the new graph,
     whose nodes are the old ones (same indices) followed by new ones; ``new_index[e]`` is old
     edge ``e``'s index among the new edges (``-1``: removed) and ``changed[e']`` marks new edges
-    whose weight is not what it was (new edges included). ``trees`` is not modified."""
+    whose weight is not what it was (new edges included). ``trees`` is not modified.
+
+    With ``wanted`` nodes, a source whose paths to them all are unchanged is not searched again
+    (the nodes below a change are left unreached), and a search stops once it has settled every
+    wanted node whose path changed, as :func:`grow` does.
+    """
     _check(n_nodes, edges, weight, edge_len)
     r, n_old = trees.cost.shape
     if n_old > n_nodes:
@@ -286,4 +357,4 @@ def repair(
         length=np.concatenate([trees.length, pad_f], axis=1),
     )
     offered = np.nonzero(changed & np.isfinite(weight))[0]
-    return _run(n_nodes, edges, weight, edge_len, out, changed, offered)
+    return _run(n_nodes, edges, weight, edge_len, out, changed, offered, wanted)

@@ -96,6 +96,29 @@ def test_repaired_trees_cost_what_a_fresh_search_finds(seed: int) -> None:
     _check_trees(fixed, edges2, weight2, length2)
 
 
+@pytest.mark.parametrize("seed", range(10))
+def test_searches_limited_to_wanted_nodes_find_their_best_paths_through_every_repair(seed: int) -> None:
+    rng = np.random.default_rng(300 + seed)
+    n = 80
+    edges, weight, length = _graph(rng, n, 300)
+    sources = rng.choice(n, size=10, replace=False)
+    wanted = np.unique(np.r_[sources, rng.choice(n, size=12, replace=False)])
+    t = grow(n, edges, weight, length, sources, wanted)
+    for _ in range(4):  # block after block, repaired on what the last repair left
+        ref = _reference(n, edges, weight, sources)
+        assert np.allclose(t.cost[:, wanted], ref[:, wanted], rtol=1e-12, atol=1e-9)
+        _check_trees(t, edges, weight, length)
+        up = rng.random(len(edges)) < 0.1
+        w2 = weight.copy()
+        w2[up] *= rng.uniform(1.0, 4.0, size=int(up.sum()))
+        w2[rng.random(len(edges)) < 0.03] = np.inf
+        t = repair(t, n, edges, w2, length, np.arange(len(edges)), w2 != weight, wanted)
+        weight = w2
+    ref = _reference(n, edges, weight, sources)
+    assert np.allclose(t.cost[:, wanted], ref[:, wanted], rtol=1e-12, atol=1e-9)
+    _check_trees(t, edges, weight, length)
+
+
 def test_bad_graphs_are_named() -> None:
     edges = np.array([[0, 1], [1, 5]])
     with pytest.raises(ValueError, match=r"node indices in 0\.\.2"):
