@@ -224,7 +224,7 @@ def _search_row(
             length[r, v] = np.inf
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
+@numba.njit(cache=True, nogil=True)
 def _search(
     indptr: IntArray,
     head: IntArray,
@@ -242,7 +242,7 @@ def _search(
     edge: Int32Array,
     length: FloatArray,
 ) -> None:
-    for r in numba.prange(sources.size):
+    for r in range(sources.size):
         _search_row(
             r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, invalid, offered, wanted,
             sources[r], cost, parent, edge, length,
