@@ -15,6 +15,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.special import expit
 
+from .compiled_paths import risk_integrals
 from .geometry import sample_segments
 from .grid import SemanticGrid
 from .team import RobotSpec
@@ -114,35 +115,38 @@ def segment_risk_integrals(
 ) -> FloatArray:
     """(E, K): for each segment ``a[e] -> b[e]`` (world xy) and robot, the integral of
     ``lambda_trav + lambda_coll`` along it by the midpoint rule over equal pieces no longer
-    than ``step`` (the pieces of :func:`planners.geometry.sample_segments`), reading each
-    piece's cell from per-cell rate maps (:func:`rate_map`)."""
-    res = grid.resolution
-    origin = np.asarray(grid.origin, dtype=np.float64)
-    d = b - a
-    length = np.hypot(d[:, 0], d[:, 1])
-    pieces = np.where(length > 0, np.ceil(length / step), 0).astype(np.intp)
-    some = np.nonzero(pieces)[0]
-    out = np.zeros((a.shape[0], len(robots)), dtype=np.float64)
-    if some.size == 0:
-        return out
-    cnt = pieces[some]
-    starts = np.cumsum(cnt) - cnt
-    total = int(cnt.sum())
-    k = np.arange(total, dtype=np.float64) - np.repeat(starts, cnt)
-    frac = (k + 0.5) / np.repeat(cnt, cnt)
-    # The pieces' midpoints in world coordinates first, as sample_segments and cells_of
-    # compute them, so that a midpoint on a cell boundary falls in the same cell.
-    x = np.repeat(a[some, 0], cnt) + frac * np.repeat(d[some, 0], cnt)
-    y = np.repeat(a[some, 1], cnt) + frac * np.repeat(d[some, 1], cnt)
-    ix = np.floor((x - origin[0]) / res).astype(np.intp)
-    iy = np.floor((y - origin[1]) / res).astype(np.intp)
-    inside = (ix >= 0) & (ix < grid.width) & (iy >= 0) & (iy < grid.height)
-    flat = np.where(inside, iy * grid.width + ix, grid.height * grid.width)
-    ds = length[some] / cnt
+    than ``step`` (the pieces of :func:`planners.geometry.sample_segments`), with each piece's
+    rate that of its cell in :func:`rate_map` (computed in the sampled cells only, compiled:
+    :func:`planners.compiled_paths.risk_integrals`)."""
+    k = len(robots)
+    n_classes = len(grid.classes)
+    class_rate = np.empty((k, 256), dtype=np.float64)
+    off_rate = np.empty(k, dtype=np.float64)
+    beta = np.full(k, np.nan)
+    d_half = np.zeros(k)
     for j, robot in enumerate(robots):
-        lam = rate_map(grid, robot)[flat]
-        out[some, j] = np.add.reduceat(lam, starts) * ds
-    return out
+        by_class = np.append(terrain_rates(grid, robot), robot.terrain_rate("default"))
+        class_rate[j] = by_class[-1]  # a label past the classes reads the default, as rate_map's does
+        class_rate[j, :n_classes] = by_class[:-1] if np.ptp(by_class[:-1]) > 0 else by_class[0]
+        off_rate[j] = by_class[-1]
+        if robot.collision is not None:
+            c = robot.collision
+            beta[j] = c.beta
+            d_half[j] = c.d_half
+            off_rate[j] += expit(c.beta * c.d_half)
+    return risk_integrals(
+        np.asarray(a, dtype=np.float64),
+        np.asarray(b, dtype=np.float64),
+        float(step),
+        origin=(float(grid.origin[0]), float(grid.origin[1])),
+        resolution=float(grid.resolution),
+        labels=grid.labels,
+        distance=grid.distance,
+        class_rate=class_rate,
+        off_rate=off_rate,
+        beta=beta,
+        d_half=d_half,
+    )
 
 
 @dataclass(frozen=True, slots=True)

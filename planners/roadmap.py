@@ -40,9 +40,10 @@ that cross cells whose safety changed, keeping node and candidate indices stable
 update keeps the passage waypoints found at build time and bridges what it must; a new
 narrow passage gets medial-axis waypoints at the next full build.)
 
-:func:`shortest_paths` runs one Dijkstra per terminal (``scipy.sparse.csgraph``) on the
-edges of finite weight; :meth:`PairPaths.accumulate` sums any per-edge quantity along the
-chosen paths by pointer jumping over the shortest-path trees.
+:func:`shortest_paths` runs one Dijkstra per terminal (compiled, :mod:`planners.compiled_paths`,
+with the trees ``scipy.sparse.csgraph.dijkstra`` finds) on the edges of finite weight, and
+keeps the edge into every node of every tree; :meth:`PairPaths.accumulate` sums any per-edge
+quantity along the chosen paths, in the order pointer jumping over the trees sums it.
 """
 
 from __future__ import annotations
@@ -56,6 +57,7 @@ import numpy.typing as npt
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
+from .compiled_paths import dijkstra_trees, path_sums
 from .errors import RoadmapError
 from .geometry import sample_segments
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
@@ -1691,6 +1693,7 @@ class PairPaths:
     source: IntArray
     predecessors: npt.NDArray[np.int32]
     _cache: dict[str, tuple[IntArray, list[IntArray]]] = field(default_factory=dict, init=False, repr=False)
+    _edge_cache: dict[str, IntArray] = field(default_factory=dict, init=False, repr=False)
 
     def _pair(self, i: int, j: int) -> tuple[int, int]:
         n = self.weight.shape[0]
@@ -1726,8 +1729,9 @@ class PairPaths:
     def accumulate(self, edge_values: npt.ArrayLike) -> FloatArray:
         """Sum of a per-edge quantity along each best path: (T, T), or (T, T, K) for (E, K) values.
 
-        ``inf`` where there is no path, 0 on the diagonal. Vectorised over all pairs by
-        pointer jumping over the shortest-path trees (``ceil(log2(depth))`` gathers).
+        ``inf`` where there is no path, 0 on the diagonal. Each path's values are summed as
+        pointer jumping over the shortest-path trees sums them (pairs, pairs of pairs, ...
+        from the far end), compiled (:func:`planners.compiled_paths.path_sums`).
         """
         e = self.roadmap.edges.shape[0]
         try:
@@ -1741,25 +1745,30 @@ class PairPaths:
         if np.isnan(v).any():
             k = int(np.argmax(np.isnan(v).reshape(e, -1 if e else 1).any(axis=1)))
             raise RoadmapError(f"edge_values[{k}] is NaN")
-        edge, jumps = self._tree()
         t, m = self.predecessors.shape
         vv = v.reshape(e, 1) if v.ndim == 1 else v
-        kk = vv.shape[1]
         # Row e of ``table`` is edge e's values; the extra last row (zeros) is for "no edge".
-        table = np.zeros((e + 1, kk), dtype=np.float64)
+        table = np.zeros((e + 1, vv.shape[1]), dtype=np.float64)
         table[:e] = vv
-        acc = np.take(table, edge, axis=0)
-        buf = np.empty_like(acc)
-        for jump in jumps:
-            np.take(acc, jump, axis=0, out=buf)
-            acc += buf
-        cols = (self.source[None, :] + (np.arange(t, dtype=np.intp) * m)[:, None]).ravel()
-        out = np.take(acc, cols, axis=0).reshape(t, t, kk)
-        out[~np.isfinite(self.weight)] = np.inf
-        idx = np.arange(t)
-        out[idx, idx] = 0.0
+        into = self._edges().reshape(t, m)
+        out = path_sums(
+            np.ascontiguousarray(self.predecessors, dtype=np.int32),
+            np.ascontiguousarray(into, dtype=np.int64),
+            np.ascontiguousarray(self.source, dtype=np.int64),
+            np.isfinite(self.weight),
+            table,
+        )
         result: FloatArray = out[..., 0] if v.ndim == 1 else out
         return result
+
+    def _edges(self) -> IntArray:
+        """The roadmap edge from each (tree, node)'s parent, flattened (E at roots and unreached
+        nodes), computed once."""
+        edge = self._edge_cache.get("edges")
+        if edge is None:
+            edge = _tree_edges(self)
+            self._edge_cache["edges"] = edge  # one assignment: safe to share between threads
+        return edge
 
     def _tree(self) -> tuple[IntArray, list[IntArray]]:
         """The edge into each (tree, node) and the pointer-jumping tables, computed once."""
@@ -1779,18 +1788,10 @@ def _tree_tables(pp: PairPaths) -> tuple[IntArray, list[IntArray]]:
     pred = pp.predecessors
     t, m = pred.shape
     tm = t * m
-    e = pp.roadmap.edges.shape[0]
     has = pred >= 0
     flat = np.arange(tm, dtype=np.intp).reshape(t, m)
     parent = np.where(has, pred + flat[:, :1], flat).ravel()
-    if m * m <= _DENSE_EDGE_TABLE:
-        edge = _dense_edge_ids(pp, pred, has)
-    else:
-        child = np.nonzero(has.ravel())[0]
-        edge = np.full(tm, -1, dtype=np.intp)
-        v = (child % m).astype(np.intp)
-        edge[child] = _tree_edge_ids(pp, pred.ravel()[child].astype(np.intp), v)
-    edge = np.where(edge >= 0, edge, e)  # row e of accumulate's value table is zeros
+    edge = pp._edges()
     # Ancestor tables 2^k levels up; intp indices, since np.take is fastest with them.
     jumps: list[IntArray] = []
     jump = parent
@@ -1801,6 +1802,24 @@ def _tree_tables(pp: PairPaths) -> tuple[IntArray, list[IntArray]]:
             break
         jump = nxt
     return edge, jumps
+
+
+def _tree_edges(pp: PairPaths) -> IntArray:
+    """The roadmap edge from each (tree, node)'s parent, flattened; the number of edges, E,
+    at roots and unreached nodes (row E of accumulate's value table is zeros)."""
+    pred = pp.predecessors
+    t, m = pred.shape
+    e = pp.roadmap.edges.shape[0]
+    has = pred >= 0
+    if m * m <= _DENSE_EDGE_TABLE:
+        edge = _dense_edge_ids(pp, pred, has)
+    else:
+        child = np.nonzero(has.ravel())[0]
+        edge = np.full(t * m, -1, dtype=np.intp)
+        v = (child % m).astype(np.intp)
+        edge[child] = _tree_edge_ids(pp, pred.ravel()[child].astype(np.intp), v)
+    out: IntArray = np.where(edge >= 0, edge, e).astype(np.intp)
+    return out
 
 
 def _dense_edge_ids(pp: PairPaths, pred: npt.NDArray[np.int32], has: BoolArray) -> IntArray:
@@ -1898,8 +1917,9 @@ def _edge_ids_by_search(edges: IntArray, n: int, a: IntArray, b: IntArray) -> In
 def shortest_paths(roadmap: Roadmap, edge_weight: npt.ArrayLike) -> PairPaths:
     """All-pairs best paths between terminals for non-negative per-edge weights.
 
-    One Dijkstra per terminal over the sparse graph (``scipy.sparse.csgraph``); edges of
-    infinite weight are left out.
+    One Dijkstra per terminal over the sparse graph (:func:`planners.compiled_paths.dijkstra_trees`,
+    whose trees and ties are ``scipy.sparse.csgraph.dijkstra``'s); edges of infinite weight
+    are left out.
     """
     e = roadmap.edges.shape[0]
     try:
@@ -1925,23 +1945,55 @@ def shortest_paths(roadmap: Roadmap, edge_weight: npt.ArrayLike) -> PairPaths:
     a, b = compact[ends[:, 0]], compact[ends[:, 1]]
     m = active.size
     ww = w[used]
-    rows, cols = np.concatenate([a, b]), np.concatenate([b, a])
-    graph = sparse.csr_array((np.concatenate([ww, ww]), (rows, cols)), shape=(m, m))
+    indptr, indices, data, labels = _csr(a, b, ww, used, m)
     source = compact[roadmap.terminal_nodes]
-    dist, pred = csgraph.dijkstra(graph, directed=True, indices=source, return_predecessors=True)
-    weight = np.asarray(dist, dtype=np.float64)[:, source].reshape(t, t)
+    dist, pred, into = dijkstra_trees(indptr, indices, data, labels, source.astype(np.int64))
+    weight = dist[:, source].reshape(t, t)
     np.fill_diagonal(weight, 0.0)
     for arr in (weight, active, source):
         arr.setflags(write=False)
     w_ro = w.copy()
     w_ro.setflags(write=False)
-    return PairPaths(
+    pp = PairPaths(
         weight=weight,
         roadmap=roadmap,
         edge_weight=w_ro,
         active=active,
         source=source,
-        predecessors=np.asarray(pred, dtype=np.int32).reshape(t, m),
+        predecessors=pred,
+    )
+    edge: IntArray = np.where(into >= 0, into, e).astype(np.intp).ravel()
+    pp._edge_cache["edges"] = edge
+    return pp
+
+
+def _csr(
+    a: IntArray, b: IntArray, weight: FloatArray, edge: IntArray, m: int
+) -> tuple[npt.NDArray[np.int64], npt.NDArray[np.int64], FloatArray, npt.NDArray[np.int64]]:
+    """Both directions of the edges ``a[k] - b[k]`` (weight ``weight[k]``, roadmap edge
+    ``edge[k]``) as a CSR graph on ``m`` nodes, each row's entries by column, as scipy stores
+    them: ``(indptr, indices, weights, edge of each entry)``. Of parallel edges the lightest
+    is kept."""
+    rows = np.concatenate([a, b]).astype(np.int64)
+    cols = np.concatenate([b, a]).astype(np.int64)
+    ww = np.concatenate([weight, weight])
+    ee = np.concatenate([edge, edge]).astype(np.int64)
+    key = rows * m + cols
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    if sk.size > 1 and bool((sk[1:] == sk[:-1]).any()):
+        order = np.lexsort((ee, ww, key))
+        sk = key[order]
+        first = np.ones(sk.size, dtype=bool)
+        first[1:] = sk[1:] != sk[:-1]
+        order = order[first]
+    indptr = np.zeros(m + 1, dtype=np.int64)
+    np.cumsum(np.bincount(rows[order], minlength=m), out=indptr[1:])
+    return (
+        indptr,
+        np.ascontiguousarray(cols[order]),
+        np.ascontiguousarray(ww[order]),
+        np.ascontiguousarray(ee[order]),
     )
 
 
