@@ -41,8 +41,19 @@ NO_PREDECESSOR = -9999
 #: Work (roughly, inner-loop steps) below which a kernel runs on the calling thread alone.
 _PARALLEL_WORK = 200_000
 
+# The threads that run the other blocks of a parallel kernel call, made when first needed.
+# A forked child has none of its parent's threads: it makes its own pool.
 _POOL: ThreadPoolExecutor | None = None
 _POOL_LOCK = threading.Lock()
+
+
+def _forget_pool() -> None:
+    global _POOL, _POOL_LOCK
+    _POOL = None
+    _POOL_LOCK = threading.Lock()
+
+
+os.register_at_fork(after_in_child=_forget_pool)
 
 
 def _workers() -> int:
@@ -491,10 +502,20 @@ def path_sums(
 
 _HASH_BITS = 15
 _HASH_MUL = np.uint64(0x9E3779B97F4A7C15)
+_EMPTY = np.uint64(0xFFFFFFFFFFFFFFFF)
+_HASH_SIZE = 1 << _HASH_BITS
+_HASH_MASK = np.int64(_HASH_SIZE - 1)
+_HASH_SHIFT = np.uint64(64 - _HASH_BITS)
 #: Cells: how near a cell boundary a piece's midpoint, found with reciprocals, is placed
 #: again by the exact divisions (times the coordinates' magnitude in cells); a
 #: reciprocal's result differs from the division's by some 1e-15 of it.
 _NEAR_BOUNDARY = 1e-9
+
+
+@numba.njit(cache=True, nogil=True, inline="always")
+def _logistic(d: float, beta: float, d_half: float) -> float:
+    """``scipy.special.expit(-beta * (d - d_half))``, the same number."""
+    return float(1.0 / (1.0 + np.exp(-(-beta * (d - d_half)))))
 
 
 @numba.njit(cache=True, nogil=True)
@@ -505,22 +526,18 @@ def _risk_kernel(
     beta: FloatArray, d_half: FloatArray, out: FloatArray,
 ) -> None:  # fmt: skip
     n_robots = class_rate.shape[0]
-    colliding = False
-    for r in range(n_robots):
-        colliding |= beta[r] == beta[r]  # not NaN: the robot has a collision model
-    # The logistic of each distinct clearance met, by the clearance's bits (open addressing).
-    size = 1 << _HASH_BITS
-    mask = np.int64(size - 1)
-    shift = np.uint64(64 - _HASH_BITS)
-    empty = np.uint64(0xFFFFFFFFFFFFFFFF)
-    keys = np.full(size, empty, dtype=np.uint64)
-    rates = np.empty((n_robots, size), dtype=np.float64)
-    stored = 0
+    # Per robot with a collision model, the logistic of each distinct clearance met, by the
+    # clearance's bits, in an open-addressing table (looked up in line: calls taking arrays
+    # cost more than the look-up).
+    table_keys = np.full((n_robots, _HASH_SIZE), _EMPTY, dtype=np.uint64)
+    table_rates = np.empty((n_robots, _HASH_SIZE), dtype=np.float64)
+    table_stored = np.zeros(n_robots, dtype=np.int64)
     bits = distance.view(np.uint64)
     longest = 0
     for e in range(pieces.size):
         longest = max(longest, pieces[e])
-    lam = np.empty((n_robots, longest), dtype=np.float64)
+    cells = np.empty(longest, dtype=np.int64)
+    lam = np.empty(longest, dtype=np.float64)
     inv_res = 1.0 / resolution
     for e in range(pieces.size):
         c = pieces[e]
@@ -550,45 +567,46 @@ def _risk_kernel(
                 frac = (float(i) + 0.5) / fc
                 fx = np.floor((x0 + frac * ex - origin_x) / resolution)
                 fy = np.floor((y0 + frac * ey - origin_y) / resolution)
-            if not (fx >= 0.0 and fx < width and fy >= 0.0 and fy < height):
-                for r in range(n_robots):
-                    lam[r, i] = off_rate[r]
-                continue
-            cell = int(fy) * width + int(fx)
-            lab = labels[cell]
-            if not colliding:
-                for r in range(n_robots):
-                    lam[r, i] = class_rate[r, lab]
-                continue
-            key = bits[cell]
-            slot = np.int64(-1)
-            h = np.int64((key * _HASH_MUL) >> shift)
-            while True:
-                if keys[h] == key:
-                    slot = h
-                    break
-                if keys[h] == empty:
-                    if 2 * stored < size:
-                        keys[h] = key
-                        stored += 1
-                        dist = distance[cell]
-                        for r in range(n_robots):
-                            if beta[r] == beta[r]:
-                                rates[r, h] = 1.0 / (1.0 + np.exp(-(-beta[r] * (dist - d_half[r]))))
-                        slot = h
-                    break
-                h = (h + np.int64(1)) & mask
-            for r in range(n_robots):
-                rate = class_rate[r, lab]
-                if beta[r] == beta[r]:
-                    if slot >= 0:
-                        rate += rates[r, slot]
-                    else:
-                        rate += 1.0 / (1.0 + np.exp(-(-beta[r] * (distance[cell] - d_half[r]))))
-                lam[r, i] = rate
+            inside = (fx >= 0.0) & (fx < width) & (fy >= 0.0) & (fy < height)
+            cells[i] = int(fy) * width + int(fx) if inside else -1
         for r in range(n_robots):
-            row = lam[r]
-            total = row[0] + _pairwise(row, 1, c - 1) if c > 1 else row[0]
+            rate_of = class_rate[r]
+            if beta[r] == beta[r]:  # not NaN: the robot has a collision model
+                keys = table_keys[r]
+                rates = table_rates[r]
+                stored = table_stored[r]
+                b_r, h_r = beta[r], d_half[r]
+                last_key = _EMPTY
+                last = 0.0
+                for i in range(c):
+                    cell = cells[i]
+                    if cell < 0:
+                        lam[i] = off_rate[r]
+                        continue
+                    key = bits[cell]
+                    if key != last_key:
+                        last_key = key
+                        h = np.int64((key * _HASH_MUL) >> _HASH_SHIFT)
+                        while True:
+                            k = keys[h]
+                            if k == key:
+                                last = rates[h]
+                                break
+                            if k == _EMPTY:
+                                last = _logistic(distance[cell], b_r, h_r)
+                                if 2 * stored < _HASH_SIZE:
+                                    keys[h] = key
+                                    rates[h] = last
+                                    stored += 1
+                                break
+                            h = (h + np.int64(1)) & _HASH_MASK
+                    lam[i] = rate_of[labels[cell]] + last
+                table_stored[r] = stored
+            else:
+                for i in range(c):
+                    cell = cells[i]
+                    lam[i] = rate_of[labels[cell]] if cell >= 0 else off_rate[r]
+            total = lam[0] + _pairwise(lam, 1, c - 1) if c > 1 else lam[0]
             out[e, r] = total * ds[e]
 
 
