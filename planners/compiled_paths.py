@@ -293,9 +293,9 @@ def _bucket_kernel(
 def dijkstra_trees(
     indptr: Int64Array, indices: Int64Array, weights: FloatArray, edge_ids: Int64Array, sources: Int64Array
 ) -> tuple[FloatArray, Int32Array, Int64Array]:
-    """Best paths from each of ``sources`` over the CSR graph ``(indptr, indices, weights)``:
-    symmetric (each entry's reverse is there with the same weight), non-negative finite
-    weights, ``edge_ids[j]`` labelling entry ``j``.
+    """Best paths from each of ``sources`` over the CSR graph ``(indptr, indices, weights)``
+    with labels ``edge_ids``: symmetric (each entry's reverse is there with the same weight
+    and label), non-negative finite weights.
 
     Returns ``(dist (S, M), predecessors (S, M), into (S, M))``: distances (``inf``
     unreached), the previous node on each best path (:data:`NO_PREDECESSOR` at the source
