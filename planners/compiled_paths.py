@@ -100,7 +100,7 @@ def _before(key_a: float, a: int, key_b: float, b: int) -> bool:
 @numba.njit(cache=True, nogil=True)
 def _dijkstra_kernel(
     indptr: Int64Array, indices: Int64Array, weights: FloatArray, edge_ids: Int64Array,
-    sources: Int64Array, dist: FloatArray, pred: Int32Array, into: Int64Array,
+    sources: Int64Array, dist: FloatArray, pred: Int32Array, into: Int64Array, none: int,
 ) -> None:  # fmt: skip
     m = indptr.size - 1
     # A binary heap of (key, node), and each queued node's place in it (-1: never queued).
@@ -115,7 +115,7 @@ def _dijkstra_kernel(
         for k in range(m):
             d[k] = np.inf
             pr[k] = NO_PREDECESSOR
-            it[k] = -1
+            it[k] = none
             where[k] = -1
         s = sources[i]
         d[s] = 0.0
@@ -174,7 +174,7 @@ def _dijkstra_kernel(
 def _bucket_kernel(
     indptr: Int64Array, indices: Int64Array, weights: FloatArray, edge_ids: Int64Array,
     sources: Int64Array, width: float, dist: FloatArray, pred: Int32Array, into: Int64Array,
-    redo: Int64Array,
+    none: int, redo: Int64Array,
 ) -> int:  # fmt: skip
     """The trees of :func:`_dijkstra_kernel` found faster on a symmetric graph; returns how many
     sources it could not settle so (listed in ``redo``, for the heap kernel).
@@ -208,7 +208,7 @@ def _bucket_kernel(
             d[k] = np.inf
             slot[k] = -1
             pr[k] = NO_PREDECESSOR
-            it[k] = -1
+            it[k] = none
         s = sources[i]
         d[s] = 0.0
         head[0] = s
@@ -291,7 +291,12 @@ def _bucket_kernel(
 
 
 def dijkstra_trees(
-    indptr: Int64Array, indices: Int64Array, weights: FloatArray, edge_ids: Int64Array, sources: Int64Array
+    indptr: Int64Array,
+    indices: Int64Array,
+    weights: FloatArray,
+    edge_ids: Int64Array,
+    sources: Int64Array,
+    none: int = -1,
 ) -> tuple[FloatArray, Int32Array, Int64Array]:
     """Best paths from each of ``sources`` over the CSR graph ``(indptr, indices, weights)``
     with labels ``edge_ids``: symmetric (each entry's reverse is there with the same weight
@@ -299,7 +304,7 @@ def dijkstra_trees(
 
     Returns ``(dist (S, M), predecessors (S, M), into (S, M))``: distances (``inf``
     unreached), the previous node on each best path (:data:`NO_PREDECESSOR` at the source
-    and unreached nodes) and the label of the entry it arrives by (-1 there). These are the
+    and unreached nodes) and the label of the entry it arrives by (``none`` there). These are the
     trees of ``scipy.sparse.csgraph.dijkstra`` (neighbours in CSR order; of equally near
     nodes the one of higher index settled first), found by a bucket queue (and a binary heap
     where zero weights need it). Large searches run their sources on the machine's cores at
@@ -317,14 +322,14 @@ def dijkstra_trees(
             redo = np.empty(hi - lo, dtype=np.int64)
             src = sources[lo:hi]
             dd, pp, ii = dist[lo:hi], pred[lo:hi], into[lo:hi]
-            k = _bucket_kernel(indptr, indices, weights, edge_ids, src, width, dd, pp, ii, redo)
+            k = _bucket_kernel(indptr, indices, weights, edge_ids, src, width, dd, pp, ii, none, redo)
             if k:
                 again = redo[:k]
                 d2 = np.empty((k, m), dtype=np.float64)
                 p2 = np.empty((k, m), dtype=np.int32)
                 i2 = np.empty((k, m), dtype=np.int64)
                 _dijkstra_kernel(
-                    indptr, indices, weights, edge_ids, np.ascontiguousarray(src[again]), d2, p2, i2
+                    indptr, indices, weights, edge_ids, np.ascontiguousarray(src[again]), d2, p2, i2, none
                 )
                 dd[again], pp[again], ii[again] = d2, p2, i2
 
@@ -438,7 +443,7 @@ def _path_sums_kernel(
     m = pred.shape[1]
     kk = values.shape[1]
     edges = np.empty(m + 1, dtype=np.int64)
-    buf = np.empty(m + 1, dtype=np.float64)
+    block = np.empty(64, dtype=np.float64)
     for r in range(rows.size):
         i = rows[r]
         s = source[i]
@@ -454,26 +459,50 @@ def _path_sums_kernel(
             # The path's edges from terminal j's end up to the root ...
             cur = source[j]
             n = 0
+            if kk == 1:  # ... summed on the way (as below)
+                top = -1
+                while cur != s and cur >= 0 and n < m:
+                    v = values[into[r, cur], 0]
+                    cur = pred[r, cur]
+                    count = n
+                    while count & 1:
+                        v = block[top] + v
+                        top -= 1
+                        count >>= 1
+                    top += 1
+                    block[top] = v
+                    n += 1
+                acc = 0.0
+                if top >= 0:
+                    acc = block[top]
+                    for q in range(top - 1, -1, -1):
+                        acc = block[q] + (acc + 0.0)
+                out[r, j, 0] = acc + 0.0
+                continue
             while cur != s and cur >= 0 and n < m:
                 edges[n] = into[r, cur]
                 cur = pred[r, cur]
                 n += 1
             for k in range(kk):
-                # ... and their values in blocks of 1, 2, 4, ... from that end, as pointer
-                # jumping sums them (ancestors beyond the root count as zeros).
+                # ... summed in blocks of 1, 2, 4, ... edges from that end, as pointer jumping
+                # sums them: a binary counter, where each edge merges with the blocks of its
+                # size before it; blocks left over stand before missing ancestors (zeros).
+                top = -1
                 for q in range(n):
-                    buf[q] = values[edges[q], k]
-                d = n
-                while d > 1:
-                    half = d // 2
-                    for q in range(half):
-                        buf[q] = buf[2 * q] + buf[2 * q + 1]
-                    if d % 2:
-                        buf[half] = buf[d - 1] + 0.0
-                        d = half + 1
-                    else:
-                        d = half
-                out[r, j, k] = (buf[0] if d else 0.0) + 0.0
+                    v = values[edges[q], k]
+                    count = q
+                    while count & 1:
+                        v = block[top] + v
+                        top -= 1
+                        count >>= 1
+                    top += 1
+                    block[top] = v
+                acc = 0.0
+                if top >= 0:
+                    acc = block[top]
+                    for q in range(top - 1, -1, -1):
+                        acc = block[q] + (acc + 0.0)
+                out[r, j, k] = acc + 0.0
 
 
 def path_sums(

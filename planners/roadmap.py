@@ -1947,7 +1947,7 @@ def shortest_paths(roadmap: Roadmap, edge_weight: npt.ArrayLike) -> PairPaths:
     ww = w[used]
     indptr, indices, data, labels = _csr(a, b, ww, used, m)
     source = compact[roadmap.terminal_nodes]
-    dist, pred, into = dijkstra_trees(indptr, indices, data, labels, source.astype(np.int64))
+    dist, pred, into = dijkstra_trees(indptr, indices, data, labels, source.astype(np.int64), none=e)
     weight = dist[:, source].reshape(t, t)
     np.fill_diagonal(weight, 0.0)
     for arr in (weight, active, source):
@@ -1962,7 +1962,7 @@ def shortest_paths(roadmap: Roadmap, edge_weight: npt.ArrayLike) -> PairPaths:
         source=source,
         predecessors=pred,
     )
-    edge: IntArray = np.where(into >= 0, into, e).astype(np.intp).ravel()
+    edge: IntArray = into.astype(np.intp, copy=False).reshape(-1)  # E at roots and unreached nodes
     pp._edge_cache["edges"] = edge
     return pp
 
