@@ -23,10 +23,25 @@ import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
+from types import ModuleType
+from typing import Any, Literal, TypeVar
 
-import numba
 import numpy as np
 import numpy.typing as npt
+from scipy import sparse
+from scipy.sparse import csgraph
+from scipy.special import expit
+
+
+def _load_numba() -> ModuleType | None:
+    try:
+        import numba
+    except (ImportError, OSError):  # no JIT here (MemoryDenyWriteExecute refuses executable memory)
+        return None
+    return numba
+
+
+_numba = _load_numba()
 
 FloatArray = npt.NDArray[np.float64]
 Int64Array = npt.NDArray[np.int64]
@@ -37,6 +52,22 @@ __all__ = ["NO_PREDECESSOR", "dijkstra_trees", "pairwise_sum", "path_sums", "ris
 
 #: Predecessor of a source and of unreached nodes (scipy's value).
 NO_PREDECESSOR = -9999
+
+#: Whether the kernels are compiled. Where numba cannot run (a process that may not map
+#: executable memory), each wrapper computes the same numbers with numpy and scipy instead,
+#: as the planning core did before it had kernels.
+COMPILED = _numba is not None
+
+_Fn = TypeVar("_Fn", bound=Callable[..., Any])
+
+
+def _jit(inline: Literal["never", "always"] = "never") -> Callable[[_Fn], _Fn]:
+    """``numba.njit``: cached, without the GIL; the plain function where numba is unavailable."""
+    if _numba is None:
+        return lambda f: f
+    jit: Callable[[_Fn], _Fn] = _numba.njit(cache=True, nogil=True, inline=inline)
+    return jit
+
 
 #: Work (roughly, inner-loop steps) below which a kernel runs on the calling thread alone.
 _PARALLEL_WORK = 200_000
@@ -90,14 +121,14 @@ def _in_parallel(
         f.result()
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@_jit(inline="always")
 def _before(key_a: float, a: int, key_b: float, b: int) -> bool:
     """Whether node ``a`` (at ``key_a``) leaves the queue before ``b``: nearer first, then the
     higher index (without branches)."""
     return (key_a < key_b) | ((key_a == key_b) & (a > b))
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit()
 def _dijkstra_kernel(
     indptr: Int64Array, indices: Int64Array, weights: FloatArray, edge_ids: Int64Array,
     sources: Int64Array, dist: FloatArray, pred: Int32Array, into: Int64Array, none: int,
@@ -170,7 +201,7 @@ def _dijkstra_kernel(
                     where[u] = pos
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit()
 def _bucket_kernel(
     indptr: Int64Array, indices: Int64Array, weights: FloatArray, edge_ids: Int64Array,
     sources: Int64Array, width: float, dist: FloatArray, pred: Int32Array, into: Int64Array,
@@ -312,6 +343,8 @@ def dijkstra_trees(
     """
     m = indptr.size - 1
     s = sources.size
+    if not COMPILED and s and m:
+        return _dijkstra_trees_scipy(indptr, indices, weights, edge_ids, sources, none)
     dist = np.empty((s, m), dtype=np.float64)
     pred = np.empty((s, m), dtype=np.int32)
     into = np.empty((s, m), dtype=np.int64)
@@ -337,6 +370,29 @@ def dijkstra_trees(
     return dist, pred, into
 
 
+def _dijkstra_trees_scipy(
+    indptr: Int64Array,
+    indices: Int64Array,
+    weights: FloatArray,
+    edge_ids: Int64Array,
+    sources: Int64Array,
+    none: int,
+) -> tuple[FloatArray, Int32Array, Int64Array]:
+    """:func:`dijkstra_trees` by ``scipy.sparse.csgraph.dijkstra``, each tree edge's entry found
+    by binary search (the entries are ordered by row, then column)."""
+    m = indptr.size - 1
+    graph = sparse.csr_array((weights, indices, indptr), shape=(m, m))
+    d, p = csgraph.dijkstra(graph, directed=True, indices=sources, return_predecessors=True)
+    dist = np.ascontiguousarray(d, dtype=np.float64).reshape(sources.size, m)
+    pred = np.ascontiguousarray(p, dtype=np.int32).reshape(sources.size, m)
+    into = np.full(pred.shape, none, dtype=np.int64)
+    keys = np.repeat(np.arange(m, dtype=np.int64), np.diff(indptr)) * m + indices
+    tree, node = np.nonzero(pred >= 0)
+    at = np.searchsorted(keys, pred[tree, node].astype(np.int64) * m + node)
+    into[tree, node] = edge_ids[at]
+    return dist, pred, into
+
+
 def _bucket_width(weights: FloatArray, m: int) -> float:
     """Bucket width for :func:`_bucket_kernel`: a low quantile of the positive weights (lighter
     edges make nodes be taken again), wide enough for at most ``4 * m`` buckets."""
@@ -351,7 +407,7 @@ def _bucket_width(weights: FloatArray, m: int) -> float:
 # --------------------------------------------------------------------------- sums
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit()
 def _block_sum(a: FloatArray, lo: int, n: int) -> float:
     """``numpy``'s pairwise sum of ``a[lo:lo + n]`` for ``n <= 128``: one block of 8 lanes."""
     if n < 8:
@@ -380,7 +436,7 @@ def _block_sum(a: FloatArray, lo: int, n: int) -> float:
     return float(res)
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit()
 def _pairwise(a: FloatArray, lo: int, n: int) -> float:
     """``numpy``'s pairwise sum of ``a[lo:lo + n]`` (what ``np.add.reduce`` computes): halves
     (cut at a multiple of 8) summed separately down to blocks of at most 128. Without
@@ -434,7 +490,7 @@ def pairwise_sum(a: FloatArray) -> float:
     return float(_pairwise(v, 0, v.size))
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit()
 def _path_sums_kernel(
     pred: Int32Array, into: Int64Array, source: Int64Array, rows: Int64Array, reached: npt.NDArray[np.bool_],
     values: FloatArray, out: FloatArray,
@@ -514,6 +570,8 @@ def path_sums(
     is False. The sums are pointer jumping's: pairs, then pairs of pairs, from ``j``'s end.
     """
     t = source.size
+    if not COMPILED and t:
+        return _path_sums_numpy(pred, into, source, reached, values)
     out = np.empty((t, t, values.shape[1]), dtype=np.float64)
     if t:
         order = np.arange(t, dtype=np.int64)
@@ -524,6 +582,28 @@ def path_sums(
             )
 
         _in_parallel(rows, t, t * t * 16 * values.shape[1])
+    return out
+
+
+def _path_sums_numpy(
+    pred: Int32Array, into: Int64Array, source: Int64Array, reached: npt.NDArray[np.bool_], values: FloatArray
+) -> FloatArray:
+    """:func:`path_sums` by pointer jumping over all the trees at once (2^k levels a gather)."""
+    t, m = pred.shape
+    has = pred >= 0
+    flat = np.arange(t * m, dtype=np.intp).reshape(t, m)
+    jump = np.where(has, pred + flat[:, :1], flat).ravel()
+    acc = np.where(has.reshape(-1, 1), values[np.where(has, into, 0).ravel()], 0.0)
+    while True:
+        acc += acc[jump]
+        nxt = jump[jump]
+        if np.array_equal(nxt, jump):
+            break
+        jump = nxt
+    cols = (source[None, :] + (np.arange(t, dtype=np.intp) * m)[:, None]).ravel()
+    out: FloatArray = acc[cols].reshape(t, t, values.shape[1])
+    out[~reached] = np.inf
+    out[np.arange(t), np.arange(t)] = 0.0
     return out
 
 
@@ -541,13 +621,13 @@ _HASH_SHIFT = np.uint64(64 - _HASH_BITS)
 _NEAR_BOUNDARY = 1e-9
 
 
-@numba.njit(cache=True, nogil=True, inline="always")
+@_jit(inline="always")
 def _logistic(d: float, beta: float, d_half: float) -> float:
     """``scipy.special.expit(-beta * (d - d_half))``, the same number."""
     return float(1.0 / (1.0 + np.exp(-(-beta * (d - d_half)))))
 
 
-@numba.njit(cache=True, nogil=True)
+@_jit()
 def _risk_kernel(
     ax: FloatArray, ay: FloatArray, dx: FloatArray, dy: FloatArray, pieces: Int64Array, ds: FloatArray,
     origin_x: float, origin_y: float, resolution: float, width: int, height: int,
@@ -673,6 +753,9 @@ def risk_integrals(
     out = np.empty((a.shape[0], class_rate.shape[0]), dtype=np.float64)
     if a.shape[0] == 0:
         return out
+    if not COMPILED:
+        rates = _rate_maps(labels, distance, class_rate, off_rate, beta, d_half)
+        return _risk_integrals_numpy(a, d, length, pieces, origin, resolution, width, height, rates)
     x0, y0 = np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1])
     ex, ey = np.ascontiguousarray(d[:, 0]), np.ascontiguousarray(d[:, 1])
     lab = np.ascontiguousarray(labels, dtype=np.uint8).ravel()
@@ -690,4 +773,44 @@ def risk_integrals(
         )  # fmt: skip
 
     _in_parallel(rows, a.shape[0], int(pieces.sum()) * max(1, rate.shape[0]), np.cumsum(pieces))
+    return out
+
+
+def _rate_maps(
+    labels: U8Array, distance: FloatArray, class_rate: FloatArray, off_rate: FloatArray, beta: FloatArray,
+    d_half: FloatArray,
+) -> FloatArray:  # fmt: skip
+    """(K, H * W + 1): each robot's rate in every cell (row-major), and off the grid last."""
+    lab = labels.ravel()
+    out = np.empty((class_rate.shape[0], lab.size + 1), dtype=np.float64)
+    for r in range(class_rate.shape[0]):
+        out[r, :-1] = class_rate[r][lab]
+        out[r, -1] = off_rate[r]
+        if not np.isnan(beta[r]):
+            out[r, :-1] += expit(-beta[r] * (distance.ravel() - d_half[r]))
+    return out
+
+
+def _risk_integrals_numpy(
+    a: FloatArray, d: FloatArray, length: FloatArray, pieces: Int64Array, origin: tuple[float, float],
+    resolution: float, width: int, height: int, rates: FloatArray,
+) -> FloatArray:  # fmt: skip
+    """:func:`risk_integrals` by reading every piece's rate from whole-grid rate maps."""
+    out = np.zeros((a.shape[0], rates.shape[0]), dtype=np.float64)
+    some = np.nonzero(pieces)[0]
+    if some.size == 0:
+        return out
+    cnt = pieces[some]
+    starts = np.cumsum(cnt) - cnt
+    k = np.arange(int(cnt.sum()), dtype=np.float64) - np.repeat(starts, cnt)
+    frac = (k + 0.5) / np.repeat(cnt, cnt)
+    x = np.repeat(a[some, 0], cnt) + frac * np.repeat(d[some, 0], cnt)
+    y = np.repeat(a[some, 1], cnt) + frac * np.repeat(d[some, 1], cnt)
+    ix = np.floor((x - origin[0]) / resolution).astype(np.intp)
+    iy = np.floor((y - origin[1]) / resolution).astype(np.intp)
+    inside = (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height)
+    flat = np.where(inside, iy * width + ix, height * width)
+    ds = length[some] / cnt
+    for r in range(rates.shape[0]):
+        out[some, r] = np.add.reduceat(rates[r][flat], starts) * ds
     return out

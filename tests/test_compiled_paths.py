@@ -30,10 +30,13 @@ CAUTIOUS = RobotSpec(
 )
 
 
-@pytest.fixture(params=["serial", "parallel"])
+@pytest.fixture(params=["serial", "parallel", "numpy"])
 def parallel(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
-    """Runs a test with the kernels on this thread alone, then split over the cores."""
+    """Runs a test with the kernels on this thread alone, split over the cores, and with the
+    numpy and scipy computations that stand in for them where numba cannot run."""
     monkeypatch.setattr(cp, "_PARALLEL_WORK", 10**18 if request.param == "serial" else 0)
+    if request.param == "numpy":
+        monkeypatch.setattr(cp, "COMPILED", False)
     yield str(request.param)
 
 
@@ -254,3 +257,19 @@ def test_risk_integrals_past_the_clearance_table() -> None:
         ok = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
         lam = rate[np.where(ok, iy * w + ix, h * w)]
         assert got[e, 0] == np.add.reduceat(lam, [0])[0] * (length[e] / cnt[e])
+
+
+def test_the_cost_model_without_kernels_is_the_same(monkeypatch: pytest.MonkeyPatch) -> None:
+    from planners.planning import Method, build_cost_model
+    from planners.scenarios import scenario
+    from planners.targets import TargetParams, find_targets
+
+    sc = scenario("orchard")
+    targets = find_targets(sc.grid, TargetParams(safety_distance=0.4))
+    compiled = build_cost_model(sc.grid, sc.team, targets, method=Method.HETEROGENEOUS, safety_distance=0.4)
+    monkeypatch.setattr(cp, "COMPILED", False)
+    plain = build_cost_model(sc.grid, sc.team, targets, method=Method.HETEROGENEOUS, safety_distance=0.4)
+    assert np.array_equal(compiled.distance, plain.distance)
+    assert np.array_equal(compiled.cost, plain.cost)
+    for a, b in zip(compiled.paths, plain.paths, strict=True):
+        assert np.array_equal(a.predecessors, b.predecessors)
