@@ -1,20 +1,25 @@
 """Compiled loops of the cost model: best-path trees, sums along them and risk integrals.
 
-Three kernels (``numba``, compiled once per machine and cached) behind typed wrappers:
+Three kernels (``numba``, compiled once per machine and cached) behind typed wrappers, each
+computing the same numbers as the numpy and scipy code the planning core used before:
 
-* :func:`dijkstra_trees`: one Dijkstra per source over a CSR graph, with the edge into each
-  node. Ties leave its queue as they leave ``scipy.sparse.csgraph.dijkstra``'s (whose trees
-  the planning core used before): of equally near nodes the one of higher index first, so
-  it returns the very same distances and predecessors.
+* :func:`dijkstra_trees`: one search per source over a symmetric CSR graph, with the edge
+  into each node. A bucket queue settles the nodes (label correcting), and each node's
+  predecessor is chosen as ``scipy.sparse.csgraph.dijkstra``'s heap chooses it (of equally
+  near nodes the one of higher index is settled first), so distances and predecessors are
+  scipy's; sources whose zero-weight edges make the order matter go to a binary heap.
 * :func:`path_sums`: per-edge values summed along the path of every pair of terminals, in
   the order of the pointer jumping over the trees that :meth:`planners.roadmap.PairPaths.accumulate`
-  did before (blocks of 1, 2, 4, ... edges from the far end), so the sums are the same
-  numbers.
+  did before (blocks of 1, 2, 4, ... edges from the far end).
 * :func:`risk_integrals`: the midpoint rule along straight segments over a grid's cells,
   with a robot's rate computed in each sampled cell (the logistic of a clearance once per
   distinct clearance) and summed per segment as ``numpy.add.reduceat`` sums.
 
-Arrays passed in are float64 and int64, C-contiguous: one compiled signature each.
+Large calls split their rows over the machine's cores (threads; the kernels release the
+GIL). Where numba cannot run (no executable memory, as under systemd's
+``MemoryDenyWriteExecute``), the wrappers compute the same numbers with numpy and scipy.
+Arrays passed in are float64, int64 (int32 predecessors, uint8 labels), C-contiguous: one
+compiled signature each.
 """
 
 from __future__ import annotations
