@@ -56,6 +56,7 @@ import numpy.typing as npt
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
+from .compiled_geometry import segments_clear_cells
 from .errors import RoadmapError
 from .geometry import sample_segments
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
@@ -494,7 +495,15 @@ def _check_batch(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
 
 
 def _check_segments(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
-    """Whether each segment ``p[i] -> q[i]`` (cell coordinates) keeps clear of unsafe cells."""
+    """Whether each segment ``p[i] -> q[i]`` (cell coordinates) keeps clear of unsafe cells.
+
+    The compiled form of :func:`_check_segments_numpy`, with the same answers.
+    """
+    return segments_clear_cells(f.jump, p, q)
+
+
+def _check_segments_numpy(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
+    """:func:`_check_segments` vectorised with numpy, chunk by chunk (the reference)."""
     n = p.shape[0]
     ok = np.zeros(n, dtype=bool)
     for start in range(0, n, _CHUNK):
