@@ -94,8 +94,15 @@ def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) ->
     n = p.shape[0]
     w = jump.shape[1] - 2
     h = jump.shape[0] - 2
-    live = np.empty(min(n, CHUNK), dtype=np.int64)
-    tt = np.empty(min(n, CHUNK), dtype=np.float64)
+    size = min(n, CHUNK)
+    live = np.empty(size, dtype=np.int64)
+    tt = np.empty(size, dtype=np.float64)
+    # Per segment of the chunk: length, direction and its inverse.
+    big = np.empty(size, dtype=np.float64)
+    ux = np.empty(size, dtype=np.float64)
+    uy = np.empty(size, dtype=np.float64)
+    ivx = np.empty(size, dtype=np.float64)
+    ivy = np.empty(size, dtype=np.float64)
     for start in range(0, n, CHUNK):
         stop = min(n, start + CHUNK)
         na = 0
@@ -120,6 +127,12 @@ def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) ->
                 if blocked:
                     out[i] = False
                     continue
+            k = i - start
+            big[k] = length
+            ux[k] = dx / length
+            uy[k] = dy / length
+            ivx[k] = math.inf if ux[k] == 0 else 1.0 / ux[k]
+            ivy[k] = math.inf if uy[k] == 0 else 1.0 / uy[k]
             live[na] = i
             tt[na] = 0.0
             na += 1
@@ -129,40 +142,34 @@ def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) ->
         while na > 0 and steps < MAX_TRACE_STEPS and not (steps >= MIN_TRACE_STEPS and na < FEW_LEFT):
             steps += 1
             m = 0
-            for k in range(na):
-                i = live[k]
-                dx = q[i, 0] - p[i, 0]
-                dy = q[i, 1] - p[i, 1]
-                big = math.hypot(dx, dy)
-                ux = dx / big
-                uy = dy / big
-                t = tt[k]
-                x = p[i, 0] + t * ux
-                y = p[i, 1] + t * uy
+            for r in range(na):
+                i = live[r]
+                k = i - start
+                t = tt[r]
+                x = p[i, 0] + t * ux[k]
+                y = p[i, 1] + t * uy[k]
                 j = _box_min(jump, x, y)
                 if j < 0:
                     out[i] = False
                     continue
-                sgx = -EPS if ux < 0 else EPS
-                sgy = -EPS if uy < 0 else EPS
-                ofx = 1.0 if ux >= 0 else 0.0
-                ofy = 1.0 if uy >= 0 else 0.0
-                ivx = math.inf if ux == 0 else 1.0 / ux
-                ivy = math.inf if uy == 0 else 1.0 / uy
-                ex = (np.floor(x + sgx) + ofx - x) * ivx
-                ey = (np.floor(y + sgy) + ofy - y) * ivy
+                if ux[k] < 0:
+                    ex = (np.floor(x - EPS) + 0.0 - x) * ivx[k]
+                else:
+                    ex = (np.floor(x + EPS) + 1.0 - x) * ivx[k]
+                if uy[k] < 0:
+                    ey = (np.floor(y - EPS) + 0.0 - y) * ivy[k]
+                else:
+                    ey = (np.floor(y + EPS) + 1.0 - y) * ivy[k]
                 t = t + max(j, min(ex, ey))
-                if t < big:
+                if t < big[k]:
                     live[m] = i
                     tt[m] = t
                     m += 1
             na = m
-        for k in range(na):
-            i = live[k]
-            dx = q[i, 0] - p[i, 0]
-            dy = q[i, 1] - p[i, 1]
-            big = math.hypot(dx, dy)
-            out[i] = _finish(jump, p[i, 0], p[i, 1], dx / big, dy / big, tt[k], big)
+        for r in range(na):
+            i = live[r]
+            k = i - start
+            out[i] = _finish(jump, p[i, 0], p[i, 1], ux[k], uy[k], tt[r], big[k])
 
 
 def segments_clear_cells(jump: F32Array, p: F64Array, q: F64Array) -> BoolArray:
@@ -178,4 +185,314 @@ def segments_clear_cells(jump: F32Array, p: F64Array, q: F64Array) -> BoolArray:
     out = np.zeros(pc.shape[0], dtype=np.bool_)
     if pc.shape[0]:
         _segments_clear(np.ascontiguousarray(jump, dtype=np.float32), pc, qc, out)
+    return out
+
+
+# --------------------------------------------------------------------------- outline peeling
+
+
+@numba.njit(cache=True)
+def _peel(
+    pts: F64Array,
+    loop_of: I64Array,
+    sizes: I64Array,
+    first: I64Array,
+    pos: I64Array,
+    node: F64Array,
+    keep: BoolArray,
+    terminals: F64Array,
+    recess: float,
+    rounds: int,
+    jump: F32Array,
+) -> None:  # pragma: no cover - compiled
+    c = pts.shape[0]
+    n_loops = sizes.shape[0]
+    dirty = keep.copy()
+    kept = np.empty(c, dtype=np.int64)
+    p_i = np.empty(c, dtype=np.int64)
+    n_i = np.empty(c, dtype=np.int64)
+    deepest = np.empty(c, dtype=np.float64)
+    cand = np.empty(c, dtype=np.bool_)
+    drop = np.empty(c, dtype=np.bool_)
+    box = np.empty((c, 4), dtype=np.float64)
+    per_loop = np.zeros(n_loops, dtype=np.int64)
+    bp = np.empty((c, 2), dtype=np.float64)
+    bq = np.empty((c, 2), dtype=np.float64)
+    bat = np.empty(c, dtype=np.int64)
+    bok = np.empty(c, dtype=np.bool_)
+    for _ in range(rounds):
+        nk = 0
+        for i in range(c):
+            if keep[i]:
+                kept[nk] = i
+                nk += 1
+        if nk < 4:
+            break
+        per_loop[:] = 0
+        for k in range(nk):
+            per_loop[loop_of[kept[k]]] += 1
+        # Cyclic neighbours among the kept corners of each loop (kept is grouped by loop).
+        head = 0
+        for k in range(nk):
+            if k == 0 or loop_of[kept[k]] != loop_of[kept[k - 1]]:
+                head = k
+            if k == nk - 1 or loop_of[kept[k + 1]] != loop_of[kept[k]]:
+                for r in range(head, k + 1):
+                    p_i[r] = r - 1 if r > head else k
+                    n_i[r] = r + 1 if r < k else head
+        for k in range(nk):
+            deepest[k] = math.inf
+            cand[k] = False
+            if not dirty[kept[k]]:
+                continue
+            a = kept[p_i[k]]
+            b = kept[n_i[k]]
+            lp = loop_of[a]
+            m = sizes[lp]
+            inner = (pos[b] - pos[a] - 1) % m
+            chx = pts[b, 0] - pts[a, 0]
+            chy = pts[b, 1] - pts[a, 1]
+            norm = max(math.hypot(chx, chy), 1e-12)
+            dmax = -math.inf
+            dmin = math.inf
+            x0 = min(pts[a, 0], pts[b, 0])
+            y0 = min(pts[a, 1], pts[b, 1])
+            x1 = max(pts[a, 0], pts[b, 0])
+            y1 = max(pts[a, 1], pts[b, 1])
+            for s in range(inner):
+                at = first[lp] + (pos[a] + 1 + s) % m
+                qx = pts[at, 0]
+                qy = pts[at, 1]
+                relx = qx - pts[a, 0]
+                rely = qy - pts[a, 1]
+                depth = -(chx * rely - chy * relx) / norm
+                dmax = max(dmax, depth)
+                dmin = min(dmin, depth)
+                x0 = min(x0, qx)
+                y0 = min(y0, qy)
+                x1 = max(x1, qx)
+                y1 = max(y1, qy)
+            deepest[k] = dmax
+            box[k, 0] = x0
+            box[k, 1] = y0
+            box[k, 2] = x1
+            box[k, 3] = y1
+            lk = loop_of[kept[k]]
+            cand[k] = dmax <= recess and dmin >= -1e-9 and sizes[lk] >= 4 and per_loop[lk] >= 4
+        nb = 0
+        for k in range(nk):
+            d = cand[k]
+            if d and cand[p_i[k]] and deepest[p_i[k]] >= deepest[k]:
+                d = False  # not two neighbours at once: the deeper of two goes first
+            if d and cand[n_i[k]] and deepest[n_i[k]] > deepest[k]:
+                d = False
+            if d:
+                for t in range(terminals.shape[0]):
+                    tx = terminals[t, 0]
+                    ty = terminals[t, 1]
+                    if (
+                        tx >= box[k, 0] - 1.0
+                        and tx <= box[k, 2] + 1.0
+                        and ty >= box[k, 1] - 1.0
+                        and ty <= box[k, 3] + 1.0
+                    ):
+                        d = False
+                        break
+            drop[k] = d
+            if d:
+                a = kept[p_i[k]]
+                b = kept[n_i[k]]
+                bp[nb, 0] = node[a, 0]
+                bp[nb, 1] = node[a, 1]
+                bq[nb, 0] = node[b, 0]
+                bq[nb, 1] = node[b, 1]
+                bat[nb] = k
+                nb += 1
+        if nb == 0:
+            break
+        # The chords of this round's corners, checked as one batch.
+        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb])
+        any_drop = False
+        for r in range(nb):
+            if not bok[r]:
+                drop[bat[r]] = False
+            else:
+                any_drop = True
+        if not any_drop:
+            break
+        dirty[:] = False
+        for k in range(nk):
+            if drop[k]:
+                keep[kept[k]] = False
+        for k in range(nk):
+            if drop[k]:
+                a = kept[p_i[k]]
+                b = kept[n_i[k]]
+                dirty[a] = keep[a]
+                dirty[b] = keep[b]
+
+
+def peel_staircase(
+    pts: F64Array,
+    loop_of: I64Array,
+    sizes: I64Array,
+    first: I64Array,
+    pos: I64Array,
+    node: F64Array,
+    convex: BoolArray,
+    terminals: F64Array,
+    recess: float,
+    rounds: int,
+    jump: F32Array,
+) -> BoolArray:
+    """The convex outline corners left after peeling the staircase (see
+    ``planners.roadmap._staircase_hull``, which this is the loop form of).
+
+    ``pts`` are the outline corners loop after loop (``loop_of``, ``sizes``, ``first``,
+    ``pos``: each corner's loop, the loops' sizes and first corners, each corner's position
+    along its loop), ``node`` their nodes, ``convex`` the corners to start from. Each round
+    drops, among the corners whose neighbours changed, those whose neighbours' chord keeps
+    the outline between them within ``recess`` cells on its unsafe side, has no terminal
+    within a cell of that stretch's bounding box and is clear (``jump`` as for
+    :func:`segments_clear_cells`); of two neighbours the deeper goes first.
+    """
+    keep = np.ascontiguousarray(convex, dtype=np.bool_).copy()
+    if keep.size:
+        _peel(
+            np.ascontiguousarray(pts, dtype=np.float64),
+            np.ascontiguousarray(loop_of, dtype=np.int64),
+            np.ascontiguousarray(sizes, dtype=np.int64),
+            np.ascontiguousarray(first, dtype=np.int64),
+            np.ascontiguousarray(pos, dtype=np.int64),
+            np.ascontiguousarray(node, dtype=np.float64),
+            keep,
+            np.ascontiguousarray(terminals, dtype=np.float64).reshape(-1, 2),
+            float(recess),
+            int(rounds),
+            np.ascontiguousarray(jump, dtype=np.float32),
+        )
+    return keep
+
+
+# --------------------------------------------------------------------------- visibility
+
+
+@numba.njit(cache=True, inline="always")
+def _tangent(
+    x: F64Array, y: F64Array, pxr: F64Array, pyr: F64Array, qxr: F64Array, qyr: F64Array, r: int, c: int
+) -> bool:  # pragma: no cover - compiled
+    dx = x[c] - x[r]
+    dy = y[c] - y[r]
+    return (dx * pyr[r] - dy * pxr[r]) * (dx * qyr[r] - dy * qxr[r]) >= 0
+
+
+@numba.njit(cache=True)
+def _tangent_pairs(
+    ids: I64Array, x: F64Array, y: F64Array, pxr: F64Array, pyr: F64Array, qxr: F64Array, qyr: F64Array
+) -> I64Array:  # pragma: no cover - compiled
+    m = ids.shape[0]
+    out = np.empty((m * (m - 1) // 2, 2), dtype=np.int64)
+    k = 0
+    for a in range(m):
+        for b in range(a + 1, m):
+            if _tangent(x, y, pxr, pyr, qxr, qyr, a, b) and _tangent(x, y, pxr, pyr, qxr, qyr, b, a):
+                out[k, 0] = ids[a]
+                out[k, 1] = ids[b]
+                k += 1
+    return out[:k]
+
+
+def tangent_pairs(
+    ids: I64Array, x: F64Array, y: F64Array, pxr: F64Array, pyr: F64Array, qxr: F64Array, qyr: F64Array
+) -> I64Array:
+    """Pairs ``(ids[a], ids[b])``, ``a < b`` in row-major order, whose segment is tangent at
+    both ends: at node ``r`` (at ``x[r], y[r]``, its sides' ends ``(pxr, pyr)`` and ``(qxr,
+    qyr)`` relative to it, zero for any direction) towards node ``c`` when
+    ``(d x p) * (d x q) >= 0`` for ``d`` the direction to ``c``.
+    """
+    args = [np.ascontiguousarray(v, dtype=np.float64) for v in (x, y, pxr, pyr, qxr, qyr)]
+    out: I64Array = _tangent_pairs(np.ascontiguousarray(ids, dtype=np.int64), *args)
+    return out
+
+
+# --------------------------------------------------------------------------- pruning
+
+
+@numba.njit(cache=True)
+def _replaced_edges(
+    n: int, a: I64Array, b: I64Array, ln: F64Array, tol: F64Array, optional: I64Array, out: BoolArray
+) -> None:  # pragma: no cover - compiled
+    e = a.shape[0]
+    deg = np.zeros(n, dtype=np.int64)
+    for k in range(e):
+        deg[a[k]] += 1
+        deg[b[k]] += 1
+    start = np.zeros(n + 1, dtype=np.int64)
+    for v in range(n):
+        start[v + 1] = start[v] + deg[v]
+    fill = start[:-1].copy()
+    dst = np.empty(2 * e, dtype=np.int64)
+    dl = np.empty(2 * e, dtype=np.float64)
+    for k in range(e):
+        dst[fill[a[k]]] = b[k]
+        dl[fill[a[k]]] = ln[k]
+        fill[a[k]] += 1
+        dst[fill[b[k]]] = a[k]
+        dl[fill[b[k]]] = ln[k]
+        fill[b[k]] += 1
+    # Each neighbour list sorted by neighbour (stable: equal neighbours keep edge order).
+    for v in range(n):
+        lo, hi = start[v], start[v + 1]
+        order = np.argsort(dst[lo:hi], kind="mergesort")
+        dst[lo:hi] = dst[lo:hi][order]
+        dl[lo:hi] = dl[lo:hi][order]
+    for k in range(e):
+        # Over the neighbours w of the end of smaller degree, u: is there u - w - v?
+        if deg[a[k]] > deg[b[k]]:
+            u, v = b[k], a[k]
+        else:
+            u, v = a[k], b[k]
+        le = ln[k]
+        limit = (1.0 + tol[k]) * le
+        for at in range(start[u], start[u + 1]):
+            w = dst[at]
+            luw = dl[at]
+            if w == v or not luw < le:
+                continue
+            ow = optional[w]
+            if not (ow == 0 or ow == optional[a[k]] or ow == optional[b[k]]):
+                continue
+            # The first (w, v) in w's sorted neighbour list.
+            lo, hi = start[w], start[w + 1]
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if dst[mid] < v:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            if lo == start[w + 1] or dst[lo] != v:
+                continue
+            lwv = dl[lo]
+            if lwv < le and luw + lwv <= limit:
+                out[k] = True
+                break
+
+
+def replaced_edges(
+    n: int, a: I64Array, b: I64Array, length: F64Array, tol: F64Array, optional: I64Array
+) -> BoolArray:
+    """Which edges ``a[k] - b[k]`` (of ``length[k]``, among ``n`` nodes) two strictly shorter
+    edges through another node ``w`` replace within ``(1 + tol[k])`` of their length, where
+    ``optional[w]`` is 0 or the class of an end (see ``planners.roadmap._redundant``)."""
+    out = np.zeros(a.shape[0], dtype=np.bool_)
+    if a.shape[0]:
+        _replaced_edges(
+            int(n),
+            np.ascontiguousarray(a, dtype=np.int64),
+            np.ascontiguousarray(b, dtype=np.int64),
+            np.ascontiguousarray(length, dtype=np.float64),
+            np.ascontiguousarray(tol, dtype=np.float64),
+            np.ascontiguousarray(optional, dtype=np.int64),
+            out,
+        )
     return out

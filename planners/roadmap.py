@@ -56,7 +56,7 @@ import numpy.typing as npt
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
-from .compiled_geometry import segments_clear_cells
+from .compiled_geometry import peel_staircase, replaced_edges, segments_clear_cells, tangent_pairs
 from .errors import RoadmapError
 from .geometry import sample_segments
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
@@ -983,7 +983,16 @@ def _staircase_hull(
     """Convex corners left after peeling those whose neighbours' chord (between their nodes
     ``node``) is clear and keeps the whole outline between them within ``recess`` cells on its
     unsafe side, unless a terminal lies within a cell of that stretch of outline's bounding
-    box (see :func:`_outline_corners`)."""
+    box (see :func:`_outline_corners`). Compiled; the same as :func:`_staircase_hull_numpy`."""
+    return peel_staircase(
+        ol.pts, ol.loop_of, ol.sizes, ol.first, ol.pos, node, convex, terminals_u, recess, _PEEL_ROUNDS, f.jump
+    )
+
+
+def _staircase_hull_numpy(
+    ol: _Outline, f: _Field, node: FloatArray, convex: BoolArray, terminals_u: FloatArray, recess: float
+) -> BoolArray:
+    """:func:`_staircase_hull` vectorised with numpy, round by round (the reference)."""
     keep = convex.copy()
     dirty = convex.copy()  # kept corners whose neighbours changed: only they can go next
     for _ in range(_PEEL_ROUNDS):
@@ -1008,7 +1017,7 @@ def _staircase_hull(
         if terminals_u.shape[0] and drop.any():
             drop[drop] = ~_boxes_hold_points(box[box_of[drop]], terminals_u, 1.0)
         if drop.any():
-            drop[drop] = _check_segments(f, node[kept[p_i[drop]]], node[kept[n_i[drop]]])
+            drop[drop] = _check_segments_numpy(f, node[kept[p_i[drop]]], node[kept[n_i[drop]]])
         if not drop.any():
             break
         keep[kept[drop]] = False
@@ -1112,21 +1121,9 @@ def _visibility_pairs(
     pxr, pyr = np.nan_to_num(prev[ids, 0] - x), np.nan_to_num(prev[ids, 1] - y)
     qxr, qyr = np.nan_to_num(nxt[ids, 0] - x), np.nan_to_num(nxt[ids, 1] - y)
     if reach is None:
-        # Every pair: the test at each end for whole rows at once (it is the same either way
-        # along a segment), then both ends.
-        m = ids.size
-        tangent = np.empty((m, m), dtype=bool)
-        rows = max(1, _PAIR_CHUNK // m)
-        for r0 in range(0, m, rows):
-            r = slice(r0, r0 + rows)
-            dx = x[None, :] - x[r, None]
-            dy = y[None, :] - y[r, None]
-            tangent[r] = (dx * pyr[r, None] - dy * pxr[r, None]) * (
-                dx * qyr[r, None] - dy * qxr[r, None]
-            ) >= 0
-        both = np.triu(tangent & tangent.T, 1)
-        a, b = np.nonzero(both)
-        return np.stack([ids[a], ids[b]], axis=1)
+        # Every pair, in one compiled loop (the test is the same either way along a segment).
+        out: IntArray = tangent_pairs(ids, x, y, pxr, pyr, qxr, qyr).astype(np.intp, copy=False)
+        return out
     else:
         from scipy.spatial import cKDTree
 
@@ -1182,34 +1179,7 @@ def _redundant(
     )
     if vi.size < 3 or not (tol_of > 0).any():
         return red
-    a, b, ln = cand[vi, 0], cand[vi, 1], length[vi]
-    # Directed adjacency sorted by (from, to), for neighbour lists and (from, to) look-ups.
-    src = np.concatenate([a, b])
-    dst = np.concatenate([b, a])
-    dl = np.concatenate([ln, ln])
-    order = np.lexsort((dst, src))
-    src, dst, dl = src[order], dst[order], dl[order]
-    key = src.astype(np.int64) * n + dst
-    deg = np.bincount(src, minlength=n)
-    start = np.cumsum(deg) - deg
-    # Expand each edge over the neighbours of its end with the smaller degree.
-    swap = deg[a] > deg[b]
-    u = np.where(swap, b, a)
-    v = np.where(swap, a, b)
-    cnt = deg[u]
-    e = np.repeat(np.arange(vi.size, dtype=np.intp), cnt)
-    off = np.arange(e.size, dtype=np.intp) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    at = start[u[e]] + off
-    w, luw = dst[at], dl[at]
-    q = w.astype(np.int64) * n + v[e]
-    pos = np.minimum(np.searchsorted(key, q), key.size - 1)
-    found = (key[pos] == q) & (w != v[e])
-    lwv = np.where(found, dl[pos], np.inf)
-    le = ln[e]
-    ow = optional[w]
-    usable = (ow == 0) | (ow == optional[a[e]]) | (ow == optional[b[e]])
-    hit = found & usable & (luw < le) & (lwv < le) & (luw + lwv <= (1.0 + tol_of[vi[e]]) * le)
-    red[vi[np.unique(e[hit])]] = True
+    red[vi] = replaced_edges(n, cand[vi, 0], cand[vi, 1], length[vi], tol_of[vi], optional.astype(np.int64))
     return red
 
 
