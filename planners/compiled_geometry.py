@@ -496,3 +496,303 @@ def replaced_edges(
             out,
         )
     return out
+
+
+# --------------------------------------------------------------------------- outlines
+
+
+@numba.njit(cache=True, inline="always")
+def _lattice_code(unsafe: npt.NDArray[np.uint8], x: int, y: int) -> int:  # pragma: no cover - compiled
+    """4-bit code of the unsafe cells around lattice point ``(x, y)`` (bit 0 south-west, 1
+    south-east, 2 north-west, 3 north-east), from the padded unsafe mask."""
+    return int(unsafe[y, x] | (unsafe[y, x + 1] << 1) | (unsafe[y + 1, x] << 2) | (unsafe[y + 1, x + 1] << 3))
+
+
+@numba.njit(cache=True)
+def _outline_loops(safe: BoolArray, came: I64Array, go: I64Array) -> tuple[F64Array, I64Array]:  # pragma: no cover
+    h, w = safe.shape
+    wl = w + 1
+    # Unsafe cells padded by one unsafe cell all around: cell (iy, ix) at [iy + 1, ix + 1].
+    unsafe = np.ones((h + 2, w + 2), dtype=np.uint8)
+    for iy in range(h):
+        for ix in range(w):
+            unsafe[iy + 1, ix + 1] = 0 if safe[iy, ix] else 1
+    # Lattice points with corners, in lattice order (row by row).
+    at1 = np.empty((h + 1) * wl, dtype=np.int64)
+    n1 = 0
+    n2 = 0
+    for y in range(h + 1):
+        for x in range(wl):
+            c = _lattice_code(unsafe, x, y)
+            if came[c, 0] >= 0:
+                at1[n1] = y * wl + x
+                n1 += 1
+                if came[c, 1] >= 0:
+                    n2 += 1
+    n = n1 + n2
+    cx = np.empty(n, dtype=np.int64)
+    cy = np.empty(n, dtype=np.int64)
+    cgo = np.empty(n, dtype=np.int64)
+    second = np.full(n1, -1, dtype=np.int64)  # the second corner at each point, if any
+    # Corners numbered in lattice order, the second corners of points with two after all.
+    k2 = n1
+    for k in range(n1):
+        x = at1[k] % wl
+        y = at1[k] // wl
+        c = _lattice_code(unsafe, x, y)
+        cx[k] = x
+        cy[k] = y
+        cgo[k] = go[c, 0]
+        if came[c, 1] >= 0:
+            second[k] = k2
+            cx[k2] = x
+            cy[k2] = y
+            cgo[k2] = go[c, 1]
+            k2 += 1
+    # Each corner's successor: the next corner along the line it leaves by that arrives by it.
+    succ = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        o = cgo[k]
+        sx = 1 if o == 0 else (-1 if o == 1 else 0)
+        sy = 1 if o == 2 else (-1 if o == 3 else 0)
+        x = cx[k] + sx
+        y = cy[k] + sy
+        while True:
+            c = _lattice_code(unsafe, x, y)
+            if came[c, 0] == o or came[c, 1] == o:
+                first = np.searchsorted(at1[:n1], y * wl + x)
+                succ[k] = first if came[c, 0] == o else second[first]
+                break
+            x += sx
+            y += sy
+    # Loops in the order of their smallest corner, each walked from it.
+    pts = np.empty((n, 2), dtype=np.float64)
+    sizes = np.empty(n, dtype=np.int64)
+    seen = np.zeros(n, dtype=np.bool_)
+    m = 0
+    nl = 0
+    for k in range(n):
+        if seen[k]:
+            continue
+        j = k
+        size = 0
+        while not seen[j]:
+            seen[j] = True
+            pts[m, 0] = cx[j]
+            pts[m, 1] = cy[j]
+            m += 1
+            size += 1
+            j = succ[j]
+        sizes[nl] = size
+        nl += 1
+    return pts, sizes[:nl].copy()
+
+
+def outline_loops(safe: BoolArray, came: I64Array, go: I64Array) -> tuple[F64Array, I64Array]:
+    """The corners of the boundary of the safe cells, loop after loop (see
+    ``planners.roadmap._outline_loops``): ``came``, ``go`` are the (16, 2) directions (0 east,
+    1 west, 2 north, 3 south; -1 none) by which the outline arrives at and leaves each corner
+    of a lattice point, by the 4-bit code of the unsafe cells around it.
+
+    Corners are numbered in lattice order (row by row), the second corner of each point that
+    has two after all the first ones; loops come in the order of their smallest corner,
+    each walked from it along the successors.
+    """
+    pts, sizes = _outline_loops(
+        np.ascontiguousarray(safe, dtype=np.bool_),
+        np.ascontiguousarray(came, dtype=np.int64),
+        np.ascontiguousarray(go, dtype=np.int64),
+    )
+    return pts, sizes
+
+
+@numba.njit(cache=True)
+def _chord_sides(
+    pts: F64Array,
+    loop_of: I64Array,
+    sizes: I64Array,
+    first: I64Array,
+    pos: I64Array,
+    node: F64Array,
+    a: I64Array,
+    b: I64Array,
+    terminals: F64Array,
+    jump: F32Array,
+    out: BoolArray,
+) -> None:  # pragma: no cover - compiled
+    n = a.shape[0]
+    bp = np.empty((n, 2), dtype=np.float64)
+    bq = np.empty((n, 2), dtype=np.float64)
+    bat = np.empty(n, dtype=np.int64)
+    bok = np.empty(n, dtype=np.bool_)
+    nb = 0
+    for k in range(n):
+        ia = a[k]
+        ib = b[k]
+        lp = loop_of[ia]
+        m = sizes[lp]
+        inner = (pos[ib] - pos[ia] - 1) % m
+        chx = pts[ib, 0] - pts[ia, 0]
+        chy = pts[ib, 1] - pts[ia, 1]
+        norm = max(math.hypot(chx, chy), 1e-12)
+        dmin = math.inf
+        x0 = min(pts[ia, 0], pts[ib, 0])
+        y0 = min(pts[ia, 1], pts[ib, 1])
+        x1 = max(pts[ia, 0], pts[ib, 0])
+        y1 = max(pts[ia, 1], pts[ib, 1])
+        for s in range(inner):
+            at = first[lp] + (pos[ia] + 1 + s) % m
+            qx = pts[at, 0]
+            qy = pts[at, 1]
+            depth = -(chx * (qy - pts[ia, 1]) - chy * (qx - pts[ia, 0])) / norm
+            dmin = min(dmin, depth)
+            x0 = min(x0, qx)
+            y0 = min(y0, qy)
+            x1 = max(x1, qx)
+            y1 = max(y1, qy)
+        ok = dmin >= -1e-9
+        if ok:
+            for t in range(terminals.shape[0]):
+                tx = terminals[t, 0]
+                ty = terminals[t, 1]
+                if tx >= x0 - 1.0 and tx <= x1 + 1.0 and ty >= y0 - 1.0 and ty <= y1 + 1.0:
+                    ok = False
+                    break
+        out[k] = ok
+        if ok:
+            bp[nb, 0] = node[ia, 0]
+            bp[nb, 1] = node[ia, 1]
+            bq[nb, 0] = node[ib, 0]
+            bq[nb, 1] = node[ib, 1]
+            bat[nb] = k
+            nb += 1
+    if nb:
+        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb])
+        for r in range(nb):
+            out[bat[r]] = bok[r]
+
+
+def chord_sides(
+    pts: F64Array,
+    loop_of: I64Array,
+    sizes: I64Array,
+    first: I64Array,
+    pos: I64Array,
+    node: F64Array,
+    a: I64Array,
+    b: I64Array,
+    terminals: F64Array,
+    jump: F32Array,
+) -> BoolArray:
+    """Whether the chord between outline corners ``a[k]`` and ``b[k]`` (of one loop; the
+    outline as for :func:`peel_staircase`) keeps the outline between them on its unsafe side,
+    has no terminal within a cell of that stretch's bounding box and is clear between the
+    corners' nodes (see ``planners.roadmap._chord_side``)."""
+    out = np.zeros(a.shape[0], dtype=np.bool_)
+    if a.shape[0]:
+        _chord_sides(
+            np.ascontiguousarray(pts, dtype=np.float64),
+            np.ascontiguousarray(loop_of, dtype=np.int64),
+            np.ascontiguousarray(sizes, dtype=np.int64),
+            np.ascontiguousarray(first, dtype=np.int64),
+            np.ascontiguousarray(pos, dtype=np.int64),
+            np.ascontiguousarray(node, dtype=np.float64),
+            np.ascontiguousarray(a, dtype=np.int64),
+            np.ascontiguousarray(b, dtype=np.int64),
+            np.ascontiguousarray(terminals, dtype=np.float64).reshape(-1, 2),
+            np.ascontiguousarray(jump, dtype=np.float32),
+            out,
+        )
+    return out
+
+
+# --------------------------------------------------------------------------- grid passes
+
+
+@numba.njit(cache=True)
+def _jump_field(
+    d: F64Array, safety: float, offset: float, scale: float, out: F32Array
+) -> None:  # pragma: no cover - compiled
+    h, w = d.shape
+    sc = np.float32(scale)
+    for iy in range(h):
+        for ix in range(w):
+            v = d[iy, ix]
+            if v < safety:
+                out[iy + 1, ix + 1] = -1.0
+            else:
+                j = np.float32(v - offset) * sc
+                out[iy + 1, ix + 1] = j if (j >= 0 or j != j) else np.float32(0.0)
+
+
+def jump_field(distance: F64Array, safety: float, offset: float, scale: float) -> F32Array:
+    """The padded jump field: ``(H + 2, W + 2)`` float32, ``-1`` on the border and where
+    ``distance < safety``, else ``max(float32(distance - offset) * float32(scale), 0)``."""
+    d = np.ascontiguousarray(distance, dtype=np.float64)
+    out = np.full((d.shape[0] + 2, d.shape[1] + 2), -1.0, dtype=np.float32)
+    _jump_field(d, float(safety), float(offset), float(scale), out)
+    return out
+
+
+@numba.njit(cache=True)
+def _ridge_points(
+    d: F64Array, lo: float, hi: float, reach: int, drops: F64Array, block: int
+) -> F64Array:  # pragma: no cover - compiled
+    h, w = d.shape
+    bw = w // block + 1
+    nblocks = (h // block + 1) * bw
+    best = np.full(nblocks, -math.inf)
+    best_at = np.full(nblocks, -1, dtype=np.int64)
+    for iy in range(h):
+        for ix in range(w):
+            c = d[iy, ix]
+            if not (c >= lo and c < hi):
+                continue
+            ridge = False
+            for o in range(4):
+                ox = 1 if o != 1 else 0
+                oy = 0 if o == 0 else (1 if o != 3 else -1)
+                ax = ix + reach * ox
+                ay = iy + reach * oy
+                bx = ix - reach * ox
+                by = iy - reach * oy
+                va = d[ay, ax] if 0 <= ax < w and 0 <= ay < h else 0.0
+                vb = d[by, bx] if 0 <= bx < w and 0 <= by < h else 0.0
+                if c - va >= drops[o] and c - vb >= drops[o]:
+                    ridge = True
+                    break
+            if not ridge:
+                continue
+            cell = (iy // block) * bw + ix // block
+            if c > best[cell]:
+                best[cell] = c
+                best_at[cell] = iy * w + ix
+    k = 0
+    for cell in range(nblocks):
+        if best_at[cell] >= 0:
+            k += 1
+    out = np.empty((k, 2), dtype=np.float64)
+    k = 0
+    for cell in range(nblocks):
+        if best_at[cell] >= 0:
+            out[k, 0] = best_at[cell] % w + 0.5
+            out[k, 1] = best_at[cell] // w + 0.5
+            k += 1
+    return out
+
+
+def ridge_points(distance: F64Array, lo: float, hi: float, reach: int, drops: F64Array, block: int) -> F64Array:
+    """Centres of the cells with ``lo <= distance < hi`` that stand at least ``drops[o]``
+    above both cells ``reach`` cells away along one of the offsets ``(1, 0), (0, 1), (1,
+    1), (1, -1)`` (beyond the grid: 0), the one of most distance per ``block`` x ``block``
+    cells (the first in row-major order of equal ones), block by block in row-major order
+    (see ``planners.roadmap._gap_points``)."""
+    out: F64Array = _ridge_points(
+        np.ascontiguousarray(distance, dtype=np.float64),
+        float(lo),
+        float(hi),
+        int(reach),
+        np.ascontiguousarray(drops, dtype=np.float64),
+        int(block),
+    )
+    return out

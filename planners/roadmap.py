@@ -56,7 +56,16 @@ import numpy.typing as npt
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
-from .compiled_geometry import peel_staircase, replaced_edges, segments_clear_cells, tangent_pairs
+from .compiled_geometry import (
+    chord_sides,
+    jump_field,
+    outline_loops,
+    peel_staircase,
+    replaced_edges,
+    ridge_points,
+    segments_clear_cells,
+    tangent_pairs,
+)
 from .errors import RoadmapError
 from .geometry import sample_segments
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
@@ -326,17 +335,10 @@ class _Field:
 
 
 def _make_field(grid: SemanticGrid, safety: float) -> _Field:
-    d = grid.distance
-    h, w = d.shape
-    # float32, written in place into the padded array: a few passes over the grid. The jump
-    # gives up _JUMP_SLACK cells, far more than float32 rounding, so it stays conservative;
-    # safety itself is decided on the float64 distances.
-    padded = np.full((h + 2, w + 2), -1.0, dtype=np.float32)
-    inner = padded[1:-1, 1:-1]
-    np.subtract(d, safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution, out=inner, casting="same_kind")
-    inner *= np.float32(1.0 / grid.resolution)
-    np.maximum(inner, 0.0, out=inner)
-    inner[d < safety] = -1.0
+    # float32, in one pass over the grid. The jump gives up _JUMP_SLACK cells, far more than
+    # float32 rounding, so it stays conservative; safety itself is decided on the float64
+    # distances.
+    padded = jump_field(grid.distance, safety, safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution, 1.0 / grid.resolution)
     return _Field(padded, padded.ravel(), grid.width, grid.height)
 
 
@@ -774,45 +776,11 @@ def _outline_loops(safe: BoolArray) -> tuple[FloatArray, IntArray]:
 
     A point where two unsafe cells meet diagonally is two corners, one of each loop through
     it (a loop turns right there). Each corner's successor is the next corner along the side
-    it leaves by; loops and their order come from pointer jumping over the successors.
+    it leaves by; loops come in the order of their smallest corner (in lattice order, second
+    corners after all first ones), walked in one compiled pass.
     """
-    h, w = safe.shape
-    unsafe = np.ones((h + 2, w + 2), dtype=np.uint8)
-    unsafe[1:-1, 1:-1] = ~safe
-    # The four cells around each lattice point (x, y), x in 0..w, y in 0..h, as a 4-bit code.
-    code = unsafe[:-1, :-1] + (unsafe[:-1, 1:] << 1) + (unsafe[1:, :-1] << 2) + (unsafe[1:, 1:] << 3)
-    came_lut, go_lut = _CORNER_TURNS
-    at = np.flatnonzero(np.take(came_lut[:, 0] >= 0, code))
-    yy, xx = np.divmod(at, w + 1)
-    c = code.ravel()[at]
-    two = came_lut[c, 1] >= 0
-    y = np.concatenate([yy, yy[two]]).astype(np.int64)
-    x = np.concatenate([xx, xx[two]]).astype(np.int64)
-    came = np.concatenate([came_lut[c, 0], came_lut[c[two], 1]])
-    go = np.concatenate([go_lut[c, 0], go_lut[c[two], 1]])
-    n = y.size
-    if n == 0:
-        return np.zeros((0, 2), dtype=np.float64), np.zeros(0, dtype=np.intp)
-    succ = np.empty(n, dtype=np.intp)
-    span = int(max(h, w)) + 2
-    for o_dir in range(4):
-        mine = np.nonzero(go == o_dir)[0]
-        there = np.nonzero(came == o_dir)[0]
-        horizontal = o_dir < 2
-        key_there = (y[there] * span + x[there]) if horizontal else (x[there] * span + y[there])
-        order = np.argsort(key_there, kind="stable")
-        sorted_keys = key_there[order]
-        key_mine = (y[mine] * span + x[mine]) if horizontal else (x[mine] * span + y[mine])
-        if o_dir in (0, 2):  # east, north: the next corner along the line
-            at = np.searchsorted(sorted_keys, key_mine, side="right")
-        else:  # west, south: the previous one
-            at = np.searchsorted(sorted_keys, key_mine, side="left") - 1
-        succ[mine] = there[order[at]]
-    loop, pos, _ = _cycles(succ)
-    order = np.lexsort((pos, loop))
-    pts = np.stack([x[order], y[order]], axis=1).astype(np.float64)
-    _, sizes = np.unique(loop[order], return_counts=True)
-    return pts, sizes.astype(np.intp)
+    pts, sizes = outline_loops(safe, *_CORNER_TURNS)
+    return pts, sizes.astype(np.intp, copy=False)
 
 
 def _corner_turns() -> tuple[IntArray, IntArray]:
@@ -906,13 +874,7 @@ def _chord_side(
     between them in the tangent test: the outline lies beyond it on the unsafe side, the
     chord between their nodes is clear and no terminal lies near that stretch of outline,
     so no shortest path between terminals passes between the chord and the outline."""
-    _, shallow, box = ol.between_depths(a, b)
-    out: BoolArray = shallow >= -1e-9
-    if terminals_u.shape[0] and out.any():
-        out[out] = ~_boxes_hold_points(box[out], terminals_u, 1.0)
-    if out.any():
-        out[out] = _check_segments(f, node[a[out]], node[b[out]])
-    return out
+    return chord_sides(ol.pts, ol.loop_of, ol.sizes, ol.first, ol.pos, node, a, b, terminals_u, f.jump)
 
 
 def _cross(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
@@ -944,38 +906,6 @@ class _Outline:
     first: IntArray
     pos: IntArray
 
-    def between_depths(self, a: IntArray, b: IntArray) -> tuple[FloatArray, FloatArray, FloatArray]:
-        """For each chord ``a[k] -> b[k]`` (corner indices of one loop): the deepest and the
-        shallowest depth beyond it on its right-hand (unsafe) side of the corners strictly
-        between its ends (``-inf``, ``inf`` where there are none), and the bounding box
-        ``(x0, y0, x1, y1)`` of the outline from ``a[k]`` to ``b[k]``."""
-        pts, loop = self.pts, self.loop_of[a]
-        m = self.sizes[loop]
-        inner = (self.pos[b] - self.pos[a] - 1) % m
-        owner = np.repeat(np.arange(a.size, dtype=np.intp), inner)
-        starts = np.cumsum(inner) - inner
-        step = np.arange(owner.size, dtype=np.intp) - starts[owner]
-        at = self.first[loop[owner]] + (self.pos[a[owner]] + 1 + step) % m[owner]
-        chord = pts[b] - pts[a]
-        norm = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-12)
-        q = pts[at]
-        rel = q - pts[a[owner]]
-        ch = chord[owner]
-        depth = -(ch[:, 0] * rel[:, 1] - ch[:, 1] * rel[:, 0]) / norm[owner]
-        has = inner > 0
-        deepest = np.full(a.size, -np.inf)
-        shallowest = np.full(a.size, np.inf)
-        box = np.concatenate([np.minimum(pts[a], pts[b]), np.maximum(pts[a], pts[b])], axis=1)
-        if has.any():
-            sh = starts[has]
-            deepest[has] = np.maximum.reduceat(depth, sh)
-            shallowest[has] = np.minimum.reduceat(depth, sh)
-            box[has, 0] = np.minimum(box[has, 0], np.minimum.reduceat(q[:, 0], sh))
-            box[has, 1] = np.minimum(box[has, 1], np.minimum.reduceat(q[:, 1], sh))
-            box[has, 2] = np.maximum(box[has, 2], np.maximum.reduceat(q[:, 0], sh))
-            box[has, 3] = np.maximum(box[has, 3], np.maximum.reduceat(q[:, 1], sh))
-        return deepest, shallowest, box
-
 
 def _staircase_hull(
     ol: _Outline, f: _Field, node: FloatArray, convex: BoolArray, terminals_u: FloatArray, recess: float
@@ -983,64 +913,10 @@ def _staircase_hull(
     """Convex corners left after peeling those whose neighbours' chord (between their nodes
     ``node``) is clear and keeps the whole outline between them within ``recess`` cells on its
     unsafe side, unless a terminal lies within a cell of that stretch of outline's bounding
-    box (see :func:`_outline_corners`). Compiled; the same as :func:`_staircase_hull_numpy`."""
+    box (see :func:`_outline_corners`); of two neighbours the deeper goes first (compiled)."""
     return peel_staircase(
         ol.pts, ol.loop_of, ol.sizes, ol.first, ol.pos, node, convex, terminals_u, recess, _PEEL_ROUNDS, f.jump
     )
-
-
-def _staircase_hull_numpy(
-    ol: _Outline, f: _Field, node: FloatArray, convex: BoolArray, terminals_u: FloatArray, recess: float
-) -> BoolArray:
-    """:func:`_staircase_hull` vectorised with numpy, round by round (the reference)."""
-    keep = convex.copy()
-    dirty = convex.copy()  # kept corners whose neighbours changed: only they can go next
-    for _ in range(_PEEL_ROUNDS):
-        kept = np.nonzero(keep)[0]
-        if kept.size < 4:
-            break
-        lk = ol.loop_of[kept]
-        p_i, n_i = _chain_neighbours(kept, lk)
-        look = np.nonzero(dirty[kept])[0]
-        deepest = np.full(kept.size, np.inf)
-        d_look, shallowest, box = ol.between_depths(kept[p_i[look]], kept[n_i[look]])
-        deepest[look] = d_look
-        cand = np.zeros(kept.size, dtype=bool)
-        cand[look] = (d_look <= recess) & (shallowest >= -1e-9)
-        cand &= (ol.sizes[lk] >= 4) & (np.bincount(lk, minlength=ol.sizes.size)[lk] >= 4)
-        # Not two neighbours at once: the deeper of two goes first.
-        prev_first = cand[p_i] & (deepest[p_i] >= deepest)
-        next_deeper = cand[n_i] & (deepest[n_i] > deepest)
-        drop = cand & ~prev_first & ~next_deeper
-        box_of = np.full(kept.size, -1, dtype=np.intp)
-        box_of[look] = np.arange(look.size)
-        if terminals_u.shape[0] and drop.any():
-            drop[drop] = ~_boxes_hold_points(box[box_of[drop]], terminals_u, 1.0)
-        if drop.any():
-            drop[drop] = _check_segments_numpy(f, node[kept[p_i[drop]]], node[kept[n_i[drop]]])
-        if not drop.any():
-            break
-        keep[kept[drop]] = False
-        dirty[:] = False
-        dirty[kept[p_i[drop]]] = True
-        dirty[kept[n_i[drop]]] = True
-        dirty &= keep
-    return keep
-
-
-def _boxes_hold_points(box: FloatArray, pts: FloatArray, grow: float) -> BoolArray:
-    """Whether any point lies in each box ``(x0, y0, x1, y1)`` grown by ``grow``."""
-    out = np.zeros(box.shape[0], dtype=bool)
-    order = np.argsort(pts[:, 0])
-    xs, ys = pts[order, 0], pts[order, 1]
-    lo = np.searchsorted(xs, box[:, 0] - grow, side="left")
-    hi = np.searchsorted(xs, box[:, 2] + grow, side="right")
-    cnt = hi - lo
-    owner = np.repeat(np.arange(box.shape[0], dtype=np.intp), cnt)
-    at = np.repeat(lo, cnt) + np.arange(owner.size, dtype=np.intp) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    inside = (ys[at] >= box[owner, 1] - grow) & (ys[at] <= box[owner, 3] + grow)
-    out[owner[inside]] = True
-    return out
 
 
 def _terrain_corners(
@@ -1074,34 +950,13 @@ def _gap_points(grid: SemanticGrid, safety: float, margin: float, block: int) ->
     These are the gaps between obstacles that the corner outlines (traced at ``safety +
     margin``) close over; a node in each keeps them usable.
     """
-    d = grid.distance
-    h, w = d.shape
     # A gap's ridge: the clearance falls off almost as fast as the distance on both sides
     # (walls facing each other), r cells away; dents in one wall fall off more slowly.
     r = math.ceil(margin) + 1
-    padded = np.zeros((h + 2 * r, w + 2 * r), dtype=np.float64)  # beyond the grid: 0
-    padded[r:-r, r:-r] = d
-    pw = w + 2 * r
-    at = np.flatnonzero(((padded >= safety) & (padded < safety + margin * grid.resolution)).ravel())
-    if at.size == 0:
-        return np.zeros((0, 2), dtype=np.float64)
-    flat = padded.ravel()
-    c = flat[at]
-    ridge = np.zeros(at.size, dtype=bool)
-    for ox, oy in ((1, 0), (0, 1), (1, 1), (1, -1)):
-        drop = _GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution
-        off = r * (oy * pw + ox)
-        ridge |= (c - flat[at + off] >= drop) & (c - flat[at - off] >= drop)
-    at, c = at[ridge], c[ridge]
-    iy, ix = np.divmod(at, pw)
-    iy, ix = iy - r, ix - r
-    if iy.size == 0:
-        return np.zeros((0, 2), dtype=np.float64)
-    cell = (iy // block) * (w // block + 1) + ix // block
-    order = np.lexsort((-c, cell))
-    _, first = np.unique(cell[order], return_index=True)
-    pick = order[first]
-    return np.stack([ix[pick] + 0.5, iy[pick] + 0.5], axis=1).astype(np.float64)
+    drops = np.array(
+        [_GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution for ox, oy in ((1, 0), (0, 1), (1, 1), (1, -1))]
+    )
+    return ridge_points(grid.distance, safety, safety + margin * grid.resolution, r, drops, block)
 
 
 def _visibility_pairs(
@@ -1302,7 +1157,8 @@ def _build_corner_graph(
     margin, stride = _corner_stride(grid, params)
     tu = _to_cells(grid, pts)
     parts = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
-    cv, cp, cq = _outline_corners(grid.distance >= s, f, tu, _STAIR_RECESS)
+    safe = grid.distance >= s
+    cv, cp, cq = _outline_corners(safe, f, tu, _STAIR_RECESS)
     parts.append((cv, cp, cq, NODE_CORNER))
     if params.terrain_corners:
         tv, tp, tq = _terrain_corners(grid, margin, stride)
@@ -1325,7 +1181,7 @@ def _build_corner_graph(
     nodes_u, prev, nxt, node_kind, clear = nodes_u[keep], prev[keep], nxt[keep], node_kind[keep], clear[keep]
     # Terminals and outline corners see each other at any distance (within edge_reach);
     # terrain corners and clearance rings, for some searches only, within optional_reach.
-    spacing = math.sqrt(float(np.count_nonzero(grid.distance >= s)) / max(int(np.count_nonzero(clear)), 1))
+    spacing = math.sqrt(float(np.count_nonzero(safe)) / max(int(np.count_nonzero(clear)), 1))
     reach = None if params.edge_reach is None else params.edge_reach * spacing
     reach_opt = None if params.optional_reach is None else params.optional_reach * spacing
     optional = _optional_class(node_kind)
@@ -1349,7 +1205,6 @@ def _build_corner_graph(
     length = np.hypot(*(nodes_u[cand[:, 1]] - nodes_u[cand[:, 0]]).T) * res
     redundant = _redundant(nodes_u.shape[0], cand, length, valid, params, optional)
     g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant)
-    safe = grid.distance >= s
     return _assemble(grid, params, f, safe, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
 
 
@@ -1445,14 +1300,15 @@ def _assemble(
 
 def _terminal_clearance(grid: SemanticGrid, tu: FloatArray) -> FloatArray:
     """Smallest distance-field value over the cells each terminal touches (0 outside)."""
-    d = np.pad(grid.distance, 1, constant_values=0.0)
+    d = grid.distance
     w, h = grid.width, grid.height
     vals = []
     for ex in (-_EPS, _EPS):
         for ey in (-_EPS, _EPS):
-            ix = np.clip(np.floor(tu[:, 0] + ex).astype(np.intp), -1, w) + 1
-            iy = np.clip(np.floor(tu[:, 1] + ey).astype(np.intp), -1, h) + 1
-            vals.append(d[iy, ix])
+            ix = np.clip(np.floor(tu[:, 0] + ex).astype(np.intp), -1, w)
+            iy = np.clip(np.floor(tu[:, 1] + ey).astype(np.intp), -1, h)
+            inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+            vals.append(np.where(inside, d[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)], 0.0))
     out: FloatArray = np.min(np.stack(vals), axis=0)
     return out
 
