@@ -383,7 +383,7 @@ def _tangent(
 ) -> bool:  # pragma: no cover - compiled
     dx = x[c] - x[r]
     dy = y[c] - y[r]
-    return (dx * pyr[r] - dy * pxr[r]) * (dx * qyr[r] - dy * qxr[r]) >= 0
+    return bool((dx * pyr[r] - dy * pxr[r]) * (dx * qyr[r] - dy * qxr[r]) >= 0)
 
 
 @numba.njit(cache=True)
@@ -509,7 +509,9 @@ def _lattice_code(unsafe: npt.NDArray[np.uint8], x: int, y: int) -> int:  # prag
 
 
 @numba.njit(cache=True)
-def _outline_loops(safe: BoolArray, came: I64Array, go: I64Array) -> tuple[F64Array, I64Array]:  # pragma: no cover
+def _outline_loops(
+    safe: BoolArray, came: I64Array, go: I64Array
+) -> tuple[F64Array, I64Array]:  # pragma: no cover
     h, w = safe.shape
     wl = w + 1
     # Unsafe cells padded by one unsafe cell all around: cell (iy, ix) at [iy + 1, ix + 1].
@@ -781,7 +783,9 @@ def _ridge_points(
     return out
 
 
-def ridge_points(distance: F64Array, lo: float, hi: float, reach: int, drops: F64Array, block: int) -> F64Array:
+def ridge_points(
+    distance: F64Array, lo: float, hi: float, reach: int, drops: F64Array, block: int
+) -> F64Array:
     """Centres of the cells with ``lo <= distance < hi`` that stand at least ``drops[o]``
     above both cells ``reach`` cells away along one of the offsets ``(1, 0), (0, 1), (1,
     1), (1, -1)`` (beyond the grid: 0), the one of most distance per ``block`` x ``block``

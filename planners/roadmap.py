@@ -338,7 +338,8 @@ def _make_field(grid: SemanticGrid, safety: float) -> _Field:
     # float32, in one pass over the grid. The jump gives up _JUMP_SLACK cells, far more than
     # float32 rounding, so it stays conservative; safety itself is decided on the float64
     # distances.
-    padded = jump_field(grid.distance, safety, safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution, 1.0 / grid.resolution)
+    offset = safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution
+    padded = jump_field(grid.distance, safety, offset, 1.0 / grid.resolution)
     return _Field(padded, padded.ravel(), grid.width, grid.height)
 
 
@@ -914,8 +915,9 @@ def _staircase_hull(
     ``node``) is clear and keeps the whole outline between them within ``recess`` cells on its
     unsafe side, unless a terminal lies within a cell of that stretch of outline's bounding
     box (see :func:`_outline_corners`); of two neighbours the deeper goes first (compiled)."""
+    rounds = _PEEL_ROUNDS
     return peel_staircase(
-        ol.pts, ol.loop_of, ol.sizes, ol.first, ol.pos, node, convex, terminals_u, recess, _PEEL_ROUNDS, f.jump
+        ol.pts, ol.loop_of, ol.sizes, ol.first, ol.pos, node, convex, terminals_u, recess, rounds, f.jump
     )
 
 
@@ -953,9 +955,8 @@ def _gap_points(grid: SemanticGrid, safety: float, margin: float, block: int) ->
     # A gap's ridge: the clearance falls off almost as fast as the distance on both sides
     # (walls facing each other), r cells away; dents in one wall fall off more slowly.
     r = math.ceil(margin) + 1
-    drops = np.array(
-        [_GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution for ox, oy in ((1, 0), (0, 1), (1, 1), (1, -1))]
-    )
+    offsets = ((1, 0), (0, 1), (1, 1), (1, -1))
+    drops = np.array([_GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution for ox, oy in offsets])
     return ridge_points(grid.distance, safety, safety + margin * grid.resolution, r, drops, block)
 
 
