@@ -800,3 +800,236 @@ def ridge_points(
         int(block),
     )
     return out
+
+
+# --------------------------------------------------------------------------- iso-lines
+
+
+@numba.njit(cache=True, inline="always")
+def _fraction(a: float, b: float, level: float) -> float:  # pragma: no cover - compiled
+    """Where between samples ``a`` and ``b`` the field crosses ``level`` (0 where equal)."""
+    if b == a:
+        return 0.0
+    return (level - a) / (b - a)
+
+
+@numba.njit(cache=True)
+def _iso_loops(image: F64Array, level: float) -> tuple[bool, F64Array, I64Array]:  # pragma: no cover
+    h, w = image.shape
+    for r in range(h):
+        for c in range(w):
+            if image[r, c] == level:  # a sample on the level: not handled here
+                return False, np.empty((0, 2), dtype=np.float64), np.empty(0, dtype=np.int64)
+    # Points on grid edges: horizontal edge (r, c) - (r, c + 1) is r * w + c, vertical edge
+    # (r, c) - (r + 1, c) is h * w + r * w + c. Each crossing edge lies between two squares
+    # (the border is constant), so every point has one segment in and one out.
+    succ = np.empty(2 * h * w, dtype=np.int64)
+    order = np.empty(2 * h * w, dtype=np.int64)  # when the segment leaving each point came
+    starts = np.empty(2 * h * w, dtype=np.int64)
+    n = 0
+    hw = h * w
+    for r0 in range(h - 1):
+        for c0 in range(w - 1):
+            ul = image[r0, c0]
+            ur = image[r0, c0 + 1]
+            ll = image[r0 + 1, c0]
+            lr = image[r0 + 1, c0 + 1]
+            case = (ul > level) + 2 * (ur > level) + 4 * (ll > level) + 8 * (lr > level)
+            if case == 0 or case == 15:
+                continue
+            top = r0 * w + c0
+            bottom = (r0 + 1) * w + c0
+            left = hw + r0 * w + c0
+            right = hw + r0 * w + c0 + 1
+            # Segments (from, to) with the low side on the left; saddles joined at the low side.
+            a0 = -1
+            b0 = -1
+            a1 = -1
+            b1 = -1
+            if case == 1:
+                a0, b0 = top, left
+            elif case == 2:
+                a0, b0 = right, top
+            elif case == 3:
+                a0, b0 = right, left
+            elif case == 4:
+                a0, b0 = left, bottom
+            elif case == 5:
+                a0, b0 = top, bottom
+            elif case == 6:
+                a0, b0, a1, b1 = right, top, left, bottom
+            elif case == 7:
+                a0, b0 = right, bottom
+            elif case == 8:
+                a0, b0 = bottom, right
+            elif case == 9:
+                a0, b0, a1, b1 = top, left, bottom, right
+            elif case == 10:
+                a0, b0 = bottom, top
+            elif case == 11:
+                a0, b0 = bottom, left
+            elif case == 12:
+                a0, b0 = left, right
+            elif case == 13:
+                a0, b0 = top, right
+            else:
+                a0, b0 = left, top
+            succ[a0] = b0
+            order[a0] = n
+            starts[n] = a0
+            n += 1
+            if a1 >= 0:
+                succ[a1] = b1
+                order[a1] = n
+                starts[n] = a1
+                n += 1
+    # Loops in the order of their first segment, each from where its last segment ends.
+    seen = np.zeros(n, dtype=np.bool_)
+    rc = np.empty((n, 2), dtype=np.float64)
+    sizes = np.empty(n, dtype=np.int64)
+    m = 0
+    nl = 0
+    for k in range(n):
+        if seen[k]:
+            continue
+        p = starts[k]
+        last = k
+        while True:
+            seen[order[p]] = True
+            last = max(last, order[p])
+            p = succ[p]
+            if p == starts[k]:
+                break
+        p = succ[starts[last]]
+        size = 0
+        while True:
+            if p < hw:
+                r = p // w
+                c = p % w
+                rc[m, 0] = r
+                rc[m, 1] = c + _fraction(image[r, c], image[r, c + 1], level)
+            else:
+                r = (p - hw) // w
+                c = (p - hw) % w
+                rc[m, 0] = r + _fraction(image[r, c], image[r + 1, c], level)
+                rc[m, 1] = c
+            m += 1
+            size += 1
+            p = succ[p]
+            if p == succ[starts[last]]:
+                break
+        sizes[nl] = size
+        nl += 1
+    return True, rc[:m].copy(), sizes[:nl].copy()
+
+
+def iso_loops(image: F64Array, level: float) -> tuple[bool, F64Array, I64Array]:
+    """Closed iso-lines at ``level`` of ``image`` (marching squares, the low side on the left
+    walking from tail to head, saddles joined on the low side), for an image whose border
+    samples are all on one side of ``level``.
+
+    Returns ``(done, points (row, col), loop sizes)``: loops in the order in which a
+    row-major sweep of the squares first meets them, each starting where the sweep last
+    added to it, not repeating its first point. ``done`` is False (and nothing is returned)
+    where a sample equals ``level``; iso-lines through samples are left to a general tracer.
+    """
+    done, rc, sizes = _iso_loops(np.ascontiguousarray(image, dtype=np.float64), float(level))
+    return bool(done), rc, sizes
+
+
+@numba.njit(cache=True)
+def _simplified_turns(pts: F64Array, sizes: I64Array, tol: float) -> I64Array:  # pragma: no cover - compiled
+    c = pts.shape[0]
+    keep = np.zeros(c + sizes.shape[0], dtype=np.bool_)
+    stack = np.empty((2 * (int(sizes.max()) + 2), 2), dtype=np.int64)
+    out = np.empty((c, 3), dtype=np.int64)  # (vertex, previous, next) corner indices
+    nout = 0
+    s = 0
+    kept = np.empty(int(sizes.max()) + 1, dtype=np.int64)
+    for lp in range(sizes.shape[0]):
+        n = sizes[lp]
+        # The loop once around, its first point again at local index n.
+        x0 = pts[s, 0]
+        y0 = pts[s, 1]
+        far = 0
+        far_d = -1.0
+        for k in range(n + 1):
+            kk = s + k % n
+            d = math.hypot(pts[kk, 0] - x0, pts[kk, 1] - y0)
+            if d > far_d:
+                far_d = d
+                far = k
+        lk = keep[s + lp : s + lp + n + 1]  # local flags 0..n
+        lk[:] = False
+        lk[0] = True
+        lk[far] = True
+        top = 0
+        stack[top, 0] = 0
+        stack[top, 1] = far
+        top += 1
+        stack[top, 0] = far
+        stack[top, 1] = n
+        top += 1
+        while top > 0:
+            top -= 1
+            a = stack[top, 0]
+            b = stack[top, 1]
+            if b - a < 2:
+                continue
+            ia = s + a % n
+            ib = s + b % n
+            chx = pts[ib, 0] - pts[ia, 0]
+            chy = pts[ib, 1] - pts[ia, 1]
+            norm = math.hypot(chx, chy)
+            worst = -math.inf
+            at = -1
+            for k in range(a + 1, b):
+                ik = s + k
+                rx = pts[ik, 0] - pts[ia, 0]
+                ry = pts[ik, 1] - pts[ia, 1]
+                dist = abs(chx * ry - chy * rx) / norm if norm > 0 else math.hypot(rx, ry)
+                if dist > worst:
+                    worst = dist
+                    at = k
+            if worst > tol:
+                lk[at] = True
+                stack[top, 0] = a
+                stack[top, 1] = at
+                top += 1
+                stack[top, 0] = at
+                stack[top, 1] = b
+                top += 1
+        m = 0
+        for k in range(n):
+            if lk[k]:
+                kept[m] = s + k
+                m += 1
+        if m >= 3:
+            for j in range(m):
+                v = kept[j]
+                p = kept[j - 1] if j > 0 else kept[m - 1]
+                q = kept[j + 1] if j < m - 1 else kept[0]
+                turn = (pts[v, 0] - pts[p, 0]) * (pts[q, 1] - pts[v, 1]) - (pts[v, 1] - pts[p, 1]) * (
+                    pts[q, 0] - pts[v, 0]
+                )
+                if turn < 0:
+                    out[nout, 0] = v
+                    out[nout, 1] = p
+                    out[nout, 2] = q
+                    nout += 1
+        s += n
+    return out[:nout]
+
+
+def simplified_turns(pts: F64Array, sizes: I64Array, tol: float) -> I64Array:
+    """Douglas-Peucker simplification of closed loops (``pts`` loop after loop, ``sizes``) to
+    within ``tol``, each split first at its first point and the first point farthest from it;
+    returns ``(vertex, previous, next)`` point indices of the simplified loops' right turns
+    (loops of at least three vertices), loop after loop (see
+    ``planners.roadmap._convex_vertices``)."""
+    if pts.shape[0] == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    out: I64Array = _simplified_turns(
+        np.ascontiguousarray(pts, dtype=np.float64), np.ascontiguousarray(sizes, dtype=np.int64), float(tol)
+    )
+    return out

@@ -58,12 +58,14 @@ from scipy.sparse import csgraph
 
 from .compiled_geometry import (
     chord_sides,
+    iso_loops,
     jump_field,
     outline_loops,
     peel_staircase,
     replaced_edges,
     ridge_points,
     segments_clear_cells,
+    simplified_turns,
     tangent_pairs,
 )
 from .errors import RoadmapError
@@ -677,11 +679,22 @@ def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> lis
     walked with the side below ``level`` on the right. Beyond the samples the field is
     ``outside`` (below ``level``), so every loop closes.
     """
-    from skimage.measure import find_contours
-
     o = stride // 2
     padded = np.pad(sub, 1, constant_values=outside)
     out: list[FloatArray] = []
+    done, rc, sizes = iso_loops(padded, level)
+    if done:
+        # The same loops as skimage's tracer gives, from a compiled sweep.
+        for c in np.split(rc, np.cumsum(sizes)[:-1]) if sizes.size else []:
+            if c.shape[0] < 3:
+                continue
+            xy = np.empty((c.shape[0], 2), dtype=np.float64)
+            xy[:, 0] = (c[:, 1] - 1.0) * stride + o + 0.5
+            xy[:, 1] = (c[:, 0] - 1.0) * stride + o + 0.5
+            out.append(xy)
+        return out
+    from skimage.measure import find_contours
+
     for c in find_contours(padded, level, positive_orientation="low"):  # type: ignore[no-untyped-call]
         if c.shape[0] < 4 or not np.array_equal(c[0], c[-1]):
             continue
@@ -693,7 +706,8 @@ def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> lis
 
 
 def _convex_vertices(loops: list[FloatArray], tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Douglas-Peucker simplification of closed loops (all at once) to within ``tol`` cells.
+    """Douglas-Peucker simplification of closed loops to within ``tol`` cells (compiled), each
+    split first at its first point and the first point farthest from it.
 
     Returns the vertices where the simplified loop turns towards its right-hand side (the
     low side of :func:`_contours`, i.e. convex corners of what it encloses on the right),
@@ -702,61 +716,10 @@ def _convex_vertices(loops: list[FloatArray], tol: float) -> tuple[FloatArray, F
     empty = np.zeros((0, 2), dtype=np.float64)
     if not loops:
         return empty, empty, empty
-    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.intp)
-    # Each loop once around, its first point repeated at the end.
-    pts = np.concatenate([np.concatenate([lp, lp[:1]]) for lp in loops])
-    first = np.cumsum(sizes + 1) - (sizes + 1)
-    last = first + sizes
-    # Split every loop at its first point and the point farthest from it.
-    loop_of = np.repeat(np.arange(sizes.size), sizes + 1)
-    d0 = np.hypot(*(pts - pts[first[loop_of]]).T)
-    far_d = np.full(sizes.size, -1.0)
-    np.maximum.at(far_d, loop_of, d0)
-    cand = np.nonzero(d0 >= far_d[loop_of])[0]
-    far = np.full(sizes.size, -1, dtype=np.intp)
-    far[loop_of[cand[::-1]]] = cand[::-1]  # the first such point of each loop
-    keep = np.zeros(pts.shape[0], dtype=bool)
-    keep[first] = keep[far] = True
-    a = np.concatenate([first, far])
-    b = np.concatenate([far, last])
-    while True:
-        live = b - a >= 2
-        a, b = a[live], b[live]
-        if a.size == 0:
-            break
-        cnt = b - a - 1
-        seg = np.repeat(np.arange(a.size, dtype=np.intp), cnt)
-        starts = np.cumsum(cnt) - cnt
-        idx = a[seg] + 1 + np.arange(seg.size, dtype=np.intp) - starts[seg]
-        pa, pb = pts[a[seg]], pts[b[seg]]
-        chord = pb - pa
-        norm = np.hypot(chord[:, 0], chord[:, 1])
-        rel = pts[idx] - pa
-        cross = np.abs(chord[:, 0] * rel[:, 1] - chord[:, 1] * rel[:, 0])
-        dist = np.where(norm > 0, cross / np.where(norm > 0, norm, 1.0), np.hypot(rel[:, 0], rel[:, 1]))
-        worst = np.maximum.reduceat(dist, starts)
-        at = np.minimum.reduceat(np.where(dist >= worst[seg], idx, pts.shape[0]), starts)
-        split = worst > tol
-        keep[at[split]] = True
-        a = np.concatenate([a[split], at[split]])
-        b = np.concatenate([at[split], b[split]])
-    keep[last] = False
-    kept = np.nonzero(keep)[0]
-    lk = loop_of[kept]
-    # Neighbours around each simplified loop.
-    head = np.r_[True, lk[1:] != lk[:-1]]
-    tail = np.r_[lk[1:] != lk[:-1], True]
-    pos = np.arange(kept.size)
-    head_of = np.maximum.accumulate(np.where(head, pos, 0))
-    tail_of = np.empty_like(pos)
-    tail_of[head_of[tail]] = pos[tail]
-    tail_of = tail_of[head_of]
-    prev = np.where(head, tail_of, pos - 1)
-    nxt = np.where(tail, head_of, pos + 1)
-    v, p, q = pts[kept], pts[kept[prev]], pts[kept[nxt]]
-    turn = (v[:, 0] - p[:, 0]) * (q[:, 1] - v[:, 1]) - (v[:, 1] - p[:, 1]) * (q[:, 0] - v[:, 0])
-    ok = (turn < 0) & (np.bincount(lk, minlength=sizes.size)[lk] >= 3)
-    return v[ok], p[ok], q[ok]
+    pts = np.concatenate(loops)
+    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.int64)
+    vpq = simplified_turns(pts, sizes, tol)
+    return pts[vpq[:, 0]], pts[vpq[:, 1]], pts[vpq[:, 2]]
 
 
 def _obstacle_corners(
