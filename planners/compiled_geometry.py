@@ -377,29 +377,35 @@ def peel_staircase(
 # --------------------------------------------------------------------------- visibility
 
 
-@numba.njit(cache=True, inline="always")
-def _tangent(
-    x: F64Array, y: F64Array, pxr: F64Array, pyr: F64Array, qxr: F64Array, qyr: F64Array, r: int, c: int
-) -> bool:  # pragma: no cover - compiled
-    dx = x[c] - x[r]
-    dy = y[c] - y[r]
-    return bool((dx * pyr[r] - dy * pxr[r]) * (dx * qyr[r] - dy * qxr[r]) >= 0)
-
-
 @numba.njit(cache=True)
 def _tangent_pairs(
     ids: I64Array, x: F64Array, y: F64Array, pxr: F64Array, pyr: F64Array, qxr: F64Array, qyr: F64Array
 ) -> I64Array:  # pragma: no cover - compiled
     m = ids.shape[0]
-    out = np.empty((m * (m - 1) // 2, 2), dtype=np.int64)
+    # Room for every pair: only the pages written are ever touched.
+    out = np.empty((m * (m - 1) // 2 + 1, 2), dtype=np.int64)
     k = 0
+    row = np.empty(m, dtype=np.uint8)
     for a in range(m):
+        xa = x[a]
+        ya = y[a]
+        pxa = pxr[a]
+        pya = pyr[a]
+        qxa = qxr[a]
+        qya = qyr[a]
+        # The whole row's tests first (a loop the compiler vectorises), then its pairs.
         for b in range(a + 1, m):
-            if _tangent(x, y, pxr, pyr, qxr, qyr, a, b) and _tangent(x, y, pxr, pyr, qxr, qyr, b, a):
+            dx = x[b] - xa
+            dy = y[b] - ya
+            ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
+            tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
+            row[b] = ta & tb
+        for b in range(a + 1, m):
+            if row[b]:
                 out[k, 0] = ids[a]
                 out[k, 1] = ids[b]
                 k += 1
-    return out[:k]
+    return out[:k].copy()
 
 
 def tangent_pairs(
@@ -1031,5 +1037,79 @@ def simplified_turns(pts: F64Array, sizes: I64Array, tol: float) -> I64Array:
         return np.zeros((0, 3), dtype=np.int64)
     out: I64Array = _simplified_turns(
         np.ascontiguousarray(pts, dtype=np.float64), np.ascontiguousarray(sizes, dtype=np.int64), float(tol)
+    )
+    return out
+
+
+@numba.njit(cache=True)
+def _corner_pairs(
+    x: F64Array,
+    y: F64Array,
+    pxr: F64Array,
+    pyr: F64Array,
+    qxr: F64Array,
+    qyr: F64Array,
+    base: BoolArray,
+    optional: BoolArray,
+    reach2: float,
+) -> I64Array:  # pragma: no cover - compiled
+    n = x.shape[0]
+    # Room for every pair: only the pages written are ever touched.
+    out = np.empty((n * (n - 1) // 2 + 1, 2), dtype=np.int64)
+    k = 0
+    usable = np.empty(n, dtype=np.uint8)
+    only_base = np.empty(n, dtype=np.uint8)
+    for b in range(n):
+        usable[b] = base[b] | optional[b]
+        only_base[b] = base[b]
+    row = np.empty(n, dtype=np.uint8)
+    for a in range(n):
+        if not usable[a]:
+            continue
+        xa = x[a]
+        ya = y[a]
+        pxa = pxr[a]
+        pya = pyr[a]
+        qxa = qxr[a]
+        qya = qyr[a]
+        ba = only_base[a]
+        # The whole row's tests first (a loop the compiler vectorises), then its pairs.
+        for b in range(a + 1, n):
+            dx = x[b] - xa
+            dy = y[b] - ya
+            near = (dx * dx + dy * dy <= reach2) | ((ba & only_base[b]) != 0)
+            ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
+            tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
+            row[b] = near & ta & tb & (usable[b] != 0)
+        for b in range(a + 1, n):
+            if row[b]:
+                out[k, 0] = a
+                out[k, 1] = b
+                k += 1
+    return out[:k].copy()
+
+
+def corner_pairs(
+    nodes: F64Array, prev: F64Array, nxt: F64Array, base: BoolArray, optional: BoolArray, reach: float
+) -> I64Array:
+    """Pairs ``(a, b)``, ``a < b`` in row-major order, of nodes (``(N, 2)``, their sides' far
+    ends ``prev``, ``nxt``, NaN for any direction) whose segment is tangent at both ends (see
+    :func:`tangent_pairs`): any two ``base`` nodes, and an ``optional`` node with a base or
+    optional one at most ``reach`` apart (``dx * dx + dy * dy <= reach * reach``; ``inf``:
+    any distance)."""
+    x = np.ascontiguousarray(nodes[:, 0], dtype=np.float64)
+    y = np.ascontiguousarray(nodes[:, 1], dtype=np.float64)
+    pxr, pyr = np.nan_to_num(prev[:, 0] - x), np.nan_to_num(prev[:, 1] - y)
+    qxr, qyr = np.nan_to_num(nxt[:, 0] - x), np.nan_to_num(nxt[:, 1] - y)
+    out: I64Array = _corner_pairs(
+        x,
+        y,
+        np.ascontiguousarray(pxr),
+        np.ascontiguousarray(pyr),
+        np.ascontiguousarray(qxr),
+        np.ascontiguousarray(qyr),
+        np.ascontiguousarray(base, dtype=np.bool_),
+        np.ascontiguousarray(optional, dtype=np.bool_),
+        float(reach) * float(reach),
     )
     return out

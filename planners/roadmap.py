@@ -58,6 +58,7 @@ from scipy.sparse import csgraph
 
 from .compiled_geometry import (
     chord_sides,
+    corner_pairs,
     iso_loops,
     jump_field,
     outline_loops,
@@ -1149,21 +1150,27 @@ def _build_corner_graph(
     reach = None if params.edge_reach is None else params.edge_reach * spacing
     reach_opt = None if params.optional_reach is None else params.optional_reach * spacing
     optional = _optional_class(node_kind)
-    cand = _visibility_pairs(nodes_u, prev, nxt, clear & (optional == 0), reach)
-    opt = np.nonzero(clear & (optional > 0))[0]
-    if opt.size:
-        every = np.nonzero(clear)[0]
-        if reach_opt is None:
-            oi, ei = np.repeat(opt, every.size), np.tile(every, opt.size)
-        else:
-            oi, ei = _near_pairs(nodes_u[opt], nodes_u[every], reach_opt)
-            oi, ei = opt[oi], every[ei]
-        # Each pair once: an optional node with any other, or two optional ones in order.
-        once = (oi != ei) & ((optional[ei] == 0) | (oi < ei))
-        i, j = np.minimum(oi[once], ei[once]), np.maximum(oi[once], ei[once])
-        ok = _tangent_at_both(nodes_u, prev, nxt, i, j)
-        cand = np.concatenate([cand, np.stack([i[ok], j[ok]], axis=1)])
-        cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
+    base, extra = clear & (optional == 0), clear & (optional > 0)
+    if reach is None:
+        # Every pair in one compiled loop, in order (the same pairs as below).
+        far = math.inf if reach_opt is None else reach_opt
+        cand = corner_pairs(nodes_u, prev, nxt, base, extra, far).astype(np.intp, copy=False)
+    else:
+        cand = _visibility_pairs(nodes_u, prev, nxt, base, reach)
+        opt = np.nonzero(extra)[0]
+        if opt.size:
+            every = np.nonzero(clear)[0]
+            if reach_opt is None:
+                oi, ei = np.repeat(opt, every.size), np.tile(every, opt.size)
+            else:
+                oi, ei = _near_pairs(nodes_u[opt], nodes_u[every], reach_opt)
+                oi, ei = opt[oi], every[ei]
+            # Each pair once: an optional node with any other, or two optional ones in order.
+            once = (oi != ei) & ((optional[ei] == 0) | (oi < ei))
+            i, j = np.minimum(oi[once], ei[once]), np.maximum(oi[once], ei[once])
+            ok = _tangent_at_both(nodes_u, prev, nxt, i, j)
+            cand = np.concatenate([cand, np.stack([i[ok], j[ok]], axis=1)])
+            cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
     kind = np.full(cand.shape[0], CANDIDATE_VISIBLE, np.uint8)
     valid = _check_segments(f, nodes_u[cand[:, 0]], nodes_u[cand[:, 1]])
     length = np.hypot(*(nodes_u[cand[:, 1]] - nodes_u[cand[:, 0]]).T) * res
