@@ -1,10 +1,14 @@
 """Compiled loops of the roadmap's geometry (numba).
 
-Each kernel is the loop form of a vectorised numpy routine of :mod:`planners.roadmap` and
-gives the same answers on every input (the same floating-point operations in the same
-order): the segment clearance check (:func:`segments_clear_cells`), the peeling of the
-outline's staircase (:func:`peel_staircase`), the tangent test over all node pairs
-(:func:`tangent_pairs`) and the search for edges that two shorter ones replace
+Each kernel is the loop form of a vectorised numpy routine of :mod:`planners.roadmap` (or, for
+:func:`iso_loops`, of skimage's contour tracer) and gives the same answers on every input it
+accepts: the same floating-point operations in the same order, and the same order of
+results. They are the segment clearance check (:func:`segments_clear_cells`), the outline of
+the safe cells (:func:`outline_loops`), the peeling of its staircase and the chord test of
+what is left (:func:`peel_staircase`, :func:`chord_sides`), iso-lines of sampled fields and
+their simplification (:func:`iso_loops`, :func:`simplified_turns`), the jump field
+(:func:`jump_field`), gap points (:func:`ridge_points`), candidate corner pairs
+(:func:`corner_pairs`) and the search for edges that two shorter ones replace
 (:func:`replaced_edges`).
 
 Kernels take contiguous arrays of few dtypes (float64 points, float32 jump field, int64
@@ -24,7 +28,18 @@ F32Array = npt.NDArray[np.float32]
 I64Array = npt.NDArray[np.int64]
 BoolArray = npt.NDArray[np.bool_]
 
-__all__ = ["peel_staircase", "replaced_edges", "segments_clear_cells", "tangent_pairs"]
+__all__ = [
+    "chord_sides",
+    "corner_pairs",
+    "iso_loops",
+    "jump_field",
+    "outline_loops",
+    "peel_staircase",
+    "replaced_edges",
+    "ridge_points",
+    "segments_clear_cells",
+    "simplified_turns",
+]
 
 # The segment check's constants (the same as planners.roadmap's).
 EPS = 1e-6  # cells: how close to an unsafe cell counts as touching it
@@ -378,47 +393,30 @@ def peel_staircase(
 
 
 @numba.njit(cache=True)
-def _tangent_pairs(
-    ids: I64Array, x: F64Array, y: F64Array, pxr: F64Array, pyr: F64Array, qxr: F64Array, qyr: F64Array
-) -> I64Array:  # pragma: no cover - compiled
-    m = ids.shape[0]
-    # Room for every pair: only the pages written are ever touched.
-    out = np.empty((m * (m - 1) // 2 + 1, 2), dtype=np.int64)
-    k = 0
-    row = np.empty(m, dtype=np.uint8)
-    for a in range(m):
-        xa = x[a]
-        ya = y[a]
-        pxa = pxr[a]
-        pya = pyr[a]
-        qxa = qxr[a]
-        qya = qyr[a]
-        # The whole row's tests first (a loop the compiler vectorises), then its pairs.
-        for b in range(a + 1, m):
-            dx = x[b] - xa
-            dy = y[b] - ya
-            ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
-            tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
-            row[b] = ta & tb
-        for b in range(a + 1, m):
-            if row[b]:
-                out[k, 0] = ids[a]
-                out[k, 1] = ids[b]
-                k += 1
-    return out[:k].copy()
-
-
-def tangent_pairs(
-    ids: I64Array, x: F64Array, y: F64Array, pxr: F64Array, pyr: F64Array, qxr: F64Array, qyr: F64Array
-) -> I64Array:
-    """Pairs ``(ids[a], ids[b])``, ``a < b`` in row-major order, whose segment is tangent at
-    both ends: at node ``r`` (at ``x[r], y[r]``, its sides' ends ``(pxr, pyr)`` and ``(qxr,
-    qyr)`` relative to it, zero for any direction) towards node ``c`` when
-    ``(d x p) * (d x q) >= 0`` for ``d`` the direction to ``c``.
-    """
-    args = [np.ascontiguousarray(v, dtype=np.float64) for v in (x, y, pxr, pyr, qxr, qyr)]
-    out: I64Array = _tangent_pairs(np.ascontiguousarray(ids, dtype=np.int64), *args)
-    return out
+def _tangent_row(
+    x: F64Array,
+    y: F64Array,
+    pxr: F64Array,
+    pyr: F64Array,
+    qxr: F64Array,
+    qyr: F64Array,
+    use: BoolArray,
+    xa: float,
+    ya: float,
+    pxa: float,
+    pya: float,
+    qxa: float,
+    qya: float,
+    row: npt.NDArray[np.uint8],
+) -> None:  # pragma: no cover - compiled
+    """``row[i]``: whether the segment from node ``a`` (at ``xa, ya``, its sides' ends
+    ``pxa, pya`` and ``qxa, qya`` relative to it) to node ``i`` is tangent at both, and ``use[i]``."""
+    for i in range(x.shape[0]):
+        dx = x[i] - xa
+        dy = y[i] - ya
+        ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
+        tb = (dx * pyr[i] - dy * pxr[i]) * (dx * qyr[i] - dy * qxr[i]) >= 0.0
+        row[i] = ta & tb & use[i]
 
 
 # --------------------------------------------------------------------------- pruning
@@ -1051,18 +1049,49 @@ def _corner_pairs(
     qyr: F64Array,
     base: BoolArray,
     optional: BoolArray,
-    reach2: float,
+    reach: float,
 ) -> I64Array:  # pragma: no cover - compiled
     n = x.shape[0]
+    reach2 = reach * reach
     # Room for every pair: only the pages written are ever touched.
     out = np.empty((n * (n - 1) // 2 + 1, 2), dtype=np.int64)
     k = 0
-    usable = np.empty(n, dtype=np.uint8)
-    only_base = np.empty(n, dtype=np.uint8)
+    usable = np.zeros(n, dtype=np.bool_)
+    last_base = 0
     for b in range(n):
-        usable[b] = base[b] | optional[b]
-        only_base[b] = base[b]
-    row = np.empty(n, dtype=np.uint8)
+        usable[b] = base[b] or optional[b]
+        if base[b]:
+            last_base = b + 1
+    # Buckets of the usable nodes, ``reach`` wide, for the pairs with an optional node.
+    x0 = 0.0
+    y0 = 0.0
+    x1 = 0.0
+    y1 = 0.0
+    for b in range(n):
+        if usable[b]:
+            x0 = min(x0, x[b])
+            y0 = min(y0, y[b])
+            x1 = max(x1, x[b])
+            y1 = max(y1, y[b])
+    extent = max(x1 - x0, y1 - y0) + 1.0
+    size = min(max(reach, extent / 512.0), extent)  # at least reach: the 3 x 3 buckets around hold it
+    bw = int((x1 - x0) / size) + 1
+    bh = int((y1 - y0) / size) + 1
+    bucket = np.full(n, -1, dtype=np.int64)
+    start = np.zeros(bw * bh + 1, dtype=np.int64)
+    for b in range(n):
+        if usable[b]:
+            bucket[b] = int((y[b] - y0) / size) * bw + int((x[b] - x0) / size)
+            start[bucket[b] + 1] += 1
+    for c in range(bw * bh):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    member = np.empty(max(1, start[bw * bh]), dtype=np.int64)
+    for b in range(n):
+        if usable[b]:
+            member[fill[bucket[b]]] = b
+            fill[bucket[b]] += 1
+    row = np.zeros(n, dtype=np.uint8)
     for a in range(n):
         if not usable[a]:
             continue
@@ -1072,20 +1101,51 @@ def _corner_pairs(
         pya = pyr[a]
         qxa = qxr[a]
         qya = qyr[a]
-        ba = only_base[a]
-        # The whole row's tests first (a loop the compiler vectorises), then its pairs.
-        for b in range(a + 1, n):
-            dx = x[b] - xa
-            dy = y[b] - ya
-            near = (dx * dx + dy * dy <= reach2) | ((ba & only_base[b]) != 0)
-            ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
-            tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
-            row[b] = near & ta & tb & (usable[b] != 0)
-        for b in range(a + 1, n):
+        hi = a + 1
+        if base[a]:
+            # Every base node after a, over views from a + 1 (a loop the compiler vectorises).
+            _tangent_row(
+                x[a + 1 : last_base],
+                y[a + 1 : last_base],
+                pxr[a + 1 : last_base],
+                pyr[a + 1 : last_base],
+                qxr[a + 1 : last_base],
+                qyr[a + 1 : last_base],
+                base[a + 1 : last_base],
+                xa,
+                ya,
+                pxa,
+                pya,
+                qxa,
+                qya,
+                row[a + 1 : last_base],
+            )
+            hi = max(hi, last_base)
+        # Pairs with an optional node: the buckets around a.
+        ca = bucket[a] % bw
+        ra = bucket[a] // bw
+        for rr in range(max(ra - 1, 0), min(ra + 2, bh)):
+            for cc in range(max(ca - 1, 0), min(ca + 2, bw)):
+                c = rr * bw + cc
+                for at in range(start[c], start[c + 1]):
+                    b = member[at]
+                    if b <= a or not (optional[a] or optional[b]):
+                        continue
+                    dx = x[b] - xa
+                    dy = y[b] - ya
+                    if not dx * dx + dy * dy <= reach2:
+                        continue
+                    ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
+                    tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
+                    if ta and tb:
+                        row[b] = 1
+                        hi = max(hi, b + 1)
+        for b in range(a + 1, hi):
             if row[b]:
                 out[k, 0] = a
                 out[k, 1] = b
                 k += 1
+                row[b] = 0
     return out[:k].copy()
 
 
@@ -1093,10 +1153,11 @@ def corner_pairs(
     nodes: F64Array, prev: F64Array, nxt: F64Array, base: BoolArray, optional: BoolArray, reach: float
 ) -> I64Array:
     """Pairs ``(a, b)``, ``a < b`` in row-major order, of nodes (``(N, 2)``, their sides' far
-    ends ``prev``, ``nxt``, NaN for any direction) whose segment is tangent at both ends (see
-    :func:`tangent_pairs`): any two ``base`` nodes, and an ``optional`` node with a base or
-    optional one at most ``reach`` apart (``dx * dx + dy * dy <= reach * reach``; ``inf``:
-    any distance)."""
+    ends ``prev``, ``nxt``, NaN for any direction) whose segment is tangent at both ends (the
+    segment from ``v`` towards ``w`` is tangent at ``v`` when ``(d x p) * (d x q) >= 0`` for
+    ``d = w - v`` and ``p``, ``q`` the ends relative to ``v``): any two ``base`` nodes, and an
+    ``optional`` node with a base or optional one at most ``reach`` apart (``dx * dx + dy * dy
+    <= reach * reach``; ``inf``: any distance)."""
     x = np.ascontiguousarray(nodes[:, 0], dtype=np.float64)
     y = np.ascontiguousarray(nodes[:, 1], dtype=np.float64)
     pxr, pyr = np.nan_to_num(prev[:, 0] - x), np.nan_to_num(prev[:, 1] - y)
@@ -1110,6 +1171,6 @@ def corner_pairs(
         np.ascontiguousarray(qyr),
         np.ascontiguousarray(base, dtype=np.bool_),
         np.ascontiguousarray(optional, dtype=np.bool_),
-        float(reach) * float(reach),
+        float(reach),
     )
     return out

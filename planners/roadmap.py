@@ -67,7 +67,6 @@ from .compiled_geometry import (
     ridge_points,
     segments_clear_cells,
     simplified_turns,
-    tangent_pairs,
 )
 from .errors import RoadmapError
 from .geometry import sample_segments
@@ -937,19 +936,16 @@ def _visibility_pairs(
     ids = np.nonzero(usable)[0].astype(np.intp)
     if ids.size < 2:
         return np.zeros((0, 2), dtype=np.intp)
-    x, y = nodes_u[ids, 0], nodes_u[ids, 1]
-    pxr, pyr = np.nan_to_num(prev[ids, 0] - x), np.nan_to_num(prev[ids, 1] - y)
-    qxr, qyr = np.nan_to_num(nxt[ids, 0] - x), np.nan_to_num(nxt[ids, 1] - y)
     if reach is None:
-        # Every pair, in one compiled loop (the test is the same either way along a segment).
-        out: IntArray = tangent_pairs(ids, x, y, pxr, pyr, qxr, qyr).astype(np.intp, copy=False)
+        # Every pair, in order, in one compiled loop (the test is the same either way along a segment).
+        none = np.zeros_like(usable)
+        out: IntArray = corner_pairs(nodes_u, prev, nxt, usable, none, math.inf).astype(np.intp, copy=False)
         return out
-    else:
-        from scipy.spatial import cKDTree
+    from scipy.spatial import cKDTree
 
-        found = np.asarray(cKDTree(nodes_u[ids]).query_pairs(reach, output_type="ndarray"), dtype=np.intp)
-        found = found.reshape(-1, 2)
-        i, j = np.minimum(found[:, 0], found[:, 1]), np.maximum(found[:, 0], found[:, 1])
+    found = np.asarray(cKDTree(nodes_u[ids]).query_pairs(reach, output_type="ndarray"), dtype=np.intp)
+    found = found.reshape(-1, 2)
+    i, j = np.minimum(found[:, 0], found[:, 1]), np.maximum(found[:, 0], found[:, 1])
     ok = _tangent_at_both(nodes_u[ids], prev[ids], nxt[ids], i, j)
     return np.stack([ids[i[ok]], ids[j[ok]]], axis=1)
 
