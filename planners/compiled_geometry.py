@@ -434,22 +434,28 @@ def _replaced_edges(
     start = np.zeros(n + 1, dtype=np.int64)
     for v in range(n):
         start[v + 1] = start[v] + deg[v]
+    # Neighbour lists in edge order, then transposed: walking the nodes in order and adding
+    # each to its neighbours' lists leaves every list sorted by neighbour (equal ones in
+    # edge order).
     fill = start[:-1].copy()
+    first_dst = np.empty(2 * e, dtype=np.int64)
+    first_dl = np.empty(2 * e, dtype=np.float64)
+    for k in range(e):
+        first_dst[fill[a[k]]] = b[k]
+        first_dl[fill[a[k]]] = ln[k]
+        fill[a[k]] += 1
+        first_dst[fill[b[k]]] = a[k]
+        first_dl[fill[b[k]]] = ln[k]
+        fill[b[k]] += 1
+    fill[:] = start[:-1]
     dst = np.empty(2 * e, dtype=np.int64)
     dl = np.empty(2 * e, dtype=np.float64)
-    for k in range(e):
-        dst[fill[a[k]]] = b[k]
-        dl[fill[a[k]]] = ln[k]
-        fill[a[k]] += 1
-        dst[fill[b[k]]] = a[k]
-        dl[fill[b[k]]] = ln[k]
-        fill[b[k]] += 1
-    # Each neighbour list sorted by neighbour (stable: equal neighbours keep edge order).
     for v in range(n):
-        lo, hi = start[v], start[v + 1]
-        order = np.argsort(dst[lo:hi], kind="mergesort")
-        dst[lo:hi] = dst[lo:hi][order]
-        dl[lo:hi] = dl[lo:hi][order]
+        for at in range(start[v], start[v + 1]):
+            w = first_dst[at]
+            dst[fill[w]] = v
+            dl[fill[w]] = first_dl[at]
+            fill[w] += 1
     for k in range(e):
         # Over the neighbours w of the end of smaller degree, u: is there u - w - v?
         if deg[a[k]] > deg[b[k]]:
@@ -506,30 +512,30 @@ def replaced_edges(
 
 
 @numba.njit(cache=True, inline="always")
-def _lattice_code(unsafe: npt.NDArray[np.uint8], x: int, y: int) -> int:  # pragma: no cover - compiled
-    """4-bit code of the unsafe cells around lattice point ``(x, y)`` (bit 0 south-west, 1
-    south-east, 2 north-west, 3 north-east), from the padded unsafe mask."""
-    return int(unsafe[y, x] | (unsafe[y, x + 1] << 1) | (unsafe[y + 1, x] << 2) | (unsafe[y + 1, x + 1] << 3))
+def _lattice_code(jump: F32Array, x: int, y: int) -> int:  # pragma: no cover - compiled
+    """4-bit code of the unsafe cells (``not jump >= 0``) around lattice point ``(x, y)`` (bit
+    0 south-west, 1 south-east, 2 north-west, 3 north-east), from the padded jump field."""
+    sw = not jump[y, x] >= 0
+    se = not jump[y, x + 1] >= 0
+    nw = not jump[y + 1, x] >= 0
+    ne = not jump[y + 1, x + 1] >= 0
+    return int(sw) | (int(se) << 1) | (int(nw) << 2) | (int(ne) << 3)
 
 
 @numba.njit(cache=True)
 def _outline_loops(
-    safe: BoolArray, came: I64Array, go: I64Array
+    jump: F32Array, came: I64Array, go: I64Array
 ) -> tuple[F64Array, I64Array]:  # pragma: no cover
-    h, w = safe.shape
+    h = jump.shape[0] - 2
+    w = jump.shape[1] - 2
     wl = w + 1
-    # Unsafe cells padded by one unsafe cell all around: cell (iy, ix) at [iy + 1, ix + 1].
-    unsafe = np.ones((h + 2, w + 2), dtype=np.uint8)
-    for iy in range(h):
-        for ix in range(w):
-            unsafe[iy + 1, ix + 1] = 0 if safe[iy, ix] else 1
     # Lattice points with corners, in lattice order (row by row).
     at1 = np.empty((h + 1) * wl, dtype=np.int64)
     n1 = 0
     n2 = 0
     for y in range(h + 1):
         for x in range(wl):
-            c = _lattice_code(unsafe, x, y)
+            c = _lattice_code(jump, x, y)
             if came[c, 0] >= 0:
                 at1[n1] = y * wl + x
                 n1 += 1
@@ -545,7 +551,7 @@ def _outline_loops(
     for k in range(n1):
         x = at1[k] % wl
         y = at1[k] // wl
-        c = _lattice_code(unsafe, x, y)
+        c = _lattice_code(jump, x, y)
         cx[k] = x
         cy[k] = y
         cgo[k] = go[c, 0]
@@ -564,7 +570,7 @@ def _outline_loops(
         x = cx[k] + sx
         y = cy[k] + sy
         while True:
-            c = _lattice_code(unsafe, x, y)
+            c = _lattice_code(jump, x, y)
             if came[c, 0] == o or came[c, 1] == o:
                 first = np.searchsorted(at1[:n1], y * wl + x)
                 succ[k] = first if came[c, 0] == o else second[first]
@@ -594,8 +600,9 @@ def _outline_loops(
     return pts, sizes[:nl].copy()
 
 
-def outline_loops(safe: BoolArray, came: I64Array, go: I64Array) -> tuple[F64Array, I64Array]:
-    """The corners of the boundary of the safe cells, loop after loop (see
+def outline_loops(jump: F32Array, came: I64Array, go: I64Array) -> tuple[F64Array, I64Array]:
+    """The corners of the boundary of the safe cells (``jump >= 0`` in the padded jump field,
+    see :func:`segments_clear_cells`), loop after loop (see
     ``planners.roadmap._outline_loops``): ``came``, ``go`` are the (16, 2) directions (0 east,
     1 west, 2 north, 3 south; -1 none) by which the outline arrives at and leaves each corner
     of a lattice point, by the 4-bit code of the unsafe cells around it.
@@ -605,7 +612,7 @@ def outline_loops(safe: BoolArray, came: I64Array, go: I64Array) -> tuple[F64Arr
     each walked from it along the successors.
     """
     pts, sizes = _outline_loops(
-        np.ascontiguousarray(safe, dtype=np.bool_),
+        np.ascontiguousarray(jump, dtype=np.float32),
         np.ascontiguousarray(came, dtype=np.int64),
         np.ascontiguousarray(go, dtype=np.int64),
     )

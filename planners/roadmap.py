@@ -733,17 +733,18 @@ def _obstacle_corners(
     return _convex_vertices(_contours(sub, level, stride, 0.0), margin if tol is None else tol)
 
 
-def _outline_loops(safe: BoolArray) -> tuple[FloatArray, IntArray]:
-    """The corners of the boundary of the safe cells (cell coordinates, cells as closed unit
-    squares; beyond the grid is unsafe), loop after loop, each walked with the unsafe side on
-    the right and not repeating its first corner: ``(corners (C, 2), loop sizes)``.
+def _outline_loops(f: _Field) -> tuple[FloatArray, IntArray]:
+    """The corners of the boundary of the safe cells (those of the field ``f`` that are not
+    unsafe; cell coordinates, cells as closed unit squares; beyond the grid is unsafe), loop
+    after loop, each walked with the unsafe side on the right and not repeating its first
+    corner: ``(corners (C, 2), loop sizes)``.
 
     A point where two unsafe cells meet diagonally is two corners, one of each loop through
     it (a loop turns right there). Each corner's successor is the next corner along the side
     it leaves by; loops come in the order of their smallest corner (in lattice order, second
     corners after all first ones), walked in one compiled pass.
     """
-    pts, sizes = outline_loops(safe, *_CORNER_TURNS)
+    pts, sizes = outline_loops(f.jump, *_CORNER_TURNS)
     return pts, sizes.astype(np.intp, copy=False)
 
 
@@ -795,7 +796,7 @@ def _cycles(succ: IntArray) -> tuple[IntArray, IntArray, IntArray]:
 
 
 def _outline_corners(
-    safe: BoolArray, f: _Field, terminals_u: FloatArray, recess: float
+    f: _Field, terminals_u: FloatArray, recess: float
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Bend points of shortest safe paths: the convex corners of the unsafe cells (where a
     taut path can wrap around them), each moved ``_CORNER_OFFSET`` cells into the safe cell
@@ -807,7 +808,7 @@ def _outline_corners(
     bending there (the staircase of cells is peeled down to its relative convex hull).
     """
     empty = np.zeros((0, 2), dtype=np.float64)
-    pts, sizes = _outline_loops(safe)
+    pts, sizes = _outline_loops(f)
     if pts.shape[0] == 0:
         return empty, empty, empty
     loop_of = np.repeat(np.arange(sizes.size, dtype=np.intp), sizes)
@@ -1119,7 +1120,7 @@ def _build_corner_graph(
     tu = _to_cells(grid, pts)
     parts = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
     safe = grid.distance >= s
-    cv, cp, cq = _outline_corners(safe, f, tu, _STAIR_RECESS)
+    cv, cp, cq = _outline_corners(f, tu, _STAIR_RECESS)
     parts.append((cv, cp, cq, NODE_CORNER))
     if params.terrain_corners:
         tv, tp, tq = _terrain_corners(grid, margin, stride)
