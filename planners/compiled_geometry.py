@@ -8,8 +8,8 @@ the safe cells (:func:`outline_loops`), the peeling of its staircase and the cho
 what is left (:func:`peel_staircase`, :func:`chord_sides`), iso-lines of sampled fields and
 their simplification (:func:`iso_loops`, :func:`simplified_turns`), the jump field
 (:func:`jump_field`), gap points (:func:`ridge_points`), candidate corner pairs
-(:func:`corner_pairs`) and the search for edges that two shorter ones replace
-(:func:`replaced_edges`).
+(:func:`corner_pairs`), the search for edges that two shorter ones replace
+(:func:`replaced_edges`) and connected components (:func:`component_labels`).
 
 Kernels take contiguous arrays of few dtypes (float64 points, float32 jump field, int64
 indices, bool flags), so each compiles once (and is cached on disk).
@@ -30,6 +30,7 @@ BoolArray = npt.NDArray[np.bool_]
 
 __all__ = [
     "chord_sides",
+    "component_labels",
     "corner_pairs",
     "iso_loops",
     "jump_field",
@@ -1179,5 +1180,49 @@ def corner_pairs(
         np.ascontiguousarray(base, dtype=np.bool_),
         np.ascontiguousarray(optional, dtype=np.bool_),
         float(reach),
+    )
+    return out
+
+
+# --------------------------------------------------------------------------- components
+
+
+@numba.njit(cache=True)
+def _component_labels(n: int, a: I64Array, b: I64Array) -> I64Array:  # pragma: no cover - compiled
+    parent = np.arange(n, dtype=np.int64)
+    for k in range(a.shape[0]):
+        # Union by the smaller root, halving paths on the way.
+        x = a[k]
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        y = b[k]
+        while parent[y] != y:
+            parent[y] = parent[parent[y]]
+            y = parent[y]
+        if x < y:
+            parent[y] = x
+        elif y < x:
+            parent[x] = y
+    labels = np.empty(n, dtype=np.int64)
+    count = 0
+    for v in range(n):
+        r = v
+        while parent[r] != r:
+            r = parent[r]
+        parent[v] = r
+        if r == v:
+            labels[v] = count
+            count += 1
+        else:
+            labels[v] = labels[r]
+    return labels
+
+
+def component_labels(n: int, a: I64Array, b: I64Array) -> I64Array:
+    """Connected components of the undirected graph of ``n`` nodes and edges ``a[k] - b[k]``,
+    numbered in the order of their smallest node (as ``scipy.sparse.csgraph`` numbers them)."""
+    out: I64Array = _component_labels(
+        int(n), np.ascontiguousarray(a, dtype=np.int64), np.ascontiguousarray(b, dtype=np.int64)
     )
     return out

@@ -58,6 +58,7 @@ from scipy.sparse import csgraph
 
 from .compiled_geometry import (
     chord_sides,
+    component_labels,
     corner_pairs,
     iso_loops,
     jump_field,
@@ -1186,9 +1187,8 @@ def _check_candidates(f: _Field, nodes_u: FloatArray, cand: IntArray) -> BoolArr
 
 
 def _components(n: int, edges: IntArray) -> IntArray:
-    g = sparse.csr_array((np.ones(edges.shape[0]), (edges[:, 0], edges[:, 1])), shape=(n, n))
-    _, labels = csgraph.connected_components(g, directed=False)
-    return np.asarray(labels, dtype=np.intp)
+    """Component of each node, numbered in the order of their smallest node (union-find)."""
+    return component_labels(n, edges[:, 0], edges[:, 1]).astype(np.intp, copy=False)
 
 
 def _assemble(

@@ -592,3 +592,17 @@ def test_replaced_edges_match_numpy() -> None:
             n, cand[vi, 0], cand[vi, 1], length[vi], tol_of[vi], optional.astype(np.int64)
         )
         assert np.array_equal(got, redundant_numpy(n, cand, length, valid, tol_of, optional))
+
+
+def test_component_labels_match_scipy() -> None:
+    from scipy import sparse
+    from scipy.sparse import csgraph
+
+    rng = np.random.default_rng(2)
+    for _ in range(100):
+        n = int(rng.integers(1, 300))
+        e = int(rng.integers(0, 2 * n))
+        edges = rng.integers(0, n, (e, 2))
+        g = sparse.csr_array((np.ones(e), (edges[:, 0], edges[:, 1])), shape=(n, n))
+        _, want = csgraph.connected_components(g, directed=False)
+        assert np.array_equal(cg.component_labels(n, edges[:, 0], edges[:, 1]), want)
