@@ -1120,7 +1120,7 @@ def _build_corner_graph(
     margin, stride = _corner_stride(grid, params)
     tu = _to_cells(grid, pts)
     parts = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
-    safe = grid.distance >= s
+    safe = f.jump[1:-1, 1:-1] >= 0  # distance >= s: the jump field is -1 elsewhere
     cv, cp, cq = _outline_corners(f, tu, _STAIR_RECESS)
     parts.append((cv, cp, cq, NODE_CORNER))
     if params.terrain_corners:
