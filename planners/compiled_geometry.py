@@ -55,7 +55,7 @@ MIN_TRACE_STEPS = 8
 # --------------------------------------------------------------------------- segment checks
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _cell(v: float, n: int) -> int:  # pragma: no cover - compiled
     """Padded-field index of the cell ``floor(v)`` along an axis of ``n`` cells."""
     fv = np.floor(v)
@@ -66,7 +66,7 @@ def _cell(v: float, n: int) -> int:  # pragma: no cover - compiled
     return int(fv) + 1
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _box_min(jump: F32Array, x: float, y: float) -> float:  # pragma: no cover - compiled
     """Smallest jump over the cells within ``EPS`` of ``(x, y)``."""
     w = jump.shape[1] - 2
@@ -512,7 +512,7 @@ def replaced_edges(
 # --------------------------------------------------------------------------- outlines
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _lattice_code(jump: F32Array, x: int, y: int) -> int:  # pragma: no cover - compiled
     """4-bit code of the unsafe cells (``not jump >= 0``) around lattice point ``(x, y)`` (bit
     0 south-west, 1 south-east, 2 north-west, 3 north-east), from the padded jump field."""
@@ -817,7 +817,7 @@ def ridge_points(
 # --------------------------------------------------------------------------- iso-lines
 
 
-@numba.njit(cache=True, inline="always")
+@numba.njit(cache=True)
 def _fraction(a: float, b: float, level: float) -> float:  # pragma: no cover - compiled
     """Where between samples ``a`` and ``b`` the field crosses ``level`` (0 where equal)."""
     if b == a:
