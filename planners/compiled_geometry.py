@@ -830,7 +830,8 @@ def _iso_loops(image: F64Array, level: float) -> tuple[bool, F64Array, I64Array]
     h, w = image.shape
     for r in range(h):
         for c in range(w):
-            if image[r, c] == level:  # a sample on the level: not handled here
+            v = image[r, c]
+            if v == level or v != v:  # a sample on the level (or NaN): not handled here
                 return False, np.empty((0, 2), dtype=np.float64), np.empty(0, dtype=np.int64)
     # Points on grid edges: horizontal edge (r, c) - (r, c + 1) is r * w + c, vertical edge
     # (r, c) - (r + 1, c) is h * w + r * w + c. Each crossing edge lies between two squares
@@ -943,7 +944,7 @@ def iso_loops(image: F64Array, level: float) -> tuple[bool, F64Array, I64Array]:
     Returns ``(done, points (row, col), loop sizes)``: loops in the order in which a
     row-major sweep of the squares first meets them, each starting where the sweep last
     added to it, not repeating its first point. ``done`` is False (and nothing is returned)
-    where a sample equals ``level``; iso-lines through samples are left to a general tracer.
+    where a sample equals ``level`` or is NaN: those are left to a general tracer.
     """
     done, rc, sizes = _iso_loops(np.ascontiguousarray(image, dtype=np.float64), float(level))
     return bool(done), rc, sizes

@@ -427,12 +427,13 @@ def test_iso_loops_match_skimage() -> None:
         want = contours_skimage(sub, level, stride, outside)
         assert len(got) == len(want)
         assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
-    # A sample on the level is left to skimage's tracer.
-    sub = np.array([[0.0, 0.5, 1.0], [1.0, 0.5, 0.0], [0.0, 0.0, 0.0]])
-    assert not cg.iso_loops(np.pad(sub, 1), 0.5)[0]
-    got = rm._contours(sub, 0.5, 1, 0.0)
-    want = contours_skimage(sub, 0.5, 1, 0.0)
-    assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+    # A sample on the level, or NaN, is left to skimage's tracer.
+    for bad in (0.5, np.nan):
+        sub = np.array([[0.0, bad, 1.0], [1.0, 0.5, 0.0], [0.0, 0.0, 0.0]])
+        assert not cg.iso_loops(np.pad(sub, 1), 0.5)[0]
+        got = rm._contours(sub, 0.5, 1, 0.0)
+        want = contours_skimage(sub, 0.5, 1, 0.0)
+        assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
 
 
 def test_simplified_turns_match_numpy() -> None:
