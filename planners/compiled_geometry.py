@@ -12,16 +12,36 @@ their simplification (:func:`iso_loops`, :func:`simplified_turns`), the jump fie
 (:func:`replaced_edges`) and connected components (:func:`component_labels`).
 
 Kernels take contiguous arrays of few dtypes (float64 points, float32 jump field, int64
-indices, bool flags), so each compiles once (and is cached on disk).
+indices, bool flags), so each compiles once (and is cached on disk). Where numba cannot run
+(``COMPILED`` is False: it is not installed, or the process may not map executable memory,
+as under systemd's ``MemoryDenyWriteExecute``), the roadmap uses its numpy routines instead.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
+from typing import Any, TypeVar
 
-import numba
 import numpy as np
 import numpy.typing as npt
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _plain(fn: _F) -> _F:
+    return fn
+
+
+_kernel: Callable[[_F], _F]  # compiles a function (cached on disk), where numba can run
+try:
+    import numba
+except (ImportError, OSError):  # no JIT here, e.g. where memory is never writable and executable
+    COMPILED = False
+    _kernel = _plain
+else:
+    COMPILED = True
+    _kernel = numba.njit(cache=True)  # type: ignore[assignment]
 
 F64Array = npt.NDArray[np.float64]
 F32Array = npt.NDArray[np.float32]
@@ -55,7 +75,7 @@ MIN_TRACE_STEPS = 8
 # --------------------------------------------------------------------------- segment checks
 
 
-@numba.njit(cache=True)
+@_kernel
 def _cell(v: float, n: int) -> int:  # pragma: no cover - compiled
     """Padded-field index of the cell ``floor(v)`` along an axis of ``n`` cells."""
     fv = np.floor(v)
@@ -66,7 +86,7 @@ def _cell(v: float, n: int) -> int:  # pragma: no cover - compiled
     return int(fv) + 1
 
 
-@numba.njit(cache=True)
+@_kernel
 def _box_min(jump: F32Array, x: float, y: float) -> float:  # pragma: no cover - compiled
     """Smallest jump over the cells within ``EPS`` of ``(x, y)``."""
     w = jump.shape[1] - 2
@@ -78,7 +98,7 @@ def _box_min(jump: F32Array, x: float, y: float) -> float:  # pragma: no cover -
     return float(min(min(jump[y0, x0], jump[y0, x1]), min(jump[y1, x0], jump[y1, x1])))
 
 
-@numba.njit(cache=True)
+@_kernel
 def _finish(
     jump: F32Array, px: float, py: float, dx: float, dy: float, t0: float, t1: float
 ) -> bool:  # pragma: no cover - compiled
@@ -105,7 +125,7 @@ def _finish(
     return True
 
 
-@numba.njit(cache=True)
+@_kernel
 def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) -> None:  # pragma: no cover
     n = p.shape[0]
     w = jump.shape[1] - 2
@@ -207,7 +227,7 @@ def segments_clear_cells(jump: F32Array, p: F64Array, q: F64Array) -> BoolArray:
 # --------------------------------------------------------------------------- outline peeling
 
 
-@numba.njit(cache=True)
+@_kernel
 def _peel(
     pts: F64Array,
     loop_of: I64Array,
@@ -393,7 +413,7 @@ def peel_staircase(
 # --------------------------------------------------------------------------- visibility
 
 
-@numba.njit(cache=True)
+@_kernel
 def _tangent_row(
     x: F64Array,
     y: F64Array,
@@ -423,7 +443,7 @@ def _tangent_row(
 # --------------------------------------------------------------------------- pruning
 
 
-@numba.njit(cache=True)
+@_kernel
 def _replaced_edges(
     n: int, a: I64Array, b: I64Array, ln: F64Array, tol: F64Array, optional: I64Array, out: BoolArray
 ) -> None:  # pragma: no cover - compiled
@@ -512,7 +532,7 @@ def replaced_edges(
 # --------------------------------------------------------------------------- outlines
 
 
-@numba.njit(cache=True)
+@_kernel
 def _lattice_code(jump: F32Array, x: int, y: int) -> int:  # pragma: no cover - compiled
     """4-bit code of the unsafe cells (``not jump >= 0``) around lattice point ``(x, y)`` (bit
     0 south-west, 1 south-east, 2 north-west, 3 north-east), from the padded jump field."""
@@ -523,7 +543,7 @@ def _lattice_code(jump: F32Array, x: int, y: int) -> int:  # pragma: no cover - 
     return int(sw) | (int(se) << 1) | (int(nw) << 2) | (int(ne) << 3)
 
 
-@numba.njit(cache=True)
+@_kernel
 def _outline_loops(
     jump: F32Array, came: I64Array, go: I64Array
 ) -> tuple[F64Array, I64Array]:  # pragma: no cover
@@ -620,7 +640,7 @@ def outline_loops(jump: F32Array, came: I64Array, go: I64Array) -> tuple[F64Arra
     return pts, sizes
 
 
-@numba.njit(cache=True)
+@_kernel
 def _chord_sides(
     pts: F64Array,
     loop_of: I64Array,
@@ -723,7 +743,7 @@ def chord_sides(
 # --------------------------------------------------------------------------- grid passes
 
 
-@numba.njit(cache=True)
+@_kernel
 def _jump_field(
     d: F64Array, safety: float, offset: float, scale: float, out: F32Array
 ) -> None:  # pragma: no cover - compiled
@@ -748,7 +768,7 @@ def jump_field(distance: F64Array, safety: float, offset: float, scale: float) -
     return out
 
 
-@numba.njit(cache=True)
+@_kernel
 def _ridge_points(
     d: F64Array, lo: float, hi: float, reach: int, drops: F64Array, block: int
 ) -> F64Array:  # pragma: no cover - compiled
@@ -817,7 +837,7 @@ def ridge_points(
 # --------------------------------------------------------------------------- iso-lines
 
 
-@numba.njit(cache=True)
+@_kernel
 def _fraction(a: float, b: float, level: float) -> float:  # pragma: no cover - compiled
     """Where between samples ``a`` and ``b`` the field crosses ``level`` (0 where equal)."""
     if b == a:
@@ -825,7 +845,7 @@ def _fraction(a: float, b: float, level: float) -> float:  # pragma: no cover - 
     return (level - a) / (b - a)
 
 
-@numba.njit(cache=True)
+@_kernel
 def _iso_loops(image: F64Array, level: float) -> tuple[bool, F64Array, I64Array]:  # pragma: no cover
     h, w = image.shape
     for r in range(h):
@@ -921,11 +941,15 @@ def _iso_loops(image: F64Array, level: float) -> tuple[bool, F64Array, I64Array]
                 c = p % w
                 rc[m, 0] = r
                 rc[m, 1] = c + _fraction(image[r, c], image[r, c + 1], level)
+                on_vertex = rc[m, 1] == c or rc[m, 1] == c + 1
             else:
                 r = (p - hw) // w
                 c = (p - hw) % w
                 rc[m, 0] = r + _fraction(image[r, c], image[r + 1, c], level)
                 rc[m, 1] = c
+                on_vertex = rc[m, 0] == r or rc[m, 0] == r + 1
+            if on_vertex:  # rounded onto a sample: points of other edges may coincide there
+                return False, np.empty((0, 2), dtype=np.float64), np.empty(0, dtype=np.int64)
             m += 1
             size += 1
             p = succ[p]
@@ -944,13 +968,14 @@ def iso_loops(image: F64Array, level: float) -> tuple[bool, F64Array, I64Array]:
     Returns ``(done, points (row, col), loop sizes)``: loops in the order in which a
     row-major sweep of the squares first meets them, each starting where the sweep last
     added to it, not repeating its first point. ``done`` is False (and nothing is returned)
-    where a sample equals ``level`` or is NaN: those are left to a general tracer.
+    where a sample equals ``level`` or is NaN, or a crossing rounds onto a sample (where
+    crossings of different edges may coincide): those are left to a general tracer.
     """
     done, rc, sizes = _iso_loops(np.ascontiguousarray(image, dtype=np.float64), float(level))
     return bool(done), rc, sizes
 
 
-@numba.njit(cache=True)
+@_kernel
 def _simplified_turns(pts: F64Array, sizes: I64Array, tol: float) -> I64Array:  # pragma: no cover - compiled
     c = pts.shape[0]
     keep = np.zeros(c + sizes.shape[0], dtype=np.bool_)
@@ -1048,7 +1073,7 @@ def simplified_turns(pts: F64Array, sizes: I64Array, tol: float) -> I64Array:
     return out
 
 
-@numba.njit(cache=True)
+@_kernel
 def _corner_pairs(
     x: F64Array,
     y: F64Array,
@@ -1188,7 +1213,7 @@ def corner_pairs(
 # --------------------------------------------------------------------------- components
 
 
-@numba.njit(cache=True)
+@_kernel
 def _component_labels(n: int, a: I64Array, b: I64Array) -> I64Array:  # pragma: no cover - compiled
     parent = np.arange(n, dtype=np.int64)
     for k in range(a.shape[0]):

@@ -57,6 +57,7 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from .compiled_geometry import (
+    COMPILED,
     chord_sides,
     component_labels,
     corner_pairs,
@@ -338,11 +339,25 @@ class _Field:
 
 
 def _make_field(grid: SemanticGrid, safety: float) -> _Field:
-    # float32, in one pass over the grid. The jump gives up _JUMP_SLACK cells, far more than
-    # float32 rounding, so it stays conservative; safety itself is decided on the float64
-    # distances.
+    # float32, in one compiled pass over the grid (or a few numpy ones). The jump gives up
+    # _JUMP_SLACK cells, far more than float32 rounding, so it stays conservative; safety
+    # itself is decided on the float64 distances.
+    if not COMPILED:
+        return _make_field_numpy(grid, safety)
     offset = safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution
     padded = jump_field(grid.distance, safety, offset, 1.0 / grid.resolution)
+    return _Field(padded, padded.ravel(), grid.width, grid.height)
+
+
+def _make_field_numpy(grid: SemanticGrid, safety: float) -> _Field:
+    d = grid.distance
+    h, w = d.shape
+    padded = np.full((h + 2, w + 2), -1.0, dtype=np.float32)
+    inner = padded[1:-1, 1:-1]
+    np.subtract(d, safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution, out=inner, casting="same_kind")
+    inner *= np.float32(1.0 / grid.resolution)
+    np.maximum(inner, 0.0, out=inner)
+    inner[d < safety] = -1.0
     return _Field(padded, padded.ravel(), grid.width, grid.height)
 
 
@@ -505,6 +520,8 @@ def _check_segments(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
 
     The compiled form of :func:`_check_segments_numpy`, with the same answers.
     """
+    if not COMPILED:
+        return _check_segments_numpy(f, p, q)
     return segments_clear_cells(f.jump, p, q)
 
 
@@ -683,7 +700,8 @@ def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> lis
     o = stride // 2
     padded = np.pad(sub, 1, constant_values=outside)
     out: list[FloatArray] = []
-    done, rc, sizes = iso_loops(padded, level)
+    rc_none, sizes_none = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+    done, rc, sizes = iso_loops(padded, level) if COMPILED else (False, rc_none, sizes_none)
     if done:
         # The same loops as skimage's tracer gives, from a compiled sweep.
         for c in np.split(rc, np.cumsum(sizes)[:-1]) if sizes.size else []:
@@ -717,10 +735,74 @@ def _convex_vertices(loops: list[FloatArray], tol: float) -> tuple[FloatArray, F
     empty = np.zeros((0, 2), dtype=np.float64)
     if not loops:
         return empty, empty, empty
+    if not COMPILED:
+        return _convex_vertices_numpy(loops, tol)
     pts = np.concatenate(loops)
     sizes = np.array([lp.shape[0] for lp in loops], dtype=np.int64)
     vpq = simplified_turns(pts, sizes, tol)
     return pts[vpq[:, 0]], pts[vpq[:, 1]], pts[vpq[:, 2]]
+
+
+def _convex_vertices_numpy(loops: list[FloatArray], tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`_convex_vertices` with numpy: every loop split at once, round by round."""
+    empty = np.zeros((0, 2), dtype=np.float64)
+    if not loops:
+        return empty, empty, empty
+    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.intp)
+    # Each loop once around, its first point repeated at the end.
+    pts = np.concatenate([np.concatenate([lp, lp[:1]]) for lp in loops])
+    first = np.cumsum(sizes + 1) - (sizes + 1)
+    last = first + sizes
+    # Split every loop at its first point and the point farthest from it.
+    loop_of = np.repeat(np.arange(sizes.size), sizes + 1)
+    d0 = np.hypot(*(pts - pts[first[loop_of]]).T)
+    far_d = np.full(sizes.size, -1.0)
+    np.maximum.at(far_d, loop_of, d0)
+    cand = np.nonzero(d0 >= far_d[loop_of])[0]
+    far = np.full(sizes.size, -1, dtype=np.intp)
+    far[loop_of[cand[::-1]]] = cand[::-1]  # the first such point of each loop
+    keep = np.zeros(pts.shape[0], dtype=bool)
+    keep[first] = keep[far] = True
+    a = np.concatenate([first, far])
+    b = np.concatenate([far, last])
+    while True:
+        live = b - a >= 2
+        a, b = a[live], b[live]
+        if a.size == 0:
+            break
+        cnt = b - a - 1
+        seg = np.repeat(np.arange(a.size, dtype=np.intp), cnt)
+        starts = np.cumsum(cnt) - cnt
+        idx = a[seg] + 1 + np.arange(seg.size, dtype=np.intp) - starts[seg]
+        pa, pb = pts[a[seg]], pts[b[seg]]
+        chord = pb - pa
+        norm = np.hypot(chord[:, 0], chord[:, 1])
+        rel = pts[idx] - pa
+        cross = np.abs(chord[:, 0] * rel[:, 1] - chord[:, 1] * rel[:, 0])
+        dist = np.where(norm > 0, cross / np.where(norm > 0, norm, 1.0), np.hypot(rel[:, 0], rel[:, 1]))
+        worst = np.maximum.reduceat(dist, starts)
+        at = np.minimum.reduceat(np.where(dist >= worst[seg], idx, pts.shape[0]), starts)
+        split = worst > tol
+        keep[at[split]] = True
+        a = np.concatenate([a[split], at[split]])
+        b = np.concatenate([at[split], b[split]])
+    keep[last] = False
+    kept = np.nonzero(keep)[0]
+    lk = loop_of[kept]
+    # Neighbours around each simplified loop.
+    head = np.r_[True, lk[1:] != lk[:-1]]
+    tail = np.r_[lk[1:] != lk[:-1], True]
+    pos = np.arange(kept.size)
+    head_of = np.maximum.accumulate(np.where(head, pos, 0))
+    tail_of = np.empty_like(pos)
+    tail_of[head_of[tail]] = pos[tail]
+    tail_of = tail_of[head_of]
+    prev = np.where(head, tail_of, pos - 1)
+    nxt = np.where(tail, head_of, pos + 1)
+    v, p, q = pts[kept], pts[kept[prev]], pts[kept[nxt]]
+    turn = (v[:, 0] - p[:, 0]) * (q[:, 1] - v[:, 1]) - (v[:, 1] - p[:, 1]) * (q[:, 0] - v[:, 0])
+    ok = (turn < 0) & (np.bincount(lk, minlength=sizes.size)[lk] >= 3)
+    return v[ok], p[ok], q[ok]
 
 
 def _obstacle_corners(
@@ -745,8 +827,54 @@ def _outline_loops(f: _Field) -> tuple[FloatArray, IntArray]:
     it leaves by; loops come in the order of their smallest corner (in lattice order, second
     corners after all first ones), walked in one compiled pass.
     """
+    if not COMPILED:
+        return _outline_loops_numpy(f.jump[1:-1, 1:-1] >= 0)
     pts, sizes = outline_loops(f.jump, *_CORNER_TURNS)
     return pts, sizes.astype(np.intp, copy=False)
+
+
+def _outline_loops_numpy(safe: BoolArray) -> tuple[FloatArray, IntArray]:
+    """:func:`_outline_loops` of the safe mask with numpy: successors by sorting, loops by
+    pointer jumping."""
+    h, w = safe.shape
+    unsafe = np.ones((h + 2, w + 2), dtype=np.uint8)
+    unsafe[1:-1, 1:-1] = ~safe
+    # The four cells around each lattice point (x, y), x in 0..w, y in 0..h, as a 4-bit code.
+    code = unsafe[:-1, :-1] + (unsafe[:-1, 1:] << 1) + (unsafe[1:, :-1] << 2) + (unsafe[1:, 1:] << 3)
+    came_lut, go_lut = _CORNER_TURNS
+    at = np.flatnonzero(np.take(came_lut[:, 0] >= 0, code))
+    yy, xx = np.divmod(at, w + 1)
+    c = code.ravel()[at]
+    two = came_lut[c, 1] >= 0
+    y = np.concatenate([yy, yy[two]]).astype(np.int64)
+    x = np.concatenate([xx, xx[two]]).astype(np.int64)
+    came = np.concatenate([came_lut[c, 0], came_lut[c[two], 1]])
+    go = np.concatenate([go_lut[c, 0], go_lut[c[two], 1]])
+    n = y.size
+    if n == 0:
+        return np.zeros((0, 2), dtype=np.float64), np.zeros(0, dtype=np.intp)
+    succ = np.empty(n, dtype=np.intp)
+    span = int(max(h, w)) + 2
+    for o_dir in range(4):
+        mine = np.nonzero(go == o_dir)[0]
+        there = np.nonzero(came == o_dir)[0]
+        horizontal = o_dir < 2
+        key_there = (y[there] * span + x[there]) if horizontal else (x[there] * span + y[there])
+        order = np.argsort(key_there, kind="stable")
+        sorted_keys = key_there[order]
+        key_mine = (y[mine] * span + x[mine]) if horizontal else (x[mine] * span + y[mine])
+        if o_dir in (0, 2):  # east, north: the next corner along the line
+            at = np.searchsorted(sorted_keys, key_mine, side="right")
+        else:  # west, south: the previous one
+            at = np.searchsorted(sorted_keys, key_mine, side="left") - 1
+        succ[mine] = there[order[at]]
+    loop, pos, _ = _cycles(succ)
+    order = np.lexsort((pos, loop))
+    pts = np.stack([x[order], y[order]], axis=1).astype(np.float64)
+    _, sizes = np.unique(loop[order], return_counts=True)
+    return pts, sizes.astype(np.intp)
+
+
 
 
 def _corner_turns() -> tuple[IntArray, IntArray]:
@@ -840,7 +968,24 @@ def _chord_side(
     between them in the tangent test: the outline lies beyond it on the unsafe side, the
     chord between their nodes is clear and no terminal lies near that stretch of outline,
     so no shortest path between terminals passes between the chord and the outline."""
+    if not COMPILED:
+        return _chord_side_numpy(ol, f, node, a, b, terminals_u)
     return chord_sides(ol.pts, ol.loop_of, ol.sizes, ol.first, ol.pos, node, a, b, terminals_u, f.jump)
+
+
+def _chord_side_numpy(
+    ol: _Outline, f: _Field, node: FloatArray, a: IntArray, b: IntArray, terminals_u: FloatArray
+) -> BoolArray:
+    """:func:`_chord_side` with numpy."""
+    _, shallow, box = ol.between_depths(a, b)
+    out: BoolArray = shallow >= -1e-9
+    if terminals_u.shape[0] and out.any():
+        out[out] = ~_boxes_hold_points(box[out], terminals_u, 1.0)
+    if out.any():
+        out[out] = _check_segments(f, node[a[out]], node[b[out]])
+    return out
+
+
 
 
 def _cross(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
@@ -872,6 +1017,38 @@ class _Outline:
     first: IntArray
     pos: IntArray
 
+    def between_depths(self, a: IntArray, b: IntArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """For each chord ``a[k] -> b[k]`` (corner indices of one loop): the deepest and the
+        shallowest depth beyond it on its right-hand (unsafe) side of the corners strictly
+        between its ends (``-inf``, ``inf`` where there are none), and the bounding box
+        ``(x0, y0, x1, y1)`` of the outline from ``a[k]`` to ``b[k]``."""
+        pts, loop = self.pts, self.loop_of[a]
+        m = self.sizes[loop]
+        inner = (self.pos[b] - self.pos[a] - 1) % m
+        owner = np.repeat(np.arange(a.size, dtype=np.intp), inner)
+        starts = np.cumsum(inner) - inner
+        step = np.arange(owner.size, dtype=np.intp) - starts[owner]
+        at = self.first[loop[owner]] + (self.pos[a[owner]] + 1 + step) % m[owner]
+        chord = pts[b] - pts[a]
+        norm = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-12)
+        q = pts[at]
+        rel = q - pts[a[owner]]
+        ch = chord[owner]
+        depth = -(ch[:, 0] * rel[:, 1] - ch[:, 1] * rel[:, 0]) / norm[owner]
+        has = inner > 0
+        deepest = np.full(a.size, -np.inf)
+        shallowest = np.full(a.size, np.inf)
+        box = np.concatenate([np.minimum(pts[a], pts[b]), np.maximum(pts[a], pts[b])], axis=1)
+        if has.any():
+            sh = starts[has]
+            deepest[has] = np.maximum.reduceat(depth, sh)
+            shallowest[has] = np.minimum.reduceat(depth, sh)
+            box[has, 0] = np.minimum(box[has, 0], np.minimum.reduceat(q[:, 0], sh))
+            box[has, 1] = np.minimum(box[has, 1], np.minimum.reduceat(q[:, 1], sh))
+            box[has, 2] = np.maximum(box[has, 2], np.maximum.reduceat(q[:, 0], sh))
+            box[has, 3] = np.maximum(box[has, 3], np.maximum.reduceat(q[:, 1], sh))
+        return deepest, shallowest, box
+
 
 def _staircase_hull(
     ol: _Outline, f: _Field, node: FloatArray, convex: BoolArray, terminals_u: FloatArray, recess: float
@@ -880,10 +1057,66 @@ def _staircase_hull(
     ``node``) is clear and keeps the whole outline between them within ``recess`` cells on its
     unsafe side, unless a terminal lies within a cell of that stretch of outline's bounding
     box (see :func:`_outline_corners`); of two neighbours the deeper goes first (compiled)."""
+    if not COMPILED:
+        return _staircase_hull_numpy(ol, f, node, convex, terminals_u, recess)
     rounds = _PEEL_ROUNDS
     return peel_staircase(
         ol.pts, ol.loop_of, ol.sizes, ol.first, ol.pos, node, convex, terminals_u, recess, rounds, f.jump
     )
+
+
+def _staircase_hull_numpy(
+    ol: _Outline, f: _Field, node: FloatArray, convex: BoolArray, terminals_u: FloatArray, recess: float
+) -> BoolArray:
+    """:func:`_staircase_hull` vectorised with numpy, round by round."""
+    keep = convex.copy()
+    dirty = convex.copy()  # kept corners whose neighbours changed: only they can go next
+    for _ in range(_PEEL_ROUNDS):
+        kept = np.nonzero(keep)[0]
+        if kept.size < 4:
+            break
+        lk = ol.loop_of[kept]
+        p_i, n_i = _chain_neighbours(kept, lk)
+        look = np.nonzero(dirty[kept])[0]
+        deepest = np.full(kept.size, np.inf)
+        d_look, shallowest, box = ol.between_depths(kept[p_i[look]], kept[n_i[look]])
+        deepest[look] = d_look
+        cand = np.zeros(kept.size, dtype=bool)
+        cand[look] = (d_look <= recess) & (shallowest >= -1e-9)
+        cand &= (ol.sizes[lk] >= 4) & (np.bincount(lk, minlength=ol.sizes.size)[lk] >= 4)
+        # Not two neighbours at once: the deeper of two goes first.
+        prev_first = cand[p_i] & (deepest[p_i] >= deepest)
+        next_deeper = cand[n_i] & (deepest[n_i] > deepest)
+        drop = cand & ~prev_first & ~next_deeper
+        box_of = np.full(kept.size, -1, dtype=np.intp)
+        box_of[look] = np.arange(look.size)
+        if terminals_u.shape[0] and drop.any():
+            drop[drop] = ~_boxes_hold_points(box[box_of[drop]], terminals_u, 1.0)
+        if drop.any():
+            drop[drop] = _check_segments_numpy(f, node[kept[p_i[drop]]], node[kept[n_i[drop]]])
+        if not drop.any():
+            break
+        keep[kept[drop]] = False
+        dirty[:] = False
+        dirty[kept[p_i[drop]]] = True
+        dirty[kept[n_i[drop]]] = True
+        dirty &= keep
+    return keep
+
+
+def _boxes_hold_points(box: FloatArray, pts: FloatArray, grow: float) -> BoolArray:
+    """Whether any point lies in each box ``(x0, y0, x1, y1)`` grown by ``grow``."""
+    out = np.zeros(box.shape[0], dtype=bool)
+    order = np.argsort(pts[:, 0])
+    xs, ys = pts[order, 0], pts[order, 1]
+    lo = np.searchsorted(xs, box[:, 0] - grow, side="left")
+    hi = np.searchsorted(xs, box[:, 2] + grow, side="right")
+    cnt = hi - lo
+    owner = np.repeat(np.arange(box.shape[0], dtype=np.intp), cnt)
+    at = np.repeat(lo, cnt) + np.arange(owner.size, dtype=np.intp) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    inside = (ys[at] >= box[owner, 1] - grow) & (ys[at] <= box[owner, 3] + grow)
+    out[owner[inside]] = True
+    return out
 
 
 def _terrain_corners(
@@ -922,7 +1155,41 @@ def _gap_points(grid: SemanticGrid, safety: float, margin: float, block: int) ->
     r = math.ceil(margin) + 1
     offsets = ((1, 0), (0, 1), (1, 1), (1, -1))
     drops = np.array([_GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution for ox, oy in offsets])
+    if not COMPILED:
+        return _gap_points_numpy(grid, safety, margin, block)
     return ridge_points(grid.distance, safety, safety + margin * grid.resolution, r, drops, block)
+
+
+def _gap_points_numpy(grid: SemanticGrid, safety: float, margin: float, block: int) -> FloatArray:
+    """:func:`_gap_points` with numpy."""
+    d = grid.distance
+    h, w = d.shape
+    # A gap's ridge: the clearance falls off almost as fast as the distance on both sides
+    # (walls facing each other), r cells away; dents in one wall fall off more slowly.
+    r = math.ceil(margin) + 1
+    padded = np.zeros((h + 2 * r, w + 2 * r), dtype=np.float64)  # beyond the grid: 0
+    padded[r:-r, r:-r] = d
+    pw = w + 2 * r
+    at = np.flatnonzero(((padded >= safety) & (padded < safety + margin * grid.resolution)).ravel())
+    if at.size == 0:
+        return np.zeros((0, 2), dtype=np.float64)
+    flat = padded.ravel()
+    c = flat[at]
+    ridge = np.zeros(at.size, dtype=bool)
+    for ox, oy in ((1, 0), (0, 1), (1, 1), (1, -1)):
+        drop = _GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution
+        off = r * (oy * pw + ox)
+        ridge |= (c - flat[at + off] >= drop) & (c - flat[at - off] >= drop)
+    at, c = at[ridge], c[ridge]
+    iy, ix = np.divmod(at, pw)
+    iy, ix = iy - r, ix - r
+    if iy.size == 0:
+        return np.zeros((0, 2), dtype=np.float64)
+    cell = (iy // block) * (w // block + 1) + ix // block
+    order = np.lexsort((-c, cell))
+    _, first = np.unique(cell[order], return_index=True)
+    pick = order[first]
+    return np.stack([ix[pick] + 0.5, iy[pick] + 0.5], axis=1).astype(np.float64)
 
 
 def _visibility_pairs(
@@ -938,11 +1205,31 @@ def _visibility_pairs(
     ids = np.nonzero(usable)[0].astype(np.intp)
     if ids.size < 2:
         return np.zeros((0, 2), dtype=np.intp)
-    if reach is None:
+    if reach is None and COMPILED:
         # Every pair, in order, in one compiled loop (the test is the same either way along a segment).
         none = np.zeros_like(usable)
         out: IntArray = corner_pairs(nodes_u, prev, nxt, usable, none, math.inf).astype(np.intp, copy=False)
         return out
+    x, y = nodes_u[ids, 0], nodes_u[ids, 1]
+    pxr, pyr = np.nan_to_num(prev[ids, 0] - x), np.nan_to_num(prev[ids, 1] - y)
+    qxr, qyr = np.nan_to_num(nxt[ids, 0] - x), np.nan_to_num(nxt[ids, 1] - y)
+    if reach is None:
+        # Every pair: the test at each end for whole rows at once (it is the same either way
+        # along a segment), then both ends.
+        m = ids.size
+        tangent = np.empty((m, m), dtype=bool)
+        rows = max(1, _PAIR_CHUNK // m)
+        for r0 in range(0, m, rows):
+            r = slice(r0, r0 + rows)
+            dx = x[None, :] - x[r, None]
+            dy = y[None, :] - y[r, None]
+            tangent[r] = (dx * pyr[r, None] - dy * pxr[r, None]) * (
+                dx * qyr[r, None] - dy * qxr[r, None]
+            ) >= 0
+        both = np.triu(tangent & tangent.T, 1)
+        a, b = np.nonzero(both)
+        pairs: IntArray = np.stack([ids[a], ids[b]], axis=1)
+        return pairs
     from scipy.spatial import cKDTree
 
     found = np.asarray(cKDTree(nodes_u[ids]).query_pairs(reach, output_type="ndarray"), dtype=np.intp)
@@ -997,7 +1284,38 @@ def _redundant(
     )
     if vi.size < 3 or not (tol_of > 0).any():
         return red
-    red[vi] = replaced_edges(n, cand[vi, 0], cand[vi, 1], length[vi], tol_of[vi], optional.astype(np.int64))
+    if COMPILED:
+        opt = optional.astype(np.int64)
+        red[vi] = replaced_edges(n, cand[vi, 0], cand[vi, 1], length[vi], tol_of[vi], opt)
+        return red
+    a, b, ln = cand[vi, 0], cand[vi, 1], length[vi]
+    # Directed adjacency sorted by (from, to), for neighbour lists and (from, to) look-ups.
+    src = np.concatenate([a, b])
+    dst = np.concatenate([b, a])
+    dl = np.concatenate([ln, ln])
+    order = np.lexsort((dst, src))
+    src, dst, dl = src[order], dst[order], dl[order]
+    key = src.astype(np.int64) * n + dst
+    deg = np.bincount(src, minlength=n)
+    start = np.cumsum(deg) - deg
+    # Expand each edge over the neighbours of its end with the smaller degree.
+    swap = deg[a] > deg[b]
+    u = np.where(swap, b, a)
+    v = np.where(swap, a, b)
+    cnt = deg[u]
+    e = np.repeat(np.arange(vi.size, dtype=np.intp), cnt)
+    off = np.arange(e.size, dtype=np.intp) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+    at = start[u[e]] + off
+    w, luw = dst[at], dl[at]
+    q = w.astype(np.int64) * n + v[e]
+    pos = np.minimum(np.searchsorted(key, q), key.size - 1)
+    found = (key[pos] == q) & (w != v[e])
+    lwv = np.where(found, dl[pos], np.inf)
+    le = ln[e]
+    ow = optional[w]
+    usable = (ow == 0) | (ow == optional[a[e]]) | (ow == optional[b[e]])
+    hit = found & usable & (luw < le) & (lwv < le) & (luw + lwv <= (1.0 + tol_of[vi[e]]) * le)
+    red[vi[np.unique(e[hit])]] = True
     return red
 
 
@@ -1149,7 +1467,7 @@ def _build_corner_graph(
     reach_opt = None if params.optional_reach is None else params.optional_reach * spacing
     optional = _optional_class(node_kind)
     base, extra = clear & (optional == 0), clear & (optional > 0)
-    if reach is None:
+    if reach is None and COMPILED:
         # Every pair in one compiled loop, in order (the same pairs as below).
         far = math.inf if reach_opt is None else reach_opt
         cand = corner_pairs(nodes_u, prev, nxt, base, extra, far).astype(np.intp, copy=False)
@@ -1188,7 +1506,11 @@ def _check_candidates(f: _Field, nodes_u: FloatArray, cand: IntArray) -> BoolArr
 
 def _components(n: int, edges: IntArray) -> IntArray:
     """Component of each node, numbered in the order of their smallest node (union-find)."""
-    return component_labels(n, edges[:, 0], edges[:, 1]).astype(np.intp, copy=False)
+    if COMPILED:
+        return component_labels(n, edges[:, 0], edges[:, 1]).astype(np.intp, copy=False)
+    g = sparse.csr_array((np.ones(edges.shape[0]), (edges[:, 0], edges[:, 1])), shape=(n, n))
+    _, labels = csgraph.connected_components(g, directed=False)
+    return np.asarray(labels, dtype=np.intp)
 
 
 def _assemble(

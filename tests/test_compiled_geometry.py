@@ -1,9 +1,10 @@
-"""Compiled geometry kernels against the vectorised numpy routines they replace.
+"""Compiled geometry kernels against the numpy routines the roadmap falls back to.
 
-Each kernel must give exactly the same answers: the references below are the roadmap's
-numpy code (the segment check is still :func:`planners.roadmap._check_segments_numpy`),
-run on random grids, random segments (along grid lines, through cell corners, a hair
-off them) and the paper maps when they are there.
+Each kernel must give exactly the same answers as the roadmap's numpy code (``_*_numpy``,
+used where numba cannot run; the candidate pairs and replaced edges against numpy copies
+below), on random grids, random segments (along grid lines, through cell corners, a hair
+off them) and the paper maps when they are there; and whole roadmaps built either way are
+the same.
 """
 
 from __future__ import annotations
@@ -22,6 +23,8 @@ from planners.grid import SemanticGrid, make_grid
 from .conftest import CLASSES, OBSTACLE, ROUGH
 
 PAPER = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "paper"
+
+pytestmark = pytest.mark.skipif(not cg.COMPILED, reason="numba cannot run here")
 
 
 def blob_grid(seed: int, h: int = 90, w: int = 120, res: float = 0.05) -> SemanticGrid:
@@ -73,23 +76,11 @@ def random_segments(grid: SemanticGrid, rng: np.random.Generator, n: int) -> tup
     return np.concatenate([p1, p2, p3, p4, p5]), np.concatenate([q1, q2, q3, q4, q5])
 
 
-def make_field_numpy(grid: SemanticGrid, safety: float) -> np.ndarray:
-    d = grid.distance
-    h, w = d.shape
-    padded = np.full((h + 2, w + 2), -1.0, dtype=np.float32)
-    inner = padded[1:-1, 1:-1]
-    np.subtract(d, safety + (rm._SQRT2 + rm._JUMP_SLACK) * grid.resolution, out=inner, casting="same_kind")
-    inner *= np.float32(1.0 / grid.resolution)
-    np.maximum(inner, 0.0, out=inner)
-    inner[d < safety] = -1.0
-    return padded
-
-
 @pytest.mark.parametrize("grid", GRIDS, ids=lambda g: g.source)
 def test_jump_field_matches_numpy(grid: SemanticGrid) -> None:
     for safety in (SAFETY, 0.1, 0.37):
         f = rm._make_field(grid, safety)
-        assert np.array_equal(f.jump, make_field_numpy(grid, safety))
+        assert np.array_equal(f.jump, rm._make_field_numpy(grid, safety).jump)
         assert f.jump.dtype == np.float32
 
 
@@ -126,45 +117,6 @@ def test_segments_match_numpy_on_paper_maps() -> None:
 # --------------------------------------------------------------------------- outlines
 
 
-def outline_loops_numpy(safe: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    h, w = safe.shape
-    unsafe = np.ones((h + 2, w + 2), dtype=np.uint8)
-    unsafe[1:-1, 1:-1] = ~safe
-    code = unsafe[:-1, :-1] + (unsafe[:-1, 1:] << 1) + (unsafe[1:, :-1] << 2) + (unsafe[1:, 1:] << 3)
-    came_lut, go_lut = rm._CORNER_TURNS
-    at = np.flatnonzero(np.take(came_lut[:, 0] >= 0, code))
-    yy, xx = np.divmod(at, w + 1)
-    c = code.ravel()[at]
-    two = came_lut[c, 1] >= 0
-    y = np.concatenate([yy, yy[two]]).astype(np.int64)
-    x = np.concatenate([xx, xx[two]]).astype(np.int64)
-    came = np.concatenate([came_lut[c, 0], came_lut[c[two], 1]])
-    go = np.concatenate([go_lut[c, 0], go_lut[c[two], 1]])
-    n = y.size
-    if n == 0:
-        return np.zeros((0, 2), dtype=np.float64), np.zeros(0, dtype=np.intp)
-    succ = np.empty(n, dtype=np.intp)
-    span = int(max(h, w)) + 2
-    for o_dir in range(4):
-        mine = np.nonzero(go == o_dir)[0]
-        there = np.nonzero(came == o_dir)[0]
-        horizontal = o_dir < 2
-        key_there = (y[there] * span + x[there]) if horizontal else (x[there] * span + y[there])
-        order = np.argsort(key_there, kind="stable")
-        sorted_keys = key_there[order]
-        key_mine = (y[mine] * span + x[mine]) if horizontal else (x[mine] * span + y[mine])
-        if o_dir in (0, 2):
-            at = np.searchsorted(sorted_keys, key_mine, side="right")
-        else:
-            at = np.searchsorted(sorted_keys, key_mine, side="left") - 1
-        succ[mine] = there[order[at]]
-    loop, pos, _ = rm._cycles(succ)
-    order = np.lexsort((pos, loop))
-    pts = np.stack([x[order], y[order]], axis=1).astype(np.float64)
-    _, sizes = np.unique(loop[order], return_counts=True)
-    return pts, sizes.astype(np.intp)
-
-
 def random_masks() -> list[np.ndarray]:
     rng = np.random.default_rng(3)
     masks = [rng.random(rng.integers(1, 30, 2)) < rng.uniform(0.2, 0.95) for _ in range(150)]
@@ -182,107 +134,9 @@ def field_of(safe: np.ndarray) -> rm._Field:
 def test_outline_loops_match_numpy() -> None:
     for safe in random_masks():
         got = rm._outline_loops(field_of(safe))
-        want = outline_loops_numpy(safe)
+        want = rm._outline_loops_numpy(safe)
         assert np.array_equal(got[0], want[0])
         assert np.array_equal(got[1], want[1])
-
-
-def between_depths_numpy(ol: rm._Outline, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, ...]:
-    pts, loop = ol.pts, ol.loop_of[a]
-    m = ol.sizes[loop]
-    inner = (ol.pos[b] - ol.pos[a] - 1) % m
-    owner = np.repeat(np.arange(a.size, dtype=np.intp), inner)
-    starts = np.cumsum(inner) - inner
-    step = np.arange(owner.size, dtype=np.intp) - starts[owner]
-    at = ol.first[loop[owner]] + (ol.pos[a[owner]] + 1 + step) % m[owner]
-    chord = pts[b] - pts[a]
-    norm = np.maximum(np.hypot(chord[:, 0], chord[:, 1]), 1e-12)
-    q = pts[at]
-    rel = q - pts[a[owner]]
-    ch = chord[owner]
-    depth = -(ch[:, 0] * rel[:, 1] - ch[:, 1] * rel[:, 0]) / norm[owner]
-    has = inner > 0
-    deepest = np.full(a.size, -np.inf)
-    shallowest = np.full(a.size, np.inf)
-    box = np.concatenate([np.minimum(pts[a], pts[b]), np.maximum(pts[a], pts[b])], axis=1)
-    if has.any():
-        sh = starts[has]
-        deepest[has] = np.maximum.reduceat(depth, sh)
-        shallowest[has] = np.minimum.reduceat(depth, sh)
-        box[has, 0] = np.minimum(box[has, 0], np.minimum.reduceat(q[:, 0], sh))
-        box[has, 1] = np.minimum(box[has, 1], np.minimum.reduceat(q[:, 1], sh))
-        box[has, 2] = np.maximum(box[has, 2], np.maximum.reduceat(q[:, 0], sh))
-        box[has, 3] = np.maximum(box[has, 3], np.maximum.reduceat(q[:, 1], sh))
-    return deepest, shallowest, box
-
-
-def boxes_hold_points(box: np.ndarray, pts: np.ndarray, grow: float) -> np.ndarray:
-    out = np.zeros(box.shape[0], dtype=bool)
-    for k in range(box.shape[0]):
-        x0, y0, x1, y1 = box[k]
-        out[k] = bool(
-            (
-                (pts[:, 0] >= x0 - grow)
-                & (pts[:, 0] <= x1 + grow)
-                & (pts[:, 1] >= y0 - grow)
-                & (pts[:, 1] <= y1 + grow)
-            ).any()
-        )
-    return out
-
-
-def staircase_hull_numpy(
-    ol: rm._Outline,
-    f: rm._Field,
-    node: np.ndarray,
-    convex: np.ndarray,
-    terminals_u: np.ndarray,
-    recess: float,
-) -> np.ndarray:
-    keep = convex.copy()
-    dirty = convex.copy()
-    for _ in range(rm._PEEL_ROUNDS):
-        kept = np.nonzero(keep)[0]
-        if kept.size < 4:
-            break
-        lk = ol.loop_of[kept]
-        p_i, n_i = rm._chain_neighbours(kept, lk)
-        look = np.nonzero(dirty[kept])[0]
-        deepest = np.full(kept.size, np.inf)
-        d_look, shallowest, box = between_depths_numpy(ol, kept[p_i[look]], kept[n_i[look]])
-        deepest[look] = d_look
-        cand = np.zeros(kept.size, dtype=bool)
-        cand[look] = (d_look <= recess) & (shallowest >= -1e-9)
-        cand &= (ol.sizes[lk] >= 4) & (np.bincount(lk, minlength=ol.sizes.size)[lk] >= 4)
-        prev_first = cand[p_i] & (deepest[p_i] >= deepest)
-        next_deeper = cand[n_i] & (deepest[n_i] > deepest)
-        drop = cand & ~prev_first & ~next_deeper
-        box_of = np.full(kept.size, -1, dtype=np.intp)
-        box_of[look] = np.arange(look.size)
-        if terminals_u.shape[0] and drop.any():
-            drop[drop] = ~boxes_hold_points(box[box_of[drop]], terminals_u, 1.0)
-        if drop.any():
-            drop[drop] = rm._check_segments_numpy(f, node[kept[p_i[drop]]], node[kept[n_i[drop]]])
-        if not drop.any():
-            break
-        keep[kept[drop]] = False
-        dirty[:] = False
-        dirty[kept[p_i[drop]]] = True
-        dirty[kept[n_i[drop]]] = True
-        dirty &= keep
-    return keep
-
-
-def chord_side_numpy(
-    ol: rm._Outline, f: rm._Field, node: np.ndarray, a: np.ndarray, b: np.ndarray, terminals_u: np.ndarray
-) -> np.ndarray:
-    _, shallow, box = between_depths_numpy(ol, a, b)
-    out = shallow >= -1e-9
-    if terminals_u.shape[0] and out.any():
-        out[out] = ~boxes_hold_points(box[out], terminals_u, 1.0)
-    if out.any():
-        out[out] = rm._check_segments_numpy(f, node[a[out]], node[b[out]])
-    return out
 
 
 def outline_of(f: rm._Field) -> tuple[rm._Outline, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -319,13 +173,13 @@ def test_peeling_and_chords_match_numpy(grid: SemanticGrid) -> None:
                 rm._PEEL_ROUNDS,
                 f.jump,
             )
-            want = staircase_hull_numpy(ol, f, node, convex, terminals, recess)
+            want = rm._staircase_hull_numpy(ol, f, node, convex, terminals, recess)
             assert np.array_equal(got, want)
         kept = np.nonzero(want)[0]
         p_i, n_i = rm._chain_neighbours(kept, ol.loop_of[kept])
         for a, b in ((kept[p_i], kept), (kept, kept[n_i]), (kept[p_i], kept[n_i])):
             got = rm._chord_side(ol, f, node, a, b, terminals)
-            assert np.array_equal(got, chord_side_numpy(ol, f, node, a, b, terminals))
+            assert np.array_equal(got, rm._chord_side_numpy(ol, f, node, a, b, terminals))
 
 
 # --------------------------------------------------------------------------- iso-lines
@@ -347,64 +201,6 @@ def contours_skimage(sub: np.ndarray, level: float, stride: int, outside: float)
     return out
 
 
-def convex_vertices_numpy(loops: list[np.ndarray], tol: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    empty = np.zeros((0, 2), dtype=np.float64)
-    if not loops:
-        return empty, empty, empty
-    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.intp)
-    pts = np.concatenate([np.concatenate([lp, lp[:1]]) for lp in loops])
-    first = np.cumsum(sizes + 1) - (sizes + 1)
-    last = first + sizes
-    loop_of = np.repeat(np.arange(sizes.size), sizes + 1)
-    d0 = np.hypot(*(pts - pts[first[loop_of]]).T)
-    far_d = np.full(sizes.size, -1.0)
-    np.maximum.at(far_d, loop_of, d0)
-    cand = np.nonzero(d0 >= far_d[loop_of])[0]
-    far = np.full(sizes.size, -1, dtype=np.intp)
-    far[loop_of[cand[::-1]]] = cand[::-1]
-    keep = np.zeros(pts.shape[0], dtype=bool)
-    keep[first] = keep[far] = True
-    a = np.concatenate([first, far])
-    b = np.concatenate([far, last])
-    while True:
-        live = b - a >= 2
-        a, b = a[live], b[live]
-        if a.size == 0:
-            break
-        cnt = b - a - 1
-        seg = np.repeat(np.arange(a.size, dtype=np.intp), cnt)
-        starts = np.cumsum(cnt) - cnt
-        idx = a[seg] + 1 + np.arange(seg.size, dtype=np.intp) - starts[seg]
-        pa, pb = pts[a[seg]], pts[b[seg]]
-        chord = pb - pa
-        norm = np.hypot(chord[:, 0], chord[:, 1])
-        rel = pts[idx] - pa
-        cross = np.abs(chord[:, 0] * rel[:, 1] - chord[:, 1] * rel[:, 0])
-        dist = np.where(norm > 0, cross / np.where(norm > 0, norm, 1.0), np.hypot(rel[:, 0], rel[:, 1]))
-        worst = np.maximum.reduceat(dist, starts)
-        at = np.minimum.reduceat(np.where(dist >= worst[seg], idx, pts.shape[0]), starts)
-        split = worst > tol
-        keep[at[split]] = True
-        a = np.concatenate([a[split], at[split]])
-        b = np.concatenate([at[split], b[split]])
-    keep[last] = False
-    kept = np.nonzero(keep)[0]
-    lk = loop_of[kept]
-    head = np.r_[True, lk[1:] != lk[:-1]]
-    tail = np.r_[lk[1:] != lk[:-1], True]
-    pos = np.arange(kept.size)
-    head_of = np.maximum.accumulate(np.where(head, pos, 0))
-    tail_of = np.empty_like(pos)
-    tail_of[head_of[tail]] = pos[tail]
-    tail_of = tail_of[head_of]
-    prev = np.where(head, tail_of, pos - 1)
-    nxt = np.where(tail, head_of, pos + 1)
-    v, p, q = pts[kept], pts[kept[prev]], pts[kept[nxt]]
-    turn = (v[:, 0] - p[:, 0]) * (q[:, 1] - v[:, 1]) - (v[:, 1] - p[:, 1]) * (q[:, 0] - v[:, 0])
-    ok = (turn < 0) & (np.bincount(lk, minlength=sizes.size)[lk] >= 3)
-    return v[ok], p[ok], q[ok]
-
-
 def sampled_fields() -> list[tuple[np.ndarray, float, int, float]]:
     rng = np.random.default_rng(5)
     out = []
@@ -417,7 +213,8 @@ def sampled_fields() -> list[tuple[np.ndarray, float, int, float]]:
     for g in GRIDS:
         for stride in (1, 2, 3):
             o = stride // 2
-            out.append((g.distance[o::stride, o::stride], 0.31, stride, 0.0))
+            # 0.35: seven cells, where crossings round onto samples of the distance field
+            out.extend((g.distance[o::stride, o::stride], level, stride, 0.0) for level in (0.31, 0.35))
     return out
 
 
@@ -441,47 +238,18 @@ def test_simplified_turns_match_numpy() -> None:
         loops = contours_skimage(sub, level, stride, outside)
         for tol in (0.0, 0.3, 1.0, 2.5):
             got = rm._convex_vertices(loops, tol)
-            want = convex_vertices_numpy(loops, tol)
+            want = rm._convex_vertices_numpy(loops, tol)
             assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
 
 
 # --------------------------------------------------------------------------- grid passes and pairs
 
 
-def gap_points_numpy(grid: SemanticGrid, safety: float, margin: float, block: int) -> np.ndarray:
-    d = grid.distance
-    h, w = d.shape
-    r = math.ceil(margin) + 1
-    padded = np.zeros((h + 2 * r, w + 2 * r), dtype=np.float64)
-    padded[r:-r, r:-r] = d
-    pw = w + 2 * r
-    at = np.flatnonzero(((padded >= safety) & (padded < safety + margin * grid.resolution)).ravel())
-    if at.size == 0:
-        return np.zeros((0, 2), dtype=np.float64)
-    flat = padded.ravel()
-    c = flat[at]
-    ridge = np.zeros(at.size, dtype=bool)
-    for ox, oy in ((1, 0), (0, 1), (1, 1), (1, -1)):
-        drop = rm._GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution
-        off = r * (oy * pw + ox)
-        ridge |= (c - flat[at + off] >= drop) & (c - flat[at - off] >= drop)
-    at, c = at[ridge], c[ridge]
-    iy, ix = np.divmod(at, pw)
-    iy, ix = iy - r, ix - r
-    if iy.size == 0:
-        return np.zeros((0, 2), dtype=np.float64)
-    cell = (iy // block) * (w // block + 1) + ix // block
-    order = np.lexsort((-c, cell))
-    _, first = np.unique(cell[order], return_index=True)
-    pick = order[first]
-    return np.stack([ix[pick] + 0.5, iy[pick] + 0.5], axis=1).astype(np.float64)
-
-
 @pytest.mark.parametrize("grid", GRIDS, ids=lambda g: g.source)
 def test_gap_points_match_numpy(grid: SemanticGrid) -> None:
     for safety, margin, block in ((0.2, 6.0, 8), (0.1, 2.0, 3), (0.25, 12.0, 1), (0.05, 0.5, 5)):
         got = rm._gap_points(grid, safety, margin, block)
-        assert np.array_equal(got, gap_points_numpy(grid, safety, margin, block))
+        assert np.array_equal(got, rm._gap_points_numpy(grid, safety, margin, block))
 
 
 def corner_pairs_numpy(
@@ -607,3 +375,27 @@ def test_component_labels_match_scipy() -> None:
         g = sparse.csr_array((np.ones(e), (edges[:, 0], edges[:, 1])), shape=(n, n))
         _, want = csgraph.connected_components(g, directed=False)
         assert np.array_equal(cg.component_labels(n, edges[:, 0], edges[:, 1]), want)
+
+
+@pytest.mark.parametrize("grid", GRIDS[:2], ids=lambda g: g.source)
+def test_roadmaps_built_either_way_are_the_same(grid: SemanticGrid, monkeypatch: pytest.MonkeyPatch) -> None:
+    rng = np.random.default_rng(1)
+    safe = np.argwhere(grid.distance >= 0.15)[:, ::-1]
+    cells = safe[rng.choice(len(safe), 12, replace=False)] + 0.5
+    terminals = np.asarray(grid.origin) + cells * grid.resolution
+    params = rm.RoadmapParams(safety_distance=0.15, clearance_rings=(0.1,))
+    built = rm.build_roadmap(grid, terminals, params, anchors=(0, 1))
+    monkeypatch.setattr(rm, "COMPILED", False)
+    plain = rm.build_roadmap(grid, terminals, params, anchors=(0, 1))
+    assert built.edges.shape[0] > 20
+    for name in (
+        "nodes",
+        "node_kind",
+        "candidates",
+        "candidate_valid",
+        "candidate_redundant",
+        "edges",
+        "component",
+    ):
+        assert np.array_equal(getattr(built, name), getattr(plain, name)), name
+    assert built.unconnected == plain.unconnected
