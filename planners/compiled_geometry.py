@@ -33,7 +33,7 @@ def _plain(fn: _F) -> _F:
     return fn
 
 
-_kernel: Callable[[_F], _F]  # compiles a function (cached on disk), where numba can run
+_kernel: Callable[[_F], _F]  # compiles (cached on disk, runs without the GIL) where numba can run
 try:
     import numba
 except (ImportError, OSError):  # no JIT here, e.g. where memory is never writable and executable
@@ -41,7 +41,7 @@ except (ImportError, OSError):  # no JIT here, e.g. where memory is never writab
     _kernel = _plain
 else:
     COMPILED = True
-    _kernel = numba.njit(cache=True)  # type: ignore[assignment]
+    _kernel = numba.njit(cache=True, nogil=True)  # type: ignore[assignment]
 
 F64Array = npt.NDArray[np.float64]
 F32Array = npt.NDArray[np.float32]
