@@ -57,6 +57,20 @@ import numpy.typing as npt
 from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
+from .compiled_geometry import (
+    COMPILED,
+    chord_sides,
+    component_labels,
+    corner_pairs,
+    iso_loops,
+    jump_field,
+    outline_loops,
+    peel_staircase,
+    replaced_edges,
+    ridge_points,
+    segments_clear_cells,
+    simplified_turns,
+)
 from .compiled_paths import dijkstra_trees, path_sums
 from .errors import RoadmapError
 from .geometry import sample_segments
@@ -327,11 +341,19 @@ class _Field:
 
 
 def _make_field(grid: SemanticGrid, safety: float) -> _Field:
+    # float32, in one compiled pass over the grid (or a few numpy ones). The jump gives up
+    # _JUMP_SLACK cells, far more than float32 rounding, so it stays conservative; safety
+    # itself is decided on the float64 distances.
+    if not COMPILED:
+        return _make_field_numpy(grid, safety)
+    offset = safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution
+    padded = jump_field(grid.distance, safety, offset, 1.0 / grid.resolution)
+    return _Field(padded, padded.ravel(), grid.width, grid.height)
+
+
+def _make_field_numpy(grid: SemanticGrid, safety: float) -> _Field:
     d = grid.distance
     h, w = d.shape
-    # float32, written in place into the padded array: a few passes over the grid. The jump
-    # gives up _JUMP_SLACK cells, far more than float32 rounding, so it stays conservative;
-    # safety itself is decided on the float64 distances.
     padded = np.full((h + 2, w + 2), -1.0, dtype=np.float32)
     inner = padded[1:-1, 1:-1]
     np.subtract(d, safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution, out=inner, casting="same_kind")
@@ -496,7 +518,17 @@ def _check_batch(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
 
 
 def _check_segments(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
-    """Whether each segment ``p[i] -> q[i]`` (cell coordinates) keeps clear of unsafe cells."""
+    """Whether each segment ``p[i] -> q[i]`` (cell coordinates) keeps clear of unsafe cells.
+
+    The compiled form of :func:`_check_segments_numpy`, with the same answers.
+    """
+    if not COMPILED:
+        return _check_segments_numpy(f, p, q)
+    return segments_clear_cells(f.jump, p, q)
+
+
+def _check_segments_numpy(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
+    """:func:`_check_segments` vectorised with numpy, chunk by chunk (the reference)."""
     n = p.shape[0]
     ok = np.zeros(n, dtype=bool)
     for start in range(0, n, _CHUNK):
@@ -667,11 +699,23 @@ def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> lis
     walked with the side below ``level`` on the right. Beyond the samples the field is
     ``outside`` (below ``level``), so every loop closes.
     """
-    from skimage.measure import find_contours
-
     o = stride // 2
     padded = np.pad(sub, 1, constant_values=outside)
     out: list[FloatArray] = []
+    rc_none, sizes_none = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
+    done, rc, sizes = iso_loops(padded, level) if COMPILED else (False, rc_none, sizes_none)
+    if done:
+        # The same loops as skimage's tracer gives, from a compiled sweep.
+        for c in np.split(rc, np.cumsum(sizes)[:-1]) if sizes.size else []:
+            if c.shape[0] < 3:
+                continue
+            xy = np.empty((c.shape[0], 2), dtype=np.float64)
+            xy[:, 0] = (c[:, 1] - 1.0) * stride + o + 0.5
+            xy[:, 1] = (c[:, 0] - 1.0) * stride + o + 0.5
+            out.append(xy)
+        return out
+    from skimage.measure import find_contours
+
     for c in find_contours(padded, level, positive_orientation="low"):  # type: ignore[no-untyped-call]
         if c.shape[0] < 4 or not np.array_equal(c[0], c[-1]):
             continue
@@ -683,12 +727,26 @@ def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> lis
 
 
 def _convex_vertices(loops: list[FloatArray], tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
-    """Douglas-Peucker simplification of closed loops (all at once) to within ``tol`` cells.
+    """Douglas-Peucker simplification of closed loops to within ``tol`` cells (compiled), each
+    split first at its first point and the first point farthest from it.
 
     Returns the vertices where the simplified loop turns towards its right-hand side (the
     low side of :func:`_contours`, i.e. convex corners of what it encloses on the right),
     with each one's previous and next vertex on its simplified loop: ``(v, prev, next)``.
     """
+    empty = np.zeros((0, 2), dtype=np.float64)
+    if not loops:
+        return empty, empty, empty
+    if not COMPILED:
+        return _convex_vertices_numpy(loops, tol)
+    pts = np.concatenate(loops)
+    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.int64)
+    vpq = simplified_turns(pts, sizes, tol)
+    return pts[vpq[:, 0]], pts[vpq[:, 1]], pts[vpq[:, 2]]
+
+
+def _convex_vertices_numpy(loops: list[FloatArray], tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """:func:`_convex_vertices` with numpy: every loop split at once, round by round."""
     empty = np.zeros((0, 2), dtype=np.float64)
     if not loops:
         return empty, empty, empty
@@ -760,15 +818,26 @@ def _obstacle_corners(
     return _convex_vertices(_contours(sub, level, stride, 0.0), margin if tol is None else tol)
 
 
-def _outline_loops(safe: BoolArray) -> tuple[FloatArray, IntArray]:
-    """The corners of the boundary of the safe cells (cell coordinates, cells as closed unit
-    squares; beyond the grid is unsafe), loop after loop, each walked with the unsafe side on
-    the right and not repeating its first corner: ``(corners (C, 2), loop sizes)``.
+def _outline_loops(f: _Field) -> tuple[FloatArray, IntArray]:
+    """The corners of the boundary of the safe cells (those of the field ``f`` that are not
+    unsafe; cell coordinates, cells as closed unit squares; beyond the grid is unsafe), loop
+    after loop, each walked with the unsafe side on the right and not repeating its first
+    corner: ``(corners (C, 2), loop sizes)``.
 
     A point where two unsafe cells meet diagonally is two corners, one of each loop through
     it (a loop turns right there). Each corner's successor is the next corner along the side
-    it leaves by; loops and their order come from pointer jumping over the successors.
+    it leaves by; loops come in the order of their smallest corner (in lattice order, second
+    corners after all first ones), walked in one compiled pass.
     """
+    if not COMPILED:
+        return _outline_loops_numpy(f.jump[1:-1, 1:-1] >= 0)
+    pts, sizes = outline_loops(f.jump, *_CORNER_TURNS)
+    return pts, sizes.astype(np.intp, copy=False)
+
+
+def _outline_loops_numpy(safe: BoolArray) -> tuple[FloatArray, IntArray]:
+    """:func:`_outline_loops` of the safe mask with numpy: successors by sorting, loops by
+    pointer jumping."""
     h, w = safe.shape
     unsafe = np.ones((h + 2, w + 2), dtype=np.uint8)
     unsafe[1:-1, 1:-1] = ~safe
@@ -806,6 +875,8 @@ def _outline_loops(safe: BoolArray) -> tuple[FloatArray, IntArray]:
     pts = np.stack([x[order], y[order]], axis=1).astype(np.float64)
     _, sizes = np.unique(loop[order], return_counts=True)
     return pts, sizes.astype(np.intp)
+
+
 
 
 def _corner_turns() -> tuple[IntArray, IntArray]:
@@ -856,7 +927,7 @@ def _cycles(succ: IntArray) -> tuple[IntArray, IntArray, IntArray]:
 
 
 def _outline_corners(
-    safe: BoolArray, f: _Field, terminals_u: FloatArray, recess: float
+    f: _Field, terminals_u: FloatArray, recess: float
 ) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Bend points of shortest safe paths: the convex corners of the unsafe cells (where a
     taut path can wrap around them), each moved ``_CORNER_OFFSET`` cells into the safe cell
@@ -868,7 +939,7 @@ def _outline_corners(
     bending there (the staircase of cells is peeled down to its relative convex hull).
     """
     empty = np.zeros((0, 2), dtype=np.float64)
-    pts, sizes = _outline_loops(safe)
+    pts, sizes = _outline_loops(f)
     if pts.shape[0] == 0:
         return empty, empty, empty
     loop_of = np.repeat(np.arange(sizes.size, dtype=np.intp), sizes)
@@ -899,6 +970,15 @@ def _chord_side(
     between them in the tangent test: the outline lies beyond it on the unsafe side, the
     chord between their nodes is clear and no terminal lies near that stretch of outline,
     so no shortest path between terminals passes between the chord and the outline."""
+    if not COMPILED:
+        return _chord_side_numpy(ol, f, node, a, b, terminals_u)
+    return chord_sides(ol.pts, ol.loop_of, ol.sizes, ol.first, ol.pos, node, a, b, terminals_u, f.jump)
+
+
+def _chord_side_numpy(
+    ol: _Outline, f: _Field, node: FloatArray, a: IntArray, b: IntArray, terminals_u: FloatArray
+) -> BoolArray:
+    """:func:`_chord_side` with numpy."""
     _, shallow, box = ol.between_depths(a, b)
     out: BoolArray = shallow >= -1e-9
     if terminals_u.shape[0] and out.any():
@@ -906,6 +986,8 @@ def _chord_side(
     if out.any():
         out[out] = _check_segments(f, node[a[out]], node[b[out]])
     return out
+
+
 
 
 def _cross(a: FloatArray, b: FloatArray, c: FloatArray) -> FloatArray:
@@ -976,7 +1058,19 @@ def _staircase_hull(
     """Convex corners left after peeling those whose neighbours' chord (between their nodes
     ``node``) is clear and keeps the whole outline between them within ``recess`` cells on its
     unsafe side, unless a terminal lies within a cell of that stretch of outline's bounding
-    box (see :func:`_outline_corners`)."""
+    box (see :func:`_outline_corners`); of two neighbours the deeper goes first (compiled)."""
+    if not COMPILED:
+        return _staircase_hull_numpy(ol, f, node, convex, terminals_u, recess)
+    rounds = _PEEL_ROUNDS
+    return peel_staircase(
+        ol.pts, ol.loop_of, ol.sizes, ol.first, ol.pos, node, convex, terminals_u, recess, rounds, f.jump
+    )
+
+
+def _staircase_hull_numpy(
+    ol: _Outline, f: _Field, node: FloatArray, convex: BoolArray, terminals_u: FloatArray, recess: float
+) -> BoolArray:
+    """:func:`_staircase_hull` vectorised with numpy, round by round."""
     keep = convex.copy()
     dirty = convex.copy()  # kept corners whose neighbours changed: only they can go next
     for _ in range(_PEEL_ROUNDS):
@@ -1001,7 +1095,7 @@ def _staircase_hull(
         if terminals_u.shape[0] and drop.any():
             drop[drop] = ~_boxes_hold_points(box[box_of[drop]], terminals_u, 1.0)
         if drop.any():
-            drop[drop] = _check_segments(f, node[kept[p_i[drop]]], node[kept[n_i[drop]]])
+            drop[drop] = _check_segments_numpy(f, node[kept[p_i[drop]]], node[kept[n_i[drop]]])
         if not drop.any():
             break
         keep[kept[drop]] = False
@@ -1058,6 +1152,18 @@ def _gap_points(grid: SemanticGrid, safety: float, margin: float, block: int) ->
     These are the gaps between obstacles that the corner outlines (traced at ``safety +
     margin``) close over; a node in each keeps them usable.
     """
+    # A gap's ridge: the clearance falls off almost as fast as the distance on both sides
+    # (walls facing each other), r cells away; dents in one wall fall off more slowly.
+    r = math.ceil(margin) + 1
+    offsets = ((1, 0), (0, 1), (1, 1), (1, -1))
+    drops = np.array([_GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution for ox, oy in offsets])
+    if not COMPILED:
+        return _gap_points_numpy(grid, safety, margin, block)
+    return ridge_points(grid.distance, safety, safety + margin * grid.resolution, r, drops, block)
+
+
+def _gap_points_numpy(grid: SemanticGrid, safety: float, margin: float, block: int) -> FloatArray:
+    """:func:`_gap_points` with numpy."""
     d = grid.distance
     h, w = d.shape
     # A gap's ridge: the clearance falls off almost as fast as the distance on both sides
@@ -1101,6 +1207,11 @@ def _visibility_pairs(
     ids = np.nonzero(usable)[0].astype(np.intp)
     if ids.size < 2:
         return np.zeros((0, 2), dtype=np.intp)
+    if reach is None and COMPILED:
+        # Every pair, in order, in one compiled loop (the test is the same either way along a segment).
+        none = np.zeros_like(usable)
+        out: IntArray = corner_pairs(nodes_u, prev, nxt, usable, none, math.inf).astype(np.intp, copy=False)
+        return out
     x, y = nodes_u[ids, 0], nodes_u[ids, 1]
     pxr, pyr = np.nan_to_num(prev[ids, 0] - x), np.nan_to_num(prev[ids, 1] - y)
     qxr, qyr = np.nan_to_num(nxt[ids, 0] - x), np.nan_to_num(nxt[ids, 1] - y)
@@ -1119,13 +1230,13 @@ def _visibility_pairs(
             ) >= 0
         both = np.triu(tangent & tangent.T, 1)
         a, b = np.nonzero(both)
-        return np.stack([ids[a], ids[b]], axis=1)
-    else:
-        from scipy.spatial import cKDTree
+        pairs: IntArray = np.stack([ids[a], ids[b]], axis=1)
+        return pairs
+    from scipy.spatial import cKDTree
 
-        found = np.asarray(cKDTree(nodes_u[ids]).query_pairs(reach, output_type="ndarray"), dtype=np.intp)
-        found = found.reshape(-1, 2)
-        i, j = np.minimum(found[:, 0], found[:, 1]), np.maximum(found[:, 0], found[:, 1])
+    found = np.asarray(cKDTree(nodes_u[ids]).query_pairs(reach, output_type="ndarray"), dtype=np.intp)
+    found = found.reshape(-1, 2)
+    i, j = np.minimum(found[:, 0], found[:, 1]), np.maximum(found[:, 0], found[:, 1])
     ok = _tangent_at_both(nodes_u[ids], prev[ids], nxt[ids], i, j)
     return np.stack([ids[i[ok]], ids[j[ok]]], axis=1)
 
@@ -1174,6 +1285,10 @@ def _redundant(
         params.prune_tolerance,
     )
     if vi.size < 3 or not (tol_of > 0).any():
+        return red
+    if COMPILED:
+        opt = optional.astype(np.int64)
+        red[vi] = replaced_edges(n, cand[vi, 0], cand[vi, 1], length[vi], tol_of[vi], opt)
         return red
     a, b, ln = cand[vi, 0], cand[vi, 1], length[vi]
     # Directed adjacency sorted by (from, to), for neighbour lists and (from, to) look-ups.
@@ -1325,7 +1440,8 @@ def _build_corner_graph(
     margin, stride = _corner_stride(grid, params)
     tu = _to_cells(grid, pts)
     parts = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
-    cv, cp, cq = _outline_corners(grid.distance >= s, f, tu, _STAIR_RECESS)
+    safe = f.jump[1:-1, 1:-1] >= 0  # distance >= s: the jump field is -1 elsewhere
+    cv, cp, cq = _outline_corners(f, tu, _STAIR_RECESS)
     parts.append((cv, cp, cq, NODE_CORNER))
     if params.terrain_corners:
         tv, tp, tq = _terrain_corners(grid, margin, stride)
@@ -1348,31 +1464,36 @@ def _build_corner_graph(
     nodes_u, prev, nxt, node_kind, clear = nodes_u[keep], prev[keep], nxt[keep], node_kind[keep], clear[keep]
     # Terminals and outline corners see each other at any distance (within edge_reach);
     # terrain corners and clearance rings, for some searches only, within optional_reach.
-    spacing = math.sqrt(float(np.count_nonzero(grid.distance >= s)) / max(int(np.count_nonzero(clear)), 1))
+    spacing = math.sqrt(float(np.count_nonzero(safe)) / max(int(np.count_nonzero(clear)), 1))
     reach = None if params.edge_reach is None else params.edge_reach * spacing
     reach_opt = None if params.optional_reach is None else params.optional_reach * spacing
     optional = _optional_class(node_kind)
-    cand = _visibility_pairs(nodes_u, prev, nxt, clear & (optional == 0), reach)
-    opt = np.nonzero(clear & (optional > 0))[0]
-    if opt.size:
-        every = np.nonzero(clear)[0]
-        if reach_opt is None:
-            oi, ei = np.repeat(opt, every.size), np.tile(every, opt.size)
-        else:
-            oi, ei = _near_pairs(nodes_u[opt], nodes_u[every], reach_opt)
-            oi, ei = opt[oi], every[ei]
-        # Each pair once: an optional node with any other, or two optional ones in order.
-        once = (oi != ei) & ((optional[ei] == 0) | (oi < ei))
-        i, j = np.minimum(oi[once], ei[once]), np.maximum(oi[once], ei[once])
-        ok = _tangent_at_both(nodes_u, prev, nxt, i, j)
-        cand = np.concatenate([cand, np.stack([i[ok], j[ok]], axis=1)])
-        cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
+    base, extra = clear & (optional == 0), clear & (optional > 0)
+    if reach is None and COMPILED:
+        # Every pair in one compiled loop, in order (the same pairs as below).
+        far = math.inf if reach_opt is None else reach_opt
+        cand = corner_pairs(nodes_u, prev, nxt, base, extra, far).astype(np.intp, copy=False)
+    else:
+        cand = _visibility_pairs(nodes_u, prev, nxt, base, reach)
+        opt = np.nonzero(extra)[0]
+        if opt.size:
+            every = np.nonzero(clear)[0]
+            if reach_opt is None:
+                oi, ei = np.repeat(opt, every.size), np.tile(every, opt.size)
+            else:
+                oi, ei = _near_pairs(nodes_u[opt], nodes_u[every], reach_opt)
+                oi, ei = opt[oi], every[ei]
+            # Each pair once: an optional node with any other, or two optional ones in order.
+            once = (oi != ei) & ((optional[ei] == 0) | (oi < ei))
+            i, j = np.minimum(oi[once], ei[once]), np.maximum(oi[once], ei[once])
+            ok = _tangent_at_both(nodes_u, prev, nxt, i, j)
+            cand = np.concatenate([cand, np.stack([i[ok], j[ok]], axis=1)])
+            cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
     kind = np.full(cand.shape[0], CANDIDATE_VISIBLE, np.uint8)
     valid = _check_segments(f, nodes_u[cand[:, 0]], nodes_u[cand[:, 1]])
     length = np.hypot(*(nodes_u[cand[:, 1]] - nodes_u[cand[:, 0]]).T) * res
     redundant = _redundant(nodes_u.shape[0], cand, length, valid, params, optional)
     g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant)
-    safe = grid.distance >= s
     return _assemble(grid, params, f, safe, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
 
 
@@ -1386,6 +1507,9 @@ def _check_candidates(f: _Field, nodes_u: FloatArray, cand: IntArray) -> BoolArr
 
 
 def _components(n: int, edges: IntArray) -> IntArray:
+    """Component of each node, numbered in the order of their smallest node (union-find)."""
+    if COMPILED:
+        return component_labels(n, edges[:, 0], edges[:, 1]).astype(np.intp, copy=False)
     g = sparse.csr_array((np.ones(edges.shape[0]), (edges[:, 0], edges[:, 1])), shape=(n, n))
     _, labels = csgraph.connected_components(g, directed=False)
     return np.asarray(labels, dtype=np.intp)
@@ -1468,14 +1592,15 @@ def _assemble(
 
 def _terminal_clearance(grid: SemanticGrid, tu: FloatArray) -> FloatArray:
     """Smallest distance-field value over the cells each terminal touches (0 outside)."""
-    d = np.pad(grid.distance, 1, constant_values=0.0)
+    d = grid.distance
     w, h = grid.width, grid.height
     vals = []
     for ex in (-_EPS, _EPS):
         for ey in (-_EPS, _EPS):
-            ix = np.clip(np.floor(tu[:, 0] + ex).astype(np.intp), -1, w) + 1
-            iy = np.clip(np.floor(tu[:, 1] + ey).astype(np.intp), -1, h) + 1
-            vals.append(d[iy, ix])
+            ix = np.clip(np.floor(tu[:, 0] + ex).astype(np.intp), -1, w)
+            iy = np.clip(np.floor(tu[:, 1] + ey).astype(np.intp), -1, h)
+            inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+            vals.append(np.where(inside, d[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)], 0.0))
     out: FloatArray = np.min(np.stack(vals), axis=0)
     return out
 

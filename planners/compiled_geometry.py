@@ -1,0 +1,1254 @@
+"""Compiled loops of the roadmap's geometry (numba).
+
+Each kernel is the loop form of a vectorised numpy routine of :mod:`planners.roadmap` (or, for
+:func:`iso_loops`, of skimage's contour tracer) and gives the same answers on every input it
+accepts: the same floating-point operations in the same order, and the same order of
+results. They are the segment clearance check (:func:`segments_clear_cells`), the outline of
+the safe cells (:func:`outline_loops`), the peeling of its staircase and the chord test of
+what is left (:func:`peel_staircase`, :func:`chord_sides`), iso-lines of sampled fields and
+their simplification (:func:`iso_loops`, :func:`simplified_turns`), the jump field
+(:func:`jump_field`), gap points (:func:`ridge_points`), candidate corner pairs
+(:func:`corner_pairs`), the search for edges that two shorter ones replace
+(:func:`replaced_edges`) and connected components (:func:`component_labels`).
+
+Kernels take contiguous arrays of few dtypes (float64 points, float32 jump field, int64
+indices, bool flags), so each compiles once (and is cached on disk). Where numba cannot run
+(``COMPILED`` is False: it is not installed, or the process may not map executable memory,
+as under systemd's ``MemoryDenyWriteExecute``), the roadmap uses its numpy routines instead.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from typing import Any, TypeVar
+
+import numpy as np
+import numpy.typing as npt
+
+_F = TypeVar("_F", bound=Callable[..., Any])
+
+
+def _plain(fn: _F) -> _F:
+    return fn
+
+
+_kernel: Callable[[_F], _F]  # compiles (cached on disk, runs without the GIL) where numba can run
+try:
+    import numba
+except (ImportError, OSError):  # no JIT here, e.g. where memory is never writable and executable
+    COMPILED = False
+    _kernel = _plain
+else:
+    COMPILED = True
+    _kernel = numba.njit(cache=True, nogil=True)  # type: ignore[assignment]
+
+F64Array = npt.NDArray[np.float64]
+F32Array = npt.NDArray[np.float32]
+I64Array = npt.NDArray[np.int64]
+BoolArray = npt.NDArray[np.bool_]
+
+__all__ = [
+    "chord_sides",
+    "component_labels",
+    "corner_pairs",
+    "iso_loops",
+    "jump_field",
+    "outline_loops",
+    "peel_staircase",
+    "replaced_edges",
+    "ridge_points",
+    "segments_clear_cells",
+    "simplified_turns",
+]
+
+# The segment check's constants (the same as planners.roadmap's).
+EPS = 1e-6  # cells: how close to an unsafe cell counts as touching it
+CHUNK = 1 << 16  # segments traced in lockstep
+PREFILTER_SAMPLES = 8
+PREFILTER_LENGTH = 24.0
+MAX_TRACE_STEPS = 64
+FEW_LEFT = 512
+MIN_TRACE_STEPS = 8
+
+
+# --------------------------------------------------------------------------- segment checks
+
+
+@_kernel
+def _cell(v: float, n: int) -> int:  # pragma: no cover - compiled
+    """Padded-field index of the cell ``floor(v)`` along an axis of ``n`` cells."""
+    fv = np.floor(v)
+    if fv < -1.0:
+        fv = -1.0
+    elif fv > n:
+        fv = float(n)
+    return int(fv) + 1
+
+
+@_kernel
+def _box_min(jump: F32Array, x: float, y: float) -> float:  # pragma: no cover - compiled
+    """Smallest jump over the cells within ``EPS`` of ``(x, y)``."""
+    w = jump.shape[1] - 2
+    h = jump.shape[0] - 2
+    x0 = _cell(x - EPS, w)
+    x1 = _cell(x + EPS, w)
+    y0 = _cell(y - EPS, h)
+    y1 = _cell(y + EPS, h)
+    return float(min(min(jump[y0, x0], jump[y0, x1]), min(jump[y1, x0], jump[y1, x1])))
+
+
+@_kernel
+def _finish(
+    jump: F32Array, px: float, py: float, dx: float, dy: float, t0: float, t1: float
+) -> bool:  # pragma: no cover - compiled
+    """Whether the ray piece ``p + t d``, ``t`` in ``[t0, t1]``, is clear: the cells around
+    its start and around every crossing of a cell boundary."""
+    xa = px + t0 * dx
+    ya = py + t0 * dy
+    if _box_min(jump, xa, ya) < 0:
+        return False
+    fxa = np.floor(xa)
+    fya = np.floor(ya)
+    nxc = int(abs(np.floor(px + t1 * dx) - fxa))
+    nyc = int(abs(np.floor(py + t1 * dy) - fya))
+    for k in range(nxc):
+        line = fxa + 1 + k if dx > 0 else fxa - k
+        t = (line - px) / dx
+        if _box_min(jump, px + t * dx, py + t * dy) < 0:
+            return False
+    for k in range(nyc):
+        line = fya + 1 + k if dy > 0 else fya - k
+        t = (line - py) / dy
+        if _box_min(jump, px + t * dx, py + t * dy) < 0:
+            return False
+    return True
+
+
+@_kernel
+def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) -> None:  # pragma: no cover
+    n = p.shape[0]
+    w = jump.shape[1] - 2
+    h = jump.shape[0] - 2
+    size = min(n, CHUNK)
+    live = np.empty(size, dtype=np.int64)
+    tt = np.empty(size, dtype=np.float64)
+    # Per segment of the chunk: length, direction and its inverse.
+    big = np.empty(size, dtype=np.float64)
+    ux = np.empty(size, dtype=np.float64)
+    uy = np.empty(size, dtype=np.float64)
+    ivx = np.empty(size, dtype=np.float64)
+    ivy = np.empty(size, dtype=np.float64)
+    for start in range(0, n, CHUNK):
+        stop = min(n, start + CHUNK)
+        na = 0
+        for i in range(start, stop):
+            ok = _box_min(jump, p[i, 0], p[i, 1]) >= 0 and _box_min(jump, q[i, 0], q[i, 1]) >= 0
+            out[i] = ok
+            dx = q[i, 0] - p[i, 0]
+            dy = q[i, 1] - p[i, 1]
+            length = math.hypot(dx, dy)
+            if not ok or not length > 0:
+                continue
+            if length > PREFILTER_LENGTH:
+                # Cheap samples: the cells holding a few points along the segment.
+                blocked = False
+                for k in range(PREFILTER_SAMPLES):
+                    fr = (k + 0.5) / PREFILTER_SAMPLES
+                    cx = _cell(p[i, 0] + fr * dx, w)
+                    cy = _cell(p[i, 1] + fr * dy, h)
+                    if jump[cy, cx] < 0:
+                        blocked = True
+                        break
+                if blocked:
+                    out[i] = False
+                    continue
+            k = i - start
+            big[k] = length
+            ux[k] = dx / length
+            uy[k] = dy / length
+            ivx[k] = math.inf if ux[k] == 0 else 1.0 / ux[k]
+            ivy[k] = math.inf if uy[k] == 0 else 1.0 / uy[k]
+            live[na] = i
+            tt[na] = 0.0
+            na += 1
+        # Sphere tracing in lockstep: each round moves every live segment by its jump (or
+        # to its next cell boundary), as long as many are left.
+        steps = 0
+        while na > 0 and steps < MAX_TRACE_STEPS and not (steps >= MIN_TRACE_STEPS and na < FEW_LEFT):
+            steps += 1
+            m = 0
+            for r in range(na):
+                i = live[r]
+                k = i - start
+                t = tt[r]
+                x = p[i, 0] + t * ux[k]
+                y = p[i, 1] + t * uy[k]
+                j = _box_min(jump, x, y)
+                if j < 0:
+                    out[i] = False
+                    continue
+                if ux[k] < 0:
+                    ex = (np.floor(x - EPS) + 0.0 - x) * ivx[k]
+                else:
+                    ex = (np.floor(x + EPS) + 1.0 - x) * ivx[k]
+                if uy[k] < 0:
+                    ey = (np.floor(y - EPS) + 0.0 - y) * ivy[k]
+                else:
+                    ey = (np.floor(y + EPS) + 1.0 - y) * ivy[k]
+                t = t + max(j, min(ex, ey))
+                if t < big[k]:
+                    live[m] = i
+                    tt[m] = t
+                    m += 1
+            na = m
+        for r in range(na):
+            i = live[r]
+            k = i - start
+            out[i] = _finish(jump, p[i, 0], p[i, 1], ux[k], uy[k], tt[r], big[k])
+
+
+def segments_clear_cells(jump: F32Array, p: F64Array, q: F64Array) -> BoolArray:
+    """Whether each segment ``p[i] -> q[i]`` (cell coordinates) keeps clear of unsafe cells.
+
+    ``jump`` is the roadmap's padded jump field (``(H + 2, W + 2)`` float32, ``-1`` where
+    unsafe): the endpoints' cells, then a few samples along long segments, then sphere
+    tracing (in lockstep over chunks of segments, as the numpy check does), and every cell
+    boundary crossing of what is left.
+    """
+    pc = np.ascontiguousarray(p, dtype=np.float64)
+    qc = np.ascontiguousarray(q, dtype=np.float64)
+    out = np.zeros(pc.shape[0], dtype=np.bool_)
+    if pc.shape[0]:
+        _segments_clear(np.ascontiguousarray(jump, dtype=np.float32), pc, qc, out)
+    return out
+
+
+# --------------------------------------------------------------------------- outline peeling
+
+
+@_kernel
+def _peel(
+    pts: F64Array,
+    loop_of: I64Array,
+    sizes: I64Array,
+    first: I64Array,
+    pos: I64Array,
+    node: F64Array,
+    keep: BoolArray,
+    terminals: F64Array,
+    recess: float,
+    rounds: int,
+    jump: F32Array,
+) -> None:  # pragma: no cover - compiled
+    c = pts.shape[0]
+    n_loops = sizes.shape[0]
+    dirty = keep.copy()
+    kept = np.empty(c, dtype=np.int64)
+    p_i = np.empty(c, dtype=np.int64)
+    n_i = np.empty(c, dtype=np.int64)
+    deepest = np.empty(c, dtype=np.float64)
+    cand = np.empty(c, dtype=np.bool_)
+    drop = np.empty(c, dtype=np.bool_)
+    box = np.empty((c, 4), dtype=np.float64)
+    per_loop = np.zeros(n_loops, dtype=np.int64)
+    bp = np.empty((c, 2), dtype=np.float64)
+    bq = np.empty((c, 2), dtype=np.float64)
+    bat = np.empty(c, dtype=np.int64)
+    bok = np.empty(c, dtype=np.bool_)
+    for _ in range(rounds):
+        nk = 0
+        for i in range(c):
+            if keep[i]:
+                kept[nk] = i
+                nk += 1
+        if nk < 4:
+            break
+        per_loop[:] = 0
+        for k in range(nk):
+            per_loop[loop_of[kept[k]]] += 1
+        # Cyclic neighbours among the kept corners of each loop (kept is grouped by loop).
+        head = 0
+        for k in range(nk):
+            if k == 0 or loop_of[kept[k]] != loop_of[kept[k - 1]]:
+                head = k
+            if k == nk - 1 or loop_of[kept[k + 1]] != loop_of[kept[k]]:
+                for r in range(head, k + 1):
+                    p_i[r] = r - 1 if r > head else k
+                    n_i[r] = r + 1 if r < k else head
+        for k in range(nk):
+            deepest[k] = math.inf
+            cand[k] = False
+            if not dirty[kept[k]]:
+                continue
+            a = kept[p_i[k]]
+            b = kept[n_i[k]]
+            lp = loop_of[a]
+            m = sizes[lp]
+            inner = (pos[b] - pos[a] - 1) % m
+            chx = pts[b, 0] - pts[a, 0]
+            chy = pts[b, 1] - pts[a, 1]
+            norm = max(math.hypot(chx, chy), 1e-12)
+            dmax = -math.inf
+            dmin = math.inf
+            x0 = min(pts[a, 0], pts[b, 0])
+            y0 = min(pts[a, 1], pts[b, 1])
+            x1 = max(pts[a, 0], pts[b, 0])
+            y1 = max(pts[a, 1], pts[b, 1])
+            for s in range(inner):
+                at = first[lp] + (pos[a] + 1 + s) % m
+                qx = pts[at, 0]
+                qy = pts[at, 1]
+                relx = qx - pts[a, 0]
+                rely = qy - pts[a, 1]
+                depth = -(chx * rely - chy * relx) / norm
+                dmax = max(dmax, depth)
+                dmin = min(dmin, depth)
+                x0 = min(x0, qx)
+                y0 = min(y0, qy)
+                x1 = max(x1, qx)
+                y1 = max(y1, qy)
+            deepest[k] = dmax
+            box[k, 0] = x0
+            box[k, 1] = y0
+            box[k, 2] = x1
+            box[k, 3] = y1
+            lk = loop_of[kept[k]]
+            cand[k] = dmax <= recess and dmin >= -1e-9 and sizes[lk] >= 4 and per_loop[lk] >= 4
+        nb = 0
+        for k in range(nk):
+            d = cand[k]
+            if d and cand[p_i[k]] and deepest[p_i[k]] >= deepest[k]:
+                d = False  # not two neighbours at once: the deeper of two goes first
+            if d and cand[n_i[k]] and deepest[n_i[k]] > deepest[k]:
+                d = False
+            if d:
+                for t in range(terminals.shape[0]):
+                    tx = terminals[t, 0]
+                    ty = terminals[t, 1]
+                    if (
+                        tx >= box[k, 0] - 1.0
+                        and tx <= box[k, 2] + 1.0
+                        and ty >= box[k, 1] - 1.0
+                        and ty <= box[k, 3] + 1.0
+                    ):
+                        d = False
+                        break
+            drop[k] = d
+            if d:
+                a = kept[p_i[k]]
+                b = kept[n_i[k]]
+                bp[nb, 0] = node[a, 0]
+                bp[nb, 1] = node[a, 1]
+                bq[nb, 0] = node[b, 0]
+                bq[nb, 1] = node[b, 1]
+                bat[nb] = k
+                nb += 1
+        if nb == 0:
+            break
+        # The chords of this round's corners, checked as one batch.
+        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb])
+        any_drop = False
+        for r in range(nb):
+            if not bok[r]:
+                drop[bat[r]] = False
+            else:
+                any_drop = True
+        if not any_drop:
+            break
+        dirty[:] = False
+        for k in range(nk):
+            if drop[k]:
+                keep[kept[k]] = False
+        for k in range(nk):
+            if drop[k]:
+                a = kept[p_i[k]]
+                b = kept[n_i[k]]
+                dirty[a] = keep[a]
+                dirty[b] = keep[b]
+
+
+def peel_staircase(
+    pts: F64Array,
+    loop_of: I64Array,
+    sizes: I64Array,
+    first: I64Array,
+    pos: I64Array,
+    node: F64Array,
+    convex: BoolArray,
+    terminals: F64Array,
+    recess: float,
+    rounds: int,
+    jump: F32Array,
+) -> BoolArray:
+    """The convex outline corners left after peeling the staircase (see
+    ``planners.roadmap._staircase_hull``, which this is the loop form of).
+
+    ``pts`` are the outline corners loop after loop (``loop_of``, ``sizes``, ``first``,
+    ``pos``: each corner's loop, the loops' sizes and first corners, each corner's position
+    along its loop), ``node`` their nodes, ``convex`` the corners to start from. Each round
+    drops, among the corners whose neighbours changed, those whose neighbours' chord keeps
+    the outline between them within ``recess`` cells on its unsafe side, has no terminal
+    within a cell of that stretch's bounding box and is clear (``jump`` as for
+    :func:`segments_clear_cells`); of two neighbours the deeper goes first.
+    """
+    keep = np.ascontiguousarray(convex, dtype=np.bool_).copy()
+    if keep.size:
+        _peel(
+            np.ascontiguousarray(pts, dtype=np.float64),
+            np.ascontiguousarray(loop_of, dtype=np.int64),
+            np.ascontiguousarray(sizes, dtype=np.int64),
+            np.ascontiguousarray(first, dtype=np.int64),
+            np.ascontiguousarray(pos, dtype=np.int64),
+            np.ascontiguousarray(node, dtype=np.float64),
+            keep,
+            np.ascontiguousarray(terminals, dtype=np.float64).reshape(-1, 2),
+            float(recess),
+            int(rounds),
+            np.ascontiguousarray(jump, dtype=np.float32),
+        )
+    return keep
+
+
+# --------------------------------------------------------------------------- visibility
+
+
+@_kernel
+def _tangent_row(
+    x: F64Array,
+    y: F64Array,
+    pxr: F64Array,
+    pyr: F64Array,
+    qxr: F64Array,
+    qyr: F64Array,
+    use: BoolArray,
+    xa: float,
+    ya: float,
+    pxa: float,
+    pya: float,
+    qxa: float,
+    qya: float,
+    row: npt.NDArray[np.uint8],
+) -> None:  # pragma: no cover - compiled
+    """``row[i]``: whether the segment from node ``a`` (at ``xa, ya``, its sides' ends
+    ``pxa, pya`` and ``qxa, qya`` relative to it) to node ``i`` is tangent at both, and ``use[i]``."""
+    for i in range(x.shape[0]):
+        dx = x[i] - xa
+        dy = y[i] - ya
+        ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
+        tb = (dx * pyr[i] - dy * pxr[i]) * (dx * qyr[i] - dy * qxr[i]) >= 0.0
+        row[i] = ta & tb & use[i]
+
+
+# --------------------------------------------------------------------------- pruning
+
+
+@_kernel
+def _replaced_edges(
+    n: int, a: I64Array, b: I64Array, ln: F64Array, tol: F64Array, optional: I64Array, out: BoolArray
+) -> None:  # pragma: no cover - compiled
+    e = a.shape[0]
+    deg = np.zeros(n, dtype=np.int64)
+    for k in range(e):
+        deg[a[k]] += 1
+        deg[b[k]] += 1
+    start = np.zeros(n + 1, dtype=np.int64)
+    for v in range(n):
+        start[v + 1] = start[v] + deg[v]
+    # Neighbour lists in edge order, then transposed: walking the nodes in order and adding
+    # each to its neighbours' lists leaves every list sorted by neighbour (equal ones in
+    # edge order).
+    fill = start[:-1].copy()
+    first_dst = np.empty(2 * e, dtype=np.int64)
+    first_dl = np.empty(2 * e, dtype=np.float64)
+    for k in range(e):
+        first_dst[fill[a[k]]] = b[k]
+        first_dl[fill[a[k]]] = ln[k]
+        fill[a[k]] += 1
+        first_dst[fill[b[k]]] = a[k]
+        first_dl[fill[b[k]]] = ln[k]
+        fill[b[k]] += 1
+    fill[:] = start[:-1]
+    dst = np.empty(2 * e, dtype=np.int64)
+    dl = np.empty(2 * e, dtype=np.float64)
+    for v in range(n):
+        for at in range(start[v], start[v + 1]):
+            w = first_dst[at]
+            dst[fill[w]] = v
+            dl[fill[w]] = first_dl[at]
+            fill[w] += 1
+    for k in range(e):
+        # Over the neighbours w of the end of smaller degree, u: is there u - w - v?
+        if deg[a[k]] > deg[b[k]]:
+            u, v = b[k], a[k]
+        else:
+            u, v = a[k], b[k]
+        le = ln[k]
+        limit = (1.0 + tol[k]) * le
+        for at in range(start[u], start[u + 1]):
+            w = dst[at]
+            luw = dl[at]
+            if w == v or not luw < le:
+                continue
+            ow = optional[w]
+            if not (ow == 0 or ow == optional[a[k]] or ow == optional[b[k]]):
+                continue
+            # The first (w, v) in w's sorted neighbour list.
+            lo, hi = start[w], start[w + 1]
+            while lo < hi:
+                mid = (lo + hi) // 2
+                if dst[mid] < v:
+                    lo = mid + 1
+                else:
+                    hi = mid
+            if lo == start[w + 1] or dst[lo] != v:
+                continue
+            lwv = dl[lo]
+            if lwv < le and luw + lwv <= limit:
+                out[k] = True
+                break
+
+
+def replaced_edges(
+    n: int, a: I64Array, b: I64Array, length: F64Array, tol: F64Array, optional: I64Array
+) -> BoolArray:
+    """Which edges ``a[k] - b[k]`` (of ``length[k]``, among ``n`` nodes) two strictly shorter
+    edges through another node ``w`` replace within ``(1 + tol[k])`` of their length, where
+    ``optional[w]`` is 0 or the class of an end (see ``planners.roadmap._redundant``)."""
+    out = np.zeros(a.shape[0], dtype=np.bool_)
+    if a.shape[0]:
+        _replaced_edges(
+            int(n),
+            np.ascontiguousarray(a, dtype=np.int64),
+            np.ascontiguousarray(b, dtype=np.int64),
+            np.ascontiguousarray(length, dtype=np.float64),
+            np.ascontiguousarray(tol, dtype=np.float64),
+            np.ascontiguousarray(optional, dtype=np.int64),
+            out,
+        )
+    return out
+
+
+# --------------------------------------------------------------------------- outlines
+
+
+@_kernel
+def _lattice_code(jump: F32Array, x: int, y: int) -> int:  # pragma: no cover - compiled
+    """4-bit code of the unsafe cells (``not jump >= 0``) around lattice point ``(x, y)`` (bit
+    0 south-west, 1 south-east, 2 north-west, 3 north-east), from the padded jump field."""
+    sw = not jump[y, x] >= 0
+    se = not jump[y, x + 1] >= 0
+    nw = not jump[y + 1, x] >= 0
+    ne = not jump[y + 1, x + 1] >= 0
+    return int(sw) | (int(se) << 1) | (int(nw) << 2) | (int(ne) << 3)
+
+
+@_kernel
+def _outline_loops(
+    jump: F32Array, came: I64Array, go: I64Array
+) -> tuple[F64Array, I64Array]:  # pragma: no cover
+    h = jump.shape[0] - 2
+    w = jump.shape[1] - 2
+    wl = w + 1
+    # Lattice points with corners, in lattice order (row by row).
+    at1 = np.empty((h + 1) * wl, dtype=np.int64)
+    n1 = 0
+    n2 = 0
+    for y in range(h + 1):
+        for x in range(wl):
+            c = _lattice_code(jump, x, y)
+            if came[c, 0] >= 0:
+                at1[n1] = y * wl + x
+                n1 += 1
+                if came[c, 1] >= 0:
+                    n2 += 1
+    n = n1 + n2
+    cx = np.empty(n, dtype=np.int64)
+    cy = np.empty(n, dtype=np.int64)
+    cgo = np.empty(n, dtype=np.int64)
+    second = np.full(n1, -1, dtype=np.int64)  # the second corner at each point, if any
+    # Corners numbered in lattice order, the second corners of points with two after all.
+    k2 = n1
+    for k in range(n1):
+        x = at1[k] % wl
+        y = at1[k] // wl
+        c = _lattice_code(jump, x, y)
+        cx[k] = x
+        cy[k] = y
+        cgo[k] = go[c, 0]
+        if came[c, 1] >= 0:
+            second[k] = k2
+            cx[k2] = x
+            cy[k2] = y
+            cgo[k2] = go[c, 1]
+            k2 += 1
+    # Each corner's successor: the next corner along the line it leaves by that arrives by it.
+    succ = np.empty(n, dtype=np.int64)
+    for k in range(n):
+        o = cgo[k]
+        sx = 1 if o == 0 else (-1 if o == 1 else 0)
+        sy = 1 if o == 2 else (-1 if o == 3 else 0)
+        x = cx[k] + sx
+        y = cy[k] + sy
+        while True:
+            c = _lattice_code(jump, x, y)
+            if came[c, 0] == o or came[c, 1] == o:
+                first = np.searchsorted(at1[:n1], y * wl + x)
+                succ[k] = first if came[c, 0] == o else second[first]
+                break
+            x += sx
+            y += sy
+    # Loops in the order of their smallest corner, each walked from it.
+    pts = np.empty((n, 2), dtype=np.float64)
+    sizes = np.empty(n, dtype=np.int64)
+    seen = np.zeros(n, dtype=np.bool_)
+    m = 0
+    nl = 0
+    for k in range(n):
+        if seen[k]:
+            continue
+        j = k
+        size = 0
+        while not seen[j]:
+            seen[j] = True
+            pts[m, 0] = cx[j]
+            pts[m, 1] = cy[j]
+            m += 1
+            size += 1
+            j = succ[j]
+        sizes[nl] = size
+        nl += 1
+    return pts, sizes[:nl].copy()
+
+
+def outline_loops(jump: F32Array, came: I64Array, go: I64Array) -> tuple[F64Array, I64Array]:
+    """The corners of the boundary of the safe cells (``jump >= 0`` in the padded jump field,
+    see :func:`segments_clear_cells`), loop after loop (see
+    ``planners.roadmap._outline_loops``): ``came``, ``go`` are the (16, 2) directions (0 east,
+    1 west, 2 north, 3 south; -1 none) by which the outline arrives at and leaves each corner
+    of a lattice point, by the 4-bit code of the unsafe cells around it.
+
+    Corners are numbered in lattice order (row by row), the second corner of each point that
+    has two after all the first ones; loops come in the order of their smallest corner,
+    each walked from it along the successors.
+    """
+    pts, sizes = _outline_loops(
+        np.ascontiguousarray(jump, dtype=np.float32),
+        np.ascontiguousarray(came, dtype=np.int64),
+        np.ascontiguousarray(go, dtype=np.int64),
+    )
+    return pts, sizes
+
+
+@_kernel
+def _chord_sides(
+    pts: F64Array,
+    loop_of: I64Array,
+    sizes: I64Array,
+    first: I64Array,
+    pos: I64Array,
+    node: F64Array,
+    a: I64Array,
+    b: I64Array,
+    terminals: F64Array,
+    jump: F32Array,
+    out: BoolArray,
+) -> None:  # pragma: no cover - compiled
+    n = a.shape[0]
+    bp = np.empty((n, 2), dtype=np.float64)
+    bq = np.empty((n, 2), dtype=np.float64)
+    bat = np.empty(n, dtype=np.int64)
+    bok = np.empty(n, dtype=np.bool_)
+    nb = 0
+    for k in range(n):
+        ia = a[k]
+        ib = b[k]
+        lp = loop_of[ia]
+        m = sizes[lp]
+        inner = (pos[ib] - pos[ia] - 1) % m
+        chx = pts[ib, 0] - pts[ia, 0]
+        chy = pts[ib, 1] - pts[ia, 1]
+        norm = max(math.hypot(chx, chy), 1e-12)
+        dmin = math.inf
+        x0 = min(pts[ia, 0], pts[ib, 0])
+        y0 = min(pts[ia, 1], pts[ib, 1])
+        x1 = max(pts[ia, 0], pts[ib, 0])
+        y1 = max(pts[ia, 1], pts[ib, 1])
+        for s in range(inner):
+            at = first[lp] + (pos[ia] + 1 + s) % m
+            qx = pts[at, 0]
+            qy = pts[at, 1]
+            depth = -(chx * (qy - pts[ia, 1]) - chy * (qx - pts[ia, 0])) / norm
+            dmin = min(dmin, depth)
+            x0 = min(x0, qx)
+            y0 = min(y0, qy)
+            x1 = max(x1, qx)
+            y1 = max(y1, qy)
+        ok = dmin >= -1e-9
+        if ok:
+            for t in range(terminals.shape[0]):
+                tx = terminals[t, 0]
+                ty = terminals[t, 1]
+                if tx >= x0 - 1.0 and tx <= x1 + 1.0 and ty >= y0 - 1.0 and ty <= y1 + 1.0:
+                    ok = False
+                    break
+        out[k] = ok
+        if ok:
+            bp[nb, 0] = node[ia, 0]
+            bp[nb, 1] = node[ia, 1]
+            bq[nb, 0] = node[ib, 0]
+            bq[nb, 1] = node[ib, 1]
+            bat[nb] = k
+            nb += 1
+    if nb:
+        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb])
+        for r in range(nb):
+            out[bat[r]] = bok[r]
+
+
+def chord_sides(
+    pts: F64Array,
+    loop_of: I64Array,
+    sizes: I64Array,
+    first: I64Array,
+    pos: I64Array,
+    node: F64Array,
+    a: I64Array,
+    b: I64Array,
+    terminals: F64Array,
+    jump: F32Array,
+) -> BoolArray:
+    """Whether the chord between outline corners ``a[k]`` and ``b[k]`` (of one loop; the
+    outline as for :func:`peel_staircase`) keeps the outline between them on its unsafe side,
+    has no terminal within a cell of that stretch's bounding box and is clear between the
+    corners' nodes (see ``planners.roadmap._chord_side``)."""
+    out = np.zeros(a.shape[0], dtype=np.bool_)
+    if a.shape[0]:
+        _chord_sides(
+            np.ascontiguousarray(pts, dtype=np.float64),
+            np.ascontiguousarray(loop_of, dtype=np.int64),
+            np.ascontiguousarray(sizes, dtype=np.int64),
+            np.ascontiguousarray(first, dtype=np.int64),
+            np.ascontiguousarray(pos, dtype=np.int64),
+            np.ascontiguousarray(node, dtype=np.float64),
+            np.ascontiguousarray(a, dtype=np.int64),
+            np.ascontiguousarray(b, dtype=np.int64),
+            np.ascontiguousarray(terminals, dtype=np.float64).reshape(-1, 2),
+            np.ascontiguousarray(jump, dtype=np.float32),
+            out,
+        )
+    return out
+
+
+# --------------------------------------------------------------------------- grid passes
+
+
+@_kernel
+def _jump_field(
+    d: F64Array, safety: float, offset: float, scale: float, out: F32Array
+) -> None:  # pragma: no cover - compiled
+    h, w = d.shape
+    sc = np.float32(scale)
+    for iy in range(h):
+        for ix in range(w):
+            v = d[iy, ix]
+            if v < safety:
+                out[iy + 1, ix + 1] = -1.0
+            else:
+                j = np.float32(v - offset) * sc
+                out[iy + 1, ix + 1] = j if (j >= 0 or j != j) else np.float32(0.0)
+
+
+def jump_field(distance: F64Array, safety: float, offset: float, scale: float) -> F32Array:
+    """The padded jump field: ``(H + 2, W + 2)`` float32, ``-1`` on the border and where
+    ``distance < safety``, else ``max(float32(distance - offset) * float32(scale), 0)``."""
+    d = np.ascontiguousarray(distance, dtype=np.float64)
+    out = np.full((d.shape[0] + 2, d.shape[1] + 2), -1.0, dtype=np.float32)
+    _jump_field(d, float(safety), float(offset), float(scale), out)
+    return out
+
+
+@_kernel
+def _ridge_points(
+    d: F64Array, lo: float, hi: float, reach: int, drops: F64Array, block: int
+) -> F64Array:  # pragma: no cover - compiled
+    h, w = d.shape
+    bw = w // block + 1
+    nblocks = (h // block + 1) * bw
+    best = np.full(nblocks, -math.inf)
+    best_at = np.full(nblocks, -1, dtype=np.int64)
+    for iy in range(h):
+        for ix in range(w):
+            c = d[iy, ix]
+            if not (c >= lo and c < hi):
+                continue
+            ridge = False
+            for o in range(4):
+                ox = 1 if o != 1 else 0
+                oy = 0 if o == 0 else (1 if o != 3 else -1)
+                ax = ix + reach * ox
+                ay = iy + reach * oy
+                bx = ix - reach * ox
+                by = iy - reach * oy
+                va = d[ay, ax] if 0 <= ax < w and 0 <= ay < h else 0.0
+                vb = d[by, bx] if 0 <= bx < w and 0 <= by < h else 0.0
+                if c - va >= drops[o] and c - vb >= drops[o]:
+                    ridge = True
+                    break
+            if not ridge:
+                continue
+            cell = (iy // block) * bw + ix // block
+            if c > best[cell]:
+                best[cell] = c
+                best_at[cell] = iy * w + ix
+    k = 0
+    for cell in range(nblocks):
+        if best_at[cell] >= 0:
+            k += 1
+    out = np.empty((k, 2), dtype=np.float64)
+    k = 0
+    for cell in range(nblocks):
+        if best_at[cell] >= 0:
+            out[k, 0] = best_at[cell] % w + 0.5
+            out[k, 1] = best_at[cell] // w + 0.5
+            k += 1
+    return out
+
+
+def ridge_points(
+    distance: F64Array, lo: float, hi: float, reach: int, drops: F64Array, block: int
+) -> F64Array:
+    """Centres of the cells with ``lo <= distance < hi`` that stand at least ``drops[o]``
+    above both cells ``reach`` cells away along one of the offsets ``(1, 0), (0, 1), (1,
+    1), (1, -1)`` (beyond the grid: 0), the one of most distance per ``block`` x ``block``
+    cells (the first in row-major order of equal ones), block by block in row-major order
+    (see ``planners.roadmap._gap_points``)."""
+    out: F64Array = _ridge_points(
+        np.ascontiguousarray(distance, dtype=np.float64),
+        float(lo),
+        float(hi),
+        int(reach),
+        np.ascontiguousarray(drops, dtype=np.float64),
+        int(block),
+    )
+    return out
+
+
+# --------------------------------------------------------------------------- iso-lines
+
+
+@_kernel
+def _fraction(a: float, b: float, level: float) -> float:  # pragma: no cover - compiled
+    """Where between samples ``a`` and ``b`` the field crosses ``level`` (0 where equal)."""
+    if b == a:
+        return 0.0
+    return (level - a) / (b - a)
+
+
+@_kernel
+def _iso_loops(image: F64Array, level: float) -> tuple[bool, F64Array, I64Array]:  # pragma: no cover
+    h, w = image.shape
+    for r in range(h):
+        for c in range(w):
+            v = image[r, c]
+            if v == level or v != v:  # a sample on the level (or NaN): not handled here
+                return False, np.empty((0, 2), dtype=np.float64), np.empty(0, dtype=np.int64)
+    # Points on grid edges: horizontal edge (r, c) - (r, c + 1) is r * w + c, vertical edge
+    # (r, c) - (r + 1, c) is h * w + r * w + c. Each crossing edge lies between two squares
+    # (the border is constant), so every point has one segment in and one out.
+    succ = np.empty(2 * h * w, dtype=np.int64)
+    order = np.empty(2 * h * w, dtype=np.int64)  # when the segment leaving each point came
+    starts = np.empty(2 * h * w, dtype=np.int64)
+    n = 0
+    hw = h * w
+    for r0 in range(h - 1):
+        for c0 in range(w - 1):
+            ul = image[r0, c0]
+            ur = image[r0, c0 + 1]
+            ll = image[r0 + 1, c0]
+            lr = image[r0 + 1, c0 + 1]
+            case = (ul > level) + 2 * (ur > level) + 4 * (ll > level) + 8 * (lr > level)
+            if case == 0 or case == 15:
+                continue
+            top = r0 * w + c0
+            bottom = (r0 + 1) * w + c0
+            left = hw + r0 * w + c0
+            right = hw + r0 * w + c0 + 1
+            # Segments (from, to) with the low side on the left; saddles joined at the low side.
+            a0 = -1
+            b0 = -1
+            a1 = -1
+            b1 = -1
+            if case == 1:
+                a0, b0 = top, left
+            elif case == 2:
+                a0, b0 = right, top
+            elif case == 3:
+                a0, b0 = right, left
+            elif case == 4:
+                a0, b0 = left, bottom
+            elif case == 5:
+                a0, b0 = top, bottom
+            elif case == 6:
+                a0, b0, a1, b1 = right, top, left, bottom
+            elif case == 7:
+                a0, b0 = right, bottom
+            elif case == 8:
+                a0, b0 = bottom, right
+            elif case == 9:
+                a0, b0, a1, b1 = top, left, bottom, right
+            elif case == 10:
+                a0, b0 = bottom, top
+            elif case == 11:
+                a0, b0 = bottom, left
+            elif case == 12:
+                a0, b0 = left, right
+            elif case == 13:
+                a0, b0 = top, right
+            else:
+                a0, b0 = left, top
+            succ[a0] = b0
+            order[a0] = n
+            starts[n] = a0
+            n += 1
+            if a1 >= 0:
+                succ[a1] = b1
+                order[a1] = n
+                starts[n] = a1
+                n += 1
+    # Loops in the order of their first segment, each from where its last segment ends.
+    seen = np.zeros(n, dtype=np.bool_)
+    rc = np.empty((n, 2), dtype=np.float64)
+    sizes = np.empty(n, dtype=np.int64)
+    m = 0
+    nl = 0
+    for k in range(n):
+        if seen[k]:
+            continue
+        p = starts[k]
+        last = k
+        while True:
+            seen[order[p]] = True
+            last = max(last, order[p])
+            p = succ[p]
+            if p == starts[k]:
+                break
+        p = succ[starts[last]]
+        size = 0
+        while True:
+            if p < hw:
+                r = p // w
+                c = p % w
+                rc[m, 0] = r
+                rc[m, 1] = c + _fraction(image[r, c], image[r, c + 1], level)
+                on_vertex = rc[m, 1] == c or rc[m, 1] == c + 1
+            else:
+                r = (p - hw) // w
+                c = (p - hw) % w
+                rc[m, 0] = r + _fraction(image[r, c], image[r + 1, c], level)
+                rc[m, 1] = c
+                on_vertex = rc[m, 0] == r or rc[m, 0] == r + 1
+            if on_vertex:  # rounded onto a sample: points of other edges may coincide there
+                return False, np.empty((0, 2), dtype=np.float64), np.empty(0, dtype=np.int64)
+            m += 1
+            size += 1
+            p = succ[p]
+            if p == succ[starts[last]]:
+                break
+        sizes[nl] = size
+        nl += 1
+    return True, rc[:m].copy(), sizes[:nl].copy()
+
+
+def iso_loops(image: F64Array, level: float) -> tuple[bool, F64Array, I64Array]:
+    """Closed iso-lines at ``level`` of ``image`` (marching squares, the low side on the left
+    walking from tail to head, saddles joined on the low side), for an image whose border
+    samples are all on one side of ``level``.
+
+    Returns ``(done, points (row, col), loop sizes)``: loops in the order in which a
+    row-major sweep of the squares first meets them, each starting where the sweep last
+    added to it, not repeating its first point. ``done`` is False (and nothing is returned)
+    where a sample equals ``level`` or is NaN, or a crossing rounds onto a sample (where
+    crossings of different edges may coincide): those are left to a general tracer.
+    """
+    done, rc, sizes = _iso_loops(np.ascontiguousarray(image, dtype=np.float64), float(level))
+    return bool(done), rc, sizes
+
+
+@_kernel
+def _simplified_turns(pts: F64Array, sizes: I64Array, tol: float) -> I64Array:  # pragma: no cover - compiled
+    c = pts.shape[0]
+    keep = np.zeros(c + sizes.shape[0], dtype=np.bool_)
+    stack = np.empty((2 * (int(sizes.max()) + 2), 2), dtype=np.int64)
+    out = np.empty((c, 3), dtype=np.int64)  # (vertex, previous, next) corner indices
+    nout = 0
+    s = 0
+    kept = np.empty(int(sizes.max()) + 1, dtype=np.int64)
+    for lp in range(sizes.shape[0]):
+        n = sizes[lp]
+        # The loop once around, its first point again at local index n.
+        x0 = pts[s, 0]
+        y0 = pts[s, 1]
+        far = 0
+        far_d = -1.0
+        for k in range(n + 1):
+            kk = s + k % n
+            d = math.hypot(pts[kk, 0] - x0, pts[kk, 1] - y0)
+            if d > far_d:
+                far_d = d
+                far = k
+        lk = keep[s + lp : s + lp + n + 1]  # local flags 0..n
+        lk[:] = False
+        lk[0] = True
+        lk[far] = True
+        top = 0
+        stack[top, 0] = 0
+        stack[top, 1] = far
+        top += 1
+        stack[top, 0] = far
+        stack[top, 1] = n
+        top += 1
+        while top > 0:
+            top -= 1
+            a = stack[top, 0]
+            b = stack[top, 1]
+            if b - a < 2:
+                continue
+            ia = s + a % n
+            ib = s + b % n
+            chx = pts[ib, 0] - pts[ia, 0]
+            chy = pts[ib, 1] - pts[ia, 1]
+            norm = math.hypot(chx, chy)
+            worst = -math.inf
+            at = -1
+            for k in range(a + 1, b):
+                ik = s + k
+                rx = pts[ik, 0] - pts[ia, 0]
+                ry = pts[ik, 1] - pts[ia, 1]
+                dist = abs(chx * ry - chy * rx) / norm if norm > 0 else math.hypot(rx, ry)
+                if dist > worst:
+                    worst = dist
+                    at = k
+            if worst > tol:
+                lk[at] = True
+                stack[top, 0] = a
+                stack[top, 1] = at
+                top += 1
+                stack[top, 0] = at
+                stack[top, 1] = b
+                top += 1
+        m = 0
+        for k in range(n):
+            if lk[k]:
+                kept[m] = s + k
+                m += 1
+        if m >= 3:
+            for j in range(m):
+                v = kept[j]
+                p = kept[j - 1] if j > 0 else kept[m - 1]
+                q = kept[j + 1] if j < m - 1 else kept[0]
+                turn = (pts[v, 0] - pts[p, 0]) * (pts[q, 1] - pts[v, 1]) - (pts[v, 1] - pts[p, 1]) * (
+                    pts[q, 0] - pts[v, 0]
+                )
+                if turn < 0:
+                    out[nout, 0] = v
+                    out[nout, 1] = p
+                    out[nout, 2] = q
+                    nout += 1
+        s += n
+    return out[:nout]
+
+
+def simplified_turns(pts: F64Array, sizes: I64Array, tol: float) -> I64Array:
+    """Douglas-Peucker simplification of closed loops (``pts`` loop after loop, ``sizes``) to
+    within ``tol``, each split first at its first point and the first point farthest from it;
+    returns ``(vertex, previous, next)`` point indices of the simplified loops' right turns
+    (loops of at least three vertices), loop after loop (see
+    ``planners.roadmap._convex_vertices``)."""
+    if pts.shape[0] == 0:
+        return np.zeros((0, 3), dtype=np.int64)
+    out: I64Array = _simplified_turns(
+        np.ascontiguousarray(pts, dtype=np.float64), np.ascontiguousarray(sizes, dtype=np.int64), float(tol)
+    )
+    return out
+
+
+@_kernel
+def _corner_pairs(
+    x: F64Array,
+    y: F64Array,
+    pxr: F64Array,
+    pyr: F64Array,
+    qxr: F64Array,
+    qyr: F64Array,
+    base: BoolArray,
+    optional: BoolArray,
+    reach: float,
+) -> I64Array:  # pragma: no cover - compiled
+    n = x.shape[0]
+    reach2 = reach * reach
+    # Room for every pair: only the pages written are ever touched.
+    out = np.empty((n * (n - 1) // 2 + 1, 2), dtype=np.int64)
+    k = 0
+    usable = np.zeros(n, dtype=np.bool_)
+    last_base = 0
+    for b in range(n):
+        usable[b] = base[b] or optional[b]
+        if base[b]:
+            last_base = b + 1
+    # Buckets of the usable nodes, ``reach`` wide, for the pairs with an optional node.
+    x0 = 0.0
+    y0 = 0.0
+    x1 = 0.0
+    y1 = 0.0
+    for b in range(n):
+        if usable[b]:
+            x0 = min(x0, x[b])
+            y0 = min(y0, y[b])
+            x1 = max(x1, x[b])
+            y1 = max(y1, y[b])
+    extent = max(x1 - x0, y1 - y0) + 1.0
+    size = min(max(reach, extent / 512.0), extent)  # at least reach: the 3 x 3 buckets around hold it
+    bw = int((x1 - x0) / size) + 1
+    bh = int((y1 - y0) / size) + 1
+    bucket = np.full(n, -1, dtype=np.int64)
+    start = np.zeros(bw * bh + 1, dtype=np.int64)
+    for b in range(n):
+        if usable[b]:
+            bucket[b] = int((y[b] - y0) / size) * bw + int((x[b] - x0) / size)
+            start[bucket[b] + 1] += 1
+    for c in range(bw * bh):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    member = np.empty(max(1, start[bw * bh]), dtype=np.int64)
+    for b in range(n):
+        if usable[b]:
+            member[fill[bucket[b]]] = b
+            fill[bucket[b]] += 1
+    row = np.zeros(n, dtype=np.uint8)
+    for a in range(n):
+        if not usable[a]:
+            continue
+        xa = x[a]
+        ya = y[a]
+        pxa = pxr[a]
+        pya = pyr[a]
+        qxa = qxr[a]
+        qya = qyr[a]
+        hi = a + 1
+        if base[a]:
+            # Every base node after a, over views from a + 1 (a loop the compiler vectorises).
+            _tangent_row(
+                x[a + 1 : last_base],
+                y[a + 1 : last_base],
+                pxr[a + 1 : last_base],
+                pyr[a + 1 : last_base],
+                qxr[a + 1 : last_base],
+                qyr[a + 1 : last_base],
+                base[a + 1 : last_base],
+                xa,
+                ya,
+                pxa,
+                pya,
+                qxa,
+                qya,
+                row[a + 1 : last_base],
+            )
+            hi = max(hi, last_base)
+        # Pairs with an optional node: the buckets around a.
+        ca = bucket[a] % bw
+        ra = bucket[a] // bw
+        for rr in range(max(ra - 1, 0), min(ra + 2, bh)):
+            for cc in range(max(ca - 1, 0), min(ca + 2, bw)):
+                c = rr * bw + cc
+                for at in range(start[c], start[c + 1]):
+                    b = member[at]
+                    if b <= a or not (optional[a] or optional[b]):
+                        continue
+                    dx = x[b] - xa
+                    dy = y[b] - ya
+                    if not dx * dx + dy * dy <= reach2:
+                        continue
+                    ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
+                    tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
+                    if ta and tb:
+                        row[b] = 1
+                        hi = max(hi, b + 1)
+        for b in range(a + 1, hi):
+            if row[b]:
+                out[k, 0] = a
+                out[k, 1] = b
+                k += 1
+                row[b] = 0
+    return out[:k].copy()
+
+
+def corner_pairs(
+    nodes: F64Array, prev: F64Array, nxt: F64Array, base: BoolArray, optional: BoolArray, reach: float
+) -> I64Array:
+    """Pairs ``(a, b)``, ``a < b`` in row-major order, of nodes (``(N, 2)``, their sides' far
+    ends ``prev``, ``nxt``, NaN for any direction) whose segment is tangent at both ends (the
+    segment from ``v`` towards ``w`` is tangent at ``v`` when ``(d x p) * (d x q) >= 0`` for
+    ``d = w - v`` and ``p``, ``q`` the ends relative to ``v``): any two ``base`` nodes, and an
+    ``optional`` node with a base or optional one at most ``reach`` apart (``dx * dx + dy * dy
+    <= reach * reach``; ``inf``: any distance)."""
+    x = np.ascontiguousarray(nodes[:, 0], dtype=np.float64)
+    y = np.ascontiguousarray(nodes[:, 1], dtype=np.float64)
+    pxr, pyr = np.nan_to_num(prev[:, 0] - x), np.nan_to_num(prev[:, 1] - y)
+    qxr, qyr = np.nan_to_num(nxt[:, 0] - x), np.nan_to_num(nxt[:, 1] - y)
+    out: I64Array = _corner_pairs(
+        x,
+        y,
+        np.ascontiguousarray(pxr),
+        np.ascontiguousarray(pyr),
+        np.ascontiguousarray(qxr),
+        np.ascontiguousarray(qyr),
+        np.ascontiguousarray(base, dtype=np.bool_),
+        np.ascontiguousarray(optional, dtype=np.bool_),
+        float(reach),
+    )
+    return out
+
+
+# --------------------------------------------------------------------------- components
+
+
+@_kernel
+def _component_labels(n: int, a: I64Array, b: I64Array) -> I64Array:  # pragma: no cover - compiled
+    parent = np.arange(n, dtype=np.int64)
+    for k in range(a.shape[0]):
+        # Union by the smaller root, halving paths on the way.
+        x = a[k]
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        y = b[k]
+        while parent[y] != y:
+            parent[y] = parent[parent[y]]
+            y = parent[y]
+        if x < y:
+            parent[y] = x
+        elif y < x:
+            parent[x] = y
+    labels = np.empty(n, dtype=np.int64)
+    count = 0
+    for v in range(n):
+        r = v
+        while parent[r] != r:
+            r = parent[r]
+        parent[v] = r
+        if r == v:
+            labels[v] = count
+            count += 1
+        else:
+            labels[v] = labels[r]
+    return labels
+
+
+def component_labels(n: int, a: I64Array, b: I64Array) -> I64Array:
+    """Connected components of the undirected graph of ``n`` nodes and edges ``a[k] - b[k]``,
+    numbered in the order of their smallest node (as ``scipy.sparse.csgraph`` numbers them)."""
+    out: I64Array = _component_labels(
+        int(n), np.ascontiguousarray(a, dtype=np.int64), np.ascontiguousarray(b, dtype=np.int64)
+    )
+    return out
