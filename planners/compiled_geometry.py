@@ -20,28 +20,13 @@ as under systemd's ``MemoryDenyWriteExecute``), the roadmap uses its numpy routi
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
-from typing import Any, TypeVar
 
 import numpy as np
 import numpy.typing as npt
 
-_F = TypeVar("_F", bound=Callable[..., Any])
+from .jit import jit
 
-
-def _plain(fn: _F) -> _F:
-    return fn
-
-
-_kernel: Callable[[_F], _F]  # compiles (cached on disk, runs without the GIL) where numba can run
-try:
-    import numba
-except (ImportError, OSError):  # no JIT here, e.g. where memory is never writable and executable
-    COMPILED = False
-    _kernel = _plain
-else:
-    COMPILED = True
-    _kernel = numba.njit(cache=True, nogil=True)  # type: ignore[assignment]
+_kernel = jit()
 
 F64Array = npt.NDArray[np.float64]
 F32Array = npt.NDArray[np.float32]

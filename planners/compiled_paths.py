@@ -28,8 +28,6 @@ import os
 import threading
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from types import ModuleType
-from typing import Any, Literal, TypeVar
 
 import numpy as np
 import numpy.typing as npt
@@ -37,16 +35,7 @@ from scipy import sparse
 from scipy.sparse import csgraph
 from scipy.special import expit
 
-
-def _load_numba() -> ModuleType | None:
-    try:
-        import numba
-    except (ImportError, OSError):  # no JIT here (MemoryDenyWriteExecute refuses executable memory)
-        return None
-    return numba
-
-
-_numba = _load_numba()
+from .jit import COMPILED, jit
 
 FloatArray = npt.NDArray[np.float64]
 Int64Array = npt.NDArray[np.int64]
@@ -57,22 +46,6 @@ __all__ = ["NO_PREDECESSOR", "dijkstra_trees", "pairwise_sum", "path_sums", "ris
 
 #: Predecessor of a source and of unreached nodes (scipy's value).
 NO_PREDECESSOR = -9999
-
-#: Whether the kernels are compiled. Where numba cannot run (a process that may not map
-#: executable memory), each wrapper computes the same numbers with numpy and scipy instead,
-#: as the planning core did before it had kernels.
-COMPILED = _numba is not None
-
-_Fn = TypeVar("_Fn", bound=Callable[..., Any])
-
-
-def _jit(inline: Literal["never", "always"] = "never") -> Callable[[_Fn], _Fn]:
-    """``numba.njit``: cached, without the GIL; the plain function where numba is unavailable."""
-    if _numba is None:
-        return lambda f: f
-    jit: Callable[[_Fn], _Fn] = _numba.njit(cache=True, nogil=True, inline=inline)
-    return jit
-
 
 #: Work (roughly, inner-loop steps) below which a kernel runs on the calling thread alone.
 _PARALLEL_WORK = 200_000
@@ -126,14 +99,14 @@ def _in_parallel(
         f.result()
 
 
-@_jit(inline="always")
+@jit(inline="always")
 def _before(key_a: float, a: int, key_b: float, b: int) -> bool:
     """Whether node ``a`` (at ``key_a``) leaves the queue before ``b``: nearer first, then the
     higher index (without branches)."""
     return (key_a < key_b) | ((key_a == key_b) & (a > b))
 
 
-@_jit()
+@jit()
 def _dijkstra_kernel(
     indptr: Int64Array, indices: Int64Array, weights: FloatArray, edge_ids: Int64Array,
     sources: Int64Array, dist: FloatArray, pred: Int32Array, into: Int64Array, none: int,
@@ -206,7 +179,7 @@ def _dijkstra_kernel(
                     where[u] = pos
 
 
-@_jit()
+@jit()
 def _bucket_kernel(
     indptr: Int64Array, indices: Int64Array, weights: FloatArray, edge_ids: Int64Array,
     sources: Int64Array, width: float, dist: FloatArray, pred: Int32Array, into: Int64Array,
@@ -412,7 +385,7 @@ def _bucket_width(weights: FloatArray, m: int) -> float:
 # --------------------------------------------------------------------------- sums
 
 
-@_jit()
+@jit()
 def _block_sum(a: FloatArray, lo: int, n: int) -> float:
     """``numpy``'s pairwise sum of ``a[lo:lo + n]`` for ``n <= 128``: one block of 8 lanes."""
     if n < 8:
@@ -441,7 +414,7 @@ def _block_sum(a: FloatArray, lo: int, n: int) -> float:
     return float(res)
 
 
-@_jit()
+@jit()
 def _pairwise(a: FloatArray, lo: int, n: int) -> float:
     """``numpy``'s pairwise sum of ``a[lo:lo + n]`` (what ``np.add.reduce`` computes): halves
     (cut at a multiple of 8) summed separately down to blocks of at most 128. Without
@@ -495,7 +468,7 @@ def pairwise_sum(a: FloatArray) -> float:
     return float(_pairwise(v, 0, v.size))
 
 
-@_jit()
+@jit()
 def _path_sums_kernel(
     pred: Int32Array, into: Int64Array, source: Int64Array, rows: Int64Array, reached: npt.NDArray[np.bool_],
     values: FloatArray, out: FloatArray,
@@ -626,13 +599,13 @@ _HASH_SHIFT = np.uint64(64 - _HASH_BITS)
 _NEAR_BOUNDARY = 1e-9
 
 
-@_jit(inline="always")
+@jit(inline="always")
 def _logistic(d: float, beta: float, d_half: float) -> float:
     """``scipy.special.expit(-beta * (d - d_half))``, the same number."""
     return float(1.0 / (1.0 + np.exp(-(-beta * (d - d_half)))))
 
 
-@_jit()
+@jit()
 def _risk_kernel(
     ax: FloatArray, ay: FloatArray, dx: FloatArray, dy: FloatArray, pieces: Int64Array, ds: FloatArray,
     origin_x: float, origin_y: float, resolution: float, width: int, height: int,

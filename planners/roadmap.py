@@ -58,7 +58,6 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from .compiled_geometry import (
-    COMPILED,
     chord_sides,
     component_labels,
     corner_pairs,
@@ -75,6 +74,7 @@ from .compiled_paths import dijkstra_trees, path_sums
 from .errors import RoadmapError
 from .geometry import sample_segments
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
+from .jit import COMPILED
 
 BoolArray = npt.NDArray[np.bool_]
 F32Array = npt.NDArray[np.float32]

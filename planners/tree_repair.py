@@ -10,17 +10,21 @@ the changed edges, and a Dijkstra from those offers settles them (and anything t
 cheaper). The result is a best-path tree of the new graph, as :func:`grow` would find it up to
 ties between paths of equal cost. Searches can be limited to the nodes that matter (the
 targets of a roadmap): they stop once those are settled, and leave the rest unreached.
+
+Where the kernels cannot be compiled (:data:`planners.jit.COMPILED`), every search is a full
+one (:func:`planners.compiled_paths.dijkstra_trees`) and a repair grows the trees afresh.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numba
 import numpy as np
 import numpy.typing as npt
 
+from .compiled_paths import dijkstra_trees
 from .grid import FloatArray, IntArray
+from .jit import COMPILED, jit
 
 Int32Array = npt.NDArray[np.int32]
 
@@ -55,7 +59,7 @@ def _csr(
     return indptr, np.ascontiguousarray(head[order]), arc_w, np.ascontiguousarray(eid[order])
 
 
-@numba.njit(cache=True, nogil=True)
+@jit()
 def _push(keys: FloatArray, vals: IntArray, size: int, key: float, val: int) -> int:
     i = size
     keys[i] = key
@@ -72,7 +76,7 @@ def _push(keys: FloatArray, vals: IntArray, size: int, key: float, val: int) -> 
     return size + 1
 
 
-@numba.njit(cache=True, nogil=True)
+@jit()
 def _pop(keys: FloatArray, vals: IntArray, size: int) -> int:
     """Removes the smallest entry (moved to index ``size - 1``); returns the new size."""
     size -= 1
@@ -98,7 +102,7 @@ def _pop(keys: FloatArray, vals: IntArray, size: int) -> int:
     return size
 
 
-@numba.njit(cache=True, nogil=True)
+@jit()
 def _search_row(
     r: int,
     indptr: IntArray,
@@ -224,7 +228,7 @@ def _search_row(
             length[r, v] = np.inf
 
 
-@numba.njit(cache=True, nogil=True)
+@jit()
 def _search(
     indptr: IntArray,
     head: IntArray,
@@ -316,6 +320,8 @@ def grow(
         edge=np.full((r, n_nodes), -1, dtype=np.int32),
         length=np.full((r, n_nodes), np.inf),
     )
+    if not COMPILED:
+        return _grow_uncompiled(n_nodes, edges, weight, edge_len, trees.sources)
     none = np.zeros(edges.shape[0], dtype=np.bool_)
     return _run(n_nodes, edges, weight, edge_len, trees, none, np.zeros(0, dtype=np.int64), wanted)
 
@@ -340,6 +346,8 @@ def repair(
     wanted node whose path changed, as :func:`grow` does.
     """
     _check(n_nodes, edges, weight, edge_len)
+    if not COMPILED:
+        return _grow_uncompiled(n_nodes, edges, weight, edge_len, trees.sources)
     r, n_old = trees.cost.shape
     if n_old > n_nodes:
         raise ValueError(f"the new graph has {n_nodes} nodes, fewer than the trees' {n_old}")
@@ -358,3 +366,25 @@ def repair(
     )
     offered = np.nonzero(changed & np.isfinite(weight))[0]
     return _run(n_nodes, edges, weight, edge_len, out, changed, offered, wanted)
+
+
+def _grow_uncompiled(
+    n_nodes: int, edges: IntArray, weight: FloatArray, edge_len: FloatArray, sources: IntArray
+) -> Trees:
+    """:func:`grow` without the kernels: full searches, lengths summed by pointer jumping."""
+    indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
+    src = np.asarray(sources, dtype=np.int64)
+    cost, pred, into = dijkstra_trees(indptr, head, arc_w, arc_e, src, none=-1)
+    parent = np.where(pred >= 0, pred, -1).astype(np.int32)
+    edge = into.astype(np.int32)
+    rows = np.arange(src.size)[:, None]
+    up = np.where(parent >= 0, parent, np.arange(n_nodes)[None, :]).astype(np.intp)
+    length = np.where(edge >= 0, np.asarray(edge_len, dtype=np.float64)[np.maximum(edge, 0)], 0.0)
+    while True:  # each round adds the length up to the ancestor twice as far up
+        higher = up[rows, up]
+        if np.array_equal(higher, up):
+            break
+        length = length + length[rows, up]
+        up = higher
+    length[~np.isfinite(cost)] = np.inf
+    return Trees(np.asarray(sources, dtype=np.intp), cost, parent, edge, length)

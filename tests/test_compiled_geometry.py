@@ -19,12 +19,13 @@ from scipy.spatial import cKDTree
 from planners import compiled_geometry as cg
 from planners import roadmap as rm
 from planners.grid import SemanticGrid, make_grid
+from planners.jit import COMPILED
 
 from .conftest import CLASSES, OBSTACLE, ROUGH
 
 PAPER = Path(__file__).resolve().parents[1].parent / "shared" / "maps" / "paper"
 
-pytestmark = pytest.mark.skipif(not cg.COMPILED, reason="numba cannot run here")
+pytestmark = pytest.mark.skipif(not COMPILED, reason="numba cannot run here")
 
 
 def blob_grid(seed: int, h: int = 90, w: int = 120, res: float = 0.05) -> SemanticGrid:

@@ -8,7 +8,19 @@ import pytest
 from scipy import sparse
 from scipy.sparse import csgraph
 
+import planners.tree_repair as tr
+from planners.jit import COMPILED
 from planners.tree_repair import Trees, grow, repair
+
+
+@pytest.fixture(params=["compiled", "numpy"])
+def kernels(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> str:
+    """Each test on the compiled kernels and on what stands in for them without numba."""
+    if request.param == "compiled" and not COMPILED:
+        pytest.skip("numba cannot run here")
+    if request.param == "numpy":
+        monkeypatch.setattr(tr, "COMPILED", False)
+    return str(request.param)
 
 
 def _graph(rng: np.random.Generator, n: int, m: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -55,7 +67,7 @@ def _check_trees(t: Trees, edges: np.ndarray, weight: np.ndarray, length: np.nda
 
 
 @pytest.mark.parametrize("seed", range(8))
-def test_grown_trees_cost_what_dijkstra_finds(seed: int) -> None:
+def test_grown_trees_cost_what_dijkstra_finds(seed: int, kernels: str) -> None:
     rng = np.random.default_rng(seed)
     n = 60
     edges, weight, length = _graph(rng, n, 150)  # sparse enough to leave some nodes unreached
@@ -67,7 +79,7 @@ def test_grown_trees_cost_what_dijkstra_finds(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", range(12))
-def test_repaired_trees_cost_what_a_fresh_search_finds(seed: int) -> None:
+def test_repaired_trees_cost_what_a_fresh_search_finds(seed: int, kernels: str) -> None:
     rng = np.random.default_rng(100 + seed)
     n_old, n_new = 70, 76
     edges, weight, length = _graph(rng, n_old, 260)
@@ -97,7 +109,9 @@ def test_repaired_trees_cost_what_a_fresh_search_finds(seed: int) -> None:
 
 
 @pytest.mark.parametrize("seed", range(10))
-def test_searches_limited_to_wanted_nodes_find_their_best_paths_through_every_repair(seed: int) -> None:
+def test_searches_limited_to_wanted_nodes_find_their_best_paths_through_every_repair(
+    seed: int, kernels: str
+) -> None:
     rng = np.random.default_rng(300 + seed)
     n = 80
     edges, weight, length = _graph(rng, n, 300)
