@@ -42,7 +42,7 @@ Int64Array = npt.NDArray[np.int64]
 Int32Array = npt.NDArray[np.int32]
 U8Array = npt.NDArray[np.uint8]
 
-__all__ = ["NO_PREDECESSOR", "dijkstra_trees", "pairwise_sum", "path_sums", "risk_integrals"]
+__all__ = ["NO_PREDECESSOR", "dijkstra_trees", "in_parallel", "pairwise_sum", "path_sums", "risk_integrals"]
 
 #: Predecessor of a source and of unreached nodes (scipy's value).
 NO_PREDECESSOR = -9999
@@ -72,7 +72,7 @@ def _workers() -> int:
         return max(1, os.cpu_count() or 1)
 
 
-def _in_parallel(
+def in_parallel(
     run: Callable[[int, int], None], n: int, work: int, cumulative: Int64Array | None = None
 ) -> None:
     """``run(lo, hi)`` over consecutive blocks of ``range(n)``, one per core when ``work`` is
@@ -344,7 +344,7 @@ def dijkstra_trees(
                 )
                 dd[again], pp[again], ii[again] = d2, p2, i2
 
-        _in_parallel(rows, s, s * (indices.size + m))
+        in_parallel(rows, s, s * (indices.size + m))
     return dist, pred, into
 
 
@@ -559,7 +559,7 @@ def path_sums(
                 pred[lo:hi], into[lo:hi], source, order[lo:hi], reached[lo:hi], values, out[lo:hi]
             )
 
-        _in_parallel(rows, t, t * t * 16 * values.shape[1])
+        in_parallel(rows, t, t * t * 16 * values.shape[1])
     return out
 
 
@@ -750,7 +750,7 @@ def risk_integrals(
             ox, oy, res, int(width), int(height), lab, dist, rate, off, bb, dh, out[lo:hi],
         )  # fmt: skip
 
-    _in_parallel(rows, a.shape[0], int(pieces.sum()) * max(1, rate.shape[0]), np.cumsum(pieces))
+    in_parallel(rows, a.shape[0], int(pieces.sum()) * max(1, rate.shape[0]), np.cumsum(pieces))
     return out
 
 

@@ -75,8 +75,8 @@ class _Kind:
     robot: RobotSpec
     weight: FloatArray
     risk: FloatArray
-    trees: Trees  # best-path trees from every target to the others (other nodes may be left out)
-    pairs: PairPaths
+    trees: Trees  # best-path trees from each target to the targets after it (others may be left out)
+    pairs: PairPaths  # node_path(i, j) for i < j only: a pair's path is its first target's
     distance: FloatArray  # (T, T) along its paths
     cost: FloatArray  # (T, T) arc costs
     graph: sparse.csr_array  # the roadmap with this kind's finite weights, symmetric
@@ -129,13 +129,14 @@ def _search_weight(roadmap: Roadmap, weight: FloatArray, use_terrain: bool, use_
 
 def _kind(robot: RobotSpec, roadmap: Roadmap, weight: FloatArray, risk: FloatArray, trees: Trees,
           alpha: float | None) -> _Kind:
-    """A kind's paths between the targets from its trees (``alpha`` None: distances only)."""
+    """A kind's paths between the targets from its trees (``alpha`` None: distances only), each
+    pair's from the tree of its first target (the trees hold each pair once)."""
     terminals = roadmap.terminal_nodes
-    w = trees.cost[:, terminals].copy()
-    np.fill_diagonal(w, 0.0)
+    w = np.triu(trees.cost[:, terminals], 1)
+    w += w.T
     w.setflags(write=False)
-    d = trees.length[:, terminals].copy()
-    np.fill_diagonal(d, 0.0)
+    d = np.triu(trees.length[:, terminals], 1)
+    d += d.T
     ro = weight.copy()
     ro.setflags(write=False)
     n = roadmap.nodes.shape[0]
@@ -520,8 +521,8 @@ class _SessionPaths:
     trees: _Trees | None
 
     def polyline(self, i: int, j: int) -> FloatArray:
-        if i < self.n_base and j < self.n_base:
-            return self.pairs.polyline(i, j)
+        if i < self.n_base and j < self.n_base:  # the base holds each pair's path from its first
+            return self.pairs.polyline(i, j) if i < j else self.pairs.polyline(j, i)[::-1]
         assert self.trees is not None
         if i < self.n_base:  # to a target joined as a leaf: its own path backwards
             return self.polyline(j, i)[::-1]
@@ -730,8 +731,9 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
             np.isfinite(weight[: len(kept)]) | np.isfinite(old_w)
         )
         trees = repair(
-            kind.trees, len(nodes), edges2, weight, length2, new_index, changed, rm2.terminal_nodes
-        )
+            kind.trees, len(nodes), edges2, weight, length2, new_index, changed, rm2.terminal_nodes,
+            standing=True, each_pair_once=True,
+        )  # fmt: skip
         alpha = None if method is Method.HOMOGENEOUS else base.alpha
         kinds[key] = _kind(robot, rm2, weight, lam, trees, alpha)
     return replace(base, grid=grid, roadmap=rm2, kinds=kinds, build_ms=(time.perf_counter() - t0) * 1000.0)
@@ -765,7 +767,7 @@ def _build_base(
     alpha = team.safety_weight
     if method is Method.HOMOGENEOUS:
         ends = roadmap.terminal_nodes
-        trees = grow(len(roadmap.nodes), roadmap.edges, length, length, ends, ends)
+        trees = grow(len(roadmap.nodes), roadmap.edges, length, length, ends, ends, each_pair_once=True)
         for key, robot in reps.items():
             kinds[key] = _kind(robot, roadmap, length, np.zeros_like(length), trees, None)
     else:
@@ -786,7 +788,7 @@ def _build_base(
                 roadmap, weight, terrain_matters(grid, robot), robot.collision is not None
             )
             ends = roadmap.terminal_nodes
-            trees = grow(len(roadmap.nodes), roadmap.edges, search, length, ends, ends)
+            trees = grow(len(roadmap.nodes), roadmap.edges, search, length, ends, ends, each_pair_once=True)
             kinds[key] = _kind(robot, roadmap, search, lam[:, col], trees, alpha)
     area = float(np.count_nonzero(grid.distance >= safety_distance))
     reach = None

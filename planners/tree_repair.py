@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import numpy.typing as npt
 
-from .compiled_paths import dijkstra_trees
+from .compiled_paths import dijkstra_trees, in_parallel
 from .grid import FloatArray, IntArray
 from .jit import COMPILED, jit
 
@@ -114,7 +114,9 @@ def _search_row(
     new_w: FloatArray,
     invalid: npt.NDArray[np.bool_],
     offered: IntArray,
-    wanted: npt.NDArray[np.bool_],
+    rank: IntArray,
+    floor: int,
+    standing: bool,
     s: int,
     cost: FloatArray,
     parent: Int32Array,
@@ -158,13 +160,13 @@ def _search_row(
             parent[r, v] = -1
             edge[r, v] = -1
             length[r, v] = np.inf
-            if wanted[v]:
+            if rank[v] > floor:
                 need += 1
     size = 0
     # Edges that changed between kept nodes may make a kept node cheaper: then the search
     # runs to the end (everything below it may change).
     to_the_end = False
-    for k in range(offered.size):
+    for k in range(0 if standing else offered.size):
         e = offered[k]
         w = new_w[e]
         for side in range(2):
@@ -204,7 +206,7 @@ def _search_row(
             continue
         if state[v] == 1:
             state[v] = 3
-            if wanted[v]:
+            if rank[v] > floor:
                 need -= 1
                 if need == 0 and not to_the_end:
                     break
@@ -213,6 +215,8 @@ def _search_row(
             nc = c + arc_w[a]
             if nc < cost[r, u]:
                 if state[u] == 2:
+                    if standing:
+                        continue
                     to_the_end = True  # a kept node got cheaper
                 cost[r, u] = nc
                 parent[r, u] = v
@@ -239,7 +243,9 @@ def _search(
     new_w: FloatArray,
     invalid: npt.NDArray[np.bool_],
     offered: IntArray,
-    wanted: npt.NDArray[np.bool_],
+    rank: IntArray,
+    floors: IntArray,
+    standing: bool,
     sources: IntArray,
     cost: FloatArray,
     parent: Int32Array,
@@ -248,8 +254,8 @@ def _search(
 ) -> None:
     for r in range(sources.size):
         _search_row(
-            r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, invalid, offered, wanted,
-            sources[r], cost, parent, edge, length,
+            r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, invalid, offered, rank, floors[r],
+            standing, sources[r], cost, parent, edge, length,
         )  # fmt: skip
 
 
@@ -262,30 +268,32 @@ def _run(
     invalid: npt.NDArray[np.bool_],
     offered: IntArray,
     wanted: IntArray | None,
+    standing: bool = False,
+    each_pair_once: bool = False,
 ) -> Trees:
     indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
-    want = np.ones(n_nodes, dtype=np.bool_)
-    if wanted is not None:
-        want[:] = False
-        want[wanted] = True
+    # Node v is wanted by row r when rank[v] > floors[r].
+    rows_n = trees.sources.size
+    if wanted is None:
+        rank = np.zeros(n_nodes, dtype=np.int64)
+    else:
+        rank = np.full(n_nodes, -1, dtype=np.int64)
+        rank[wanted] = np.arange(len(wanted)) if each_pair_once else 0
+    floors = np.arange(rows_n, dtype=np.int64) if each_pair_once else np.full(rows_n, -1, dtype=np.int64)
     ends = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
-    _search(
-        indptr,
-        head,
-        arc_w,
-        arc_e,
-        np.ascontiguousarray(edge_len, dtype=np.float64),
-        ends,
-        np.ascontiguousarray(weight, dtype=np.float64),
-        np.ascontiguousarray(invalid, dtype=np.bool_),
-        np.ascontiguousarray(offered, dtype=np.int64),
-        want,
-        np.ascontiguousarray(trees.sources, dtype=np.int64),
-        trees.cost,
-        trees.parent,
-        trees.edge,
-        trees.length,
-    )
+    lens = np.ascontiguousarray(edge_len, dtype=np.float64)
+    new_w = np.ascontiguousarray(weight, dtype=np.float64)
+    bad = np.ascontiguousarray(invalid, dtype=np.bool_)
+    offer = np.ascontiguousarray(offered, dtype=np.int64)
+    src = np.ascontiguousarray(trees.sources, dtype=np.int64)
+
+    def rows(lo: int, hi: int) -> None:
+        _search(
+            indptr, head, arc_w, arc_e, lens, ends, new_w, bad, offer, rank, floors[lo:hi], standing,
+            src[lo:hi], trees.cost[lo:hi], trees.parent[lo:hi], trees.edge[lo:hi], trees.length[lo:hi],
+        )  # fmt: skip
+
+    in_parallel(rows, src.size, src.size * (head.size + n_nodes))
     return trees
 
 
@@ -307,10 +315,18 @@ def grow(
     edge_len: FloatArray,
     sources: IntArray,
     wanted: IntArray | None = None,
+    *,
+    each_pair_once: bool = False,
 ) -> Trees:
     """Best-path trees from each of ``sources`` over the undirected ``edges`` of ``weight``
     (``inf``: left out), with ``edge_len`` summed along them. With ``wanted`` nodes, each search
-    stops once it has settled them all: nodes it had not settled by then are left unreached."""
+    stops once it has settled them all: nodes it had not settled by then are left unreached.
+
+    ``each_pair_once`` (``wanted`` is ``sources``): the search from ``sources[r]`` needs only
+    the wanted nodes after it, ``wanted[r + 1:]`` (the paths are undirected: the pair's path
+    is the later source's backwards); its costs to the others may be left out."""
+    if each_pair_once and (wanted is None or not np.array_equal(wanted, sources)):
+        raise ValueError("each_pair_once needs the sources as the wanted nodes")
     _check(n_nodes, edges, weight, edge_len)
     r = len(sources)
     trees = Trees(
@@ -323,7 +339,8 @@ def grow(
     if not COMPILED:
         return _grow_uncompiled(n_nodes, edges, weight, edge_len, trees.sources)
     none = np.zeros(edges.shape[0], dtype=np.bool_)
-    return _run(n_nodes, edges, weight, edge_len, trees, none, np.zeros(0, dtype=np.int64), wanted)
+    offered = np.zeros(0, dtype=np.int64)
+    return _run(n_nodes, edges, weight, edge_len, trees, none, offered, wanted, False, each_pair_once)
 
 
 def repair(
@@ -335,6 +352,9 @@ def repair(
     new_index: IntArray,
     changed: npt.NDArray[np.bool_],
     wanted: IntArray | None = None,
+    *,
+    standing: bool = False,
+    each_pair_once: bool = False,
 ) -> Trees:
     """The trees on a changed graph: ``edges``/``weight``/``edge_len`` describe the new graph,
     whose nodes are the old ones (same indices) followed by new ones; ``new_index[e]`` is old
@@ -344,7 +364,14 @@ def repair(
     With ``wanted`` nodes, a source whose paths to them all are unchanged is not searched again
     (the nodes below a change are left unreached), and a search stops once it has settled every
     wanted node whose path changed, as :func:`grow` does.
+
+    ``standing``: a node whose path uses no changed edge keeps it, even where new or cheaper
+    edges would now offer a cheaper one (when the change only removes edges, makes them
+    dearer and adds edges around what it removed, a path that stands is rarely beaten, and
+    the searches stay within what the change cut off). ``each_pair_once`` as for :func:`grow`.
     """
+    if each_pair_once and (wanted is None or not np.array_equal(wanted, trees.sources)):
+        raise ValueError("each_pair_once needs the sources as the wanted nodes")
     _check(n_nodes, edges, weight, edge_len)
     if not COMPILED:
         return _grow_uncompiled(n_nodes, edges, weight, edge_len, trees.sources)
@@ -365,7 +392,7 @@ def repair(
         length=np.concatenate([trees.length, pad_f], axis=1),
     )
     offered = np.nonzero(changed & np.isfinite(weight))[0]
-    return _run(n_nodes, edges, weight, edge_len, out, changed, offered, wanted)
+    return _run(n_nodes, edges, weight, edge_len, out, changed, offered, wanted, standing, each_pair_once)
 
 
 def _grow_uncompiled(

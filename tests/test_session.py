@@ -217,7 +217,8 @@ def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadm
         for i, j in rng.integers(0, len(rm.terminal_nodes), size=(40, 2)):
             if i == j or not ok[i, j]:
                 continue
-            nodes = pairs.node_path(int(i), int(j))
+            # The session holds each pair's path from its first target.
+            nodes = pairs.node_path(int(min(i, j)), int(max(i, j)))[:: 1 if i < j else -1]
             assert nodes[0] == rm.terminal_nodes[i] and nodes[-1] == rm.terminal_nodes[j]
             ids = [
                 edge_of.get((int(a), int(b)), edge_of.get((int(b), int(a))))

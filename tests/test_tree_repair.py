@@ -133,6 +133,55 @@ def test_searches_limited_to_wanted_nodes_find_their_best_paths_through_every_re
     _check_trees(t, edges, weight, length)
 
 
+@pytest.mark.parametrize("seed", range(8))
+def test_standing_paths_are_kept_and_cut_ones_found_again(seed: int, kernels: str) -> None:
+    """``standing``: after edges are removed or made dearer, the trees are the best ones; with
+    new edges as well, every path is real and no dearer than the old one where it stood."""
+    rng = np.random.default_rng(500 + seed)
+    n = 70
+    edges, weight, length = _graph(rng, n, 260)
+    sources = rng.choice(n, size=10, replace=False)
+    t = grow(n, edges, weight, length, sources)
+    dearer = weight.copy()
+    hit = rng.random(len(edges)) < 0.15
+    dearer[hit] *= rng.uniform(1.0, 3.0, size=int(hit.sum()))
+    dearer[rng.random(len(edges)) < 0.05] = np.inf
+    same = np.arange(len(edges))
+    fixed = repair(t, n, edges, dearer, length, same, dearer != weight, standing=True)
+    assert np.allclose(fixed.cost, _reference(n, edges, dearer, sources), rtol=1e-12, atol=1e-9)
+    _check_trees(fixed, edges, dearer, length)
+    extra, extra_w, extra_len = _graph(rng, n, 20)
+    edges2 = np.concatenate([edges, extra])
+    weight2, length2 = np.concatenate([dearer, extra_w]), np.concatenate([length, extra_len])
+    changed = np.r_[dearer != weight, np.ones(len(extra), dtype=bool)]
+    fixed = repair(t, n, edges2, weight2, length2, same, changed, standing=True)
+    _check_trees(fixed, edges2, weight2, length2)
+    best = _reference(n, edges2, weight2, sources)
+    assert (fixed.cost >= best - 1e-9).all()
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_each_pair_once_holds_every_pair_in_its_first_sources_tree(seed: int, kernels: str) -> None:
+    rng = np.random.default_rng(700 + seed)
+    n = 70
+    edges, weight, length = _graph(rng, n, 260)
+    sources = rng.choice(n, size=14, replace=False)
+    upper = np.triu(np.ones((len(sources), len(sources)), dtype=bool), 1)
+    t = grow(n, edges, weight, length, sources, sources, each_pair_once=True)
+    for _ in range(3):
+        ref = _reference(n, edges, weight, sources)[:, sources]
+        assert np.allclose(t.cost[:, sources][upper], ref[upper], rtol=1e-12, atol=1e-9)
+        _check_trees(t, edges, weight, length)
+        w2 = weight.copy()
+        up = rng.random(len(edges)) < 0.1
+        w2[up] *= rng.uniform(1.0, 4.0, size=int(up.sum()))
+        same = np.arange(len(edges))
+        t = repair(t, n, edges, w2, length, same, w2 != weight, sources, standing=True, each_pair_once=True)
+        weight = w2
+    with pytest.raises(ValueError, match="each_pair_once"):
+        grow(n, edges, weight, length, sources, sources[::-1], each_pair_once=True)
+
+
 def test_bad_graphs_are_named() -> None:
     edges = np.array([[0, 1], [1, 5]])
     with pytest.raises(ValueError, match=r"node indices in 0\.\.2"):
