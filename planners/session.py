@@ -28,8 +28,7 @@ from scipy import ndimage, sparse
 from scipy.sparse import csgraph
 
 from .blocking import BlockedArea, block_grid, block_grid_labels
-from .costs import Method, edge_risk_integrals, safety_cost, search_arc_cost, terrain_matters
-from .geometry import sample_segments
+from .costs import Method, safety_cost, search_arc_cost, segment_risk_integrals, terrain_matters
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
 from .planning import CostModel, UnservedTarget, _path_key, clearance_rings
 from .roadmap import (
@@ -47,7 +46,6 @@ from .roadmap import (
     _tangent_at_both,
     _to_cells,
     build_roadmap,
-    sample_edges,
     shortest_paths,
 )
 from .targets import Target, TargetKind, inspection_point
@@ -452,8 +450,8 @@ def _search_from_leaves(
             w = join.length
         else:
             a = np.repeat(np.asarray([join.point]), len(join.nodes), axis=0)
-            pts, seg, ds = sample_segments(a, rm.nodes[join.nodes], base.grid.resolution)
-            risk = edge_risk_integrals(base.grid, [robot], pts, seg, ds, len(join.nodes))[:, 0]
+            res = base.grid.resolution
+            risk = segment_risk_integrals(base.grid, [robot], a, rm.nodes[join.nodes], res)[:, 0]
             w = join.length / robot.speed + base.alpha * risk
             kinds = rm.node_kind[join.nodes]
             if not terrain_matters(base.grid, robot):
@@ -711,8 +709,7 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
         lam_redo = np.zeros((len(redo_idx), len(robots)))
     else:
         a, b = nodes[edges2[redo_idx, 0]], nodes[edges2[redo_idx, 1]]
-        pts, seg, ds = sample_segments(a, b, res)
-        lam_redo = edge_risk_integrals(grid, robots, pts, seg, ds, len(redo_idx))
+        lam_redo = segment_risk_integrals(grid, robots, a, b, res)
     for col, (key, kind) in enumerate(base.kinds.items()):
         robot = kind.robot
         lam = np.zeros(m)
@@ -771,9 +768,9 @@ def _build_base(
         for key, robot in reps.items():
             kinds[key] = _kind(robot, roadmap, length, np.zeros_like(length), trees, None)
     else:
-        samples, edge_of, ds = sample_edges(roadmap, grid.resolution)
+        tips = roadmap.nodes[roadmap.edges]
         robots = list(reps.values())
-        lam = edge_risk_integrals(grid, robots, samples, edge_of, ds, len(length))
+        lam = segment_risk_integrals(grid, robots, tips[:, 0], tips[:, 1], grid.resolution)
         if team.safety_scale == "normalised" and alpha > 0:
             shortest = shortest_paths(roadmap, _search_weight(roadmap, length, True, False))
             d = shortest.accumulate(length)
