@@ -125,8 +125,14 @@ def _search_weight(roadmap: Roadmap, weight: FloatArray, use_terrain: bool, use_
     return out
 
 
-def _kind(robot: RobotSpec, roadmap: Roadmap, weight: FloatArray, risk: FloatArray, trees: Trees,
-          alpha: float | None) -> _Kind:
+def _kind(
+    robot: RobotSpec,
+    roadmap: Roadmap,
+    weight: FloatArray,
+    risk: FloatArray,
+    trees: Trees,
+    alpha: float | None,
+) -> _Kind:
     """A kind's paths between the targets from its trees (``alpha`` None: distances only), each
     pair's from the tree of its first target (the trees hold each pair once)."""
     terminals = roadmap.terminal_nodes
@@ -608,9 +614,9 @@ def _blocked_locally(
 def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: Method) -> _Base:
     """``base`` with more areas blocked, changing only what they touch: the edges that cross
     them are dropped, the edges whose risk the new obstacle changes are weighed again, bend
-    points around each area join the roadmap, and only the targets whose best paths used a
-    changed edge are searched again (the others' paths cost what they did, and no path got
-    cheaper)."""
+    points around each area join the roadmap along their tangents, and each kind's trees are
+    searched again only below the edges that changed (:func:`planners.tree_repair.repair`;
+    the paths that stand keep their costs)."""
     import time
 
     t0 = time.perf_counter()
