@@ -55,9 +55,23 @@ def _init_worker(parent_pid: int) -> None:
 
 
 def _warm_up() -> None:
-    """Import the planning stack in the worker so the first plan does not pay for it."""
-    import planners.planning
+    """Import the planning stack in the worker and run its compiled loops once on the built-in
+    orchard (compiling them on a machine's first start, loading them from numba's cache after,
+    about 0.3 s), so that the first plan pays for neither."""
     import planners.routing  # noqa: F401
+    from planners.blocking import BlockedArea
+    from planners.scenarios import scenario
+    from planners.session import PlanningSession
+    from planners.targets import TargetParams, find_targets
+
+    sc = scenario("orchard")
+    targets = find_targets(sc.grid, TargetParams(safety_distance=sc.safety_distance))
+    starts = [(1.5, 1.5)] * len(sc.team.robots)
+    session = PlanningSession()
+    for blocks in ({}, {1: BlockedArea(centre=(14.0, 6.0), radius=1.0)}):
+        session.cost_model(
+            sc.grid, sc.team, targets, safety_distance=sc.safety_distance, starts=starts, blocks=blocks
+        )
 
 
 def _report_warm_up(future: asyncio.Future[None]) -> None:
