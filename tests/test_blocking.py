@@ -173,17 +173,22 @@ async def test_a_robot_stopped_by_a_hidden_obstacle_blocks_the_corridor_and_the_
         await asyncio.wait_for(runner.finished.wait(), 90)
         report = daemon.status()
     assert report["outcome"] == "done"
-    (blocked,) = [e for e in events if e.type == "way_blocked"]
-    assert blocked.data["code"] == "NO_VALID_PATH" and blocked.data["area"]["platform"] == "ground"
-    cx, cy = blocked.data["area"]["centre"]
-    assert 9.0 < cx < 13.0 and 4.0 < cy < 5.4, "the block lies in the corridor, ahead of the robot"
+    # The robot that meets the obstacle blocks the corridor; one that was on its way there
+    # before the replan reached it may meet it too and block it again.
+    blocks = [e for e in events if e.type == "way_blocked"]
+    assert blocks, "the robot's failed goal blocked the way"
+    for b in blocks:
+        assert b.data["code"] == "NO_VALID_PATH" and b.data["area"]["platform"] == "ground"
+        cx, cy = b.data["area"]["centre"]
+        assert 9.0 < cx < 13.0 and 4.0 < cy < 5.4, "the block lies in the corridor, ahead of the robot"
+    blocked = blocks[0]
     status = {tuple(t["xy"]): t for t in report["targets"]}
     west = [t for xy, t in status.items() if xy[0] < 8]
     east = [t for xy, t in status.items() if xy[0] > 13]
     assert west and all(t["status"] == "inspected" for t in west), "everything reachable is inspected"
     assert east and all(t["status"] == "unserved" for t in east)
-    area = blocked.data["area_id"]
-    assert all(f"cut off by blocked area {area}" in t["reason"] for t in east)
+    areas = [b.data["area_id"] for b in blocks]
+    assert all(any(f"cut off by blocked area {a}" in t["reason"] for a in areas) for t in east)
     robots = {r["name"]: r for r in report["robots"]}
     assert all(not r["final_state"].startswith("faulted") for r in robots.values()), "no robot was faulted"
     plans = [e for e in events if e.type == "plan"]
