@@ -226,7 +226,16 @@ class SimulatedRobot:
         self._emit(RouteFailed(self.name, route.id, now, why, "NO_VALID_PATH"))
 
     def _blocked(self, x: float, y: float) -> bool:
-        return any(math.hypot(x - hx, y - hy) < hr for hx, hy, hr in self._spec.hidden)
+        """Whether the way from where the robot is to ``(x, y)`` meets a hidden obstacle
+        (however far one step of the simulation takes it)."""
+        ax, ay = self._x, self._y
+        dx, dy = x - ax, y - ay
+        n2 = dx * dx + dy * dy
+        for hx, hy, hr in self._spec.hidden:
+            t = min(max(((hx - ax) * dx + (hy - ay) * dy) / n2, 0.0), 1.0) if n2 > 0 else 0.0
+            if math.hypot(ax + t * dx - hx, ay + t * dy - hy) < hr:
+                return True
+        return False
 
     def _move(self, dt: float, now: float) -> None:
         route = self._route

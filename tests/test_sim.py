@@ -72,3 +72,33 @@ async def test_faults() -> None:
     assert any(isinstance(u, Telemetry) for u in back)
     await robot.follow(ROUTE)
     await robot.close()
+
+
+@pytest.mark.parametrize("step_s", [0.1, 2.5])
+async def test_a_hidden_obstacle_stops_the_robot_however_far_one_step_goes(step_s: float) -> None:
+    """A stalled event loop makes one step of the simulation long: the robot must still not
+    pass through an obstacle the map does not show."""
+    clock = ManualClock()
+    spec = SimRobotSpec("ugv", (0.0, 0.0), speed=1.0, hidden=((1.5, 0.0, 0.3),))
+    robot = SimulatedRobot(spec, clock)
+    await robot.connect()
+    stream = robot.updates()
+    out: list[RobotUpdate] = []
+
+    async def collect() -> None:
+        async for u in stream:
+            out.append(u)  # noqa: PERF401 (the task is cancelled mid-stream)
+
+    reader = asyncio.create_task(collect())
+    await robot.follow(ROUTE)
+    for _ in range(round(4.0 / step_s)):
+        clock.advance(step_s)
+        for _ in range(3):
+            await asyncio.sleep(0)
+    reader.cancel()
+    await asyncio.gather(reader, return_exceptions=True)
+    await robot.close()
+    failed = [u for u in out if isinstance(u, RouteFailed)]
+    assert len(failed) == 1 and failed[0].code == "NO_VALID_PATH"
+    assert not any(isinstance(u, TargetReached) for u in out), "target 1 lies beyond the obstacle"
+    assert robot.position[0] < 1.2
