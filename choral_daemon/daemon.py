@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import asyncio
 from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
@@ -17,6 +18,7 @@ from .fleet import Fleet, FleetMember
 from .journal import EventRecord, Journal
 from .locks import PidLock
 from .mission import CommandError, MissionPhase, MissionRunner, MissionSpec
+from .mission.planning import warm_up
 from .mission_check import WORLD_TIMEOUT_S, WorldProblem, check_world, in_thread
 from .planning_worker import PlanWorker
 from .service import Service
@@ -94,6 +96,7 @@ class Daemon(Service):
             self.state_lock.release()
             raise
         await self.planner.start()
+        await asyncio.to_thread(warm_up)
         await self.fleet.start()
         latest = self.journal.latest_mission()
         if latest is not None:

@@ -193,6 +193,15 @@ def route_from_here(
     return replace(route, waypoints=points[max(reachable) :])
 
 
+def warm_up() -> None:
+    """Run the daemon process's own compiled loop (the straight-way check of
+    :func:`route_from_here`) once, so that a mission's event loop never waits for numba to
+    compile it or load it from its cache. Call it off the event loop."""
+    from planners.scenarios import scenario
+
+    _clear(scenario("orchard").grid, (1.5, 1.5), [(3.0, 1.5)], 0.4)
+
+
 def _clear(
     grid: SemanticGrid, a: tuple[float, float], bs: Sequence[tuple[float, float]], safety: float
 ) -> list[bool]:
