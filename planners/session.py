@@ -24,8 +24,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 import numpy.typing as npt
-from scipy import ndimage, sparse
-from scipy.sparse import csgraph
+from scipy import ndimage
 
 from .blocking import BlockedArea, block_grid, block_grid_labels
 from .costs import Method, safety_cost, search_arc_cost, segment_risk_integrals, terrain_matters
@@ -77,7 +76,6 @@ class _Kind:
     pairs: PairPaths  # node_path(i, j) for i < j only: a pair's path is its first target's
     distance: FloatArray  # (T, T) along its paths
     cost: FloatArray  # (T, T) arc costs
-    graph: sparse.csr_array  # the roadmap with this kind's finite weights, symmetric
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -153,18 +151,7 @@ def _kind(
         predecessors=trees.parent,
     )
     c = d.copy() if alpha is None else search_arc_cost(w, d, speed=robot.speed, safety_weight=alpha)
-    return _Kind(robot, weight, risk, trees, pairs, d, c, _graph(roadmap, weight))
-
-
-def _graph(roadmap: Roadmap, weight: FloatArray) -> sparse.csr_array:
-    ok = np.isfinite(weight)
-    e = roadmap.edges[ok]
-    n = roadmap.nodes.shape[0]
-    w = weight[ok]
-    return sparse.csr_array(
-        (np.concatenate([w, w]), (np.concatenate([e[:, 0], e[:, 1]]), np.concatenate([e[:, 1], e[:, 0]]))),
-        shape=(n, n),
-    )
+    return _Kind(robot, weight, risk, trees, pairs, d, c)
 
 
 class PlanningSession:
@@ -450,7 +437,9 @@ def _search_from_leaves(
     n = rm.nodes.shape[0]
     n_leaves = len(joins)
     robot = kind.robot
-    rows, cols, weights = [], [], []
+    leaf_edges: list[IntArray] = []
+    leaf_weight: list[FloatArray] = []
+    leaf_length: list[FloatArray] = []
     for u, join in enumerate(joins):
         if method is Method.HOMOGENEOUS:
             w = join.length
@@ -464,54 +453,23 @@ def _search_from_leaves(
                 w = np.where(kinds == NODE_TERRAIN, np.inf, w)
             if robot.collision is None:
                 w = np.where(kinds == NODE_CLEARANCE, np.inf, w)
-        ok = np.isfinite(w)
-        leaf = np.full(int(ok.sum()), n + u)
-        rows += [join.nodes[ok], leaf]
-        cols += [leaf, join.nodes[ok]]
-        weights += [w[ok], w[ok]]
+        leaf_edges.append(np.stack([join.nodes, np.full(len(join.nodes), n + u)], axis=1))
+        leaf_weight.append(w)
+        leaf_length.append(join.length)
     size = n + n_leaves
-    g = kind.graph
-    coo = g.tocoo()
-    graph = sparse.csr_array(
-        (
-            np.concatenate([coo.data, *weights]),
-            (np.concatenate([coo.row, *rows]), np.concatenate([coo.col, *cols])),
-        ),
-        shape=(size, size),
-    )
-    dist, pred = csgraph.dijkstra(graph, directed=True, indices=np.arange(n, size), return_predecessors=True)
-    dist = np.asarray(dist, dtype=np.float64).reshape(n_leaves, size)
-    pred = np.asarray(pred, dtype=np.int32).reshape(n_leaves, size)
-    xy = np.concatenate([rm.nodes, np.asarray([j.point for j in joins], dtype=np.float64)])
-    length = _tree_lengths(pred, dist, xy)
+    edges = np.concatenate([rm.edges, *leaf_edges]).astype(np.intp)
+    weight = np.concatenate([kind.weight, *leaf_weight])
+    length = np.concatenate([rm.edge_length, *leaf_length])
     terminals = np.concatenate([rm.terminal_nodes, np.arange(n, size)])
-    d = length[:, terminals]
-    w = dist[:, terminals]
+    trees = grow(size, edges, weight, length, np.arange(n, size), terminals)
+    d = trees.length[:, terminals]
+    w = trees.cost[:, terminals]
     if method is Method.HOMOGENEOUS:
         c = w
     else:
         c = search_arc_cost(w, d, speed=robot.speed, safety_weight=base.alpha)
-    return d, c, _Trees(xy, pred, n)
-
-
-def _tree_lengths(pred: npt.NDArray[np.int32], dist: FloatArray, xy: FloatArray) -> FloatArray:
-    """(L, M) metres along each search tree from its root to every node (inf where unreached),
-    by pointer jumping: each round adds the length up to the ancestor twice as far up."""
-    m = pred.shape[1]
-    own = np.arange(m)
-    parent = np.where(pred >= 0, pred, own[None, :]).astype(np.intp)
-    step = xy[own][None, :, :] - xy[parent]
-    acc = np.where(pred >= 0, np.hypot(step[..., 0], step[..., 1]), 0.0)
-    rows = np.arange(pred.shape[0])[:, None]
-    for _ in range(64):
-        up = parent[rows, parent]
-        if np.array_equal(up, parent):
-            break
-        acc = acc + acc[rows, parent]
-        parent = up
-    acc[~np.isfinite(dist)] = np.inf
-    out: FloatArray = acc
-    return out
+    xy = np.concatenate([rm.nodes, np.asarray([j.point for j in joins], dtype=np.float64)])
+    return d, c, _Trees(xy, trees.parent, n)
 
 
 @dataclass(frozen=True, slots=True, eq=False)

@@ -194,6 +194,7 @@ def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadm
     updated roadmap (their edges add up to their weight, so never cheaper than its best) and
     within 1% of what a full search of it finds (bend points around an area can shorten a path
     that kept its tree)."""
+    from scipy import sparse
     from scipy.sparse import csgraph
 
     grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
@@ -207,7 +208,12 @@ def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadm
     rm = base.roadmap
     for kind in base.kinds.values():
         pairs = kind.pairs
-        full = csgraph.dijkstra(kind.graph, directed=True, indices=rm.terminal_nodes)[:, rm.terminal_nodes]
+        ok_e = np.isfinite(kind.weight)
+        e, w = rm.edges[ok_e], kind.weight[ok_e]
+        n = len(rm.nodes)
+        arcs = (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])
+        graph = sparse.csr_array((np.r_[w, w], arcs), shape=(n, n))
+        full = csgraph.dijkstra(graph, directed=True, indices=rm.terminal_nodes)[:, rm.terminal_nodes]
         assert np.array_equal(np.isfinite(pairs.weight), np.isfinite(full))
         ok = np.isfinite(full)
         assert (pairs.weight[ok] >= full[ok] * (1 - 1e-9) - 1e-9).all()
