@@ -47,12 +47,18 @@ class Trees:
 def _csr(
     n_nodes: int, edges: IntArray, weight: FloatArray
 ) -> tuple[IntArray, IntArray, FloatArray, IntArray]:
-    """Both directions of every edge of finite weight, grouped by their tail."""
+    """Both directions of every edge of finite weight, ordered by tail, then head (the order
+    :func:`planners.compiled_paths.dijkstra_trees` looks entries up in without numba); of
+    parallel edges only the lightest."""
     ok = np.nonzero(np.isfinite(weight))[0]
     tail = np.concatenate([edges[ok, 0], edges[ok, 1]]).astype(np.int64)
     head = np.concatenate([edges[ok, 1], edges[ok, 0]]).astype(np.int64)
     eid = np.concatenate([ok, ok]).astype(np.int64)
-    order = np.argsort(tail, kind="stable")
+    order = np.lexsort((weight[eid], head, tail))
+    first = np.ones(order.size, dtype=bool)
+    first[1:] = (tail[order][1:] != tail[order][:-1]) | (head[order][1:] != head[order][:-1])
+    order = order[first]
+    tail = tail[order]
     indptr = np.zeros(n_nodes + 1, dtype=np.int64)
     np.cumsum(np.bincount(tail, minlength=n_nodes), out=indptr[1:])
     arc_w = np.ascontiguousarray(weight[eid[order]], dtype=np.float64)

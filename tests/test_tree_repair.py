@@ -8,6 +8,7 @@ import pytest
 from scipy import sparse
 from scipy.sparse import csgraph
 
+import planners.compiled_paths as cp
 import planners.tree_repair as tr
 from planners.jit import COMPILED
 from planners.tree_repair import Trees, grow, repair
@@ -20,6 +21,7 @@ def kernels(request: pytest.FixtureRequest, monkeypatch: pytest.MonkeyPatch) -> 
         pytest.skip("numba cannot run here")
     if request.param == "numpy":
         monkeypatch.setattr(tr, "COMPILED", False)
+        monkeypatch.setattr(cp, "COMPILED", False)
     return str(request.param)
 
 
