@@ -17,7 +17,9 @@ computing the same numbers as the numpy and scipy code the planning core used be
 
 Large calls split their rows over the machine's cores (threads; the kernels release the
 GIL). Where numba cannot run (no executable memory, as under systemd's
-``MemoryDenyWriteExecute``), the wrappers compute the same numbers with numpy and scipy.
+``MemoryDenyWriteExecute``), the tree and sum wrappers compute the same numbers with numpy
+and scipy, and :func:`planners.costs.segment_risk_integrals` reads rate maps instead of
+calling :func:`risk_integrals`.
 Arrays passed in are float64, int64 (int32 predecessors, uint8 labels), C-contiguous: one
 compiled signature each.
 """
@@ -33,7 +35,6 @@ import numpy as np
 import numpy.typing as npt
 from scipy import sparse
 from scipy.sparse import csgraph
-from scipy.special import expit
 
 from .jit import COMPILED, jit
 
@@ -42,7 +43,15 @@ Int64Array = npt.NDArray[np.int64]
 Int32Array = npt.NDArray[np.int32]
 U8Array = npt.NDArray[np.uint8]
 
-__all__ = ["NO_PREDECESSOR", "dijkstra_trees", "in_parallel", "pairwise_sum", "path_sums", "risk_integrals"]
+__all__ = [
+    "COMPILED",
+    "NO_PREDECESSOR",
+    "dijkstra_trees",
+    "in_parallel",
+    "pairwise_sum",
+    "path_sums",
+    "risk_integrals",
+]
 
 #: Predecessor of a source and of unreached nodes (scipy's value).
 NO_PREDECESSOR = -9999
@@ -718,7 +727,7 @@ def risk_integrals(
     ``r``'s rate in a cell of class ``c`` at clearance ``d`` is ``class_rate[r, c]`` (a row of
     256 entries) plus, unless ``beta[r]`` is NaN, ``1 / (1 + exp(beta[r] * (d - d_half[r])))``;
     off the grid it is ``off_rate[r]``. Each segment's rates are summed as ``np.add.reduceat``
-    sums them, then times the piece length.
+    sums them, then times the piece length. Compiled only (see the module's note).
     """
     a = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 2)
     b = np.ascontiguousarray(b, dtype=np.float64).reshape(-1, 2)
@@ -731,9 +740,6 @@ def risk_integrals(
     out = np.empty((a.shape[0], class_rate.shape[0]), dtype=np.float64)
     if a.shape[0] == 0:
         return out
-    if not COMPILED:
-        rates = _rate_maps(labels, distance, class_rate, off_rate, beta, d_half)
-        return _risk_integrals_numpy(a, d, length, pieces, origin, resolution, width, height, rates)
     x0, y0 = np.ascontiguousarray(a[:, 0]), np.ascontiguousarray(a[:, 1])
     ex, ey = np.ascontiguousarray(d[:, 0]), np.ascontiguousarray(d[:, 1])
     lab = np.ascontiguousarray(labels, dtype=np.uint8).ravel()
@@ -751,44 +757,4 @@ def risk_integrals(
         )  # fmt: skip
 
     in_parallel(rows, a.shape[0], int(pieces.sum()) * max(1, rate.shape[0]), np.cumsum(pieces))
-    return out
-
-
-def _rate_maps(
-    labels: U8Array, distance: FloatArray, class_rate: FloatArray, off_rate: FloatArray, beta: FloatArray,
-    d_half: FloatArray,
-) -> FloatArray:  # fmt: skip
-    """(K, H * W + 1): each robot's rate in every cell (row-major), and off the grid last."""
-    lab = labels.ravel()
-    out = np.empty((class_rate.shape[0], lab.size + 1), dtype=np.float64)
-    for r in range(class_rate.shape[0]):
-        out[r, :-1] = class_rate[r][lab]
-        out[r, -1] = off_rate[r]
-        if not np.isnan(beta[r]):
-            out[r, :-1] += expit(-beta[r] * (distance.ravel() - d_half[r]))
-    return out
-
-
-def _risk_integrals_numpy(
-    a: FloatArray, d: FloatArray, length: FloatArray, pieces: Int64Array, origin: tuple[float, float],
-    resolution: float, width: int, height: int, rates: FloatArray,
-) -> FloatArray:  # fmt: skip
-    """:func:`risk_integrals` by reading every piece's rate from whole-grid rate maps."""
-    out = np.zeros((a.shape[0], rates.shape[0]), dtype=np.float64)
-    some = np.nonzero(pieces)[0]
-    if some.size == 0:
-        return out
-    cnt = pieces[some]
-    starts = np.cumsum(cnt) - cnt
-    k = np.arange(int(cnt.sum()), dtype=np.float64) - np.repeat(starts, cnt)
-    frac = (k + 0.5) / np.repeat(cnt, cnt)
-    x = np.repeat(a[some, 0], cnt) + frac * np.repeat(d[some, 0], cnt)
-    y = np.repeat(a[some, 1], cnt) + frac * np.repeat(d[some, 1], cnt)
-    ix = np.floor((x - origin[0]) / resolution).astype(np.intp)
-    iy = np.floor((y - origin[1]) / resolution).astype(np.intp)
-    inside = (ix >= 0) & (ix < width) & (iy >= 0) & (iy < height)
-    flat = np.where(inside, iy * width + ix, height * width)
-    ds = length[some] / cnt
-    for r in range(rates.shape[0]):
-        out[some, r] = np.add.reduceat(rates[r][flat], starts) * ds
     return out

@@ -15,7 +15,7 @@ import numpy as np
 import numpy.typing as npt
 from scipy.special import expit
 
-from .compiled_paths import risk_integrals
+from . import compiled_paths
 from .geometry import sample_segments
 from .grid import SemanticGrid
 from .team import RobotSpec
@@ -118,6 +118,10 @@ def segment_risk_integrals(
     than ``step`` (the pieces of :func:`planners.geometry.sample_segments`), with each piece's
     rate that of its cell in :func:`rate_map` (computed in the sampled cells only, compiled:
     :func:`planners.compiled_paths.risk_integrals`)."""
+    a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+    b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
+    if not compiled_paths.COMPILED:
+        return _segment_risk_integrals_numpy(grid, robots, a, b, step)
     k = len(robots)
     n_classes = len(grid.classes)
     class_rate = np.empty((k, 256), dtype=np.float64)
@@ -134,9 +138,9 @@ def segment_risk_integrals(
             beta[j] = c.beta
             d_half[j] = c.d_half
             off_rate[j] += expit(c.beta * c.d_half)
-    return risk_integrals(
-        np.asarray(a, dtype=np.float64),
-        np.asarray(b, dtype=np.float64),
+    return compiled_paths.risk_integrals(
+        a,
+        b,
         float(step),
         origin=(float(grid.origin[0]), float(grid.origin[1])),
         resolution=float(grid.resolution),
@@ -147,6 +151,40 @@ def segment_risk_integrals(
         beta=beta,
         d_half=d_half,
     )
+
+
+def _segment_risk_integrals_numpy(
+    grid: SemanticGrid, robots: Sequence[RobotSpec], a: FloatArray, b: FloatArray, step: float
+) -> FloatArray:
+    """:func:`segment_risk_integrals` without the kernel: each piece's cell read from per-cell
+    rate maps (:func:`rate_map`)."""
+    res = grid.resolution
+    origin = np.asarray(grid.origin, dtype=np.float64)
+    d = b - a
+    length = np.hypot(d[:, 0], d[:, 1])
+    pieces = np.where(length > 0, np.ceil(length / step), 0).astype(np.intp)
+    some = np.nonzero(pieces)[0]
+    out = np.zeros((a.shape[0], len(robots)), dtype=np.float64)
+    if some.size == 0:
+        return out
+    cnt = pieces[some]
+    starts = np.cumsum(cnt) - cnt
+    total = int(cnt.sum())
+    k = np.arange(total, dtype=np.float64) - np.repeat(starts, cnt)
+    frac = (k + 0.5) / np.repeat(cnt, cnt)
+    # The pieces' midpoints in world coordinates first, as sample_segments and cells_of
+    # compute them, so that a midpoint on a cell boundary falls in the same cell.
+    x = np.repeat(a[some, 0], cnt) + frac * np.repeat(d[some, 0], cnt)
+    y = np.repeat(a[some, 1], cnt) + frac * np.repeat(d[some, 1], cnt)
+    ix = np.floor((x - origin[0]) / res).astype(np.intp)
+    iy = np.floor((y - origin[1]) / res).astype(np.intp)
+    inside = (ix >= 0) & (ix < grid.width) & (iy >= 0) & (iy < grid.height)
+    flat = np.where(inside, iy * grid.width + ix, grid.height * grid.width)
+    ds = length[some] / cnt
+    for j, robot in enumerate(robots):
+        lam = rate_map(grid, robot)[flat]
+        out[some, j] = np.add.reduceat(lam, starts) * ds
+    return out
 
 
 @dataclass(frozen=True, slots=True)

@@ -310,42 +310,10 @@ def test_corner_pairs_match_numpy() -> None:
             assert np.array_equal(got, corner_pairs_numpy(nodes, prev, nxt, base, extra, reach))
 
 
-def redundant_numpy(
-    n: int, cand: np.ndarray, length: np.ndarray, valid: np.ndarray, tol_of: np.ndarray, optional: np.ndarray
-) -> np.ndarray:
-    red = np.zeros(cand.shape[0], dtype=bool)
-    vi = np.nonzero(valid)[0]
-    a, b, ln = cand[vi, 0], cand[vi, 1], length[vi]
-    src = np.concatenate([a, b])
-    dst = np.concatenate([b, a])
-    dl = np.concatenate([ln, ln])
-    order = np.lexsort((dst, src))
-    src, dst, dl = src[order], dst[order], dl[order]
-    key = src.astype(np.int64) * n + dst
-    deg = np.bincount(src, minlength=n)
-    start = np.cumsum(deg) - deg
-    swap = deg[a] > deg[b]
-    u = np.where(swap, b, a)
-    v = np.where(swap, a, b)
-    cnt = deg[u]
-    e = np.repeat(np.arange(vi.size, dtype=np.intp), cnt)
-    off = np.arange(e.size, dtype=np.intp) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-    at = start[u[e]] + off
-    w, luw = dst[at], dl[at]
-    q = w.astype(np.int64) * n + v[e]
-    pos = np.minimum(np.searchsorted(key, q), key.size - 1)
-    found = (key[pos] == q) & (w != v[e])
-    lwv = np.where(found, dl[pos], np.inf)
-    le = ln[e]
-    ow = optional[w]
-    usable = (ow == 0) | (ow == optional[a[e]]) | (ow == optional[b[e]])
-    hit = found & usable & (luw < le) & (lwv < le) & (luw + lwv <= (1.0 + tol_of[vi[e]]) * le)
-    red[vi[np.unique(e[hit])]] = True
-    return red
-
-
-def test_replaced_edges_match_numpy() -> None:
+def test_replaced_edges_match_numpy(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled search for replaced edges against the roadmap's own numpy routine."""
     rng = np.random.default_rng(4)
+    params = rm.RoadmapParams(safety_distance=0.3)  # tolerances 1e-6, 0.01 with an optional end
     for _ in range(20):
         n = int(rng.integers(3, 200))
         pts = rng.integers(0, 30, (n, 2)).astype(np.float64)  # collinear triples: exact ties
@@ -355,13 +323,10 @@ def test_replaced_edges_match_numpy() -> None:
         length = np.hypot(*(pts[cand[:, 1]] - pts[cand[:, 0]]).T) * 0.05
         valid = rng.random(cand.shape[0]) < 0.8
         optional = rng.choice(np.array([0, 0, 1, 2], dtype=np.uint8), n)
-        tol_of = np.where((optional[cand[:, 0]] > 0) | (optional[cand[:, 1]] > 0), 0.01, 1e-6)
-        vi = np.nonzero(valid)[0]
-        got = np.zeros(cand.shape[0], dtype=bool)
-        got[vi] = cg.replaced_edges(
-            n, cand[vi, 0], cand[vi, 1], length[vi], tol_of[vi], optional.astype(np.int64)
-        )
-        assert np.array_equal(got, redundant_numpy(n, cand, length, valid, tol_of, optional))
+        monkeypatch.setattr(rm, "COMPILED", True)
+        got = rm._redundant(n, cand, length, valid, params, optional)
+        monkeypatch.setattr(rm, "COMPILED", False)
+        assert np.array_equal(got, rm._redundant(n, cand, length, valid, params, optional))
 
 
 def test_component_labels_match_scipy() -> None:

@@ -13,7 +13,7 @@ from scipy.sparse import csgraph
 from scipy.special import expit
 
 import planners.compiled_paths as cp
-from planners.costs import rate_map, segment_risk_integrals
+from planners.costs import segment_risk_integrals
 from planners.grid import make_grid
 from planners.roadmap import PairPaths, Roadmap, RoadmapParams, build_roadmap, shortest_paths
 from planners.team import CollisionModel, Platform, RobotSpec
@@ -183,34 +183,11 @@ def test_pairwise_sum_is_numpys() -> None:
         assert cp.pairwise_sum(a) == np.add.reduce(a)
 
 
-def reference_risk_integrals(grid, robots, a: FloatArray, b: FloatArray, step: float) -> FloatArray:  # type: ignore[no-untyped-def]
-    """What ``segment_risk_integrals`` computed before it was compiled."""
-    res = grid.resolution
-    origin = np.asarray(grid.origin, dtype=np.float64)
-    d = b - a
-    length = np.hypot(d[:, 0], d[:, 1])
-    pieces = np.where(length > 0, np.ceil(length / step), 0).astype(np.intp)
-    some = np.nonzero(pieces)[0]
-    out = np.zeros((a.shape[0], len(robots)))
-    if some.size == 0:
-        return out
-    cnt = pieces[some]
-    starts = np.cumsum(cnt) - cnt
-    k = np.arange(int(cnt.sum()), dtype=np.float64) - np.repeat(starts, cnt)
-    frac = (k + 0.5) / np.repeat(cnt, cnt)
-    x = np.repeat(a[some, 0], cnt) + frac * np.repeat(d[some, 0], cnt)
-    y = np.repeat(a[some, 1], cnt) + frac * np.repeat(d[some, 1], cnt)
-    ix = np.floor((x - origin[0]) / res).astype(np.intp)
-    iy = np.floor((y - origin[1]) / res).astype(np.intp)
-    inside = (ix >= 0) & (ix < grid.width) & (iy >= 0) & (iy < grid.height)
-    flat = np.where(inside, iy * grid.width + ix, grid.height * grid.width)
-    ds = length[some] / cnt
-    for j, robot in enumerate(robots):
-        out[some, j] = np.add.reduceat(rate_map(grid, robot)[flat], starts) * ds
-    return out
-
-
-def test_risk_integrals_are_the_rate_maps_on_and_off_the_map(parallel: str) -> None:
+@pytest.mark.parametrize("split", ["serial", "parallel"])
+def test_risk_integrals_are_the_rate_maps_on_and_off_the_map(
+    split: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The kernel against the whole-grid rate maps that stand in for it without numba."""
     labels = np.zeros((30, 100), dtype=np.uint8)
     labels[0, :] = labels[-1, :] = OBSTACLE
     labels[12:18, 30:35] = OBSTACLE
@@ -224,9 +201,13 @@ def test_risk_integrals_are_the_rate_maps_on_and_off_the_map(parallel: str) -> N
     a[7], b[7] = [-0.35, 0.2], [9.65, 3.2]  # corner to corner
     a[8], b[8] = [-5.0, -5.0], [-4.0, -6.0]  # wholly off the map
     robots = [GROUND, DRONE, CAUTIOUS]
+    monkeypatch.setattr(cp, "_PARALLEL_WORK", 10**18 if split == "serial" else 0)
     for step in (grid.resolution, 0.037, 0.5):
         got = segment_risk_integrals(grid, robots, a, b, step)
-        assert np.array_equal(got, reference_risk_integrals(grid, robots, a, b, step))
+        monkeypatch.setattr(cp, "COMPILED", False)
+        want = segment_risk_integrals(grid, robots, a, b, step)
+        monkeypatch.setattr(cp, "COMPILED", True)
+        assert np.array_equal(got, want)
     assert segment_risk_integrals(grid, robots, a[:0], b[:0], 0.1).shape == (0, 3)
 
 
