@@ -40,6 +40,7 @@ from .roadmap import (
     _box_min,
     _check_segments,
     _components,
+    _Field,
     _make_field,
     _segments_hit_box,
     _tangent_at_both,
@@ -320,15 +321,16 @@ def _with_leaves(
     # A target added since the base was built may lie where the base's map is now blocked, or
     # see none of its nodes: it stays a terminal (the layout is shared between robot groups)
     # that no path reaches, and is unserved here; a start that cannot join raises.
+    field = _make_field(base.grid, safety)  # one pass over the grid for every leaf
     joins = []
     for t_id, p in zip(added, leaves, strict=True):
         try:
-            joins.append(_join(base, p))
+            joins.append(_join(base, p, field))
         except StartNotJoined as err:
             unserved.append(UnservedTarget(t_id, f"its inspection point {err}"))
             joins.append(_Join(p, np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.float64)))
     leaves += start_leaves
-    joins += [_join(base, p) for p in start_leaves]
+    joins += [_join(base, p, field) for p in start_leaves]
     n = n_base + len(leaves)
     distance = np.full((len(team.robots), n, n), np.inf)
     cost = np.full((len(team.robots), n, n), np.inf)
@@ -401,10 +403,10 @@ class _Tree:
     leaf: int  # the leaf's index in the search graph (the roadmap's node count)
 
 
-def _join(base: _Base, p: Point) -> _Join:
+def _join(base: _Base, p: Point, f: _Field) -> _Join:
+    """Edges from ``p`` to the nodes it sees on the base's field ``f`` (:func:`_make_field`)."""
     rm = base.roadmap
     grid = base.grid
-    f = _make_field(grid, base.safety_distance)
     pu = _to_cells(grid, np.asarray([p], dtype=np.float64))
     cells = rm.node_cells
     clear = _box_min(f, cells[:, 0], cells[:, 1]) >= 0
