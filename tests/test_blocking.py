@@ -180,7 +180,8 @@ async def test_a_robot_stopped_by_a_hidden_obstacle_blocks_the_corridor_and_the_
     for b in blocks:
         assert b.data["code"] == "NO_VALID_PATH" and b.data["area"]["platform"] == "ground"
         cx, cy = b.data["area"]["centre"]
-        assert 9.0 < cx < 13.0 and 4.0 < cy < 5.4, "the block lies in the corridor, ahead of the robot"
+        # The corridor spans x 8-13 m: a second robot can meet the obstacle from its entrance.
+        assert 8.0 < cx < 13.0 and 4.0 < cy < 5.4, "the block lies in the corridor, ahead of the robot"
     blocked = blocks[0]
     status = {tuple(t["xy"]): t for t in report["targets"]}
     west = [t for xy, t in status.items() if xy[0] < 8]
