@@ -27,6 +27,8 @@ from .grid import FloatArray, IntArray
 from .jit import COMPILED, jit
 
 Int32Array = npt.NDArray[np.int32]
+#: A tree's arrays, as the kernels take them: cost, parent, edge, length.
+Trees4 = tuple[FloatArray, Int32Array, Int32Array, FloatArray]
 
 __all__ = ["Trees", "grow", "repair"]
 
@@ -49,20 +51,72 @@ def _csr(
 ) -> tuple[IntArray, IntArray, FloatArray, IntArray]:
     """Both directions of every edge of finite weight, ordered by tail, then head (the order
     :func:`planners.compiled_paths.dijkstra_trees` looks entries up in without numba); of
-    parallel edges only the lightest."""
-    ok = np.nonzero(np.isfinite(weight))[0]
-    tail = np.concatenate([edges[ok, 0], edges[ok, 1]]).astype(np.int64)
-    head = np.concatenate([edges[ok, 1], edges[ok, 0]]).astype(np.int64)
+    parallel edges only the lightest (the first listed among equals)."""
+    ends = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
+    w = np.ascontiguousarray(weight, dtype=np.float64)
+    if COMPILED:
+        return _csr_kernel(n_nodes, ends, w)  # type: ignore[no-any-return]
+    ok = np.nonzero(np.isfinite(w))[0]
+    tail = np.concatenate([ends[ok, 0], ends[ok, 1]])
+    head = np.concatenate([ends[ok, 1], ends[ok, 0]])
     eid = np.concatenate([ok, ok]).astype(np.int64)
-    order = np.lexsort((weight[eid], head, tail))
+    order = np.lexsort((w[eid], head, tail))
     first = np.ones(order.size, dtype=bool)
     first[1:] = (tail[order][1:] != tail[order][:-1]) | (head[order][1:] != head[order][:-1])
     order = order[first]
-    tail = tail[order]
     indptr = np.zeros(n_nodes + 1, dtype=np.int64)
-    np.cumsum(np.bincount(tail, minlength=n_nodes), out=indptr[1:])
-    arc_w = np.ascontiguousarray(weight[eid[order]], dtype=np.float64)
-    return indptr, np.ascontiguousarray(head[order]), arc_w, np.ascontiguousarray(eid[order])
+    np.cumsum(np.bincount(tail[order], minlength=n_nodes), out=indptr[1:])
+    return indptr, np.ascontiguousarray(head[order]), np.ascontiguousarray(w[eid[order]]), eid[order]
+
+
+@jit()
+def _csr_kernel(
+    n_nodes: int, ends: IntArray, w: FloatArray
+) -> tuple[IntArray, IntArray, FloatArray, IntArray]:
+    """:func:`_csr` in three passes: arcs bucketed by tail in the order listed (every edge's
+    forward arc, then every backward arc), each bucket sorted by (head, weight) keeping that
+    order among equals, parallel arcs dropped."""
+    count = np.zeros(n_nodes + 1, dtype=np.int64)
+    for e in range(ends.shape[0]):
+        if np.isfinite(w[e]):
+            count[ends[e, 0] + 1] += 1
+            count[ends[e, 1] + 1] += 1
+    start = np.cumsum(count)
+    fill = start[:-1].copy()
+    total = start[-1]
+    head = np.empty(total, dtype=np.int64)
+    eid = np.empty(total, dtype=np.int64)
+    for side in range(2):
+        for e in range(ends.shape[0]):
+            if np.isfinite(w[e]):
+                t = ends[e, side]
+                head[fill[t]] = ends[e, 1 - side]
+                eid[fill[t]] = e
+                fill[t] += 1
+    indptr = np.zeros(n_nodes + 1, dtype=np.int64)
+    out = 0
+    for v in range(n_nodes):
+        lo, hi = start[v], start[v + 1]
+        for i in range(lo + 1, hi):  # insertion sort: stable, and buckets are short
+            h, e = head[i], eid[i]
+            j = i - 1
+            while j >= lo and (head[j] > h or (head[j] == h and w[eid[j]] > w[e])):
+                head[j + 1] = head[j]
+                eid[j + 1] = eid[j]
+                j -= 1
+            head[j + 1] = h
+            eid[j + 1] = e
+        for i in range(lo, hi):
+            if i > lo and head[i] == head[i - 1]:
+                continue  # a heavier (or later) parallel arc
+            head[out] = head[i]
+            eid[out] = eid[i]
+            out += 1
+        indptr[v + 1] = out
+    arc_w = np.empty(out, dtype=np.float64)
+    for i in range(out):
+        arc_w[i] = w[eid[i]]
+    return indptr, head[:out].copy(), arc_w, eid[:out].copy()
 
 
 @jit()
@@ -124,12 +178,28 @@ def _search_row(
     floor: int,
     standing: bool,
     s: int,
+    old: Trees4,
+    new_index: IntArray,
     cost: FloatArray,
     parent: Int32Array,
     edge: Int32Array,
     length: FloatArray,
 ) -> None:
     n = indptr.size - 1
+    # The row as it was, its edges renumbered, then the new nodes unreached.
+    old_cost, old_parent, old_edge, old_length = old
+    n_old = old_cost.shape[1]
+    for v in range(n_old):
+        cost[r, v] = old_cost[r, v]
+        parent[r, v] = old_parent[r, v]
+        e = old_edge[r, v]
+        edge[r, v] = new_index[e] if e >= 0 else -1
+        length[r, v] = old_length[r, v]
+    for v in range(n_old, n):
+        cost[r, v] = np.inf
+        parent[r, v] = -1
+        edge[r, v] = -1
+        length[r, v] = np.inf
     state = np.zeros(n, dtype=np.int8)  # 0 unknown, 1 to search again, 2 kept, 3 settled again
     stack = np.empty(n, dtype=np.int64)
     cap = head.size + n + 2 * offered.size + 1
@@ -253,6 +323,8 @@ def _search(
     floors: IntArray,
     standing: bool,
     sources: IntArray,
+    old: Trees4,
+    new_index: IntArray,
     cost: FloatArray,
     parent: Int32Array,
     edge: Int32Array,
@@ -261,7 +333,7 @@ def _search(
     for r in range(sources.size):
         _search_row(
             r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, invalid, offered, rank, floors[r],
-            standing, sources[r], cost, parent, edge, length,
+            standing, sources[r], old, new_index, cost, parent, edge, length,
         )  # fmt: skip
 
 
@@ -270,16 +342,21 @@ def _run(
     edges: IntArray,
     weight: FloatArray,
     edge_len: FloatArray,
-    trees: Trees,
+    sources: IntArray,
+    old: Trees4,
+    new_index: IntArray,
     invalid: npt.NDArray[np.bool_],
     offered: IntArray,
     wanted: IntArray | None,
     standing: bool = False,
     each_pair_once: bool = False,
 ) -> Trees:
+    """Searches from ``sources``, each row starting from its ``old`` row (costs, parents, edges
+    numbered as ``new_index`` maps them, lengths; narrower than ``n_nodes`` where nodes were
+    added) and searching again below ``invalid`` edges."""
     indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
     # Node v is wanted by row r when rank[v] > floors[r].
-    rows_n = trees.sources.size
+    rows_n = sources.size
     if wanted is None:
         rank = np.zeros(n_nodes, dtype=np.int64)
     else:
@@ -291,16 +368,25 @@ def _run(
     new_w = np.ascontiguousarray(weight, dtype=np.float64)
     bad = np.ascontiguousarray(invalid, dtype=np.bool_)
     offer = np.ascontiguousarray(offered, dtype=np.int64)
-    src = np.ascontiguousarray(trees.sources, dtype=np.int64)
+    src = np.ascontiguousarray(sources, dtype=np.int64)
+    remap = np.ascontiguousarray(new_index, dtype=np.int32)
+    out = Trees(
+        sources=np.asarray(sources, dtype=np.intp),
+        cost=np.empty((rows_n, n_nodes)),
+        parent=np.empty((rows_n, n_nodes), dtype=np.int32),
+        edge=np.empty((rows_n, n_nodes), dtype=np.int32),
+        length=np.empty((rows_n, n_nodes)),
+    )
 
     def rows(lo: int, hi: int) -> None:
         _search(
             indptr, head, arc_w, arc_e, lens, ends, new_w, bad, offer, rank, floors[lo:hi], standing,
-            src[lo:hi], trees.cost[lo:hi], trees.parent[lo:hi], trees.edge[lo:hi], trees.length[lo:hi],
+            src[lo:hi], tuple(a[lo:hi] for a in old), remap,
+            out.cost[lo:hi], out.parent[lo:hi], out.edge[lo:hi], out.length[lo:hi],
         )  # fmt: skip
 
     in_parallel(rows, src.size, src.size * (head.size + n_nodes))
-    return trees
+    return out
 
 
 def _check(n_nodes: int, edges: IntArray, weight: FloatArray, edge_len: FloatArray) -> None:
@@ -334,19 +420,17 @@ def grow(
     if each_pair_once and (wanted is None or not np.array_equal(wanted, sources)):
         raise ValueError("each_pair_once needs the sources as the wanted nodes")
     _check(n_nodes, edges, weight, edge_len)
-    r = len(sources)
-    trees = Trees(
-        sources=np.asarray(sources, dtype=np.intp),
-        cost=np.full((r, n_nodes), np.inf),
-        parent=np.full((r, n_nodes), -1, dtype=np.int32),
-        edge=np.full((r, n_nodes), -1, dtype=np.int32),
-        length=np.full((r, n_nodes), np.inf),
-    )
+    src = np.asarray(sources, dtype=np.intp)
     if not COMPILED:
-        return _grow_uncompiled(n_nodes, edges, weight, edge_len, trees.sources)
+        return _grow_uncompiled(n_nodes, edges, weight, edge_len, src)
     none = np.zeros(edges.shape[0], dtype=np.bool_)
-    offered = np.zeros(0, dtype=np.int64)
-    return _run(n_nodes, edges, weight, edge_len, trees, none, offered, wanted, False, each_pair_once)
+    r = len(src)
+    old = (np.empty((r, 0)), np.empty((r, 0), np.int32), np.empty((r, 0), np.int32), np.empty((r, 0)))
+    no_edges = np.zeros(0, dtype=np.int32)
+    return _run(
+        n_nodes, edges, weight, edge_len, src, old, no_edges, none, np.zeros(0, dtype=np.int64), wanted,
+        False, each_pair_once,
+    )  # fmt: skip
 
 
 def repair(
@@ -384,21 +468,12 @@ def repair(
     r, n_old = trees.cost.shape
     if n_old > n_nodes:
         raise ValueError(f"the new graph has {n_nodes} nodes, fewer than the trees' {n_old}")
-    grow_by = n_nodes - n_old
-
-    pad_f = np.full((r, grow_by), np.inf)
-    pad_i = np.full((r, grow_by), -1, dtype=np.int32)
-    old_edge = trees.edge
-    remapped = np.where(old_edge >= 0, new_index[np.maximum(old_edge, 0)], -1).astype(np.int32)
-    out = Trees(
-        sources=trees.sources,
-        cost=np.concatenate([trees.cost, pad_f], axis=1),
-        parent=np.concatenate([trees.parent, pad_i], axis=1),
-        edge=np.concatenate([remapped, pad_i], axis=1),
-        length=np.concatenate([trees.length, pad_f], axis=1),
-    )
+    old = (trees.cost, trees.parent, trees.edge, trees.length)
     offered = np.nonzero(changed & np.isfinite(weight))[0]
-    return _run(n_nodes, edges, weight, edge_len, out, changed, offered, wanted, standing, each_pair_once)
+    return _run(
+        n_nodes, edges, weight, edge_len, trees.sources, old, new_index, changed, offered, wanted, standing,
+        each_pair_once,
+    )  # fmt: skip
 
 
 def _grow_uncompiled(
