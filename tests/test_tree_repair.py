@@ -184,6 +184,28 @@ def test_each_pair_once_holds_every_pair_in_its_first_sources_tree(seed: int, ke
         grow(n, edges, weight, length, sources, sources[::-1], each_pair_once=True)
 
 
+@pytest.mark.parametrize("seed", range(6))
+def test_compiled_arcs_are_the_numpy_arcs(seed: int, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Both directions of each edge by tail then head, the lightest (first listed among
+    equals) of parallel edges, left-out edges gone: the compiled pass gives numpy's arrays."""
+    if not COMPILED:
+        pytest.skip("numba cannot run here")
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(2, 40))
+    edges = rng.integers(0, n, size=(int(rng.integers(1, 400)), 2))  # self-loops, parallel edges
+    weight = rng.choice([0.0, 0.5, 1.0, 2.0, np.inf], size=len(edges))  # many equal weights
+    compiled = tr._csr(n, edges, weight)
+    monkeypatch.setattr(tr, "COMPILED", False)
+    expected = tr._csr(n, edges, weight)
+    for got, want in zip(compiled, expected, strict=True):
+        assert got.dtype == want.dtype and np.array_equal(got, want)
+    indptr, head, arc_w, arc_e = compiled
+    assert np.isfinite(arc_w).all() and np.array_equal(arc_w, weight[arc_e])
+    tails = np.repeat(np.arange(n), np.diff(indptr))
+    pairs = tails * n + head
+    assert (np.diff(pairs) > 0).all()  # sorted, one arc per (tail, head)
+
+
 def test_bad_graphs_are_named() -> None:
     edges = np.array([[0, 1], [1, 5]])
     with pytest.raises(ValueError, match=r"node indices in 0\.\.2"):
