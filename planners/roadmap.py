@@ -355,12 +355,25 @@ def _make_field_numpy(grid: SemanticGrid, safety: float) -> _Field:
     d = grid.distance
     h, w = d.shape
     padded = np.full((h + 2, w + 2), -1.0, dtype=np.float32)
-    inner = padded[1:-1, 1:-1]
-    np.subtract(d, safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution, out=inner, casting="same_kind")
-    inner *= np.float32(1.0 / grid.resolution)
-    np.maximum(inner, 0.0, out=inner)
-    inner[d < safety] = -1.0
+    _jump_cells(d, safety, grid.resolution, padded[1:-1, 1:-1])
     return _Field(padded, padded.ravel(), grid.width, grid.height)
+
+
+def _jump_cells(d: FloatArray, safety: float, resolution: float, out: F32Array) -> None:
+    """The field's cells for distances ``d``, written to ``out`` (as the compiled pass makes them)."""
+    np.subtract(d, safety + (_SQRT2 + _JUMP_SLACK) * resolution, out=out, casting="same_kind")
+    out *= np.float32(1.0 / resolution)
+    np.maximum(out, 0.0, out=out)
+    out[d < safety] = -1.0
+
+
+def _refresh_field(f: _Field, grid: SemanticGrid, safety: float, rows: slice, cols: slice) -> _Field:
+    """``f`` with the cells in ``rows`` x ``cols`` made again from ``grid``'s distances: the
+    field of ``grid`` where its distances changed only there."""
+    padded = f.jump.copy()
+    window = padded[rows.start + 1 : rows.stop + 1, cols.start + 1 : cols.stop + 1]
+    _jump_cells(grid.distance[rows, cols], safety, grid.resolution, window)
+    return _Field(padded, padded.ravel(), f.width, f.height)
 
 
 def _box_min(f: _Field, ux: FloatArray, uy: FloatArray, *, inside: bool = False) -> F32Array:

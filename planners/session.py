@@ -42,6 +42,7 @@ from .roadmap import (
     _components,
     _Field,
     _make_field,
+    _refresh_field,
     _segments_hit_box,
     _tangent_at_both,
     _to_cells,
@@ -82,6 +83,7 @@ class _Kind:
 @dataclass(frozen=True, slots=True, eq=False)
 class _Base:
     grid: SemanticGrid
+    field: _Field  # the grid's segment-check field at the safety distance
     roadmap: Roadmap
     kinds: Mapping[tuple[object, ...], _Kind]
     alpha: float
@@ -321,7 +323,7 @@ def _with_leaves(
     # A target added since the base was built may lie where the base's map is now blocked, or
     # see none of its nodes: it stays a terminal (the layout is shared between robot groups)
     # that no path reaches, and is unserved here; a start that cannot join raises.
-    field = _make_field(base.grid, safety)  # one pass over the grid for every leaf
+    field = base.field
     joins = []
     for t_id, p in zip(added, leaves, strict=True):
         try:
@@ -439,29 +441,24 @@ def _search_from_leaves(
     n = rm.nodes.shape[0]
     n_leaves = len(joins)
     robot = kind.robot
-    leaf_edges: list[IntArray] = []
-    leaf_weight: list[FloatArray] = []
-    leaf_length: list[FloatArray] = []
-    for u, join in enumerate(joins):
-        if method is Method.HOMOGENEOUS:
-            w = join.length
-        else:
-            a = np.repeat(np.asarray([join.point]), len(join.nodes), axis=0)
-            res = base.grid.resolution
-            risk = segment_risk_integrals(base.grid, [robot], a, rm.nodes[join.nodes], res)[:, 0]
-            w = join.length / robot.speed + base.alpha * risk
-            kinds = rm.node_kind[join.nodes]
-            if not terrain_matters(base.grid, robot):
-                w = np.where(kinds == NODE_TERRAIN, np.inf, w)
-            if robot.collision is None:
-                w = np.where(kinds == NODE_CLEARANCE, np.inf, w)
-        leaf_edges.append(np.stack([join.nodes, np.full(len(join.nodes), n + u)], axis=1))
-        leaf_weight.append(w)
-        leaf_length.append(join.length)
+    ends = np.concatenate([j.nodes for j in joins])
+    leaf = n + np.repeat(np.arange(n_leaves, dtype=np.intp), [len(j.nodes) for j in joins])
+    leaf_length = np.concatenate([j.length for j in joins])
+    if method is Method.HOMOGENEOUS:
+        leaf_weight = leaf_length
+    else:
+        points = np.asarray([j.point for j in joins], dtype=np.float64)[leaf - n]
+        risk = segment_risk_integrals(base.grid, [robot], points, rm.nodes[ends], base.grid.resolution)[:, 0]
+        leaf_weight = leaf_length / robot.speed + base.alpha * risk
+        kinds = rm.node_kind[ends]
+        if not terrain_matters(base.grid, robot):
+            leaf_weight = np.where(kinds == NODE_TERRAIN, np.inf, leaf_weight)
+        if robot.collision is None:
+            leaf_weight = np.where(kinds == NODE_CLEARANCE, np.inf, leaf_weight)
     size = n + n_leaves
-    edges = np.concatenate([rm.edges, *leaf_edges]).astype(np.intp)
-    weight = np.concatenate([kind.weight, *leaf_weight])
-    length = np.concatenate([rm.edge_length, *leaf_length])
+    edges = np.concatenate([rm.edges, np.stack([ends, leaf], axis=1)]).astype(np.intp)
+    weight = np.concatenate([kind.weight, leaf_weight])
+    length = np.concatenate([rm.edge_length, leaf_length])
     terminals = np.concatenate([rm.terminal_nodes, np.arange(n, size)])
     trees = grow(size, edges, weight, length, np.arange(n, size), terminals)
     d = trees.length[:, terminals]
@@ -586,7 +583,7 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
     res = old.resolution
     reach = _risk_reach(team)
     grid, (wy, wx) = _blocked_locally(old, areas, max(s, reach) + 2.0 * res)
-    f = _make_field(grid, s)
+    f = _refresh_field(base.field, grid, s, wy, wx)
     # Cells whose safety or whose risk can have changed.
     now, before = grid.distance[wy, wx], old.distance[wy, wx]
     ys, xs = np.nonzero((now != before) & ((now < max(reach, s)) | (before >= s)))
@@ -628,14 +625,13 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
     side_p = np.full_like(node_cells, np.nan)
     side_n = np.full_like(node_cells, np.nan)
     side_p[n_old:], side_n[n_old:] = ring_prev, ring_next
-    new_pairs = []
-    for k in range(len(ring_u)):
-        v = n_old + k
-        others = np.nonzero(clear & (np.arange(len(node_cells)) < v))[0]
-        dist = np.hypot(*(node_cells[others] - node_cells[v]).T)
-        others = others[(dist > 0) & (dist <= (base.reach_cells or np.inf))]
-        new_pairs.append(np.stack([others, np.full(len(others), v)], axis=1))
-    cand = np.concatenate(new_pairs) if new_pairs else np.zeros((0, 2), dtype=np.intp)
+    # Each bend point with every clear node before it within reach.
+    bend = n_old + np.arange(len(ring_u), dtype=np.intp)
+    dist = np.hypot(node_cells[None, :, 0] - ring_u[:, None, 0], node_cells[None, :, 1] - ring_u[:, None, 1])
+    near_bend = clear[None, :] & (np.arange(len(node_cells))[None, :] < bend[:, None])
+    near_bend &= (dist > 0) & (dist <= (base.reach_cells or np.inf))
+    k, others = np.nonzero(near_bend)
+    cand = np.stack([others, bend[k]], axis=1).astype(np.intp)
     if len(cand):  # a best path bends at a bend point only along a tangent of its area
         cand = cand[_tangent_at_both(node_cells, side_p, side_n, cand[:, 0], cand[:, 1])]
     ok = (
@@ -699,7 +695,8 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
         )  # fmt: skip
         alpha = None if method is Method.HOMOGENEOUS else base.alpha
         kinds[key] = _kind(robot, rm2, weight, lam, trees, alpha)
-    return replace(base, grid=grid, roadmap=rm2, kinds=kinds, build_ms=(time.perf_counter() - t0) * 1000.0)
+    build_ms = (time.perf_counter() - t0) * 1000.0
+    return replace(base, grid=grid, field=f, roadmap=rm2, kinds=kinds, build_ms=build_ms)
 
 
 def _build_base(
@@ -763,6 +760,7 @@ def _build_base(
             unserved.append(UnservedTarget(tid, u.reason))
     return _Base(
         grid=grid,
+        field=_make_field(grid, safety_distance),
         roadmap=roadmap,
         kinds=kinds,
         alpha=alpha,

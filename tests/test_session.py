@@ -14,6 +14,7 @@ from planners.costs import Method
 from planners.grid import make_grid
 from planners.planning import build_cost_model, solve_plan
 from planners.scenarios import scenario
+from planners.roadmap import _make_field
 from planners.session import PlanningSession, StartNotJoined
 from planners.targets import Target, TargetKind, TargetParams, find_targets
 from planners.team import Platform, RobotSpec, Team
@@ -205,6 +206,8 @@ def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadm
     session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=areas)
     assert (session.builds, session.updates) == (1, 2)
     base = next(reversed(session._bases.values()))
+    # The segment-check field, refreshed only near each area, is the blocked grid's own.
+    assert np.array_equal(base.field.jump, _make_field(base.grid, safety).jump)
     rm = base.roadmap
     for kind in base.kinds.values():
         pairs = kind.pairs
