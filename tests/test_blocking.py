@@ -134,6 +134,22 @@ def test_the_fold_blocks_unblocks_and_replans() -> None:
     sim.finish()
 
 
+def test_a_second_block_while_a_replan_is_computed_makes_that_plan_stale() -> None:
+    """The runner drops a plan asked for at another epoch: every block counts, not only the
+    first of its kind (a plan made before the second block would lead through it)."""
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    sim.plan()
+    sim.answer_all()
+    sim.step(ev.AreaBlocked(sim.now(), 1, BlockedArea(centre=(2.0, 2.5), radius=0.5), "operator"))
+    asked_at = sim.state.epoch  # the runner asks for a plan now ...
+    sim.step(ev.AreaBlocked(sim.now(), 2, BlockedArea(centre=(6.0, 2.5), radius=0.5), "operator"))
+    assert sim.state.epoch > asked_at, "... and a plan made without area 2 is stale"
+    assert [t.kind for t in sim.state.triggers].count("area_blocked") == 1, "listed once"
+    sim.finish()
+
+
 def _refusal(sim: Sim, fact: ev.Fact) -> str:
     from choral_daemon.mission.fold import refusal
 

@@ -204,9 +204,10 @@ class _Change:
     def trigger(self, kind: str, robot: str | None = None, detail: str = "") -> None:
         if not self.s.mapped or not (self.s.phase.active):
             return
-        if any(t.kind == kind and t.robot == robot for t in self.s.triggers):
-            return
-        self.set(triggers=(*self.s.triggers, Trigger(kind, robot, detail)), epoch=self.s.epoch + 1)
+        listed = any(t.kind == kind and t.robot == robot for t in self.s.triggers)
+        triggers = self.s.triggers if listed else (*self.s.triggers, Trigger(kind, robot, detail))
+        # Listed once, but each one counts: a plan asked for before it is stale.
+        self.set(triggers=triggers, epoch=self.s.epoch + 1)
 
     def enter(self, phase: MissionPhase, **data: Any) -> None:
         if phase is self.s.phase:
