@@ -439,6 +439,27 @@ async def _block(d: Daemon, a: dict[str, Any]) -> Reply:
     return {"area": area_id}
 
 
+async def _prepare_map(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:
+    """The map of a ``map`` request decoded (its labels unpacked, its distance field computed)
+    off the event loop, before the command lock is taken."""
+    from planners.errors import MapError
+    from planners.maps import grid_from_payload
+
+    source = a.get("source", "the request's map")
+    try:
+        grid = await in_thread(grid_from_payload, a["map"], source, timeout_s=READ_TIMEOUT_S)
+    except MapError as e:
+        raise RequestError(f"map: {e}") from None
+    except TimeoutError:
+        raise RequestError(f"map: {source}: not decoded within {READ_TIMEOUT_S:g} s") from None
+    return {"grid": grid, "source": source}
+
+
+async def _map(d: Daemon, a: dict[str, Any]) -> Reply:
+    number, changed = await d.running("map").update_map(a["grid"], a["source"])
+    return {"update": number, "changed": changed}
+
+
 async def _unblock(d: Daemon, a: dict[str, Any]) -> Reply:
     return {"area": a["id"], **_answer_of("unblock", await d.running("unblock").unblock(a["id"]))}
 
@@ -487,6 +508,7 @@ COMMANDS: dict[str, Command] = {
         ),
     ),
     "unblock": Command(_unblock, (Arg("id", "int"),)),
+    "map": Command(_map, (Arg("map", "object"), Arg("source", "path", False)), prepare=_prepare_map),
     "events": Command(_events, (Arg("after", "count", False), Arg("follow", "bool", False)), mutates=False),
 }
 

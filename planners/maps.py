@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import base64
+import binascii
 import io
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal
@@ -305,3 +308,105 @@ def save_map(grid: SemanticGrid, directory: str | Path, *, name: str = "map") ->
     except OSError as e:
         raise MapError(f"{out}: cannot write the map: {e.strerror or e}") from e
     return yaml_path
+
+
+@dataclass(frozen=True, slots=True)
+class MapPayload:
+    """A map sent whole in a request: its label raster (indices into ``classes``, row 0 at
+    ``origin``'s side, zlib-compressed and base64-encoded) and what :func:`make_grid` needs."""
+
+    __pydantic_config__ = FILE_CONFIG
+
+    height: Annotated[int, Field(gt=0, description="a positive number of rows")]
+    width: Annotated[int, Field(gt=0, description="a positive number of columns")]
+    resolution: Annotated[float, Field(gt=0, description="a positive number of metres per cell")]
+    origin: Annotated[tuple[float, float], Field(description="[x, y] in metres")]
+    classes: ClassTable
+    labels: Annotated[str, Field(min_length=1, description="the labels, zlib-compressed, base64")]
+    depot: Annotated[tuple[float, float] | None, Field(description="[x, y] in metres")] = None
+
+
+PAYLOAD_SCHEMA = TypeAdapter(MapPayload)
+
+
+def map_payload(grid: SemanticGrid) -> dict[str, Any]:
+    """``grid`` as a :class:`MapPayload` document (JSON-ready)."""
+    packed = zlib.compress(np.ascontiguousarray(grid.labels, dtype=np.uint8).tobytes(), 6)
+    doc: dict[str, Any] = {
+        "height": grid.height,
+        "width": grid.width,
+        "resolution": float(grid.resolution),
+        "origin": [float(grid.origin[0]), float(grid.origin[1])],
+        "classes": [{"value": c.value, "name": c.name, "kind": c.kind.value} for c in grid.classes],
+        "labels": base64.b64encode(packed).decode("ascii"),
+    }
+    if grid.depot is not None:
+        doc["depot"] = [float(grid.depot[0]), float(grid.depot[1])]
+    return doc
+
+
+def grid_from_payload(doc: object, source: str) -> SemanticGrid:
+    """The map a :class:`MapPayload` document describes (its distance field computed);
+    :class:`MapError` naming ``source`` and the field for anything else."""
+    problems: list[Problem] = []
+    p = validate(PAYLOAD_SCHEMA, doc, problems, table="an object")
+    if p is not None:
+        _unique_values(p.classes, problems)
+    if p is None or problems:
+        raise MapError(report(source, problems))
+    cells = p.height * p.width
+    if cells > MAX_MAP_PIXELS:
+        raise MapError(f"{source}: height x width: at most {MAX_MAP_PIXELS} cells, got {cells}")
+    try:
+        packed = base64.b64decode(p.labels, validate=True)
+    except binascii.Error:
+        raise MapError(f"{source}: labels: expected base64 text") from None
+    unpack = zlib.decompressobj()
+    try:
+        raw = unpack.decompress(packed, cells + 1)  # never more than the raster can hold
+    except zlib.error as e:
+        raise MapError(f"{source}: labels: expected zlib-compressed bytes: {e}") from None
+    if len(raw) != cells or not unpack.eof:
+        got = f"{len(raw)}" if unpack.eof else f"more than {cells}"
+        raise MapError(f"{source}: labels: expected {p.height} x {p.width} = {cells} cells, got {got}")
+    labels = np.frombuffer(raw, dtype=np.uint8).reshape(p.height, p.width).copy()
+    grid = make_grid(
+        labels, p.classes, resolution=p.resolution, origin=p.origin, depot=p.depot, source=source
+    )
+    if p.depot is not None and not grid.cells_of(p.depot)[2]:
+        raise MapError(f"{source}: depot: {list(p.depot)} lies outside the map")
+    return grid
+
+
+def updated_map(old: SemanticGrid, update: SemanticGrid, source: str) -> tuple[SemanticGrid, int]:
+    """``old`` with the cells ``update`` covers replaced by its own (a survey update of all or
+    part of a map), and how many cells changed. The update lies on ``old``'s cells: the same
+    resolution and class table, its origin on a cell corner, within ``old``'s extent;
+    :class:`MapError` naming ``source`` and what differs otherwise, or when no cell changes."""
+    res = old.resolution
+    if not np.isclose(update.resolution, res, rtol=1e-9, atol=0.0):
+        raise MapError(f"{source}: resolution {update.resolution} m; the mission's map has {res} m")
+    if update.classes != old.classes:
+        shown = ", ".join(f"{c.value} {c.name} ({c.kind.value})" for c in old.classes)
+        raise MapError(f"{source}: another class table; the mission's map has {shown}")
+    at = (np.asarray(update.origin) - np.asarray(old.origin)) / res
+    cell = np.round(at)
+    if not np.allclose(at, cell, rtol=0.0, atol=1e-6):
+        raise MapError(
+            f"{source}: origin {list(update.origin)} is not on a cell corner of the mission's map "
+            f"(origin {list(old.origin)}, {res} m cells)"
+        )
+    ox, oy = int(cell[0]), int(cell[1])
+    if ox < 0 or oy < 0 or ox + update.width > old.width or oy + update.height > old.height:
+        raise MapError(
+            f"{source}: {update.height} x {update.width} cells at cell ({ox}, {oy}) reach beyond the "
+            f"mission's map of {old.height} x {old.width} cells"
+        )
+    window = (slice(oy, oy + update.height), slice(ox, ox + update.width))
+    changed = int((old.labels[window] != update.labels).sum())
+    if changed == 0:
+        raise MapError(f"{source}: changes no cell of the mission's map")
+    labels = old.labels.copy()
+    labels[window] = update.labels
+    grid = make_grid(labels, old.classes, resolution=res, origin=old.origin, depot=old.depot, source=source)
+    return grid, changed

@@ -55,7 +55,7 @@ def _csr(
     ends = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
     w = np.ascontiguousarray(weight, dtype=np.float64)
     if COMPILED:
-        return _csr_kernel(n_nodes, ends, w)  # type: ignore[no-any-return]
+        return _csr_kernel(n_nodes, ends, w)
     ok = np.nonzero(np.isfinite(w))[0]
     tail = np.concatenate([ends[ok, 0], ends[ok, 1]])
     head = np.concatenate([ends[ok, 1], ends[ok, 0]])
@@ -179,7 +179,7 @@ def _search_row(
     standing: bool,
     s: int,
     old: Trees4,
-    new_index: IntArray,
+    new_index: Int32Array,
     cost: FloatArray,
     parent: Int32Array,
     edge: Int32Array,
@@ -324,7 +324,7 @@ def _search(
     standing: bool,
     sources: IntArray,
     old: Trees4,
-    new_index: IntArray,
+    new_index: Int32Array,
     cost: FloatArray,
     parent: Int32Array,
     edge: Int32Array,
@@ -381,12 +381,17 @@ def _run(
     def rows(lo: int, hi: int) -> None:
         _search(
             indptr, head, arc_w, arc_e, lens, ends, new_w, bad, offer, rank, floors[lo:hi], standing,
-            src[lo:hi], tuple(a[lo:hi] for a in old), remap,
+            src[lo:hi], _rows(old, lo, hi), remap,
             out.cost[lo:hi], out.parent[lo:hi], out.edge[lo:hi], out.length[lo:hi],
         )  # fmt: skip
 
     in_parallel(rows, src.size, src.size * (head.size + n_nodes))
     return out
+
+
+def _rows(trees: Trees4, lo: int, hi: int) -> Trees4:
+    cost, parent, edge, length = trees
+    return cost[lo:hi], parent[lo:hi], edge[lo:hi], length[lo:hi]
 
 
 def _check(n_nodes: int, edges: IntArray, weight: FloatArray, edge_len: FloatArray) -> None:
@@ -426,7 +431,7 @@ def grow(
     none = np.zeros(edges.shape[0], dtype=np.bool_)
     r = len(src)
     old = (np.empty((r, 0)), np.empty((r, 0), np.int32), np.empty((r, 0), np.int32), np.empty((r, 0)))
-    no_edges = np.zeros(0, dtype=np.int32)
+    no_edges = np.zeros(0, dtype=np.intp)
     return _run(
         n_nodes, edges, weight, edge_len, src, old, no_edges, none, np.zeros(0, dtype=np.int64), wanted,
         False, each_pair_once,
@@ -465,7 +470,7 @@ def repair(
     _check(n_nodes, edges, weight, edge_len)
     if not COMPILED:
         return _grow_uncompiled(n_nodes, edges, weight, edge_len, trees.sources)
-    r, n_old = trees.cost.shape
+    n_old = trees.cost.shape[1]
     if n_old > n_nodes:
         raise ValueError(f"the new graph has {n_nodes} nodes, fewer than the trees' {n_old}")
     old = (trees.cost, trees.parent, trees.edge, trees.length)

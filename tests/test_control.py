@@ -490,7 +490,35 @@ async def test_ctl_against_a_live_server(
         assert code == 0 and "'cli'" in out, err
         async with connect(live.path) as c:
             await wait_report(c, lambda r: r["phase"] == "MONITOR", 30, "dispatch")
+        # A survey update, read by ctl and sent whole: the mission's map with a new obstacle
+        # in a corner; a map of another size is refused, naming both sizes.
+        from planners.grid import make_grid
+        from planners.maps import save_map
+        from planners.scenarios import scenario
+
+        grid = scenario("orchard").grid
+        labels = grid.labels.copy()
+        obstacle = next(i for i, k in enumerate(grid.classes) if k.kind.value == "obstacle")
+        labels[:5, :5] = obstacle
+        update = make_grid(
+            labels, grid.classes, resolution=grid.resolution, origin=grid.origin, depot=grid.depot
+        )
+        up = (grid.origin[0], grid.origin[1] + 20 * grid.resolution)  # 20 rows up: 10 beyond the top
+        smaller = make_grid(labels[:-10].copy(), grid.classes, resolution=grid.resolution, origin=up)
+        save_map(update, short_dir / "update")
+        save_map(smaller, short_dir / "smaller")
+        code, out, err = await asyncio.to_thread(
+            run_ctl, "--socket", sock, "map", str(short_dir / "smaller/map.yaml")
+        )
+        assert code == 1 and f"{grid.height - 10} x {grid.width} cells at cell (0, 20) reach beyond" in err, (
+            err
+        )
+        code, out, err = await asyncio.to_thread(
+            run_ctl, "--socket", sock, "map", str(short_dir / "nothing.yaml")
+        )
+        assert code != 0 and "nothing.yaml" in err and out == ""
         for argv, said in [
+            (["map", str(short_dir / "update/map.yaml")], "map update 1: "),
             (["pause"], "paused (phase PAUSED)"),
             (["add-target", str(NEW_TARGET[0]), str(NEW_TARGET[1])], "added target"),
             (["disable-robot", "ugv1"], "disabled ugv1"),
@@ -505,6 +533,7 @@ async def test_ctl_against_a_live_server(
         assert code == 1 and "no target 999" in err
         code, out, _ = await asyncio.to_thread(run_ctl, "--socket", sock, "status")
         assert code == 0 and "mission 'cli'" in out and "inspected" in out and "sent home" in out
+        assert "map update 1 (surveys/" in out
 
         # Through main(), as the console script runs it.
         capsys.readouterr()

@@ -13,8 +13,8 @@ from planners.blocking import BlockedArea, block_grid
 from planners.costs import Method
 from planners.grid import make_grid
 from planners.planning import build_cost_model, solve_plan
-from planners.scenarios import scenario
 from planners.roadmap import _make_field
+from planners.scenarios import scenario
 from planners.session import PlanningSession, StartNotJoined
 from planners.targets import Target, TargetKind, TargetParams, find_targets
 from planners.team import Platform, RobotSpec, Team
@@ -135,9 +135,7 @@ def test_a_target_added_and_then_blocked_over_keeps_the_roadmap_and_only_the_dro
     one_more = (*TARGETS, added)
     session.cost_model(grid, team, one_more, safety_distance=safety, starts=STARTS)
     over = BlockedArea(centre=(12.0, 5.6), radius=1.0, platform=Platform.GROUND)
-    model = session.cost_model(
-        grid, team, one_more, safety_distance=safety, starts=STARTS, blocks={1: over}
-    )
+    model = session.cost_model(grid, team, one_more, safety_distance=safety, starts=STARTS, blocks={1: over})
     assert session.builds == 1, "a block over an added target is applied to the kept roadmap"
     leaf = model.terminal_of_target[added.id]
     kinds = [r.platform for r in team.robots]

@@ -46,9 +46,7 @@ def _reference(n: int, edges: np.ndarray, weight: np.ndarray, sources: np.ndarra
     e, w = e[order][first], w[order][first]
     # Zero weights are explicit entries that scipy would drop: nudge them.
     w = np.maximum(w, 1e-300)
-    g = sparse.csr_array(
-        (np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n)
-    )
+    g = sparse.csr_array((np.r_[w, w], (np.r_[e[:, 0], e[:, 1]], np.r_[e[:, 1], e[:, 0]])), shape=(n, n))
     return np.asarray(csgraph.dijkstra(g, directed=True, indices=sources))
 
 

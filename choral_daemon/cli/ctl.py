@@ -183,6 +183,9 @@ def format_status(report: Mapping[str, Any]) -> str:
         lines.append(f"targets {counts.get('inspected', 0)}/{total} inspected{extra}")
     if report.get("recording"):
         lines.append(f"recording {report['recording']}")
+    update = report.get("map_update")
+    if update:
+        lines.append(f"map update {update.get('number')} ({update.get('file')})")
     for b in report.get("blocks") or []:
         area = b.get("area", {})
         where = (
@@ -238,6 +241,8 @@ def _say(reply: Mapping[str, Any], command: str) -> str:
             return f"blocked area {reply.get('area')}" + phase
         case "unblock":
             return f"unblocked area {reply.get('area')}" + phase
+        case "map":
+            return f"map update {reply.get('update')}: {reply.get('changed')} cells changed; replanning"
     return "ok"
 
 
@@ -284,6 +289,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--for-s", type=float, metavar="SECONDS", help="lift the block after this long")
     p = sub.add_parser("unblock", help="lift blocked area ID (as block or status named it) and replan")
     p.add_argument("id", type=int)
+    p = sub.add_parser(
+        "map",
+        help="plan on an updated map from now (a survey update of all or part of the mission's map)",
+    )
+    p.add_argument(
+        "file", type=Path, help="map file (.yaml with its class table, or a paper .pgm); read here"
+    )
+    p.add_argument("--resolution", type=float, help="metres per pixel of a .pgm map")
     p = sub.add_parser("events", help="the mission's events, one JSON object per line")
     p.add_argument("--after", type=int, default=0, help="only events with an id greater than this")
     p.add_argument("--follow", "-f", action="store_true", help="keep printing events as they happen")
@@ -308,6 +321,18 @@ def read_mission_file(path: Path) -> dict[str, Any]:
     if isinstance(where, str) and where and "\0" not in where and not Path(where).is_absolute():
         doc["map"] = str(path.parent / where)
     return doc
+
+
+def read_map_file(path: Path, resolution: float | None) -> dict[str, Any]:
+    """A map file, read here and sent whole (labels compressed): the daemon need not be able
+    to read it."""
+    from planners.errors import MapError
+    from planners.maps import load_map, map_payload
+
+    try:
+        return map_payload(load_map(path, resolution=resolution))
+    except MapError as e:
+        raise CtlError(str(e)) from None
 
 
 def _not_finite(value: Any, where: str = "") -> tuple[str, float] | None:
@@ -345,6 +370,9 @@ def _request_args(args: argparse.Namespace) -> dict[str, Any]:
             return out
         case "unblock":
             return {"id": args.id}
+        case "map":
+            path = Path(args.file).absolute()
+            return {"map": read_map_file(path, args.resolution), "source": str(path)}
         case "events":
             return {"after": args.after}
     return {}

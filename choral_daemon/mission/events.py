@@ -267,6 +267,20 @@ class WayBlocked:
     until_s: float | None = None
 
 
+@dataclass(frozen=True, slots=True)
+class MapUpdated:
+    """The mission plans on a new map from now (a survey update): update ``number``, kept in
+    ``file`` (relative to the state directory), ``changed`` cells differing from the map before.
+    Targets stay as they are."""
+
+    kind: ClassVar[str] = "map_updated"
+    at_s: float
+    number: int
+    file: str
+    changed: int
+    source: str
+
+
 # -- plans and commands ----------------------------------------------------------------------
 
 
@@ -409,6 +423,7 @@ Fact = (
     | AreaBlocked
     | AreaUnblocked
     | WayBlocked
+    | MapUpdated
     | Planned
     | Acked
     | Refused
@@ -444,6 +459,7 @@ FACTS: dict[str, type[Fact]] = {
         AreaBlocked,
         AreaUnblocked,
         WayBlocked,
+        MapUpdated,
         Planned,
         Acked,
         Refused,

@@ -120,6 +120,7 @@ def refusal(state: MissionState, fact: Fact) -> str | None:
         ev.SentHome: "return-home",
         ev.AreaBlocked: "block",
         ev.AreaUnblocked: "unblock",
+        ev.MapUpdated: "map",
     }.get(type(fact), type(fact).__name__)
     phase = state.phase
     if isinstance(fact, ev.ResumeRequested) and phase is not P.PAUSED:
@@ -132,6 +133,11 @@ def refusal(state: MissionState, fact: Fact) -> str | None:
                 return "pause: the mission is already paused"
             if phase not in (P.DISPATCH, P.MONITOR, P.REPLAN):
                 return f"pause: nothing to pause yet (phase {phase}); routes are not dispatched"
+        case ev.MapUpdated(number=n):
+            if not state.mapped:
+                return f"map: the map is not made yet (phase {phase}); retry after MAP"
+            if n != state.map_update + 1:
+                return f"map: update {n} does not follow update {state.map_update}"
         case ev.ReplanRequested() | ev.TargetAdded():
             if not state.mapped:
                 return f"{cmd}: the map is not made yet (phase {phase}); retry after MAP"
@@ -490,6 +496,13 @@ def _way_blocked(c: _Change, f: ev.WayBlocked) -> None:
     c.trigger("area_blocked", detail=str(f.area_id))
 
 
+def _map_updated(c: _Change, f: ev.MapUpdated) -> None:
+    if not c.s.mapped or f.number <= c.s.map_update:
+        return
+    c.set(map_update=f.number, map_file=f.file)
+    c.trigger("map_updated", detail=f"update {f.number}: {f.changed} cells")
+
+
 def _planned(c: _Change, f: ev.Planned) -> None:
     s = c.s
     if s.phase not in (P.PLAN, P.REPLAN) or f.seq != s.plan_seq + 1:
@@ -690,6 +703,7 @@ _HANDLERS: dict[type, Any] = {
     ev.AreaBlocked: _area_blocked,
     ev.AreaUnblocked: _area_unblocked,
     ev.WayBlocked: _way_blocked,
+    ev.MapUpdated: _map_updated,
     ev.Planned: _planned,
     ev.Acked: _acked,
     ev.Refused: _refused,

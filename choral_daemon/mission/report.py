@@ -89,4 +89,7 @@ def mission_report(
             for i, b in sorted(state.blocks.items())
         ],
         "survey": None if state.survey_stats is None else dict(state.survey_stats),
+        "map_update": None
+        if state.map_file is None
+        else {"number": state.map_update, "file": state.map_file},
     }

@@ -33,8 +33,9 @@ from adapters.types import (
     Telemetry,
 )
 from planners.blocking import BlockedArea, block_grid
+from planners.errors import MapError
 from planners.grid import SemanticGrid
-from planners.maps import load_map, save_map
+from planners.maps import load_map, save_map, updated_map
 from planners.planning import Plan
 from planners.team import Platform, RobotSpec
 
@@ -457,7 +458,13 @@ class MissionRunner(Service):
         return self.journal.path.parent / "surveys" / f"mission-{self.mission_id}"
 
     async def _load_grid(self) -> SemanticGrid:
-        """The map the mission plans on: the mission's own, or the one its survey made."""
+        """The map the mission plans on: its latest update, the mission's own, or the one its
+        survey made."""
+        if self.state.map_file is not None:
+            update = self.journal.path.parent / self.state.map_file
+            if not update.exists():
+                raise SurveyError(f"the updated map {update} (update {self.state.map_update}) is missing")
+            return await asyncio.to_thread(load_map, update)
         saved = self._survey_dir() / "map.yaml"
         if self.spec.survey != "none":
             if not saved.exists():
@@ -639,6 +646,26 @@ class MissionRunner(Service):
         until = None if for_s is None else self.now() + for_s
         await self.operate(ev.AreaBlocked(self.now(), area_id, area, "the operator blocked it", until))
         return area_id
+
+    async def update_map(self, grid: SemanticGrid, source: str) -> tuple[int, int]:
+        """Plan from now on the mission's map with the cells ``grid`` covers replaced (a survey
+        update of all or part of it, :func:`planners.maps.updated_map`): kept in the state
+        directory, journaled, and replanned on. Returns the update's number and how many cells
+        it changed."""
+        number = self.state.map_update + 1
+        why = refusal(self.state, ev.MapUpdated(self.now(), number, "", 0, source))
+        if why is not None or self.world is None:
+            raise CommandError(why or f"map: the map is not made yet (phase {self.phase}); retry after MAP")
+        try:
+            grid, changed = await asyncio.to_thread(updated_map, self.world.grid, grid, source)
+        except MapError as e:
+            raise CommandError(f"map: {e}") from None
+        saved = await asyncio.to_thread(save_map, grid, self._survey_dir(), name=f"map-update-{number}")
+        file = str(saved.relative_to(self.journal.path.parent))
+        await self.operate(ev.MapUpdated(self.now(), number, file, changed, source))
+        self.world = world_of(grid, self.state.targets)
+        self._blocked_grids = {}
+        return number, changed
 
     async def unblock(self, area_id: int) -> Outcome:
         return await self.operate(ev.AreaUnblocked(self.now(), area_id, "the operator unblocked it"))

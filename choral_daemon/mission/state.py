@@ -194,6 +194,8 @@ class MissionState:
     mapped: bool = False
     blocks: Mapping[int, BlockState] = field(default_factory=dict)
     last_area_id: int = 0
+    map_update: int = 0  # the map updates so far; the latest is kept in ``map_file``
+    map_file: str | None = None  # relative to the state directory
     failure: str | None = None
     at_s: float = 0.0
     restarts: int = 0

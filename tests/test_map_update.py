@@ -1,0 +1,206 @@
+"""A survey update of the mission's map: sent whole, checked against the mission's map, kept
+in the state directory, journaled, replanned on, and planned on again after a restart."""
+
+from __future__ import annotations
+
+import asyncio
+import base64
+import itertools
+import json
+import zlib
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapters.clock import ScaledClock
+from adapters.sim import SimRobotSpec, SimulatedRobot
+from choral_daemon.config import DaemonConfig, RobotConfig
+from choral_daemon.daemon import Daemon
+from choral_daemon.journal import EventRecord
+from choral_daemon.mission import CommandError, MissionPhase, MissionSpec, ReplanPolicy
+from choral_daemon.mission import events as ev
+from planners.errors import MapError
+from planners.grid import make_grid
+from planners.maps import grid_from_payload, load_map, map_payload, save_map, updated_map
+from planners.team import Platform, RobotSpec
+from tests.conftest import CLASSES, OBSTACLE
+from tests.test_blocking import RES, SAFETY, two_rooms
+from tests.test_fold import Sim
+
+CORRIDOR = (slice(int(4.0 / RES), int(5.4 / RES)), slice(int(8 / RES), int(13 / RES)))
+
+
+def closed_corridor():  # type: ignore[no-untyped-def]
+    """:func:`two_rooms` as a later survey saw it: rubble fills the corridor."""
+    grid = two_rooms()
+    labels = grid.labels.copy()
+    labels[CORRIDOR] = OBSTACLE
+    return make_grid(labels, grid.classes, resolution=grid.resolution, depot=grid.depot, source="update")
+
+
+def test_a_map_travels_whole_and_bad_ones_are_named() -> None:
+    grid = closed_corridor()
+    doc = json.loads(json.dumps(map_payload(grid)))  # as the command socket carries it
+    back = grid_from_payload(doc, "sent")
+    assert np.array_equal(back.labels, grid.labels) and np.array_equal(back.distance, grid.distance)
+    assert back.classes == grid.classes and back.origin == grid.origin and back.depot == grid.depot
+    short = {**doc, "labels": base64.b64encode(zlib.compress(b"\0" * 10)).decode()}
+    for bad, says in (
+        ({**doc, "height": 7}, "labels: expected 7 x 200 = 1400 cells"),
+        (short, "labels: expected 100 x 200 = 20000 cells, got 10"),
+        ({**doc, "labels": "not base64!"}, "labels: expected base64 text"),
+        ({**doc, "resolution": 0}, "resolution: expected a positive number"),
+        ({**doc, "classes": []}, "classes:"),
+        ({**doc, "colour": 1}, "colour: unknown key"),
+    ):
+        with pytest.raises(MapError, match=r"^sent: ") as err:
+            grid_from_payload(bad, "sent")
+        assert says in str(err.value)
+
+
+def test_an_update_replaces_the_cells_it_covers_and_must_lie_on_the_maps_cells() -> None:
+    grid = two_rooms()
+    closed = closed_corridor()
+    rows, cols = CORRIDOR
+    part = make_grid(
+        closed.labels[rows, cols].copy(),
+        CLASSES,
+        resolution=RES,
+        origin=(cols.start * RES, rows.start * RES),  # the corridor's cells alone
+    )
+    merged, changed = updated_map(grid, part, "part")
+    assert np.array_equal(merged.labels, closed.labels) and np.array_equal(merged.distance, closed.distance)
+    assert changed == int((grid.labels != closed.labels).sum()) and merged.depot == grid.depot
+    shifted = make_grid(part.labels, CLASSES, resolution=RES, origin=(cols.start * RES + 0.05, 0.0))
+    other = tuple(c if c.kind.value != "task" else type(c)(c.value, "crack", c.kind) for c in CLASSES)
+    for bad, says in (
+        (shifted, "origin [8.05, 0.0] is not on a cell corner of the mission's map"),
+        (
+            make_grid(part.labels, CLASSES, resolution=0.2, origin=(8.0, 4.0)),
+            "resolution 0.2 m; the mission's",
+        ),
+        (make_grid(part.labels, other, resolution=RES, origin=(8.0, 4.0)), "another class table"),
+        (make_grid(part.labels, CLASSES, resolution=RES, origin=(-0.1, 0.0)), "reach beyond"),
+        (grid, "changes no cell"),
+    ):
+        with pytest.raises(MapError, match=r"^part: ") as err:
+            updated_map(grid, bad, "part")
+        assert says in str(err.value)
+
+
+def test_the_fold_takes_each_update_once_and_replans() -> None:
+    from choral_daemon.mission.fold import refusal
+
+    update = ev.MapUpdated(0.0, 1, "surveys/m/map-update-1.yaml", 10, "f")
+    sim = Sim()
+    sim.step(ev.Started(sim.now(), ("uav1", "ugv1", "ugv2")))
+    assert "the map is not made yet" in (refusal(sim.state, update) or "")
+    sim.step(update)
+    assert sim.state.map_update == 0, "before MAP an update changes nothing"
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    sim.plan()
+    sim.answer_all()
+    before = sim.state.epoch
+    sim.step(update)
+    assert sim.state.map_update == 1 and sim.state.map_file == "surveys/m/map-update-1.yaml"
+    assert sim.state.phase is MissionPhase.REPLAN and sim.state.epoch > before
+    assert [t.kind for t in sim.state.triggers] == ["map_updated"]
+    assert "does not follow update 1" in (refusal(sim.state, update) or "")
+    sim.step(update)  # journaled twice (it cannot be, but a fold is total): taken once
+    assert sim.state.map_update == 1 and sim.state.epoch == before + 1
+    sim.plan()
+    sim.finish()
+
+
+async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_over_a_restart(
+    tmp_path: Path,
+) -> None:
+    grid = two_rooms()
+    map_file = save_map(grid, tmp_path / "map")
+    scale = 20.0
+    team = (
+        RobotSpec("ugv1", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
+        RobotSpec("ugv2", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
+    )
+
+    def daemon() -> Daemon:
+        clock = ScaledClock(scale)
+        adapters = [
+            SimulatedRobot(SimRobotSpec(r.name, (1.5 + i, 1.5), r.speed), clock) for i, r in enumerate(team)
+        ]
+        config = DaemonConfig(
+            socket=tmp_path / "c.sock",
+            state_dir=tmp_path / "state",
+            time_scale=scale,
+            robots=tuple(RobotConfig(r) for r in team),
+            policy=ReplanPolicy(lost_after_s=8.0, replan_time_limit_s=0.5, behind_schedule_s=1e6),
+        )
+        return Daemon(config, clock=clock, adapters=adapters)
+
+    closed = closed_corridor()
+    events: list[EventRecord] = []
+    first = daemon()
+    first.subscribe(events.append)
+    async with first:
+        spec = MissionSpec(name="rubble", map=str(map_file), safety_distance=SAFETY, time_limit_s=1.0)
+        await first.submit(spec)
+        runner = first.running("t")
+        for _ in range(600):  # bounded: 30 s
+            if runner.phase is MissionPhase.MONITOR:
+                break
+            await asyncio.sleep(0.05)
+        assert runner.phase is MissionPhase.MONITOR, "the first plan is dispatched"
+        before = runner.state
+        # A map beyond the mission's, or the same map, changes nothing.
+        wide = make_grid(closed.labels[:, :150].copy(), CLASSES, resolution=RES, origin=(10.0, 0.0))
+        with pytest.raises(CommandError, match=r"map: wide: 100 x 150 cells at cell \(100, 0\) reach beyond"):
+            await runner.update_map(wide, "wide")
+        with pytest.raises(CommandError, match="changes no cell"):
+            await runner.update_map(grid, "same")
+        assert runner.state.map_update == 0 and runner.state.epoch == before.epoch
+        number, changed = await runner.update_map(closed, "rubble survey")
+        assert number == 1 and changed == int((closed.labels != grid.labels).sum()) > 0
+        assert runner.world is not None and np.array_equal(runner.world.grid.labels, closed.labels)
+        file = runner.state.map_file
+        assert file is not None and np.array_equal(load_map(tmp_path / "state" / file).labels, closed.labels)
+        for _ in range(600):
+            if runner.state.plans and "map_updated" in runner.state.plans[-1].triggers:
+                break
+            await asyncio.sleep(0.05)
+        plan = runner.state.plans[-1]
+        assert "map_updated" in plan.triggers, "it replanned on the update"
+    second = daemon()
+    second.subscribe(events.append)
+    async with second:
+        runner = second.running("t")
+        assert runner.resumed
+        for _ in range(600):
+            if runner.world is not None:
+                break
+            await asyncio.sleep(0.05)
+        assert runner.world is not None and np.array_equal(runner.world.grid.labels, closed.labels)
+        await asyncio.wait_for(runner.finished.wait(), 90)
+        report = second.status()
+    assert report["outcome"] == "done" and report["map_update"] == {"number": 1, "file": file}
+    status = {tuple(t["xy"]): t for t in report["targets"]}
+    west = [t for xy, t in status.items() if xy[0] < 8]
+    east = [t for xy, t in status.items() if xy[0] > 13]
+    assert west and all(t["status"] in ("inspected",) for t in west), "everything reachable is inspected"
+    assert east and all(t["status"] == "unserved" and t["reason"] for t in east), "the east room is cut off"
+    # No route planned after the update leads through the corridor.
+    (updated,) = [e for e in events if e.type == "map_updated"]
+    assert updated.data["number"] == 1 and updated.data["source"] == "rubble survey"
+    later = [e for e in events if e.type == "plan" and e.id > updated.id]
+    assert later
+    pts = np.linspace(0, 1, 50)[:, None]
+    for e in later:
+        for route in e.data["routes"].values():
+            path = np.asarray(route["path"])
+            if len(path) < 2:
+                continue
+            samples = np.concatenate([a + pts * (b - a) for a, b in itertools.pairwise(path)])
+            x, y = samples[:, 0], samples[:, 1]
+            assert not ((x > 8.0) & (x < 13.0) & (y > 4.0) & (y < 5.4)).any(), "through the rubble"
