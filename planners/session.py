@@ -19,7 +19,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -31,6 +31,7 @@ from .costs import Method, safety_cost, search_arc_cost, segment_risk_integrals,
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
 from .planning import CostModel, UnservedTarget, _path_key, clearance_rings
 from .roadmap import (
+    _JUMP_SLACK,
     NODE_CLEARANCE,
     NODE_CORNER,
     NODE_TERRAIN,
@@ -265,6 +266,9 @@ class PlanningSession:
             added = [a for i, a in areas if i not in dict(k.areas)]
             base = _with_blocks(older, added, team, method)
             self.updates += 1
+        elif (updated := self._on_updated_map(grid, digest, key, usable, team, method)) is not None:
+            base = updated
+            self.updates += 1
         else:
             base = _build_base(
                 block_grid(grid, [a for _, a in areas]), targets, team, method, safety_distance
@@ -275,6 +279,32 @@ class PlanningSession:
         while len(self._bases) > self._keep:
             self._bases.popitem(last=False)
         return base
+
+    def _on_updated_map(
+        self,
+        grid: SemanticGrid,
+        digest: str,
+        key: _Key,
+        usable: Callable[[_Base], bool],
+        team: Team,
+        method: Method,
+    ) -> _Base | None:
+        """The latest base with these areas and robots on another map, when ``grid`` only adds
+        obstacles to that map (a survey update that found some): with them blocked on it as
+        areas are. None otherwise."""
+        older = [
+            b
+            for k, b in self._bases.items()
+            if k.digest != digest and k.areas == key.areas and k.rest == key.rest
+        ]
+        if not older or not usable(older[-1]):
+            return None
+        labelled = block_grid_labels(grid, [a for _, a in key.areas])
+        added = _map_cuts(older[-1].grid, labelled)
+        if added is None:
+            return None
+        cuts, around = added
+        return _with_obstacles(older[-1], labelled, cuts, around, team, method)
 
 
 def _with_leaves(
@@ -535,45 +565,111 @@ def _ring(area: BlockedArea, offset: float) -> FloatArray:
     return out
 
 
-def _blocked_locally(
-    grid: SemanticGrid, areas: Sequence[BlockedArea], window: float
-) -> tuple[SemanticGrid, tuple[slice, slice]]:
-    """``grid`` with ``areas`` blocked, its distance field updated only within ``window`` metres of
-    them (the distance to the new obstacle cells, where it is the smaller): exact wherever the
-    new distance is under ``window``; farther away, where no safety or risk can change, it
-    keeps the old values. Also the rows and columns of the cells that may have changed."""
-    blocked = block_grid_labels(grid, areas)
+Cuts = list[tuple[int, int, npt.NDArray[np.bool_]]]  # (row, column, mask) of new obstacle cells
+
+
+def _area_cuts(grid: SemanticGrid, areas: Sequence[BlockedArea]) -> tuple[SemanticGrid, Cuts]:
+    """``grid``'s labels with ``areas`` blocked (:func:`planners.blocking.block_grid_labels`) and
+    the cells each area turns into obstacles."""
     obstacle = np.array([c.kind is CellKind.OBSTACLE for c in grid.classes], dtype=bool)
-    cuts = []  # (row, column, mask) of the cells each area turns into obstacles
+    cuts = []
     for area in areas:
         (by, bx), box = area.cells_in_box(grid)
         h, w = box.shape
         cut = box & ~obstacle[grid.labels[by : by + h, bx : bx + w]]
         if cut.any():
             cuts.append((by, bx, cut))
+    return block_grid_labels(grid, areas), cuts
+
+
+def _map_cuts(old: SemanticGrid, new: SemanticGrid) -> tuple[Cuts, list[BlockedArea]] | None:
+    """The cells ``new`` (the same map's layout) turns into obstacles, grouped in connected
+    pieces, and a circle around each piece for bend points; None when it changes any other
+    cell (frees one, or changes its terrain): that takes a full build."""
+    if new.labels.shape != old.labels.shape or new.classes != old.classes:
+        return None
+    diff = new.labels != old.labels
+    obstacle = np.array([c.kind is CellKind.OBSTACLE for c in old.classes], dtype=bool)
+    if not obstacle[new.labels[diff]].all():
+        return None
+    cut_all = diff & ~obstacle[old.labels]
+    pieces, _ = ndimage.label(cut_all, structure=np.ones((3, 3), dtype=bool))
+    cuts: Cuts = []
+    circles = []
+    res = old.resolution
+    for k, (rows, cols) in enumerate(ndimage.find_objects(pieces), start=1):
+        cuts.append((rows.start, cols.start, pieces[rows, cols] == k))
+        x0, x1 = old.origin[0] + cols.start * res, old.origin[0] + cols.stop * res
+        y0, y1 = old.origin[1] + rows.start * res, old.origin[1] + rows.stop * res
+        centre = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
+        circles.append(BlockedArea(centre=centre, radius=0.5 * math.hypot(x1 - x0, y1 - y0)))
+    return cuts, circles
+
+
+def _distance_near(
+    old: SemanticGrid, new: SemanticGrid, cuts: Cuts, window: float
+) -> tuple[SemanticGrid, tuple[slice, slice]]:
+    """``new`` (``old``'s labels with the ``cuts`` made obstacles) with ``old``'s distance field
+    updated only within ``window`` metres of the cuts (the distance to the new obstacle cells,
+    where it is the smaller): exact wherever the new distance is under ``window``; farther away,
+    where no safety or risk can change, it keeps the old values. Also the rows and columns of
+    the cells that may have changed."""
     if not cuts:
-        return replace(blocked, distance=grid.distance), (slice(0, 0), slice(0, 0))
-    pad = math.ceil(window / grid.resolution) + 1
+        return replace(new, distance=old.distance), (slice(0, 0), slice(0, 0))
+    pad = math.ceil(window / old.resolution) + 1
     y0 = max(min(by for by, _, _ in cuts) - pad, 0)
-    y1 = min(max(by + c.shape[0] for by, _, c in cuts) + pad, grid.height)
+    y1 = min(max(by + c.shape[0] for by, _, c in cuts) + pad, old.height)
     x0 = max(min(bx for _, bx, _ in cuts) - pad, 0)
-    x1 = min(max(bx + c.shape[1] for _, bx, c in cuts) + pad, grid.width)
-    new = np.zeros((y1 - y0, x1 - x0), dtype=bool)
+    x1 = min(max(bx + c.shape[1] for _, bx, c in cuts) + pad, old.width)
+    mask = np.zeros((y1 - y0, x1 - x0), dtype=bool)
     for by, bx, cut in cuts:
-        new[by - y0 : by - y0 + cut.shape[0], bx - x0 : bx - x0 + cut.shape[1]] |= cut
-    local = ndimage.distance_transform_edt(~new) * grid.resolution
-    distance = grid.distance.copy()
+        mask[by - y0 : by - y0 + cut.shape[0], bx - x0 : bx - x0 + cut.shape[1]] |= cut
+    local = ndimage.distance_transform_edt(~mask) * old.resolution
+    distance = old.distance.copy()
     distance[y0:y1, x0:x1] = np.minimum(distance[y0:y1, x0:x1], local)
     distance.setflags(write=False)
-    return replace(blocked, distance=distance), (slice(y0, y1), slice(x0, x1))
+    return replace(new, distance=distance), (slice(y0, y1), slice(x0, x1))
+
+
+def _capped_field(f: _Field, grid: SemanticGrid, safety: float, cuts: Cuts) -> _Field:
+    """``f`` (``grid``'s field, exact only near the cuts) with no jump beyond that reaching the
+    cuts: there the distances are the old ones, which can be farther than the new obstacles,
+    and a segment check jumping that far could pass over them. Each jump is capped at the
+    distance to the cuts' bounding box (changed in place, for cells its largest jump reaches)."""
+    if not cuts:
+        return f
+    res = grid.resolution
+    offset = safety + (math.sqrt(2.0) + _JUMP_SLACK) * res
+    reach = math.ceil(float(f.jump.max()) + offset / res) + 1  # in cells
+    y0 = min(by for by, _, _ in cuts)
+    y1 = max(by + c.shape[0] for by, _, c in cuts) - 1
+    x0 = min(bx for _, bx, _ in cuts)
+    x1 = max(bx + c.shape[1] for _, bx, c in cuts) - 1
+    rows = np.arange(max(y0 - reach, 0), min(y1 + reach, grid.height - 1) + 1)
+    cols = np.arange(max(x0 - reach, 0), min(x1 + reach, grid.width - 1) + 1)
+    dy = np.maximum(np.maximum(y0 - rows, rows - y1), 0).astype(np.float64)
+    dx = np.maximum(np.maximum(x0 - cols, cols - x1), 0).astype(np.float64)
+    cap = ((np.hypot(dy[:, None], dx[None, :]) * res - offset) / res).astype(np.float32)
+    window = f.jump[rows[0] + 1 : rows[-1] + 2, cols[0] + 1 : cols[-1] + 2]
+    np.minimum(window, np.maximum(cap, 0.0), out=window, where=window >= 0)
+    return f
 
 
 def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: Method) -> _Base:
-    """``base`` with more areas blocked, changing only what they touch: the edges that cross
-    them are dropped, the edges whose risk the new obstacle changes are weighed again, bend
-    points around each area join the roadmap along their tangents, and each kind's trees are
-    searched again only below the edges that changed (:func:`planners.tree_repair.repair`;
-    the paths that stand keep their costs)."""
+    """``base`` with more areas blocked (:func:`_with_obstacles`, with bend points around each)."""
+    labelled, cuts = _area_cuts(base.grid, areas)
+    return _with_obstacles(base, labelled, cuts, areas, team, method)
+
+
+def _with_obstacles(
+    base: _Base, labelled: SemanticGrid, cuts: Cuts, around: Sequence[BlockedArea], team: Team, method: Method
+) -> _Base:
+    """``base`` on ``labelled`` (its map with the ``cuts`` made obstacles), changing only what
+    they touch: the edges that cross them are dropped, the edges whose risk the new obstacles
+    change are weighed again, bend points on a circle around each of ``around`` join the
+    roadmap along their tangents, and each kind's trees are searched again only below the
+    edges that changed (:func:`planners.tree_repair.repair`; the paths that stand keep their
+    costs)."""
     import time
 
     t0 = time.perf_counter()
@@ -582,8 +678,8 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
     rm = base.roadmap
     res = old.resolution
     reach = _risk_reach(team)
-    grid, (wy, wx) = _blocked_locally(old, areas, max(s, reach) + 2.0 * res)
-    f = _refresh_field(base.field, grid, s, wy, wx)
+    grid, (wy, wx) = _distance_near(old, labelled, cuts, max(s, reach) + 2.0 * res)
+    f = _capped_field(_refresh_field(base.field, grid, s, wy, wx), grid, s, cuts)
     # Cells whose safety or whose risk can have changed.
     now, before = grid.distance[wy, wx], old.distance[wy, wx]
     ys, xs = np.nonzero((now != before) & ((now < max(reach, s)) | (before >= s)))
@@ -601,7 +697,7 @@ def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: 
     valid[recheck] = _check_segments(f, p[recheck], q[recheck])
     # Bend points around the new areas, and their edges to every node they see within reach.
     margin = 2.0 * res
-    rings = [_ring(a, s + margin) for a in areas]
+    rings = [_ring(a, s + margin) for a in around]
     ring = np.concatenate(rings) if rings else np.zeros((0, 2))
     # Each bend point's neighbours around its own area, for the tangent test.
     first = np.repeat(np.cumsum([0, *map(len, rings)])[:-1], [len(r) for r in rings]).astype(np.intp)

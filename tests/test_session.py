@@ -188,6 +188,33 @@ def test_an_area_blocked_later_is_applied_to_the_kept_roadmap() -> None:
     assert (session.builds, session.updates) == (1, 1)
 
 
+def test_a_map_that_only_adds_obstacles_is_applied_to_the_kept_roadmap() -> None:
+    """A survey update that found new obstacles takes the blocks' local path; one that frees
+    a cell builds afresh. Either way the plan is valid on the new map."""
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    session = PlanningSession()
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    obstacle = next(i for i, c in enumerate(grid.classes) if c.kind.value == "obstacle")
+    labels = grid.labels.copy()
+    labels[55:65, 130:150] = obstacle  # a fallen trunk, 1 x 2 m
+    found = make_grid(labels, grid.classes, resolution=grid.resolution, origin=grid.origin, depot=grid.depot)
+    model = session.cost_model(found, team, TARGETS, safety_distance=safety, starts=STARTS)
+    assert (session.builds, session.updates) == (1, 1), "the new obstacles were blocked on the kept roadmap"
+    plan = solve_plan(model, time_limit_s=0.5, seed=0)
+    check_plan(plan_document(plan, found), found)
+    fresh = PlanningSession().cost_model(found, team, TARGETS, safety_distance=safety, starts=STARTS)
+    both = np.isfinite(model.cost) & np.isfinite(fresh.cost) & (fresh.cost > 0)
+    assert np.array_equal(np.isfinite(model.cost), np.isfinite(fresh.cost))
+    assert abs(float(np.median(model.cost[both] / fresh.cost[both])) - 1.0) < 0.01
+    free = next(i for i, c in enumerate(grid.classes) if c.kind.value == "free")
+    freed = labels.copy()
+    iy, ix = np.argwhere(grid.labels == obstacle)[len(np.argwhere(grid.labels == obstacle)) // 2]
+    freed[iy, ix] = free  # a cell of a tree cleared
+    cleared = make_grid(freed, grid.classes, resolution=grid.resolution, origin=grid.origin, depot=grid.depot)
+    session.cost_model(cleared, team, TARGETS, safety_distance=safety, starts=STARTS)
+    assert (session.builds, session.updates) == (2, 1), "a freed cell needs a full build"
+
+
 def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadmap() -> None:
     """After areas are blocked one after the other, each kind's kept paths are paths of the
     updated roadmap (their edges add up to their weight, so never cheaper than its best) and
@@ -204,8 +231,10 @@ def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadm
     session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=areas)
     assert (session.builds, session.updates) == (1, 2)
     base = next(reversed(session._bases.values()))
-    # The segment-check field, refreshed only near each area, is the blocked grid's own.
-    assert np.array_equal(base.field.jump, _make_field(base.grid, safety).jump)
+    # The segment-check field, refreshed only near each area, never jumps farther than the
+    # blocked map's own allows, and is unsafe exactly where that one is.
+    exact = _make_field(block_grid(grid, list(areas.values())), safety).jump
+    assert (base.field.jump <= exact).all() and np.array_equal(base.field.jump < 0, exact < 0)
     rm = base.roadmap
     for kind in base.kinds.values():
         pairs = kind.pairs
