@@ -204,3 +204,16 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
             samples = np.concatenate([a + pts * (b - a) for a, b in itertools.pairwise(path)])
             x, y = samples[:, 0], samples[:, 1]
             assert not ((x > 8.0) & (x < 13.0) & (y > 4.0) & (y < 5.4)).any(), "through the rubble"
+
+
+def test_ctl_refuses_a_map_too_large_for_one_request(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from choral_daemon import control
+    from choral_daemon.cli.ctl import CtlError, read_map_file
+
+    path = save_map(closed_corridor(), tmp_path / "update")
+    assert grid_from_payload(read_map_file(path, None), "sent").labels.shape == (100, 200)
+    monkeypatch.setattr(control, "MAX_LINE", 64 * 1024 + 100)
+    with pytest.raises(CtlError, match="more than a request to the daemon may carry"):
+        read_map_file(path, None)
+    with pytest.raises(CtlError, match="needs its resolution"):
+        read_map_file(tmp_path / "survey.pgm", None)

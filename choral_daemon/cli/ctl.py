@@ -329,10 +329,19 @@ def read_map_file(path: Path, resolution: float | None) -> dict[str, Any]:
     from planners.errors import MapError
     from planners.maps import load_map, map_payload
 
+    from ..control import MAX_LINE
+
     try:
-        return map_payload(load_map(path, resolution=resolution))
+        payload = map_payload(load_map(path, resolution=resolution))
     except MapError as e:
         raise CtlError(str(e)) from None
+    size = len(payload["labels"])
+    if size > MAX_LINE - 64 * 1024:  # room for the rest of the request
+        raise CtlError(
+            f"{path}: {size} bytes compressed, more than a request to the daemon may carry "
+            f"({MAX_LINE} bytes): send the part of the map that changed"
+        )
+    return payload
 
 
 def _not_finite(value: Any, where: str = "") -> tuple[str, float] | None:
