@@ -258,6 +258,27 @@ def explain_unserved(
     return tuple(out)
 
 
+def cut_off_by_update(
+    old: SemanticGrid,
+    new: SemanticGrid,
+    points: Mapping[int, Point],
+    starts: Sequence[Point],
+    safety_distance: float,
+) -> tuple[int, ...]:
+    """The points (by id) that share a region of cells keeping ``safety_distance`` with some
+    start on map ``old`` and with none on ``new``: what an update of the map cut off."""
+    if not points or not starts:
+        return ()
+    before = _Regions(old, safety_distance).base
+    after = _Regions(new, safety_distance).base
+    out = []
+    for pid, xy in sorted(points.items()):
+        ix, iy, inside = old.cells_of(np.asarray([xy, *starts]))
+        if bool(inside[0]) and _joined(before, ix, iy, inside) and not _joined(after, ix, iy, inside):
+            out.append(pid)
+    return tuple(out)
+
+
 class _Regions:
     """4-connected regions of cells that keep the safety distance, on the map and on the map
     with each single area blocked (computed once each, when first asked)."""

@@ -92,7 +92,7 @@ def test_an_update_replaces_the_cells_it_covers_and_must_lie_on_the_maps_cells()
 def test_the_fold_takes_each_update_once_and_replans() -> None:
     from choral_daemon.mission.fold import refusal
 
-    update = ev.MapUpdated(0.0, 1, "surveys/m/map-update-1.yaml", 10, "f")
+    update = ev.MapUpdated(0.0, 1, "surveys/m/map-update-1.yaml", 10, "f", cut_off=(2, 999))
     sim = Sim()
     sim.step(ev.Started(sim.now(), ("uav1", "ugv1", "ugv2")))
     assert "the map is not made yet" in (refusal(sim.state, update) or "")
@@ -106,6 +106,7 @@ def test_the_fold_takes_each_update_once_and_replans() -> None:
     before = sim.state.epoch
     sim.step(update)
     assert sim.state.map_update == 1 and sim.state.map_file == "surveys/m/map-update-1.yaml"
+    assert sim.state.cut_off == {2: "map update 1 (f)"}, "targets it cut off, named for the plans"
     assert sim.state.phase is MissionPhase.REPLAN and sim.state.epoch > before
     assert [t.kind for t in sim.state.triggers] == ["map_updated"]
     assert "does not follow update 1" in (refusal(sim.state, update) or "")
@@ -189,7 +190,8 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
     west = [t for xy, t in status.items() if xy[0] < 8]
     east = [t for xy, t in status.items() if xy[0] > 13]
     assert west and all(t["status"] in ("inspected",) for t in west), "everything reachable is inspected"
-    assert east and all(t["status"] == "unserved" and t["reason"] for t in east), "the east room is cut off"
+    assert east and all(t["status"] == "unserved" for t in east), "the east room is cut off"
+    assert all(t["reason"].startswith("cut off by map update 1 (rubble survey): ") for t in east)
     # No route planned after the update leads through the corridor.
     (updated,) = [e for e in events if e.type == "map_updated"]
     assert updated.data["number"] == 1 and updated.data["source"] == "rubble survey"

@@ -271,7 +271,7 @@ class WayBlocked:
 class MapUpdated:
     """The mission plans on a new map from now (a survey update): update ``number``, kept in
     ``file`` (relative to the state directory), ``changed`` cells differing from the map before.
-    Targets stay as they are."""
+    Targets stay as they are; ``cut_off`` are those the robots could reach before and cannot now."""
 
     kind: ClassVar[str] = "map_updated"
     at_s: float
@@ -279,6 +279,7 @@ class MapUpdated:
     file: str
     changed: int
     source: str
+    cut_off: tuple[int, ...] = ()
 
 
 # -- plans and commands ----------------------------------------------------------------------

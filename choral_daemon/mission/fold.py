@@ -499,7 +499,9 @@ def _way_blocked(c: _Change, f: ev.WayBlocked) -> None:
 def _map_updated(c: _Change, f: ev.MapUpdated) -> None:
     if not c.s.mapped or f.number <= c.s.map_update:
         return
-    c.set(map_update=f.number, map_file=f.file)
+    update = f"map update {f.number} ({f.source})"
+    cut = {t: update for t in f.cut_off if t in c.s.targets}
+    c.set(map_update=f.number, map_file=f.file, cut_off={**c.s.cut_off, **cut})
     c.trigger("map_updated", detail=f"update {f.number}: {f.changed} cells")
 
 

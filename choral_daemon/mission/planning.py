@@ -45,6 +45,7 @@ class PlanRequest:
     requested_at_s: float = 0.0
     triggers: tuple[str, ...] = ()
     blocks: Mapping[int, BlockedArea] = field(default_factory=dict)
+    cut_off: Mapping[int, str] = field(default_factory=dict)  # target -> the map update that cut it off
 
 
 #: The planning worker's session: what the mission's plans share stays here between them.
@@ -81,6 +82,12 @@ def compute_plan(req: PlanRequest) -> Plan:
             plan.unserved, world.grid, req.blocks, world.targets, req.starts, req.safety_distance
         )
         plan = replace(plan, unserved=unserved)
+    if req.cut_off and plan.unserved:
+        named = tuple(
+            replace(u, reason=f"cut off by {req.cut_off[u.id]}: {u.reason}") if u.id in req.cut_off else u
+            for u in plan.unserved
+        )
+        plan = replace(plan, unserved=named)
     return plan
 
 
@@ -116,6 +123,7 @@ def plan_request(
         requested_at_s=now,
         triggers=tuple(t.kind for t in state.triggers),
         blocks={i: b.area for i, b in state.blocks.items()},
+        cut_off=dict(state.cut_off),
     )
 
 

@@ -32,7 +32,7 @@ from adapters.types import (
     TargetReached,
     Telemetry,
 )
-from planners.blocking import BlockedArea, block_grid
+from planners.blocking import BlockedArea, block_grid, cut_off_by_update
 from planners.errors import MapError
 from planners.grid import SemanticGrid
 from planners.maps import load_map, save_map, updated_map
@@ -656,13 +656,19 @@ class MissionRunner(Service):
         why = refusal(self.state, ev.MapUpdated(self.now(), number, "", 0, source))
         if why is not None or self.world is None:
             raise CommandError(why or f"map: the map is not made yet (phase {self.phase}); retry after MAP")
+        before = self.world.grid
         try:
-            grid, changed = await asyncio.to_thread(updated_map, self.world.grid, grid, source)
+            grid, changed = await asyncio.to_thread(updated_map, before, grid, source)
         except MapError as e:
             raise CommandError(f"map: {e}") from None
         saved = await asyncio.to_thread(save_map, grid, self._survey_dir(), name=f"map-update-{number}")
         file = str(saved.relative_to(self.journal.path.parent))
-        await self.operate(ev.MapUpdated(self.now(), number, file, changed, source))
+        targets = self.state.targets.values()
+        points = {t.id: t.inspect_xy for t in targets if t.open and t.inspect_xy is not None}
+        starts = [(r.x, r.y) for r in self._latest.values()]
+        safety = self.spec.safety_distance
+        cut = await asyncio.to_thread(cut_off_by_update, before, grid, points, starts, safety)
+        await self.operate(ev.MapUpdated(self.now(), number, file, changed, source, cut))
         self.world = world_of(grid, self.state.targets)
         self._blocked_grids = {}
         return number, changed

@@ -196,6 +196,7 @@ class MissionState:
     last_area_id: int = 0
     map_update: int = 0  # the map updates so far; the latest is kept in ``map_file``
     map_file: str | None = None  # relative to the state directory
+    cut_off: Mapping[int, str] = field(default_factory=dict)  # target -> the map update that cut it off
     failure: str | None = None
     at_s: float = 0.0
     restarts: int = 0
