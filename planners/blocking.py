@@ -258,25 +258,20 @@ def explain_unserved(
     return tuple(out)
 
 
-def cut_off_by_update(
-    old: SemanticGrid,
-    new: SemanticGrid,
-    points: Mapping[int, Point],
-    starts: Sequence[Point],
-    safety_distance: float,
-) -> tuple[int, ...]:
+def reached_from(
+    grid: SemanticGrid, points: Mapping[int, Point], starts: Sequence[Point], safety_distance: float
+) -> frozenset[int]:
     """The points (by id) that share a region of cells keeping ``safety_distance`` with some
-    start on map ``old`` and with none on ``new``: what an update of the map cut off."""
+    start on ``grid``."""
     if not points or not starts:
-        return ()
-    before = _Regions(old, safety_distance).base
-    after = _Regions(new, safety_distance).base
-    out = []
-    for pid, xy in sorted(points.items()):
-        ix, iy, inside = old.cells_of(np.asarray([xy, *starts]))
-        if bool(inside[0]) and _joined(before, ix, iy, inside) and not _joined(after, ix, iy, inside):
-            out.append(pid)
-    return tuple(out)
+        return frozenset()
+    regions = _Regions(grid, safety_distance).base
+    out = set()
+    for pid, xy in points.items():
+        ix, iy, inside = grid.cells_of(np.asarray([xy, *starts]))
+        if bool(inside[0]) and _joined(regions, ix, iy, inside):
+            out.add(pid)
+    return frozenset(out)
 
 
 class _Regions:

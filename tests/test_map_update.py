@@ -112,6 +112,9 @@ def test_the_fold_takes_each_update_once_and_replans() -> None:
     assert "does not follow update 1" in (refusal(sim.state, update) or "")
     sim.step(update)  # journaled twice (it cannot be, but a fold is total): taken once
     assert sim.state.map_update == 1 and sim.state.epoch == before + 1
+    second = ev.MapUpdated(0.0, 2, "surveys/m/map-update-2.yaml", 4, "g", cut_off=(3,), reopened=(2,))
+    sim.step(second)
+    assert sim.state.cut_off == {3: "map update 2 (g)"}, "target 2 is open again"
     sim.plan()
     sim.finish()
 

@@ -271,7 +271,8 @@ class WayBlocked:
 class MapUpdated:
     """The mission plans on a new map from now (a survey update): update ``number``, kept in
     ``file`` (relative to the state directory), ``changed`` cells differing from the map before.
-    Targets stay as they are; ``cut_off`` are those the robots could reach before and cannot now."""
+    Targets stay as they are: ``cut_off`` are those the robots could reach before and cannot
+    now, ``reopened`` those an earlier update cut off that they can reach again."""
 
     kind: ClassVar[str] = "map_updated"
     at_s: float
@@ -280,6 +281,7 @@ class MapUpdated:
     changed: int
     source: str
     cut_off: tuple[int, ...] = ()
+    reopened: tuple[int, ...] = ()
 
 
 # -- plans and commands ----------------------------------------------------------------------

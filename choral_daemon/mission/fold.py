@@ -500,8 +500,9 @@ def _map_updated(c: _Change, f: ev.MapUpdated) -> None:
     if not c.s.mapped or f.number <= c.s.map_update:
         return
     update = f"map update {f.number} ({f.source})"
+    kept = {t: u for t, u in c.s.cut_off.items() if t not in f.reopened}
     cut = {t: update for t in f.cut_off if t in c.s.targets}
-    c.set(map_update=f.number, map_file=f.file, cut_off={**c.s.cut_off, **cut})
+    c.set(map_update=f.number, map_file=f.file, cut_off=kept | cut)
     c.trigger("map_updated", detail=f"update {f.number}: {f.changed} cells")
 
 

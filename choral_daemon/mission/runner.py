@@ -32,7 +32,7 @@ from adapters.types import (
     TargetReached,
     Telemetry,
 )
-from planners.blocking import BlockedArea, block_grid, cut_off_by_update
+from planners.blocking import BlockedArea, block_grid, reached_from
 from planners.errors import MapError
 from planners.grid import SemanticGrid
 from planners.maps import load_map, save_map, updated_map
@@ -663,12 +663,16 @@ class MissionRunner(Service):
             raise CommandError(f"map: {e}") from None
         saved = await asyncio.to_thread(save_map, grid, self._survey_dir(), name=f"map-update-{number}")
         file = str(saved.relative_to(self.journal.path.parent))
+        # The targets the robots can reach at the safety distance before and after, as named
+        # in the plans (what the update cut off, what an earlier update cut off is open again).
         targets = self.state.targets.values()
         points = {t.id: t.inspect_xy for t in targets if t.open and t.inspect_xy is not None}
         starts = [(r.x, r.y) for r in self._latest.values()]
         safety = self.spec.safety_distance
-        cut = await asyncio.to_thread(cut_off_by_update, before, grid, points, starts, safety)
-        await self.operate(ev.MapUpdated(self.now(), number, file, changed, source, cut))
+        was = await asyncio.to_thread(reached_from, before, points, starts, safety)
+        now = await asyncio.to_thread(reached_from, grid, points, starts, safety)
+        cut, reopened = tuple(sorted(was - now)), tuple(sorted(set(self.state.cut_off) & now))
+        await self.operate(ev.MapUpdated(self.now(), number, file, changed, source, cut, reopened))
         self.world = world_of(grid, self.state.targets)
         self._blocked_grids = {}
         return number, changed
