@@ -239,9 +239,10 @@ def _search_row(
             if rank[v] > floor:
                 need += 1
     size = 0
-    # Edges that changed between kept nodes may make a kept node cheaper: then the search
-    # runs to the end (everything below it may change).
-    to_the_end = False
+    # Without ``standing``, a changed edge or a new node may make a kept node cheaper, found
+    # only once the search gets there: it runs to the end (everything below may change). Kept
+    # nodes a changed edge between two of them makes cheaper are offered at once.
+    to_the_end = not standing
     for k in range(0 if standing else offered.size):
         e = offered[k]
         w = new_w[e]
@@ -253,7 +254,6 @@ def _search_row(
                 edge[r, b_] = e
                 length[r, b_] = length[r, a_] + edge_len[e]
                 size = _push(keys, vals, size, cost[r, b_], b_)
-                to_the_end = True
     if need == 0 and not to_the_end:
         return  # every wanted node keeps its path; the others below a change stay unreached
     for v in range(n):
@@ -290,10 +290,8 @@ def _search_row(
             u = head[a]
             nc = c + arc_w[a]
             if nc < cost[r, u]:
-                if state[u] == 2:
-                    if standing:
-                        continue
-                    to_the_end = True  # a kept node got cheaper
+                if state[u] == 2 and standing:
+                    continue  # a path that stands is kept
                 cost[r, u] = nc
                 parent[r, u] = v
                 edge[r, u] = arc_e[a]
@@ -456,14 +454,14 @@ def repair(
     edge ``e``'s index among the new edges (``-1``: removed) and ``changed[e']`` marks new edges
     whose weight is not what it was (new edges included). ``trees`` is not modified.
 
-    With ``wanted`` nodes, a source whose paths to them all are unchanged is not searched again
-    (the nodes below a change are left unreached), and a search stops once it has settled every
-    wanted node whose path changed, as :func:`grow` does.
-
     ``standing``: a node whose path uses no changed edge keeps it, even where new or cheaper
     edges would now offer a cheaper one (when the change only removes edges, makes them
     dearer and adds edges around what it removed, a path that stands is rarely beaten, and
-    the searches stay within what the change cut off). ``each_pair_once`` as for :func:`grow`.
+    the searches stay within what the change cut off). With ``standing`` and ``wanted`` nodes,
+    a source whose paths to them all stand is not searched again (the nodes below a change
+    are left unreached), and a search stops once it has settled every wanted node whose path
+    changed, as :func:`grow` does. Without ``standing`` every search runs to the end (a new
+    node or a cheaper edge can make any node cheaper). ``each_pair_once`` as for :func:`grow`.
     """
     if each_pair_once and (wanted is None or not np.array_equal(wanted, trees.sources)):
         raise ValueError("each_pair_once needs the sources as the wanted nodes")

@@ -133,6 +133,43 @@ def test_searches_limited_to_wanted_nodes_find_their_best_paths_through_every_re
     _check_trees(t, edges, weight, length)
 
 
+@pytest.mark.parametrize("seed", range(10))
+def test_each_pair_searched_once_stays_the_best_through_repairs_that_add_nodes(
+    seed: int, kernels: str
+) -> None:
+    """As a planning session repairs its trees block after block: each pair once (searches stop
+    early, leaving far nodes for later), edges removed or made dearer, new nodes joined by new
+    edges; every pair's cost is a fresh search's after every repair."""
+    rng = np.random.default_rng(700 + seed)
+    n = 80
+    edges, weight, length = _graph(rng, n, 300)
+    sources = rng.choice(n, size=12, replace=False)
+    t = grow(n, edges, weight, length, sources, sources, each_pair_once=True)
+    for _ in range(4):
+        ref = _reference(n, edges, weight, sources)
+        upper = np.triu(np.ones((len(sources), len(sources)), dtype=bool), 1)
+        assert np.allclose(t.cost[:, sources][upper], ref[:, sources][upper], rtol=1e-12, atol=1e-9)
+        _check_trees(t, edges, weight, length)
+        w2 = weight.copy()
+        up = rng.random(len(edges)) < 0.1
+        w2[up] *= rng.uniform(1.0, 4.0, size=int(up.sum()))
+        w2[rng.random(len(edges)) < 0.03] = np.inf
+        grown = n + 3  # three new nodes, each joined to a few old ones
+        extra = np.stack([rng.integers(0, n, size=12), np.repeat(np.arange(n, grown), 4)], axis=1)
+        extra_len = rng.uniform(0.5, 5.0, size=len(extra))
+        edges = np.concatenate([edges, extra])
+        length = np.concatenate([length, extra_len])
+        weight2 = np.concatenate([w2, extra_len * rng.uniform(1.0, 3.0, size=len(extra))])
+        changed = np.r_[w2 != weight, np.ones(len(extra), dtype=bool)]
+        t = repair(
+            t, grown, edges, weight2, length, np.arange(len(w2)), changed, sources, each_pair_once=True
+        )
+        weight, n = weight2, grown
+    ref = _reference(n, edges, weight, sources)
+    upper = np.triu(np.ones((len(sources), len(sources)), dtype=bool), 1)
+    assert np.allclose(t.cost[:, sources][upper], ref[:, sources][upper], rtol=1e-12, atol=1e-9)
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_standing_paths_are_kept_and_cut_ones_found_again(seed: int, kernels: str) -> None:
     """``standing``: after edges are removed or made dearer, the trees are the best ones; with
