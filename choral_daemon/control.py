@@ -456,8 +456,9 @@ async def _prepare_map(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:
 
 
 async def _map(d: Daemon, a: dict[str, Any]) -> Reply:
-    number, changed = await d.running("map").update_map(a["grid"], a["source"])
-    return {"update": number, "changed": changed}
+    runner = d.running("map")
+    number, changed = await runner.update_map(a["grid"], a["source"])
+    return {"update": number, "changed": changed, "phase": runner.phase.value}
 
 
 async def _unblock(d: Daemon, a: dict[str, Any]) -> Reply:

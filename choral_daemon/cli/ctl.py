@@ -242,7 +242,7 @@ def _say(reply: Mapping[str, Any], command: str) -> str:
         case "unblock":
             return f"unblocked area {reply.get('area')}" + phase
         case "map":
-            return f"map update {reply.get('update')}: {reply.get('changed')} cells changed; replanning"
+            return f"map update {reply.get('update')}: {reply.get('changed')} cells changed" + phase
     return "ok"
 
 
