@@ -413,16 +413,18 @@ def _tangent_row(
     pya: float,
     qxa: float,
     qya: float,
+    reach2: float,
     row: npt.NDArray[np.uint8],
 ) -> None:  # pragma: no cover - compiled
-    """``row[i]``: whether the segment from node ``a`` (at ``xa, ya``, its sides' ends
-    ``pxa, pya`` and ``qxa, qya`` relative to it) to node ``i`` is tangent at both, and ``use[i]``."""
+    """Sets ``row[i]`` where node ``i`` has ``use[i]``, lies within ``sqrt(reach2)`` of node
+    ``a`` (at ``xa, ya``, its sides' ends ``pxa, pya`` and ``qxa, qya`` relative to it) and
+    their segment is tangent at both (leaves the other entries as they are)."""
     for i in range(x.shape[0]):
         dx = x[i] - xa
         dy = y[i] - ya
         ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
         tb = (dx * pyr[i] - dy * pxr[i]) * (dx * qyr[i] - dy * qxr[i]) >= 0.0
-        row[i] = ta & tb & use[i]
+        row[i] |= ta & tb & use[i] & (dx * dx + dy * dy <= reach2)
 
 
 # --------------------------------------------------------------------------- pruning
@@ -1059,6 +1061,27 @@ def simplified_turns(pts: F64Array, sizes: I64Array, tol: float) -> I64Array:
 
 
 @_kernel
+def _bucket_members(
+    bucket: I64Array, nb: int, use: BoolArray
+) -> tuple[I64Array, I64Array]:  # pragma: no cover - compiled
+    """The nodes with ``use`` grouped by ``bucket`` (``nb`` buckets), ascending within each:
+    ``(start, member)``, bucket ``c`` holding ``member[start[c]:start[c + 1]]``."""
+    start = np.zeros(nb + 1, dtype=np.int64)
+    for b in range(bucket.shape[0]):
+        if use[b]:
+            start[bucket[b] + 1] += 1
+    for c in range(nb):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    member = np.empty(max(1, start[nb]), dtype=np.int64)
+    for b in range(bucket.shape[0]):
+        if use[b]:
+            member[fill[bucket[b]]] = b
+            fill[bucket[b]] += 1
+    return start, member
+
+
+@_kernel
 def _corner_pairs(
     x: F64Array,
     y: F64Array,
@@ -1077,11 +1100,15 @@ def _corner_pairs(
     k = 0
     usable = np.zeros(n, dtype=np.bool_)
     last_base = 0
+    first_opt = n
     for b in range(n):
         usable[b] = base[b] or optional[b]
         if base[b]:
             last_base = b + 1
-    # Buckets of the usable nodes, ``reach`` wide, for the pairs with an optional node.
+        if optional[b]:
+            first_opt = min(first_opt, b)
+    # Buckets of the usable nodes, ``reach`` wide, for the pairs of an optional node with a
+    # later one.
     x0 = 0.0
     y0 = 0.0
     x1 = 0.0
@@ -1097,20 +1124,12 @@ def _corner_pairs(
     bw = int((x1 - x0) / size) + 1
     bh = int((y1 - y0) / size) + 1
     bucket = np.full(n, -1, dtype=np.int64)
-    start = np.zeros(bw * bh + 1, dtype=np.int64)
     for b in range(n):
         if usable[b]:
             bucket[b] = int((y[b] - y0) / size) * bw + int((x[b] - x0) / size)
-            start[bucket[b] + 1] += 1
-    for c in range(bw * bh):
-        start[c + 1] += start[c]
-    fill = start[:-1].copy()
-    member = np.empty(max(1, start[bw * bh]), dtype=np.int64)
-    for b in range(n):
-        if usable[b]:
-            member[fill[bucket[b]]] = b
-            fill[bucket[b]] += 1
-    row = np.zeros(n, dtype=np.uint8)
+    start, member = _bucket_members(bucket, bw * bh, usable)
+    words = np.zeros(n // 8 + 1, dtype=np.uint64)
+    row = words.view(np.uint8)
     for a in range(n):
         if not usable[a]:
             continue
@@ -1122,7 +1141,8 @@ def _corner_pairs(
         qya = qyr[a]
         hi = a + 1
         if base[a]:
-            # Every base node after a, over views from a + 1 (a loop the compiler vectorises).
+            # Every base node after a, then every optional one within reach, each over views
+            # of a contiguous range (loops the compiler vectorises).
             _tangent_row(
                 x[a + 1 : last_base],
                 y[a + 1 : last_base],
@@ -1137,35 +1157,71 @@ def _corner_pairs(
                 pya,
                 qxa,
                 qya,
+                math.inf,
                 row[a + 1 : last_base],
             )
-            hi = max(hi, last_base)
-        # Pairs with an optional node: the buckets around a.
-        ca = bucket[a] % bw
-        ra = bucket[a] // bw
-        for rr in range(max(ra - 1, 0), min(ra + 2, bh)):
-            for cc in range(max(ca - 1, 0), min(ca + 2, bw)):
-                c = rr * bw + cc
-                for at in range(start[c], start[c + 1]):
-                    b = member[at]
-                    if b <= a or not (optional[a] or optional[b]):
-                        continue
-                    dx = x[b] - xa
-                    dy = y[b] - ya
-                    if not dx * dx + dy * dy <= reach2:
-                        continue
-                    ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
-                    tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
-                    if ta and tb:
-                        row[b] = 1
-                        hi = max(hi, b + 1)
-        for b in range(a + 1, hi):
-            if row[b]:
-                out[k, 0] = a
-                out[k, 1] = b
-                k += 1
-                row[b] = 0
+            lo = max(a + 1, first_opt)
+            _tangent_row(
+                x[lo:],
+                y[lo:],
+                pxr[lo:],
+                pyr[lo:],
+                qxr[lo:],
+                qyr[lo:],
+                optional[lo:],
+                xa,
+                ya,
+                pxa,
+                pya,
+                qxa,
+                qya,
+                reach2,
+                row[lo:],
+            )
+            hi = n
+        else:
+            # An optional node: every later usable one within reach, from the buckets around
+            # it, each walked down to a.
+            ca = bucket[a] % bw
+            ra = bucket[a] // bw
+            for rr in range(max(ra - 1, 0), min(ra + 2, bh)):
+                for cc in range(max(ca - 1, 0), min(ca + 2, bw)):
+                    c = rr * bw + cc
+                    for at in range(start[c + 1] - 1, start[c] - 1, -1):
+                        b = member[at]
+                        if b <= a:
+                            break
+                        dx = x[b] - xa
+                        dy = y[b] - ya
+                        near = dx * dx + dy * dy <= reach2
+                        ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
+                        tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
+                        ok = near & ta & tb
+                        row[b] |= ok
+                        hi = max(hi, (b + 1) * ok)
+        k = _collect_row(row, words, a, a + 1, hi, out, k)
     return out[:k].copy()
+
+
+@_kernel
+def _collect_row(
+    row: npt.NDArray[np.uint8], words: npt.NDArray[np.uint64], a: int, lo: int, hi: int, out: I64Array, k: int
+) -> int:  # pragma: no cover - compiled
+    """Appends ``(a, b)`` to ``out`` from ``k`` on for every ``b`` in ``[lo, hi)`` with
+    ``row[b]`` set, clearing it; returns the new count. ``words`` views ``row`` eight entries
+    at a time, so the long runs of unset entries are passed over a word at once."""
+    b = lo
+    while b < hi:
+        if b % 8 == 0 and b + 8 <= hi and words[b // 8] == 0:
+            b += 8
+            continue
+        if row[b]:
+            out[k, 0] = a
+            out[k, 1] = b
+            k += 1
+            row[b] = 0
+        b += 1
+    return k
 
 
 def corner_pairs(
