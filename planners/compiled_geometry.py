@@ -531,27 +531,102 @@ def _lattice_code(jump: F32Array, x: int, y: int) -> int:  # pragma: no cover - 
 
 
 @_kernel
+def _corner_row(r0: F32Array, r1: F32Array, flags: npt.NDArray[np.uint8]) -> None:  # pragma: no cover
+    """``flags[x]``: whether lattice point ``x`` between the padded field's rows ``r0`` (south)
+    and ``r1`` (north) has an outline corner: its four cells differ both across and along the
+    row (where they differ only one way the outline runs straight through it). A loop the
+    compiler vectorises."""
+    for x in range(r0.shape[0] - 1):
+        sw = r0[x] >= 0
+        se = r0[x + 1] >= 0
+        nw = r1[x] >= 0
+        ne = r1[x + 1] >= 0
+        flags[x] = ((sw ^ se) | (nw ^ ne)) & ((sw ^ nw) | (se ^ ne))
+
+
+@_kernel
+def _corner_points(jump: F32Array) -> tuple[I64Array, int]:  # pragma: no cover - compiled
+    """The lattice points with outline corners, in lattice order (row by row), as indices
+    ``y * (W + 1) + x``, and how many there are; each row's flags are scanned eight at a time."""
+    h = jump.shape[0] - 2
+    wl = jump.shape[1] - 1
+    at = np.empty((h + 1) * wl, dtype=np.int64)
+    words = np.zeros(wl // 8 + 1, dtype=np.uint64)
+    flags = words.view(np.uint8)
+    n = 0
+    for y in range(h + 1):
+        _corner_row(jump[y], jump[y + 1], flags)
+        x = 0
+        while x < wl:
+            if x % 8 == 0 and words[x // 8] == 0:
+                x += 8
+                continue
+            if flags[x]:
+                at[n] = y * wl + x
+                n += 1
+            x += 1
+    return at, n
+
+
+@_kernel
+def _link_lines(
+    order: I64Array, second: I64Array, ccame: I64Array, cgo: I64Array, ahead: int, back: int, succ: I64Array
+) -> None:  # pragma: no cover - compiled
+    """Successors of the corners that leave along one family of lines (``ahead``, ``back``:
+    the directions along them, forwards and backwards), sweeping the corner points in
+    ``order`` (line by line, along each line forwards): a corner leaving ``ahead`` goes to the
+    first corner arriving by ``ahead`` at a later point, one leaving ``back`` to the last
+    corner arriving by ``back`` at an earlier one."""
+    pending = -1  # the corner that left ahead, waiting for the next arrival
+    last_back = -1  # the latest corner that arrived going back
+    for r in range(order.shape[0]):
+        k = order[r]
+        k2 = second[k]
+        for c in (k, k2):
+            if c >= 0 and ccame[c] == ahead and pending >= 0:
+                succ[pending] = c
+                pending = -1
+        for c in (k, k2):
+            if c >= 0 and cgo[c] == back:
+                succ[c] = last_back
+        for c in (k, k2):
+            if c >= 0 and cgo[c] == ahead:
+                pending = c
+            if c >= 0 and ccame[c] == back:
+                last_back = c
+
+
+@_kernel
+def _by_column(x: I64Array, width: int) -> I64Array:  # pragma: no cover - compiled
+    """The stable order of ``x`` (values in ``[0, width)``) from smallest to largest (a
+    counting sort): points in lattice order come out column by column, each from south to
+    north."""
+    start = np.zeros(width + 1, dtype=np.int64)
+    for k in range(x.shape[0]):
+        start[x[k] + 1] += 1
+    for c in range(width):
+        start[c + 1] += start[c]
+    out = np.empty(x.shape[0], dtype=np.int64)
+    for k in range(x.shape[0]):
+        out[start[x[k]]] = k
+        start[x[k]] += 1
+    return out
+
+
+@_kernel
 def _outline_loops(
     jump: F32Array, came: I64Array, go: I64Array
 ) -> tuple[F64Array, I64Array]:  # pragma: no cover
-    h = jump.shape[0] - 2
-    w = jump.shape[1] - 2
-    wl = w + 1
-    # Lattice points with corners, in lattice order (row by row).
-    at1 = np.empty((h + 1) * wl, dtype=np.int64)
-    n1 = 0
+    wl = jump.shape[1] - 1
+    at1, n1 = _corner_points(jump)
     n2 = 0
-    for y in range(h + 1):
-        for x in range(wl):
-            c = _lattice_code(jump, x, y)
-            if came[c, 0] >= 0:
-                at1[n1] = y * wl + x
-                n1 += 1
-                if came[c, 1] >= 0:
-                    n2 += 1
+    for k in range(n1):
+        if came[_lattice_code(jump, at1[k] % wl, at1[k] // wl), 1] >= 0:
+            n2 += 1
     n = n1 + n2
     cx = np.empty(n, dtype=np.int64)
     cy = np.empty(n, dtype=np.int64)
+    ccame = np.empty(n, dtype=np.int64)
     cgo = np.empty(n, dtype=np.int64)
     second = np.full(n1, -1, dtype=np.int64)  # the second corner at each point, if any
     # Corners numbered in lattice order, the second corners of points with two after all.
@@ -562,29 +637,20 @@ def _outline_loops(
         c = _lattice_code(jump, x, y)
         cx[k] = x
         cy[k] = y
+        ccame[k] = came[c, 0]
         cgo[k] = go[c, 0]
         if came[c, 1] >= 0:
             second[k] = k2
             cx[k2] = x
             cy[k2] = y
+            ccame[k2] = came[c, 1]
             cgo[k2] = go[c, 1]
             k2 += 1
-    # Each corner's successor: the next corner along the line it leaves by that arrives by it.
+    # Each corner's successor: the next corner along the line it leaves by that arrives by
+    # it, from sweeps along the rows (east 0, west 1) and along the columns (north 2, south 3).
     succ = np.empty(n, dtype=np.int64)
-    for k in range(n):
-        o = cgo[k]
-        sx = 1 if o == 0 else (-1 if o == 1 else 0)
-        sy = 1 if o == 2 else (-1 if o == 3 else 0)
-        x = cx[k] + sx
-        y = cy[k] + sy
-        while True:
-            c = _lattice_code(jump, x, y)
-            if came[c, 0] == o or came[c, 1] == o:
-                first = np.searchsorted(at1[:n1], y * wl + x)
-                succ[k] = first if came[c, 0] == o else second[first]
-                break
-            x += sx
-            y += sy
+    _link_lines(np.arange(n1), second, ccame, cgo, 0, 1, succ)
+    _link_lines(_by_column(cx[:n1], wl), second, ccame, cgo, 2, 3, succ)
     # Loops in the order of their smallest corner, each walked from it.
     pts = np.empty((n, 2), dtype=np.float64)
     sizes = np.empty(n, dtype=np.int64)
