@@ -442,55 +442,56 @@ def _replaced_edges(
     start = np.zeros(n + 1, dtype=np.int64)
     for v in range(n):
         start[v + 1] = start[v] + deg[v]
-    # Neighbour lists in edge order, then transposed: walking the nodes in order and adding
-    # each to its neighbours' lists leaves every list sorted by neighbour (equal ones in
-    # edge order).
+    # Neighbour lists in edge order.
     fill = start[:-1].copy()
-    first_dst = np.empty(2 * e, dtype=np.int64)
-    first_dl = np.empty(2 * e, dtype=np.float64)
-    for k in range(e):
-        first_dst[fill[a[k]]] = b[k]
-        first_dl[fill[a[k]]] = ln[k]
-        fill[a[k]] += 1
-        first_dst[fill[b[k]]] = a[k]
-        first_dl[fill[b[k]]] = ln[k]
-        fill[b[k]] += 1
-    fill[:] = start[:-1]
     dst = np.empty(2 * e, dtype=np.int64)
     dl = np.empty(2 * e, dtype=np.float64)
-    for v in range(n):
-        for at in range(start[v], start[v + 1]):
-            w = first_dst[at]
-            dst[fill[w]] = v
-            dl[fill[w]] = first_dl[at]
-            fill[w] += 1
     for k in range(e):
-        # Over the neighbours w of the end of smaller degree, u: is there u - w - v?
-        if deg[a[k]] > deg[b[k]]:
-            u, v = b[k], a[k]
-        else:
-            u, v = a[k], b[k]
+        dst[fill[a[k]]] = b[k]
+        dl[fill[a[k]]] = ln[k]
+        fill[a[k]] += 1
+        dst[fill[b[k]]] = a[k]
+        dl[fill[b[k]]] = ln[k]
+        fill[b[k]] += 1
+    # Each edge is looked at from its end of larger degree, v, the other being u: the edges
+    # grouped by v (a counting sort), so that v's neighbours are marked once for all of them.
+    hub = np.empty(e, dtype=np.int64)
+    count = np.zeros(n + 1, dtype=np.int64)
+    for k in range(e):
+        hub[k] = a[k] if deg[a[k]] > deg[b[k]] else b[k]
+        count[hub[k] + 1] += 1
+    for v in range(n):
+        count[v + 1] += count[v]
+    by_hub = np.empty(e, dtype=np.int64)
+    for k in range(e):
+        by_hub[count[hub[k]]] = k
+        count[hub[k]] += 1
+    stamp = np.full(n, -1, dtype=np.int64)  # stamp[w] == v: w is a neighbour of v, ...
+    to_hub = np.empty(n, dtype=np.float64)  # ... by the first edge between them, this long
+    prev_hub = -1
+    for r in range(e):
+        k = by_hub[r]
+        v = hub[k]
+        u = b[k] if v == a[k] else a[k]
+        if v != prev_hub:
+            for at in range(start[v], start[v + 1]):
+                w = dst[at]
+                if stamp[w] != v:
+                    stamp[w] = v
+                    to_hub[w] = dl[at]
+            prev_hub = v
+        # Over the neighbours w of u: is there u - w - v?
         le = ln[k]
         limit = (1.0 + tol[k]) * le
         for at in range(start[u], start[u + 1]):
             w = dst[at]
             luw = dl[at]
-            if w == v or not luw < le:
+            if w == v or not luw < le or stamp[w] != v:
                 continue
             ow = optional[w]
             if not (ow == 0 or ow == optional[a[k]] or ow == optional[b[k]]):
                 continue
-            # The first (w, v) in w's sorted neighbour list.
-            lo, hi = start[w], start[w + 1]
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if dst[mid] < v:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            if lo == start[w + 1] or dst[lo] != v:
-                continue
-            lwv = dl[lo]
+            lwv = to_hub[w]
             if lwv < le and luw + lwv <= limit:
                 out[k] = True
                 break
