@@ -956,8 +956,9 @@ def _outline_corners(
     p_i, n_i = _chain_neighbours(kept, loop_of[kept])
     # A corner's sides for the tangent test: its neighbour on the peeled outline where their
     # chord stands for the outline between them, else the next corner of the outline itself.
+    # The chord after a corner is the one before its successor: one test serves both.
     stair_back = _chord_side(ol, f, node, kept[p_i], kept, terminals_u)
-    stair_fwd = _chord_side(ol, f, node, kept, kept[n_i], terminals_u)
+    stair_fwd = stair_back[n_i]
     side_p = np.where(stair_back, kept[p_i], prev[kept])
     side_n = np.where(stair_fwd, kept[n_i], nxt[kept])
     return node[kept], pts[side_p], pts[side_n]
