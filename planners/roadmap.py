@@ -70,7 +70,7 @@ from .compiled_geometry import (
     segments_clear_cells,
     simplified_turns,
 )
-from .compiled_paths import dijkstra_trees, path_sums
+from .compiled_paths import dijkstra_trees, in_parallel, path_sums
 from .errors import RoadmapError
 from .geometry import sample_segments
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
@@ -1431,19 +1431,17 @@ def _corner_stride(grid: SemanticGrid, params: RoadmapParams) -> tuple[float, in
     return margin, max(1, int((params.safety_distance / res + margin) * _TRACE_STEP))
 
 
-def _build_corner_graph(
-    grid: SemanticGrid, pts: FloatArray, params: RoadmapParams, anchors: tuple[int, ...]
-) -> Roadmap:
+#: Nodes of one kind: ``(points, prev, next, kind)``, the points with their sides' far ends
+#: for the tangent test (NaN: any direction), in cell coordinates.
+_Part = tuple[FloatArray, FloatArray, FloatArray, int]
+
+
+def _map_nodes(grid: SemanticGrid, params: RoadmapParams, margin: float, stride: int) -> list[_Part]:
+    """The corner graph's nodes that depend on the map alone, in node order: the corners of
+    terrain regions, then for each clearance ring its corners and its gap points."""
     s = float(params.safety_distance)
     res = grid.resolution
-    n_term = pts.shape[0]
-    f = _make_field(grid, s)
-    margin, stride = _corner_stride(grid, params)
-    tu = _to_cells(grid, pts)
-    parts = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
-    safe = f.jump[1:-1, 1:-1] >= 0  # distance >= s: the jump field is -1 elsewhere
-    cv, cp, cq = _outline_corners(f, tu, _STAIR_RECESS)
-    parts.append((cv, cp, cq, NODE_CORNER))
+    parts: list[_Part] = []
     if params.terrain_corners:
         tv, tp, tq = _terrain_corners(grid, margin, stride)
         parts.append((tv, tp, tq, NODE_TERRAIN))
@@ -1456,6 +1454,33 @@ def _build_corner_graph(
         parts.append((rv, rp, rq, NODE_CLEARANCE))
         mv = _gap_points(grid, s + margin * res, ring / res, 2 * ring_stride)
         parts.append((mv, np.full_like(mv, np.nan), np.full_like(mv, np.nan), NODE_CLEARANCE))
+    return parts
+
+
+def _build_corner_graph(
+    grid: SemanticGrid, pts: FloatArray, params: RoadmapParams, anchors: tuple[int, ...]
+) -> Roadmap:
+    s = float(params.safety_distance)
+    res = grid.resolution
+    n_term = pts.shape[0]
+    f = _make_field(grid, s)
+    margin, stride = _corner_stride(grid, params)
+    tu = _to_cells(grid, pts)
+    parts: list[_Part] = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
+    safe = f.jump[1:-1, 1:-1] >= 0  # distance >= s: the jump field is -1 elsewhere
+    # The outline corners on this thread, the nodes of the map alone on another core where
+    # there is one: both are mostly compiled passes, which run without the GIL.
+    found: list[list[_Part]] = [[], []]
+
+    def run(lo: int, hi: int) -> None:
+        for task in range(lo, hi):
+            if task == 0:
+                found[0] = [(*_outline_corners(f, tu, _STAIR_RECESS), NODE_CORNER)]
+            else:
+                found[1] = _map_nodes(grid, params, margin, stride)
+
+    in_parallel(run, 2, grid.width * grid.height)
+    parts += found[0] + found[1]
     nodes_u = np.concatenate([p[0] for p in parts])
     prev = np.concatenate([p[1] for p in parts])
     nxt = np.concatenate([p[2] for p in parts])
