@@ -1436,25 +1436,38 @@ def _corner_stride(grid: SemanticGrid, params: RoadmapParams) -> tuple[float, in
 _Part = tuple[FloatArray, FloatArray, FloatArray, int]
 
 
-def _map_nodes(grid: SemanticGrid, params: RoadmapParams, margin: float, stride: int) -> list[_Part]:
-    """The corner graph's nodes that depend on the map alone, in node order: the corners of
-    terrain regions, then for each clearance ring its corners and its gap points."""
+def _ring_trace(grid: SemanticGrid, params: RoadmapParams, margin: float, ring: float) -> tuple[float, int]:
+    """A clearance ring's margin (cells beyond the safety distance) and tracing stride."""
+    ring_margin = margin + ring / grid.resolution
+    return ring_margin, max(1, int((params.safety_distance / grid.resolution + ring_margin) * _TRACE_STEP))
+
+
+def _outline_nodes(
+    grid: SemanticGrid, f: _Field, tu: FloatArray, params: RoadmapParams, margin: float, stride: int
+) -> tuple[list[_Part], list[_Part]]:
+    """The corner graph's corners: those of the safe cells' outline and of terrain regions,
+    and apart, each clearance ring's (traced as the safety outline is but ``ring`` metres
+    beyond it)."""
     s = float(params.safety_distance)
-    res = grid.resolution
-    parts: list[_Part] = []
+    parts: list[_Part] = [(*_outline_corners(f, tu, _STAIR_RECESS), NODE_CORNER)]
     if params.terrain_corners:
-        tv, tp, tq = _terrain_corners(grid, margin, stride)
-        parts.append((tv, tp, tq, NODE_TERRAIN))
+        parts.append((*_terrain_corners(grid, margin, stride), NODE_TERRAIN))
+    rings: list[_Part] = []
     for ring in params.clearance_rings:
-        # Corners further out, traced as the safety outline is but ``ring`` metres beyond it,
-        # and the middle of every gap that ring closes over.
-        ring_margin = margin + ring / res
-        ring_stride = max(1, int((s / res + ring_margin) * _TRACE_STEP))
-        rv, rp, rq = _obstacle_corners(grid, s, ring_margin, ring_stride, margin)
-        parts.append((rv, rp, rq, NODE_CLEARANCE))
-        mv = _gap_points(grid, s + margin * res, ring / res, 2 * ring_stride)
-        parts.append((mv, np.full_like(mv, np.nan), np.full_like(mv, np.nan), NODE_CLEARANCE))
-    return parts
+        ring_margin, ring_stride = _ring_trace(grid, params, margin, ring)
+        rings.append((*_obstacle_corners(grid, s, ring_margin, ring_stride, margin), NODE_CLEARANCE))
+    return parts, rings
+
+
+def _ring_gaps(grid: SemanticGrid, params: RoadmapParams, margin: float) -> list[_Part]:
+    """For each clearance ring, the middle of every gap it closes over (no sides: any direction)."""
+    s = float(params.safety_distance)
+    out: list[_Part] = []
+    for ring in params.clearance_rings:
+        _, ring_stride = _ring_trace(grid, params, margin, ring)
+        mv = _gap_points(grid, s + margin * grid.resolution, ring / grid.resolution, 2 * ring_stride)
+        out.append((mv, np.full_like(mv, np.nan), np.full_like(mv, np.nan), NODE_CLEARANCE))
+    return out
 
 
 def _build_corner_graph(
@@ -1468,19 +1481,23 @@ def _build_corner_graph(
     tu = _to_cells(grid, pts)
     parts: list[_Part] = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
     safe = f.jump[1:-1, 1:-1] >= 0  # distance >= s: the jump field is -1 elsewhere
-    # The outline corners on this thread, the nodes of the map alone on another core where
-    # there is one: both are mostly compiled passes, which run without the GIL.
-    found: list[list[_Part]] = [[], []]
+    # The gap points (one compiled pass over the grid, without the GIL) on another core where
+    # there is one, the corners meanwhile on this thread.
+    corners: list[tuple[list[_Part], list[_Part]]] = []
+    gaps: list[list[_Part]] = []
 
     def run(lo: int, hi: int) -> None:
         for task in range(lo, hi):
             if task == 0:
-                found[0] = [(*_outline_corners(f, tu, _STAIR_RECESS), NODE_CORNER)]
+                corners.append(_outline_nodes(grid, f, tu, params, margin, stride))
             else:
-                found[1] = _map_nodes(grid, params, margin, stride)
+                gaps.append(_ring_gaps(grid, params, margin))
 
     in_parallel(run, 2, grid.width * grid.height)
-    parts += found[0] + found[1]
+    head, rings = corners[0]
+    parts += head
+    for ring_corners, ring_gaps in zip(rings, gaps[0], strict=True):
+        parts += [ring_corners, ring_gaps]
     nodes_u = np.concatenate([p[0] for p in parts])
     prev = np.concatenate([p[1] for p in parts])
     nxt = np.concatenate([p[2] for p in parts])
