@@ -212,6 +212,33 @@ def segments_clear_cells(jump: F32Array, p: F64Array, q: F64Array) -> BoolArray:
 # --------------------------------------------------------------------------- outline peeling
 
 
+def _by_x(points: F64Array) -> F64Array:
+    """``(K, 2)`` points as a contiguous float64 array sorted by x, for :func:`_box_holds`."""
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    out: F64Array = pts[np.argsort(pts[:, 0], kind="stable")]
+    return out
+
+
+@_kernel
+def _box_holds(pts: F64Array, x0: float, y0: float, x1: float, y1: float) -> bool:  # pragma: no cover
+    """Whether any of ``pts`` (sorted by x) lies in the closed box ``[x0, x1] x [y0, y1]``:
+    those from the first with ``x >= x0`` (by bisection) up to ``x1``."""
+    lo = 0
+    hi = pts.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if pts[mid, 0] >= x0:
+            hi = mid
+        else:
+            lo = mid + 1
+    for t in range(lo, pts.shape[0]):
+        if not pts[t, 0] <= x1:
+            break
+        if pts[t, 1] >= y0 and pts[t, 1] <= y1:
+            return True
+    return False
+
+
 @_kernel
 def _peel(
     pts: F64Array,
@@ -307,18 +334,10 @@ def _peel(
                 d = False  # not two neighbours at once: the deeper of two goes first
             if d and cand[n_i[k]] and deepest[n_i[k]] > deepest[k]:
                 d = False
-            if d:
-                for t in range(terminals.shape[0]):
-                    tx = terminals[t, 0]
-                    ty = terminals[t, 1]
-                    if (
-                        tx >= box[k, 0] - 1.0
-                        and tx <= box[k, 2] + 1.0
-                        and ty >= box[k, 1] - 1.0
-                        and ty <= box[k, 3] + 1.0
-                    ):
-                        d = False
-                        break
+            if d and _box_holds(
+                terminals, box[k, 0] - 1.0, box[k, 1] - 1.0, box[k, 2] + 1.0, box[k, 3] + 1.0
+            ):
+                d = False
             drop[k] = d
             if d:
                 a = kept[p_i[k]]
@@ -387,7 +406,7 @@ def peel_staircase(
             np.ascontiguousarray(pos, dtype=np.int64),
             np.ascontiguousarray(node, dtype=np.float64),
             keep,
-            np.ascontiguousarray(terminals, dtype=np.float64).reshape(-1, 2),
+            _by_x(terminals),
             float(recess),
             int(rounds),
             np.ascontiguousarray(jump, dtype=np.float32),
@@ -739,13 +758,8 @@ def _chord_sides(
             x1 = max(x1, qx)
             y1 = max(y1, qy)
         ok = dmin >= -1e-9
-        if ok:
-            for t in range(terminals.shape[0]):
-                tx = terminals[t, 0]
-                ty = terminals[t, 1]
-                if tx >= x0 - 1.0 and tx <= x1 + 1.0 and ty >= y0 - 1.0 and ty <= y1 + 1.0:
-                    ok = False
-                    break
+        if ok and _box_holds(terminals, x0 - 1.0, y0 - 1.0, x1 + 1.0, y1 + 1.0):
+            ok = False
         out[k] = ok
         if ok:
             bp[nb, 0] = node[ia, 0]
@@ -787,7 +801,7 @@ def chord_sides(
             np.ascontiguousarray(node, dtype=np.float64),
             np.ascontiguousarray(a, dtype=np.int64),
             np.ascontiguousarray(b, dtype=np.int64),
-            np.ascontiguousarray(terminals, dtype=np.float64).reshape(-1, 2),
+            _by_x(terminals),
             np.ascontiguousarray(jump, dtype=np.float32),
             out,
         )
