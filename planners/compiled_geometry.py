@@ -254,47 +254,46 @@ def _peel(
     jump: F32Array,
 ) -> None:  # pragma: no cover - compiled
     c = pts.shape[0]
-    n_loops = sizes.shape[0]
-    dirty = keep.copy()
-    kept = np.empty(c, dtype=np.int64)
-    p_i = np.empty(c, dtype=np.int64)
-    n_i = np.empty(c, dtype=np.int64)
-    deepest = np.empty(c, dtype=np.float64)
-    cand = np.empty(c, dtype=np.bool_)
-    drop = np.empty(c, dtype=np.bool_)
+    # The kept corners as cyclic lists, one per loop, and how many each loop keeps.
+    prv = np.full(c, -1, dtype=np.int64)
+    nxt = np.full(c, -1, dtype=np.int64)
+    per_loop = np.zeros(sizes.shape[0], dtype=np.int64)
+    dirty = np.empty(c, dtype=np.int64)  # kept corners whose neighbours changed, ascending
+    nd = 0
+    head = -1
+    last = -1
+    for i in range(c):
+        if not keep[i]:
+            continue
+        lp = loop_of[i]
+        if head < 0 or loop_of[head] != lp:
+            head = i
+        else:
+            prv[i] = last
+            nxt[last] = i
+        prv[head] = i
+        nxt[i] = head
+        last = i
+        per_loop[lp] += 1
+        dirty[nd] = i
+        nd += 1
+    nk = nd
+    cand = np.zeros(c, dtype=np.bool_)
+    deepest = np.full(c, math.inf)
     box = np.empty((c, 4), dtype=np.float64)
-    per_loop = np.zeros(n_loops, dtype=np.int64)
     bp = np.empty((c, 2), dtype=np.float64)
     bq = np.empty((c, 2), dtype=np.float64)
     bat = np.empty(c, dtype=np.int64)
     bok = np.empty(c, dtype=np.bool_)
+    marked = np.zeros(c, dtype=np.bool_)
     for _ in range(rounds):
-        nk = 0
-        for i in range(c):
-            if keep[i]:
-                kept[nk] = i
-                nk += 1
         if nk < 4:
             break
-        per_loop[:] = 0
-        for k in range(nk):
-            per_loop[loop_of[kept[k]]] += 1
-        # Cyclic neighbours among the kept corners of each loop (kept is grouped by loop).
-        head = 0
-        for k in range(nk):
-            if k == 0 or loop_of[kept[k]] != loop_of[kept[k - 1]]:
-                head = k
-            if k == nk - 1 or loop_of[kept[k + 1]] != loop_of[kept[k]]:
-                for r in range(head, k + 1):
-                    p_i[r] = r - 1 if r > head else k
-                    n_i[r] = r + 1 if r < k else head
-        for k in range(nk):
-            deepest[k] = math.inf
-            cand[k] = False
-            if not dirty[kept[k]]:
-                continue
-            a = kept[p_i[k]]
-            b = kept[n_i[k]]
+        # Only corners whose neighbours changed can go; the others are no candidates.
+        for r in range(nd):
+            k = dirty[r]
+            a = prv[k]
+            b = nxt[k]
             lp = loop_of[a]
             m = sizes[lp]
             inner = (pos[b] - pos[a] - 1) % m
@@ -325,51 +324,57 @@ def _peel(
             box[k, 1] = y0
             box[k, 2] = x1
             box[k, 3] = y1
-            lk = loop_of[kept[k]]
+            lk = loop_of[k]
             cand[k] = dmax <= recess and dmin >= -1e-9 and sizes[lk] >= 4 and per_loop[lk] >= 4
         nb = 0
-        for k in range(nk):
+        for r in range(nd):
+            k = dirty[r]
             d = cand[k]
-            if d and cand[p_i[k]] and deepest[p_i[k]] >= deepest[k]:
+            if d and cand[prv[k]] and deepest[prv[k]] >= deepest[k]:
                 d = False  # not two neighbours at once: the deeper of two goes first
-            if d and cand[n_i[k]] and deepest[n_i[k]] > deepest[k]:
+            if d and cand[nxt[k]] and deepest[nxt[k]] > deepest[k]:
                 d = False
             if d and _box_holds(
                 terminals, box[k, 0] - 1.0, box[k, 1] - 1.0, box[k, 2] + 1.0, box[k, 3] + 1.0
             ):
                 d = False
-            drop[k] = d
             if d:
-                a = kept[p_i[k]]
-                b = kept[n_i[k]]
-                bp[nb, 0] = node[a, 0]
-                bp[nb, 1] = node[a, 1]
-                bq[nb, 0] = node[b, 0]
-                bq[nb, 1] = node[b, 1]
+                bp[nb, 0] = node[prv[k], 0]
+                bp[nb, 1] = node[prv[k], 1]
+                bq[nb, 0] = node[nxt[k], 0]
+                bq[nb, 1] = node[nxt[k], 1]
                 bat[nb] = k
                 nb += 1
+        for r in range(nd):
+            cand[dirty[r]] = False
+            deepest[dirty[r]] = math.inf
         if nb == 0:
             break
         # The chords of this round's corners, checked as one batch.
         _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb])
-        any_drop = False
+        # Drop them (no two are neighbours): their neighbours are the next round's candidates.
+        nd = 0
         for r in range(nb):
             if not bok[r]:
-                drop[bat[r]] = False
-            else:
-                any_drop = True
-        if not any_drop:
+                continue
+            k = bat[r]
+            keep[k] = False
+            a = prv[k]
+            b = nxt[k]
+            nxt[a] = b
+            prv[b] = a
+            per_loop[loop_of[k]] -= 1
+            nk -= 1
+            for e in (a, b):
+                if not marked[e]:
+                    marked[e] = True
+                    dirty[nd] = e
+                    nd += 1
+        if nd == 0:
             break
-        dirty[:] = False
-        for k in range(nk):
-            if drop[k]:
-                keep[kept[k]] = False
-        for k in range(nk):
-            if drop[k]:
-                a = kept[p_i[k]]
-                b = kept[n_i[k]]
-                dirty[a] = keep[a]
-                dirty[b] = keep[b]
+        dirty[:nd].sort()
+        for r in range(nd):
+            marked[dirty[r]] = False
 
 
 def peel_staircase(
