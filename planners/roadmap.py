@@ -944,13 +944,15 @@ def _outline_corners(
         return empty, empty, empty
     loop_of = np.repeat(np.arange(sizes.size, dtype=np.intp), sizes)
     first = np.cumsum(sizes) - sizes
-    pos = np.arange(pts.shape[0], dtype=np.intp) - first[loop_of]
+    pos: IntArray = np.arange(pts.shape[0], dtype=np.intp) - first[loop_of]
     ol = _Outline(pts, loop_of, sizes, first, pos)
     prev = first[loop_of] + (pos - 1) % sizes[loop_of]
     nxt = first[loop_of] + (pos + 1) % sizes[loop_of]
-    convex = _cross(pts[prev], pts, pts[nxt]) < 0  # a right turn: the unsafe side is convex there
+    # (Rows gathered with take: fancy indexing of (n, 2) arrays is several times slower.)
+    before, after = pts.take(prev, axis=0), pts.take(nxt, axis=0)
+    convex = _cross(before, pts, after) < 0  # a right turn: the unsafe side is convex there
     # Into the safe cell beyond each corner: away from both of its outline sides.
-    away = np.sign(pts - pts[prev]) + np.sign(pts - pts[nxt])
+    away = np.sign(pts - before) + np.sign(pts - after)
     node = pts + _CORNER_OFFSET * np.sign(away)
     kept = np.nonzero(_staircase_hull(ol, f, node, convex, terminals_u, recess))[0]
     p_i, n_i = _chain_neighbours(kept, loop_of[kept])
@@ -961,7 +963,7 @@ def _outline_corners(
     stair_fwd = stair_back[n_i]
     side_p = np.where(stair_back, kept[p_i], prev[kept])
     side_n = np.where(stair_fwd, kept[n_i], nxt[kept])
-    return node[kept], pts[side_p], pts[side_n]
+    return node.take(kept, axis=0), pts.take(side_p, axis=0), pts.take(side_n, axis=0)
 
 
 def _chord_side(
@@ -1504,7 +1506,8 @@ def _build_corner_graph(
     node_kind = np.concatenate([np.full(p[0].shape[0], p[3], np.uint8) for p in parts])
     clear = _box_min(f, nodes_u[:, 0], nodes_u[:, 1]) >= 0
     keep = clear | (np.arange(nodes_u.shape[0]) < n_term)  # corners that are not clear are dropped
-    nodes_u, prev, nxt, node_kind, clear = nodes_u[keep], prev[keep], nxt[keep], node_kind[keep], clear[keep]
+    nodes_u, prev, nxt = (xy.compress(keep, axis=0) for xy in (nodes_u, prev, nxt))
+    node_kind, clear = node_kind[keep], clear[keep]
     # Terminals and outline corners see each other at any distance (within edge_reach);
     # terrain corners and clearance rings, for some searches only, within optional_reach.
     spacing = math.sqrt(float(np.count_nonzero(safe)) / max(int(np.count_nonzero(clear)), 1))
@@ -1533,8 +1536,10 @@ def _build_corner_graph(
             cand = np.concatenate([cand, np.stack([i[ok], j[ok]], axis=1)])
             cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
     kind = np.full(cand.shape[0], CANDIDATE_VISIBLE, np.uint8)
-    valid = _check_segments(f, nodes_u[cand[:, 0]], nodes_u[cand[:, 1]])
-    length = np.hypot(*(nodes_u[cand[:, 1]] - nodes_u[cand[:, 0]]).T) * res
+    ends = nodes_u.take(cand, axis=0)  # (E, 2, 2): each candidate's end points
+    valid = _check_segments(f, ends[:, 0], ends[:, 1])
+    d = ends[:, 1] - ends[:, 0]
+    length = np.hypot(d[:, 0], d[:, 1]) * res
     redundant = _redundant(nodes_u.shape[0], cand, length, valid, params, optional)
     g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant)
     return _assemble(grid, params, f, safe, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
@@ -1601,7 +1606,7 @@ def _assemble(
         clearance,
     ):
         arr.setflags(write=False)
-    edges = g.cand[edge_candidate]
+    edges = g.cand.take(edge_candidate, axis=0)
     edge_length = g.length[edge_candidate]
     edges.setflags(write=False)
     edge_length.setflags(write=False)
