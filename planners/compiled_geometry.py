@@ -39,6 +39,7 @@ __all__ = [
     "corner_pairs",
     "iso_loops",
     "jump_field",
+    "measured_segments_clear",
     "outline_loops",
     "peel_staircase",
     "replaced_edges",
@@ -111,7 +112,10 @@ def _finish(
 
 
 @_kernel
-def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) -> None:  # pragma: no cover
+def _segments_clear(
+    jump: F32Array, p: F64Array, q: F64Array, out: BoolArray, span: F64Array
+) -> None:  # pragma: no cover - compiled
+    """:func:`segments_clear_cells` into ``out``, each segment's length into ``span``."""
     n = p.shape[0]
     w = jump.shape[1] - 2
     h = jump.shape[0] - 2
@@ -133,6 +137,7 @@ def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) ->
             dx = q[i, 0] - p[i, 0]
             dy = q[i, 1] - p[i, 1]
             length = math.hypot(dx, dy)
+            span[i] = length
             if not ok or not length > 0:
                 continue
             if length > PREFILTER_LENGTH:
@@ -201,12 +206,19 @@ def segments_clear_cells(jump: F32Array, p: F64Array, q: F64Array) -> BoolArray:
     tracing (in lockstep over chunks of segments, as the numpy check does), and every cell
     boundary crossing of what is left.
     """
+    return measured_segments_clear(jump, p, q)[0]
+
+
+def measured_segments_clear(jump: F32Array, p: F64Array, q: F64Array) -> tuple[BoolArray, F64Array]:
+    """:func:`segments_clear_cells`, and each segment's length (``hypot`` of ``q - p``, which
+    the check finds anyway)."""
     pc = np.ascontiguousarray(p, dtype=np.float64)
     qc = np.ascontiguousarray(q, dtype=np.float64)
     out = np.zeros(pc.shape[0], dtype=np.bool_)
+    span = np.zeros(pc.shape[0], dtype=np.float64)
     if pc.shape[0]:
-        _segments_clear(np.ascontiguousarray(jump, dtype=np.float32), pc, qc, out)
-    return out
+        _segments_clear(np.ascontiguousarray(jump, dtype=np.float32), pc, qc, out, span)
+    return out, span
 
 
 # --------------------------------------------------------------------------- outline peeling
@@ -285,6 +297,7 @@ def _peel(
     bq = np.empty((c, 2), dtype=np.float64)
     bat = np.empty(c, dtype=np.int64)
     bok = np.empty(c, dtype=np.bool_)
+    blen = np.empty(c, dtype=np.float64)
     marked = np.zeros(c, dtype=np.bool_)
     for _ in range(rounds):
         if nk < 4:
@@ -351,7 +364,7 @@ def _peel(
         if nb == 0:
             break
         # The chords of this round's corners, checked as one batch.
-        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb])
+        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb], blen[:nb])
         # Drop them (no two are neighbours): their neighbours are the next round's candidates.
         nd = 0
         for r in range(nb):
@@ -737,6 +750,7 @@ def _chord_sides(
     bq = np.empty((n, 2), dtype=np.float64)
     bat = np.empty(n, dtype=np.int64)
     bok = np.empty(n, dtype=np.bool_)
+    blen = np.empty(n, dtype=np.float64)
     nb = 0
     for k in range(n):
         ia = a[k]
@@ -774,7 +788,7 @@ def _chord_sides(
             bat[nb] = k
             nb += 1
     if nb:
-        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb])
+        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb], blen[:nb])
         for r in range(nb):
             out[bat[r]] = bok[r]
 

@@ -63,6 +63,7 @@ from .compiled_geometry import (
     corner_pairs,
     iso_loops,
     jump_field,
+    measured_segments_clear,
     outline_loops,
     peel_staircase,
     replaced_edges,
@@ -525,6 +526,15 @@ def _check_segments(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
     if not COMPILED:
         return _check_segments_numpy(f, p, q)
     return segments_clear_cells(f.jump, p, q)
+
+
+def _check_measured(f: _Field, p: FloatArray, q: FloatArray) -> tuple[BoolArray, FloatArray]:
+    """:func:`_check_segments`, and each segment's length in cells (``hypot`` of ``q - p``;
+    the compiled check finds it anyway)."""
+    if COMPILED:
+        return measured_segments_clear(f.jump, p, q)
+    d = q - p
+    return _check_segments_numpy(f, p, q), np.hypot(d[:, 0], d[:, 1])
 
 
 def _check_segments_numpy(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
@@ -1537,9 +1547,8 @@ def _build_corner_graph(
             cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
     kind = np.full(cand.shape[0], CANDIDATE_VISIBLE, np.uint8)
     ends = nodes_u.take(cand, axis=0)  # (E, 2, 2): each candidate's end points
-    valid = _check_segments(f, ends[:, 0], ends[:, 1])
-    d = ends[:, 1] - ends[:, 0]
-    length = np.hypot(d[:, 0], d[:, 1]) * res
+    valid, span = _check_measured(f, ends[:, 0], ends[:, 1])
+    length = span * res
     redundant = _redundant(nodes_u.shape[0], cand, length, valid, params, optional)
     g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant)
     return _assemble(grid, params, f, safe, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))

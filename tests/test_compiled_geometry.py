@@ -94,6 +94,9 @@ def test_segments_match_numpy(grid: SemanticGrid) -> None:
     got = cg.segments_clear_cells(f.jump, p, q)
     assert 0.05 < want.mean() < 0.95
     assert np.array_equal(got, want)
+    ok, span = cg.measured_segments_clear(f.jump, p, q)
+    assert np.array_equal(ok, want)
+    assert np.array_equal(span, np.hypot(q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]))
     # Batches of any size (the lockstep tracing stops early for few segments).
     for size in (1, 7, 300, 600):
         assert np.array_equal(cg.segments_clear_cells(f.jump, p[:size], q[:size]), want[:size])
