@@ -1588,12 +1588,12 @@ def _assemble(
     tu = g.nodes_u[:n_term]
     clearance = _terminal_clearance(grid, tu)
     term_ok = _box_min(f, tu[:, 0], tu[:, 1]) >= 0
-    comp = _components(g.nodes_u.shape[0], g.cand[g.valid & ~g.redundant])
+    comp = _components(g.nodes_u.shape[0], g.cand.compress(g.valid & ~g.redundant, axis=0))
     tcomp = comp[:n_term][term_ok]
     if np.unique(tcomp).size > 1:
         labels, _ = ndimage.label(safe)
         _bridge(f, g, comp, labels, n_term, term_ok, anchors)
-        comp = _components(g.nodes_u.shape[0], g.cand[g.valid & ~g.redundant])
+        comp = _components(g.nodes_u.shape[0], g.cand.compress(g.valid & ~g.redundant, axis=0))
     else:
         labels = None
     unconnected = _unconnected(grid, params, tu, clearance, term_ok, comp, anchors, labels, safe)
@@ -1651,14 +1651,14 @@ def _terminal_clearance(grid: SemanticGrid, tu: FloatArray) -> FloatArray:
     """Smallest distance-field value over the cells each terminal touches (0 outside)."""
     d = grid.distance
     w, h = grid.width, grid.height
-    vals = []
-    for ex in (-_EPS, _EPS):
-        for ey in (-_EPS, _EPS):
-            ix = np.clip(np.floor(tu[:, 0] + ex).astype(np.intp), -1, w)
-            iy = np.clip(np.floor(tu[:, 1] + ey).astype(np.intp), -1, h)
-            inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-            vals.append(np.where(inside, d[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)], 0.0))
-    out: FloatArray = np.min(np.stack(vals), axis=0)
+    off = np.array([-_EPS, _EPS])
+    # (T, 2, 2): the cells at the corners of each terminal's box, by x offset then y offset.
+    shape = (tu.shape[0], 2, 2)
+    ix = np.broadcast_to(np.clip(np.floor(tu[:, 0, None] + off).astype(np.intp), -1, w)[:, :, None], shape)
+    iy = np.broadcast_to(np.clip(np.floor(tu[:, 1, None] + off).astype(np.intp), -1, h)[:, None, :], shape)
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    vals = np.where(inside, d[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)], 0.0)
+    out: FloatArray = vals.reshape(-1, 4).min(axis=1)
     return out
 
 
@@ -1683,21 +1683,25 @@ def _unconnected(
     names = ", ".join(str(a) for a in anchors)
     what = f"terminal {names}" if len(anchors) == 1 else f"any of terminals {names}"
     out: list[Unconnected] = []
+
+    def at(i: int) -> str:  # formatted only for the terminals reported
+        return f"terminal {i} at ({xy[i, 0]:.2f}, {xy[i, 1]:.2f})"
+
+    inside_l, ok_l, comp_l = inside.tolist(), term_ok.tolist(), comp[:n].tolist()
     for i in range(n):
-        at = f"terminal {i} at ({xy[i, 0]:.2f}, {xy[i, 1]:.2f})"
-        if not inside[i]:
+        if not inside_l[i]:
             x1, y1 = grid.origin[0] + grid.width * res, grid.origin[1] + grid.height * res
             reason = (
-                f"{at} lies outside the map (x {grid.origin[0]:.2f} to {x1:.2f}, "
+                f"{at(i)} lies outside the map (x {grid.origin[0]:.2f} to {x1:.2f}, "
                 f"y {grid.origin[1]:.2f} to {y1:.2f})"
             )
-        elif not term_ok[i]:
-            reason = f"{at} is {clearance[i]:.2f} m from an obstacle, under the safety distance {s:.2f} m"
+        elif not ok_l[i]:
+            reason = f"{at(i)} is {clearance[i]:.2f} m from an obstacle, under the safety distance {s:.2f} m"
         elif not anchors or i in good_anchors:
             continue
         elif not good_anchors:
-            reason = f"{at} cannot reach {what}: no anchor terminal keeps the safety distance {s:.2f} m"
-        elif int(comp[i]) in anchor_comps:
+            reason = f"{at(i)} cannot reach {what}: no anchor terminal keeps the safety distance {s:.2f} m"
+        elif comp_l[i] in anchor_comps:
             continue
         else:
             same_region = False
@@ -1710,9 +1714,9 @@ def _unconnected(
                     ay = min(int(tu[a, 1]), grid.height - 1)
                     same_region |= bool(labels[ay, ax] == mine)
             if same_region:
-                reason = f"{at} is not joined to {what} by the roadmap at safety distance {s:.2f} m"
+                reason = f"{at(i)} is not joined to {what} by the roadmap at safety distance {s:.2f} m"
             else:
-                reason = f"{at} lies in a free region not connected to {what} at safety distance {s:.2f} m"
+                reason = f"{at(i)} lies in a free region not connected to {what} at safety distance {s:.2f} m"
         out.append(Unconnected(i, reason))
     return tuple(out)
 
