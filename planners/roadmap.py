@@ -701,31 +701,34 @@ def _terminal_pairs(tu: FloatArray, max_cells: float | None) -> IntArray:
 # --------------------------------------------------------------------------- corner graph
 
 
-def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> list[FloatArray]:
+#: Closed loops of points, loop after loop: ``(points (m, 2), each loop's number of points)``.
+_Loops = tuple[FloatArray, IntArray]
+
+
+def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> _Loops:
     """Closed iso-lines at ``level`` of a field sampled every ``stride`` cells (``sub`` holds
     the samples at cells ``stride // 2 + k * stride``).
 
-    Each loop is an (m, 2) array of cell coordinates (x, y), not repeating its first point,
-    walked with the side below ``level`` on the right. Beyond the samples the field is
-    ``outside`` (below ``level``), so every loop closes.
+    Each loop is a run of cell coordinates (x, y), not repeating its first point, walked
+    with the side below ``level`` on the right. Beyond the samples the field is ``outside``
+    (below ``level``), so every loop closes.
     """
     o = stride // 2
     padded = np.pad(sub, 1, constant_values=outside)
-    out: list[FloatArray] = []
     rc_none, sizes_none = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
     done, rc, sizes = iso_loops(padded, level) if COMPILED else (False, rc_none, sizes_none)
     if done:
-        # The same loops as skimage's tracer gives, from a compiled sweep.
-        for c in np.split(rc, np.cumsum(sizes)[:-1]) if sizes.size else []:
-            if c.shape[0] < 3:
-                continue
-            xy = np.empty((c.shape[0], 2), dtype=np.float64)
-            xy[:, 0] = (c[:, 1] - 1.0) * stride + o + 0.5
-            xy[:, 1] = (c[:, 0] - 1.0) * stride + o + 0.5
-            out.append(xy)
-        return out
+        # The same loops as skimage's tracer gives, from a compiled sweep, all at once.
+        big = sizes >= 3
+        if not big.all():
+            rc, sizes = rc[np.repeat(big, sizes)], sizes[big]
+        xy = np.empty((rc.shape[0], 2), dtype=np.float64)
+        xy[:, 0] = (rc[:, 1] - 1.0) * stride + o + 0.5
+        xy[:, 1] = (rc[:, 0] - 1.0) * stride + o + 0.5
+        return xy, sizes.astype(np.intp)
     from skimage.measure import find_contours
 
+    out: list[FloatArray] = []
     for c in find_contours(padded, level, positive_orientation="low"):  # type: ignore[no-untyped-call]
         if c.shape[0] < 4 or not np.array_equal(c[0], c[-1]):
             continue
@@ -733,10 +736,12 @@ def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> lis
         xy[:, 0] = (c[:-1, 1] - 1.0) * stride + o + 0.5
         xy[:, 1] = (c[:-1, 0] - 1.0) * stride + o + 0.5
         out.append(xy)
-    return out
+    if not out:
+        return np.zeros((0, 2), dtype=np.float64), np.zeros(0, dtype=np.intp)
+    return np.concatenate(out), np.array([lp.shape[0] for lp in out], dtype=np.intp)
 
 
-def _convex_vertices(loops: list[FloatArray], tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+def _convex_vertices(loops: _Loops, tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Douglas-Peucker simplification of closed loops to within ``tol`` cells (compiled), each
     split first at its first point and the first point farthest from it.
 
@@ -745,24 +750,24 @@ def _convex_vertices(loops: list[FloatArray], tol: float) -> tuple[FloatArray, F
     with each one's previous and next vertex on its simplified loop: ``(v, prev, next)``.
     """
     empty = np.zeros((0, 2), dtype=np.float64)
-    if not loops:
+    pts, sizes = loops
+    if sizes.size == 0:
         return empty, empty, empty
     if not COMPILED:
         return _convex_vertices_numpy(loops, tol)
-    pts = np.concatenate(loops)
-    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.int64)
-    vpq = simplified_turns(pts, sizes, tol)
-    return pts[vpq[:, 0]], pts[vpq[:, 1]], pts[vpq[:, 2]]
+    vpq = simplified_turns(pts, sizes.astype(np.int64), tol)
+    return pts.take(vpq[:, 0], axis=0), pts.take(vpq[:, 1], axis=0), pts.take(vpq[:, 2], axis=0)
 
 
-def _convex_vertices_numpy(loops: list[FloatArray], tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+def _convex_vertices_numpy(loops: _Loops, tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """:func:`_convex_vertices` with numpy: every loop split at once, round by round."""
     empty = np.zeros((0, 2), dtype=np.float64)
-    if not loops:
+    every, sizes = loops
+    if sizes.size == 0:
         return empty, empty, empty
-    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.intp)
+    sizes = sizes.astype(np.intp)
     # Each loop once around, its first point repeated at the end.
-    pts = np.concatenate([np.concatenate([lp, lp[:1]]) for lp in loops])
+    pts = np.concatenate([np.concatenate([lp, lp[:1]]) for lp in np.split(every, np.cumsum(sizes)[:-1])])
     first = np.cumsum(sizes + 1) - (sizes + 1)
     last = first + sizes
     # Split every loop at its first point and the point farthest from it.

@@ -222,24 +222,29 @@ def sampled_fields() -> list[tuple[np.ndarray, float, int, float]]:
     return out
 
 
+def as_loops(loops: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A list of loops as ``rm._contours`` gives them: all points, and each loop's count."""
+    pts = np.concatenate(loops) if loops else np.zeros((0, 2))
+    return pts, np.array([lp.shape[0] for lp in loops], dtype=np.intp)
+
+
 def test_iso_loops_match_skimage() -> None:
     for sub, level, stride, outside in sampled_fields():
         got = rm._contours(sub, level, stride, outside)
-        want = contours_skimage(sub, level, stride, outside)
-        assert len(got) == len(want)
-        assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+        want = as_loops(contours_skimage(sub, level, stride, outside))
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
     # A sample on the level, or NaN, is left to skimage's tracer.
     for bad in (0.5, np.nan):
         sub = np.array([[0.0, bad, 1.0], [1.0, 0.5, 0.0], [0.0, 0.0, 0.0]])
         assert not cg.iso_loops(np.pad(sub, 1), 0.5)[0]
         got = rm._contours(sub, 0.5, 1, 0.0)
-        want = contours_skimage(sub, 0.5, 1, 0.0)
-        assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+        want = as_loops(contours_skimage(sub, 0.5, 1, 0.0))
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
 
 def test_simplified_turns_match_numpy() -> None:
     for sub, level, stride, outside in sampled_fields():
-        loops = contours_skimage(sub, level, stride, outside)
+        loops = as_loops(contours_skimage(sub, level, stride, outside))
         for tol in (0.0, 0.3, 1.0, 2.5):
             got = rm._convex_vertices(loops, tol)
             want = rm._convex_vertices_numpy(loops, tol)
