@@ -85,11 +85,36 @@ def _box_min(jump: F32Array, x: float, y: float) -> float:  # pragma: no cover -
 
 
 @_kernel
+def _box_min_inside(jump: F32Array, x: float, y: float) -> float:  # pragma: no cover - compiled
+    """:func:`_box_min` of a point less than ``1 - EPS`` cells outside the grid's box ``[0, W]
+    x [0, H]``, whose cells need no clamping to the padded field."""
+    x0 = int(np.floor(x - EPS)) + 1
+    x1 = int(np.floor(x + EPS)) + 1
+    y0 = int(np.floor(y - EPS)) + 1
+    y1 = int(np.floor(y + EPS)) + 1
+    return float(min(min(jump[y0, x0], jump[y0, x1]), min(jump[y1, x0], jump[y1, x1])))
+
+
+@_kernel
+def _all_inside(jump: F32Array, p: F64Array, q: F64Array) -> bool:  # pragma: no cover - compiled
+    """Whether every point of ``p`` and ``q`` lies in the grid's box ``[0, W] x [0, H]``, so
+    that every point of the segments between them does too (up to rounding)."""
+    w = jump.shape[1] - 2
+    h = jump.shape[0] - 2
+    ok = True
+    for i in range(p.shape[0]):
+        ok &= (p[i, 0] >= 0) & (p[i, 0] <= w) & (p[i, 1] >= 0) & (p[i, 1] <= h)
+        ok &= (q[i, 0] >= 0) & (q[i, 0] <= w) & (q[i, 1] >= 0) & (q[i, 1] <= h)
+    return ok
+
+
+@_kernel
 def _finish(
-    jump: F32Array, px: float, py: float, dx: float, dy: float, t0: float, t1: float
+    jump: F32Array, px: float, py: float, dx: float, dy: float, t0: float, t1: float, inside: bool
 ) -> bool:  # pragma: no cover - compiled
     """Whether the ray piece ``p + t d``, ``t`` in ``[t0, t1]``, is clear: the cells around
-    its start and around every crossing of a cell boundary."""
+    its start and around every crossing of a cell boundary (``inside``: the piece lies in
+    the grid's box)."""
     xa = px + t0 * dx
     ya = py + t0 * dy
     if _box_min(jump, xa, ya) < 0:
@@ -101,12 +126,16 @@ def _finish(
     for k in range(nxc):
         line = fxa + 1 + k if dx > 0 else fxa - k
         t = (line - px) / dx
-        if _box_min(jump, px + t * dx, py + t * dy) < 0:
+        x = px + t * dx
+        y = py + t * dy
+        if (_box_min_inside(jump, x, y) if inside else _box_min(jump, x, y)) < 0:
             return False
     for k in range(nyc):
         line = fya + 1 + k if dy > 0 else fya - k
         t = (line - py) / dy
-        if _box_min(jump, px + t * dx, py + t * dy) < 0:
+        x = px + t * dx
+        y = py + t * dy
+        if (_box_min_inside(jump, x, y) if inside else _box_min(jump, x, y)) < 0:
             return False
     return True
 
@@ -128,6 +157,7 @@ def _segments_clear(
     uy = np.empty(size, dtype=np.float64)
     ivx = np.empty(size, dtype=np.float64)
     ivy = np.empty(size, dtype=np.float64)
+    inside = _all_inside(jump, p, q)
     for start in range(0, n, CHUNK):
         stop = min(n, start + CHUNK)
         na = 0
@@ -174,7 +204,7 @@ def _segments_clear(
                 t = tt[r]
                 x = p[i, 0] + t * ux[k]
                 y = p[i, 1] + t * uy[k]
-                j = _box_min(jump, x, y)
+                j = _box_min_inside(jump, x, y) if inside else _box_min(jump, x, y)
                 if j < 0:
                     out[i] = False
                     continue
@@ -195,7 +225,7 @@ def _segments_clear(
         for r in range(na):
             i = live[r]
             k = i - start
-            out[i] = _finish(jump, p[i, 0], p[i, 1], ux[k], uy[k], tt[r], big[k])
+            out[i] = _finish(jump, p[i, 0], p[i, 1], ux[k], uy[k], tt[r], big[k], inside)
 
 
 def segments_clear_cells(jump: F32Array, p: F64Array, q: F64Array) -> BoolArray:

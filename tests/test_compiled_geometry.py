@@ -100,6 +100,12 @@ def test_segments_match_numpy(grid: SemanticGrid) -> None:
     # Batches of any size (the lockstep tracing stops early for few segments).
     for size in (1, 7, 300, 600):
         assert np.array_equal(cg.segments_clear_cells(f.jump, p[:size], q[:size]), want[:size])
+    # Segments within the grid's box, whose cells the kernel does not clamp to the field.
+    box = np.array([grid.width, grid.height])
+    inside = ((p >= 0) & (p <= box) & (q >= 0) & (q <= box)).all(axis=1)
+    assert inside.sum() > 1000
+    got = cg.segments_clear_cells(f.jump, p[inside], q[inside])
+    assert np.array_equal(got, rm._check_segments_numpy(f, p[inside], q[inside]))
     assert cg.segments_clear_cells(f.jump, p[:0], q[:0]).shape == (0,)
 
 
