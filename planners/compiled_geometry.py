@@ -863,26 +863,30 @@ def chord_sides(
 @_kernel
 def _jump_field(
     d: F64Array, safety: float, offset: float, scale: float, out: F32Array
-) -> None:  # pragma: no cover - compiled
+) -> int:  # pragma: no cover - compiled
     h, w = d.shape
     sc = np.float32(scale)
+    safe = 0
     for iy in range(h):
         for ix in range(w):
             v = d[iy, ix]
+            safe += v >= safety
             if v < safety:
                 out[iy + 1, ix + 1] = -1.0
             else:
                 j = np.float32(v - offset) * sc
                 out[iy + 1, ix + 1] = j if (j >= 0 or j != j) else np.float32(0.0)
+    return safe
 
 
-def jump_field(distance: F64Array, safety: float, offset: float, scale: float) -> F32Array:
+def jump_field(distance: F64Array, safety: float, offset: float, scale: float) -> tuple[F32Array, int]:
     """The padded jump field: ``(H + 2, W + 2)`` float32, ``-1`` on the border and where
-    ``distance < safety``, else ``max(float32(distance - offset) * float32(scale), 0)``."""
+    ``distance < safety``, else ``max(float32(distance - offset) * float32(scale), 0)``; and
+    how many cells have ``distance >= safety`` (those where it is not negative or NaN)."""
     d = np.ascontiguousarray(distance, dtype=np.float64)
     out = np.full((d.shape[0] + 2, d.shape[1] + 2), -1.0, dtype=np.float32)
-    _jump_field(d, float(safety), float(offset), float(scale), out)
-    return out
+    safe = _jump_field(d, float(safety), float(offset), float(scale), out)
+    return out, int(safe)
 
 
 @_kernel

@@ -333,12 +333,14 @@ class Roadmap:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _Field:
-    """Per-cell jump radius in cells (``-1`` where unsafe), padded by one unsafe cell."""
+    """Per-cell jump radius in cells (``-1`` where unsafe), padded by one unsafe cell, and
+    how many cells are safe."""
 
     jump: F32Array  # (H + 2, W + 2), flattened view in ``flat``
     flat: F32Array
     width: int
     height: int
+    safe_cells: int
 
 
 def _make_field(grid: SemanticGrid, safety: float) -> _Field:
@@ -348,8 +350,8 @@ def _make_field(grid: SemanticGrid, safety: float) -> _Field:
     if not COMPILED:
         return _make_field_numpy(grid, safety)
     offset = safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution
-    padded = jump_field(grid.distance, safety, offset, 1.0 / grid.resolution)
-    return _Field(padded, padded.ravel(), grid.width, grid.height)
+    padded, safe = jump_field(grid.distance, safety, offset, 1.0 / grid.resolution)
+    return _Field(padded, padded.ravel(), grid.width, grid.height, safe)
 
 
 def _make_field_numpy(grid: SemanticGrid, safety: float) -> _Field:
@@ -361,7 +363,7 @@ def _make_field_numpy(grid: SemanticGrid, safety: float) -> _Field:
     inner *= np.float32(1.0 / grid.resolution)
     np.maximum(inner, 0.0, out=inner)
     inner[d < safety] = -1.0
-    return _Field(padded, padded.ravel(), grid.width, grid.height)
+    return _Field(padded, padded.ravel(), grid.width, grid.height, int(np.count_nonzero(d >= safety)))
 
 
 def _box_min(f: _Field, ux: FloatArray, uy: FloatArray, *, inside: bool = False) -> F32Array:
@@ -1497,7 +1499,6 @@ def _build_corner_graph(
     margin, stride = _corner_stride(grid, params)
     tu = _to_cells(grid, pts)
     parts: list[_Part] = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
-    safe = f.jump[1:-1, 1:-1] >= 0  # distance >= s: the jump field is -1 elsewhere
     # The gap points (one compiled pass over the grid, without the GIL) on another core where
     # there is one, the corners meanwhile on this thread.
     corners: list[tuple[list[_Part], list[_Part]]] = []
@@ -1525,7 +1526,7 @@ def _build_corner_graph(
     node_kind, clear = node_kind[keep], clear[keep]
     # Terminals and outline corners see each other at any distance (within edge_reach);
     # terrain corners and clearance rings, for some searches only, within optional_reach.
-    spacing = math.sqrt(float(np.count_nonzero(safe)) / max(int(np.count_nonzero(clear)), 1))
+    spacing = math.sqrt(float(f.safe_cells) / max(int(np.count_nonzero(clear)), 1))
     reach = None if params.edge_reach is None else params.edge_reach * spacing
     reach_opt = None if params.optional_reach is None else params.optional_reach * spacing
     optional = _optional_class(node_kind)
@@ -1556,7 +1557,7 @@ def _build_corner_graph(
     length = span * res
     redundant = _redundant(nodes_u.shape[0], cand, length, valid, params, optional)
     g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant)
-    return _assemble(grid, params, f, safe, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
+    return _assemble(grid, params, f, None, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
 
 
 def _check_candidates(f: _Field, nodes_u: FloatArray, cand: IntArray) -> BoolArray:
@@ -1581,7 +1582,7 @@ def _assemble(
     grid: SemanticGrid,
     params: RoadmapParams,
     f: _Field,
-    safe: BoolArray,
+    safe: BoolArray | None,
     g: _Graph,
     n_term: int,
     anchors: tuple[int, ...],
@@ -1596,12 +1597,12 @@ def _assemble(
     comp = _components(g.nodes_u.shape[0], g.cand.compress(g.valid & ~g.redundant, axis=0))
     tcomp = comp[:n_term][term_ok]
     if np.unique(tcomp).size > 1:
-        labels, _ = ndimage.label(safe)
+        labels, _ = ndimage.label(f.jump[1:-1, 1:-1] >= 0 if safe is None else safe)
         _bridge(f, g, comp, labels, n_term, term_ok, anchors)
         comp = _components(g.nodes_u.shape[0], g.cand.compress(g.valid & ~g.redundant, axis=0))
     else:
         labels = None
-    unconnected = _unconnected(grid, params, tu, clearance, term_ok, comp, anchors, labels, safe)
+    unconnected = _unconnected(grid, params, tu, clearance, term_ok, comp, anchors, labels)
     res = grid.resolution
     nodes = np.asarray(grid.origin, dtype=np.float64) + g.nodes_u * res
     nodes[:n_term] = g.terminal_xy
@@ -1676,7 +1677,6 @@ def _unconnected(
     comp: IntArray,
     anchors: tuple[int, ...],
     labels: npt.NDArray[np.int32] | None,
-    safe: BoolArray,
 ) -> tuple[Unconnected, ...]:
     s = params.safety_distance
     res = grid.resolution

@@ -83,6 +83,7 @@ def test_jump_field_matches_numpy(grid: SemanticGrid) -> None:
         f = rm._make_field(grid, safety)
         assert np.array_equal(f.jump, rm._make_field_numpy(grid, safety).jump)
         assert f.jump.dtype == np.float32
+        assert f.safe_cells == rm._make_field_numpy(grid, safety).safe_cells == np.count_nonzero(f.jump >= 0)
 
 
 @pytest.mark.parametrize("grid", GRIDS, ids=lambda g: g.source)
@@ -138,7 +139,7 @@ def random_masks() -> list[np.ndarray]:
 def field_of(safe: np.ndarray) -> rm._Field:
     jump = np.full((safe.shape[0] + 2, safe.shape[1] + 2), -1.0, dtype=np.float32)
     jump[1:-1, 1:-1] = np.where(safe, 0.0, -1.0)
-    return rm._Field(jump, jump.ravel(), safe.shape[1], safe.shape[0])
+    return rm._Field(jump, jump.ravel(), safe.shape[1], safe.shape[0], int(safe.sum()))
 
 
 def test_outline_loops_match_numpy() -> None:
