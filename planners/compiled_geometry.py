@@ -39,6 +39,7 @@ __all__ = [
     "corner_pairs",
     "iso_loops",
     "jump_field",
+    "measured_segments_clear",
     "outline_loops",
     "peel_staircase",
     "replaced_edges",
@@ -84,11 +85,36 @@ def _box_min(jump: F32Array, x: float, y: float) -> float:  # pragma: no cover -
 
 
 @_kernel
+def _box_min_inside(jump: F32Array, x: float, y: float) -> float:  # pragma: no cover - compiled
+    """:func:`_box_min` of a point less than ``1 - EPS`` cells outside the grid's box ``[0, W]
+    x [0, H]``, whose cells need no clamping to the padded field."""
+    x0 = int(np.floor(x - EPS)) + 1
+    x1 = int(np.floor(x + EPS)) + 1
+    y0 = int(np.floor(y - EPS)) + 1
+    y1 = int(np.floor(y + EPS)) + 1
+    return float(min(min(jump[y0, x0], jump[y0, x1]), min(jump[y1, x0], jump[y1, x1])))
+
+
+@_kernel
+def _all_inside(jump: F32Array, p: F64Array, q: F64Array) -> bool:  # pragma: no cover - compiled
+    """Whether every point of ``p`` and ``q`` lies in the grid's box ``[0, W] x [0, H]``, so
+    that every point of the segments between them does too (up to rounding)."""
+    w = jump.shape[1] - 2
+    h = jump.shape[0] - 2
+    ok = True
+    for i in range(p.shape[0]):
+        ok &= (p[i, 0] >= 0) & (p[i, 0] <= w) & (p[i, 1] >= 0) & (p[i, 1] <= h)
+        ok &= (q[i, 0] >= 0) & (q[i, 0] <= w) & (q[i, 1] >= 0) & (q[i, 1] <= h)
+    return ok
+
+
+@_kernel
 def _finish(
-    jump: F32Array, px: float, py: float, dx: float, dy: float, t0: float, t1: float
+    jump: F32Array, px: float, py: float, dx: float, dy: float, t0: float, t1: float, inside: bool
 ) -> bool:  # pragma: no cover - compiled
     """Whether the ray piece ``p + t d``, ``t`` in ``[t0, t1]``, is clear: the cells around
-    its start and around every crossing of a cell boundary."""
+    its start and around every crossing of a cell boundary (``inside``: the piece lies in
+    the grid's box)."""
     xa = px + t0 * dx
     ya = py + t0 * dy
     if _box_min(jump, xa, ya) < 0:
@@ -100,18 +126,25 @@ def _finish(
     for k in range(nxc):
         line = fxa + 1 + k if dx > 0 else fxa - k
         t = (line - px) / dx
-        if _box_min(jump, px + t * dx, py + t * dy) < 0:
+        x = px + t * dx
+        y = py + t * dy
+        if (_box_min_inside(jump, x, y) if inside else _box_min(jump, x, y)) < 0:
             return False
     for k in range(nyc):
         line = fya + 1 + k if dy > 0 else fya - k
         t = (line - py) / dy
-        if _box_min(jump, px + t * dx, py + t * dy) < 0:
+        x = px + t * dx
+        y = py + t * dy
+        if (_box_min_inside(jump, x, y) if inside else _box_min(jump, x, y)) < 0:
             return False
     return True
 
 
 @_kernel
-def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) -> None:  # pragma: no cover
+def _segments_clear(
+    jump: F32Array, p: F64Array, q: F64Array, out: BoolArray, span: F64Array
+) -> None:  # pragma: no cover - compiled
+    """:func:`segments_clear_cells` into ``out``, each segment's length into ``span``."""
     n = p.shape[0]
     w = jump.shape[1] - 2
     h = jump.shape[0] - 2
@@ -124,6 +157,7 @@ def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) ->
     uy = np.empty(size, dtype=np.float64)
     ivx = np.empty(size, dtype=np.float64)
     ivy = np.empty(size, dtype=np.float64)
+    inside = _all_inside(jump, p, q)
     for start in range(0, n, CHUNK):
         stop = min(n, start + CHUNK)
         na = 0
@@ -133,6 +167,7 @@ def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) ->
             dx = q[i, 0] - p[i, 0]
             dy = q[i, 1] - p[i, 1]
             length = math.hypot(dx, dy)
+            span[i] = length
             if not ok or not length > 0:
                 continue
             if length > PREFILTER_LENGTH:
@@ -169,7 +204,7 @@ def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) ->
                 t = tt[r]
                 x = p[i, 0] + t * ux[k]
                 y = p[i, 1] + t * uy[k]
-                j = _box_min(jump, x, y)
+                j = _box_min_inside(jump, x, y) if inside else _box_min(jump, x, y)
                 if j < 0:
                     out[i] = False
                     continue
@@ -190,7 +225,7 @@ def _segments_clear(jump: F32Array, p: F64Array, q: F64Array, out: BoolArray) ->
         for r in range(na):
             i = live[r]
             k = i - start
-            out[i] = _finish(jump, p[i, 0], p[i, 1], ux[k], uy[k], tt[r], big[k])
+            out[i] = _finish(jump, p[i, 0], p[i, 1], ux[k], uy[k], tt[r], big[k], inside)
 
 
 def segments_clear_cells(jump: F32Array, p: F64Array, q: F64Array) -> BoolArray:
@@ -201,15 +236,49 @@ def segments_clear_cells(jump: F32Array, p: F64Array, q: F64Array) -> BoolArray:
     tracing (in lockstep over chunks of segments, as the numpy check does), and every cell
     boundary crossing of what is left.
     """
+    return measured_segments_clear(jump, p, q)[0]
+
+
+def measured_segments_clear(jump: F32Array, p: F64Array, q: F64Array) -> tuple[BoolArray, F64Array]:
+    """:func:`segments_clear_cells`, and each segment's length (``hypot`` of ``q - p``, which
+    the check finds anyway)."""
     pc = np.ascontiguousarray(p, dtype=np.float64)
     qc = np.ascontiguousarray(q, dtype=np.float64)
     out = np.zeros(pc.shape[0], dtype=np.bool_)
+    span = np.zeros(pc.shape[0], dtype=np.float64)
     if pc.shape[0]:
-        _segments_clear(np.ascontiguousarray(jump, dtype=np.float32), pc, qc, out)
-    return out
+        _segments_clear(np.ascontiguousarray(jump, dtype=np.float32), pc, qc, out, span)
+    return out, span
 
 
 # --------------------------------------------------------------------------- outline peeling
+
+
+def _by_x(points: F64Array) -> F64Array:
+    """``(K, 2)`` points as a contiguous float64 array sorted by x, for :func:`_box_holds`."""
+    pts = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    out: F64Array = pts[np.argsort(pts[:, 0], kind="stable")]
+    return out
+
+
+@_kernel
+def _box_holds(pts: F64Array, x0: float, y0: float, x1: float, y1: float) -> bool:  # pragma: no cover
+    """Whether any of ``pts`` (sorted by x) lies in the closed box ``[x0, x1] x [y0, y1]``:
+    those from the first with ``x >= x0`` (by bisection) up to ``x1``."""
+    lo = 0
+    hi = pts.shape[0]
+    while lo < hi:
+        mid = (lo + hi) // 2
+        if pts[mid, 0] >= x0:
+            hi = mid
+        else:
+            lo = mid + 1
+    for t in range(lo, pts.shape[0]):
+        if not pts[t, 0] <= x1:
+            break
+        if pts[t, 1] >= y0 and pts[t, 1] <= y1:
+            return True
+    return False
 
 
 @_kernel
@@ -227,47 +296,47 @@ def _peel(
     jump: F32Array,
 ) -> None:  # pragma: no cover - compiled
     c = pts.shape[0]
-    n_loops = sizes.shape[0]
-    dirty = keep.copy()
-    kept = np.empty(c, dtype=np.int64)
-    p_i = np.empty(c, dtype=np.int64)
-    n_i = np.empty(c, dtype=np.int64)
-    deepest = np.empty(c, dtype=np.float64)
-    cand = np.empty(c, dtype=np.bool_)
-    drop = np.empty(c, dtype=np.bool_)
+    # The kept corners as cyclic lists, one per loop, and how many each loop keeps.
+    prv = np.full(c, -1, dtype=np.int64)
+    nxt = np.full(c, -1, dtype=np.int64)
+    per_loop = np.zeros(sizes.shape[0], dtype=np.int64)
+    dirty = np.empty(c, dtype=np.int64)  # kept corners whose neighbours changed, ascending
+    nd = 0
+    head = -1
+    last = -1
+    for i in range(c):
+        if not keep[i]:
+            continue
+        lp = loop_of[i]
+        if head < 0 or loop_of[head] != lp:
+            head = i
+        else:
+            prv[i] = last
+            nxt[last] = i
+        prv[head] = i
+        nxt[i] = head
+        last = i
+        per_loop[lp] += 1
+        dirty[nd] = i
+        nd += 1
+    nk = nd
+    cand = np.zeros(c, dtype=np.bool_)
+    deepest = np.full(c, math.inf)
     box = np.empty((c, 4), dtype=np.float64)
-    per_loop = np.zeros(n_loops, dtype=np.int64)
     bp = np.empty((c, 2), dtype=np.float64)
     bq = np.empty((c, 2), dtype=np.float64)
     bat = np.empty(c, dtype=np.int64)
     bok = np.empty(c, dtype=np.bool_)
+    blen = np.empty(c, dtype=np.float64)
+    marked = np.zeros(c, dtype=np.bool_)
     for _ in range(rounds):
-        nk = 0
-        for i in range(c):
-            if keep[i]:
-                kept[nk] = i
-                nk += 1
         if nk < 4:
             break
-        per_loop[:] = 0
-        for k in range(nk):
-            per_loop[loop_of[kept[k]]] += 1
-        # Cyclic neighbours among the kept corners of each loop (kept is grouped by loop).
-        head = 0
-        for k in range(nk):
-            if k == 0 or loop_of[kept[k]] != loop_of[kept[k - 1]]:
-                head = k
-            if k == nk - 1 or loop_of[kept[k + 1]] != loop_of[kept[k]]:
-                for r in range(head, k + 1):
-                    p_i[r] = r - 1 if r > head else k
-                    n_i[r] = r + 1 if r < k else head
-        for k in range(nk):
-            deepest[k] = math.inf
-            cand[k] = False
-            if not dirty[kept[k]]:
-                continue
-            a = kept[p_i[k]]
-            b = kept[n_i[k]]
+        # Only corners whose neighbours changed can go; the others are no candidates.
+        for r in range(nd):
+            k = dirty[r]
+            a = prv[k]
+            b = nxt[k]
             lp = loop_of[a]
             m = sizes[lp]
             inner = (pos[b] - pos[a] - 1) % m
@@ -298,59 +367,57 @@ def _peel(
             box[k, 1] = y0
             box[k, 2] = x1
             box[k, 3] = y1
-            lk = loop_of[kept[k]]
+            lk = loop_of[k]
             cand[k] = dmax <= recess and dmin >= -1e-9 and sizes[lk] >= 4 and per_loop[lk] >= 4
         nb = 0
-        for k in range(nk):
+        for r in range(nd):
+            k = dirty[r]
             d = cand[k]
-            if d and cand[p_i[k]] and deepest[p_i[k]] >= deepest[k]:
+            if d and cand[prv[k]] and deepest[prv[k]] >= deepest[k]:
                 d = False  # not two neighbours at once: the deeper of two goes first
-            if d and cand[n_i[k]] and deepest[n_i[k]] > deepest[k]:
+            if d and cand[nxt[k]] and deepest[nxt[k]] > deepest[k]:
+                d = False
+            if d and _box_holds(
+                terminals, box[k, 0] - 1.0, box[k, 1] - 1.0, box[k, 2] + 1.0, box[k, 3] + 1.0
+            ):
                 d = False
             if d:
-                for t in range(terminals.shape[0]):
-                    tx = terminals[t, 0]
-                    ty = terminals[t, 1]
-                    if (
-                        tx >= box[k, 0] - 1.0
-                        and tx <= box[k, 2] + 1.0
-                        and ty >= box[k, 1] - 1.0
-                        and ty <= box[k, 3] + 1.0
-                    ):
-                        d = False
-                        break
-            drop[k] = d
-            if d:
-                a = kept[p_i[k]]
-                b = kept[n_i[k]]
-                bp[nb, 0] = node[a, 0]
-                bp[nb, 1] = node[a, 1]
-                bq[nb, 0] = node[b, 0]
-                bq[nb, 1] = node[b, 1]
+                bp[nb, 0] = node[prv[k], 0]
+                bp[nb, 1] = node[prv[k], 1]
+                bq[nb, 0] = node[nxt[k], 0]
+                bq[nb, 1] = node[nxt[k], 1]
                 bat[nb] = k
                 nb += 1
+        for r in range(nd):
+            cand[dirty[r]] = False
+            deepest[dirty[r]] = math.inf
         if nb == 0:
             break
         # The chords of this round's corners, checked as one batch.
-        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb])
-        any_drop = False
+        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb], blen[:nb])
+        # Drop them (no two are neighbours): their neighbours are the next round's candidates.
+        nd = 0
         for r in range(nb):
             if not bok[r]:
-                drop[bat[r]] = False
-            else:
-                any_drop = True
-        if not any_drop:
+                continue
+            k = bat[r]
+            keep[k] = False
+            a = prv[k]
+            b = nxt[k]
+            nxt[a] = b
+            prv[b] = a
+            per_loop[loop_of[k]] -= 1
+            nk -= 1
+            for e in (a, b):
+                if not marked[e]:
+                    marked[e] = True
+                    dirty[nd] = e
+                    nd += 1
+        if nd == 0:
             break
-        dirty[:] = False
-        for k in range(nk):
-            if drop[k]:
-                keep[kept[k]] = False
-        for k in range(nk):
-            if drop[k]:
-                a = kept[p_i[k]]
-                b = kept[n_i[k]]
-                dirty[a] = keep[a]
-                dirty[b] = keep[b]
+        dirty[:nd].sort()
+        for r in range(nd):
+            marked[dirty[r]] = False
 
 
 def peel_staircase(
@@ -387,7 +454,7 @@ def peel_staircase(
             np.ascontiguousarray(pos, dtype=np.int64),
             np.ascontiguousarray(node, dtype=np.float64),
             keep,
-            np.ascontiguousarray(terminals, dtype=np.float64).reshape(-1, 2),
+            _by_x(terminals),
             float(recess),
             int(rounds),
             np.ascontiguousarray(jump, dtype=np.float32),
@@ -413,16 +480,18 @@ def _tangent_row(
     pya: float,
     qxa: float,
     qya: float,
+    reach2: float,
     row: npt.NDArray[np.uint8],
 ) -> None:  # pragma: no cover - compiled
-    """``row[i]``: whether the segment from node ``a`` (at ``xa, ya``, its sides' ends
-    ``pxa, pya`` and ``qxa, qya`` relative to it) to node ``i`` is tangent at both, and ``use[i]``."""
+    """Sets ``row[i]`` where node ``i`` has ``use[i]``, lies within ``sqrt(reach2)`` of node
+    ``a`` (at ``xa, ya``, its sides' ends ``pxa, pya`` and ``qxa, qya`` relative to it) and
+    their segment is tangent at both (leaves the other entries as they are)."""
     for i in range(x.shape[0]):
         dx = x[i] - xa
         dy = y[i] - ya
         ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
         tb = (dx * pyr[i] - dy * pxr[i]) * (dx * qyr[i] - dy * qxr[i]) >= 0.0
-        row[i] = ta & tb & use[i]
+        row[i] |= ta & tb & use[i] & (dx * dx + dy * dy <= reach2)
 
 
 # --------------------------------------------------------------------------- pruning
@@ -440,55 +509,56 @@ def _replaced_edges(
     start = np.zeros(n + 1, dtype=np.int64)
     for v in range(n):
         start[v + 1] = start[v] + deg[v]
-    # Neighbour lists in edge order, then transposed: walking the nodes in order and adding
-    # each to its neighbours' lists leaves every list sorted by neighbour (equal ones in
-    # edge order).
+    # Neighbour lists in edge order.
     fill = start[:-1].copy()
-    first_dst = np.empty(2 * e, dtype=np.int64)
-    first_dl = np.empty(2 * e, dtype=np.float64)
-    for k in range(e):
-        first_dst[fill[a[k]]] = b[k]
-        first_dl[fill[a[k]]] = ln[k]
-        fill[a[k]] += 1
-        first_dst[fill[b[k]]] = a[k]
-        first_dl[fill[b[k]]] = ln[k]
-        fill[b[k]] += 1
-    fill[:] = start[:-1]
     dst = np.empty(2 * e, dtype=np.int64)
     dl = np.empty(2 * e, dtype=np.float64)
-    for v in range(n):
-        for at in range(start[v], start[v + 1]):
-            w = first_dst[at]
-            dst[fill[w]] = v
-            dl[fill[w]] = first_dl[at]
-            fill[w] += 1
     for k in range(e):
-        # Over the neighbours w of the end of smaller degree, u: is there u - w - v?
-        if deg[a[k]] > deg[b[k]]:
-            u, v = b[k], a[k]
-        else:
-            u, v = a[k], b[k]
+        dst[fill[a[k]]] = b[k]
+        dl[fill[a[k]]] = ln[k]
+        fill[a[k]] += 1
+        dst[fill[b[k]]] = a[k]
+        dl[fill[b[k]]] = ln[k]
+        fill[b[k]] += 1
+    # Each edge is looked at from its end of larger degree, v, the other being u: the edges
+    # grouped by v (a counting sort), so that v's neighbours are marked once for all of them.
+    hub = np.empty(e, dtype=np.int64)
+    count = np.zeros(n + 1, dtype=np.int64)
+    for k in range(e):
+        hub[k] = a[k] if deg[a[k]] > deg[b[k]] else b[k]
+        count[hub[k] + 1] += 1
+    for v in range(n):
+        count[v + 1] += count[v]
+    by_hub = np.empty(e, dtype=np.int64)
+    for k in range(e):
+        by_hub[count[hub[k]]] = k
+        count[hub[k]] += 1
+    stamp = np.full(n, -1, dtype=np.int64)  # stamp[w] == v: w is a neighbour of v, ...
+    to_hub = np.empty(n, dtype=np.float64)  # ... by the first edge between them, this long
+    prev_hub = -1
+    for r in range(e):
+        k = by_hub[r]
+        v = hub[k]
+        u = b[k] if v == a[k] else a[k]
+        if v != prev_hub:
+            for at in range(start[v], start[v + 1]):
+                w = dst[at]
+                if stamp[w] != v:
+                    stamp[w] = v
+                    to_hub[w] = dl[at]
+            prev_hub = v
+        # Over the neighbours w of u: is there u - w - v?
         le = ln[k]
         limit = (1.0 + tol[k]) * le
         for at in range(start[u], start[u + 1]):
             w = dst[at]
             luw = dl[at]
-            if w == v or not luw < le:
+            if w == v or not luw < le or stamp[w] != v:
                 continue
             ow = optional[w]
             if not (ow == 0 or ow == optional[a[k]] or ow == optional[b[k]]):
                 continue
-            # The first (w, v) in w's sorted neighbour list.
-            lo, hi = start[w], start[w + 1]
-            while lo < hi:
-                mid = (lo + hi) // 2
-                if dst[mid] < v:
-                    lo = mid + 1
-                else:
-                    hi = mid
-            if lo == start[w + 1] or dst[lo] != v:
-                continue
-            lwv = dl[lo]
+            lwv = to_hub[w]
             if lwv < le and luw + lwv <= limit:
                 out[k] = True
                 break
@@ -529,27 +599,102 @@ def _lattice_code(jump: F32Array, x: int, y: int) -> int:  # pragma: no cover - 
 
 
 @_kernel
+def _corner_row(r0: F32Array, r1: F32Array, flags: npt.NDArray[np.uint8]) -> None:  # pragma: no cover
+    """``flags[x]``: whether lattice point ``x`` between the padded field's rows ``r0`` (south)
+    and ``r1`` (north) has an outline corner: its four cells differ both across and along the
+    row (where they differ only one way the outline runs straight through it). A loop the
+    compiler vectorises."""
+    for x in range(r0.shape[0] - 1):
+        sw = r0[x] >= 0
+        se = r0[x + 1] >= 0
+        nw = r1[x] >= 0
+        ne = r1[x + 1] >= 0
+        flags[x] = ((sw ^ se) | (nw ^ ne)) & ((sw ^ nw) | (se ^ ne))
+
+
+@_kernel
+def _corner_points(jump: F32Array) -> tuple[I64Array, int]:  # pragma: no cover - compiled
+    """The lattice points with outline corners, in lattice order (row by row), as indices
+    ``y * (W + 1) + x``, and how many there are; each row's flags are scanned eight at a time."""
+    h = jump.shape[0] - 2
+    wl = jump.shape[1] - 1
+    at = np.empty((h + 1) * wl, dtype=np.int64)
+    words = np.zeros(wl // 8 + 1, dtype=np.uint64)
+    flags = words.view(np.uint8)
+    n = 0
+    for y in range(h + 1):
+        _corner_row(jump[y], jump[y + 1], flags)
+        x = 0
+        while x < wl:
+            if x % 8 == 0 and words[x // 8] == 0:
+                x += 8
+                continue
+            if flags[x]:
+                at[n] = y * wl + x
+                n += 1
+            x += 1
+    return at, n
+
+
+@_kernel
+def _link_lines(
+    order: I64Array, second: I64Array, ccame: I64Array, cgo: I64Array, ahead: int, back: int, succ: I64Array
+) -> None:  # pragma: no cover - compiled
+    """Successors of the corners that leave along one family of lines (``ahead``, ``back``:
+    the directions along them, forwards and backwards), sweeping the corner points in
+    ``order`` (line by line, along each line forwards): a corner leaving ``ahead`` goes to the
+    first corner arriving by ``ahead`` at a later point, one leaving ``back`` to the last
+    corner arriving by ``back`` at an earlier one."""
+    pending = -1  # the corner that left ahead, waiting for the next arrival
+    last_back = -1  # the latest corner that arrived going back
+    for r in range(order.shape[0]):
+        k = order[r]
+        k2 = second[k]
+        for c in (k, k2):
+            if c >= 0 and ccame[c] == ahead and pending >= 0:
+                succ[pending] = c
+                pending = -1
+        for c in (k, k2):
+            if c >= 0 and cgo[c] == back:
+                succ[c] = last_back
+        for c in (k, k2):
+            if c >= 0 and cgo[c] == ahead:
+                pending = c
+            if c >= 0 and ccame[c] == back:
+                last_back = c
+
+
+@_kernel
+def _by_column(x: I64Array, width: int) -> I64Array:  # pragma: no cover - compiled
+    """The stable order of ``x`` (values in ``[0, width)``) from smallest to largest (a
+    counting sort): points in lattice order come out column by column, each from south to
+    north."""
+    start = np.zeros(width + 1, dtype=np.int64)
+    for k in range(x.shape[0]):
+        start[x[k] + 1] += 1
+    for c in range(width):
+        start[c + 1] += start[c]
+    out = np.empty(x.shape[0], dtype=np.int64)
+    for k in range(x.shape[0]):
+        out[start[x[k]]] = k
+        start[x[k]] += 1
+    return out
+
+
+@_kernel
 def _outline_loops(
     jump: F32Array, came: I64Array, go: I64Array
 ) -> tuple[F64Array, I64Array]:  # pragma: no cover
-    h = jump.shape[0] - 2
-    w = jump.shape[1] - 2
-    wl = w + 1
-    # Lattice points with corners, in lattice order (row by row).
-    at1 = np.empty((h + 1) * wl, dtype=np.int64)
-    n1 = 0
+    wl = jump.shape[1] - 1
+    at1, n1 = _corner_points(jump)
     n2 = 0
-    for y in range(h + 1):
-        for x in range(wl):
-            c = _lattice_code(jump, x, y)
-            if came[c, 0] >= 0:
-                at1[n1] = y * wl + x
-                n1 += 1
-                if came[c, 1] >= 0:
-                    n2 += 1
+    for k in range(n1):
+        if came[_lattice_code(jump, at1[k] % wl, at1[k] // wl), 1] >= 0:
+            n2 += 1
     n = n1 + n2
     cx = np.empty(n, dtype=np.int64)
     cy = np.empty(n, dtype=np.int64)
+    ccame = np.empty(n, dtype=np.int64)
     cgo = np.empty(n, dtype=np.int64)
     second = np.full(n1, -1, dtype=np.int64)  # the second corner at each point, if any
     # Corners numbered in lattice order, the second corners of points with two after all.
@@ -560,29 +705,20 @@ def _outline_loops(
         c = _lattice_code(jump, x, y)
         cx[k] = x
         cy[k] = y
+        ccame[k] = came[c, 0]
         cgo[k] = go[c, 0]
         if came[c, 1] >= 0:
             second[k] = k2
             cx[k2] = x
             cy[k2] = y
+            ccame[k2] = came[c, 1]
             cgo[k2] = go[c, 1]
             k2 += 1
-    # Each corner's successor: the next corner along the line it leaves by that arrives by it.
+    # Each corner's successor: the next corner along the line it leaves by that arrives by
+    # it, from sweeps along the rows (east 0, west 1) and along the columns (north 2, south 3).
     succ = np.empty(n, dtype=np.int64)
-    for k in range(n):
-        o = cgo[k]
-        sx = 1 if o == 0 else (-1 if o == 1 else 0)
-        sy = 1 if o == 2 else (-1 if o == 3 else 0)
-        x = cx[k] + sx
-        y = cy[k] + sy
-        while True:
-            c = _lattice_code(jump, x, y)
-            if came[c, 0] == o or came[c, 1] == o:
-                first = np.searchsorted(at1[:n1], y * wl + x)
-                succ[k] = first if came[c, 0] == o else second[first]
-                break
-            x += sx
-            y += sy
+    _link_lines(np.arange(n1), second, ccame, cgo, 0, 1, succ)
+    _link_lines(_by_column(cx[:n1], wl), second, ccame, cgo, 2, 3, succ)
     # Loops in the order of their smallest corner, each walked from it.
     pts = np.empty((n, 2), dtype=np.float64)
     sizes = np.empty(n, dtype=np.int64)
@@ -644,6 +780,7 @@ def _chord_sides(
     bq = np.empty((n, 2), dtype=np.float64)
     bat = np.empty(n, dtype=np.int64)
     bok = np.empty(n, dtype=np.bool_)
+    blen = np.empty(n, dtype=np.float64)
     nb = 0
     for k in range(n):
         ia = a[k]
@@ -670,13 +807,8 @@ def _chord_sides(
             x1 = max(x1, qx)
             y1 = max(y1, qy)
         ok = dmin >= -1e-9
-        if ok:
-            for t in range(terminals.shape[0]):
-                tx = terminals[t, 0]
-                ty = terminals[t, 1]
-                if tx >= x0 - 1.0 and tx <= x1 + 1.0 and ty >= y0 - 1.0 and ty <= y1 + 1.0:
-                    ok = False
-                    break
+        if ok and _box_holds(terminals, x0 - 1.0, y0 - 1.0, x1 + 1.0, y1 + 1.0):
+            ok = False
         out[k] = ok
         if ok:
             bp[nb, 0] = node[ia, 0]
@@ -686,7 +818,7 @@ def _chord_sides(
             bat[nb] = k
             nb += 1
     if nb:
-        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb])
+        _segments_clear(jump, bp[:nb], bq[:nb], bok[:nb], blen[:nb])
         for r in range(nb):
             out[bat[r]] = bok[r]
 
@@ -718,7 +850,7 @@ def chord_sides(
             np.ascontiguousarray(node, dtype=np.float64),
             np.ascontiguousarray(a, dtype=np.int64),
             np.ascontiguousarray(b, dtype=np.int64),
-            np.ascontiguousarray(terminals, dtype=np.float64).reshape(-1, 2),
+            _by_x(terminals),
             np.ascontiguousarray(jump, dtype=np.float32),
             out,
         )
@@ -731,26 +863,30 @@ def chord_sides(
 @_kernel
 def _jump_field(
     d: F64Array, safety: float, offset: float, scale: float, out: F32Array
-) -> None:  # pragma: no cover - compiled
+) -> int:  # pragma: no cover - compiled
     h, w = d.shape
     sc = np.float32(scale)
+    safe = 0
     for iy in range(h):
         for ix in range(w):
             v = d[iy, ix]
+            safe += v >= safety
             if v < safety:
                 out[iy + 1, ix + 1] = -1.0
             else:
                 j = np.float32(v - offset) * sc
                 out[iy + 1, ix + 1] = j if (j >= 0 or j != j) else np.float32(0.0)
+    return safe
 
 
-def jump_field(distance: F64Array, safety: float, offset: float, scale: float) -> F32Array:
+def jump_field(distance: F64Array, safety: float, offset: float, scale: float) -> tuple[F32Array, int]:
     """The padded jump field: ``(H + 2, W + 2)`` float32, ``-1`` on the border and where
-    ``distance < safety``, else ``max(float32(distance - offset) * float32(scale), 0)``."""
+    ``distance < safety``, else ``max(float32(distance - offset) * float32(scale), 0)``; and
+    how many cells have ``distance >= safety`` (those where it is not negative or NaN)."""
     d = np.ascontiguousarray(distance, dtype=np.float64)
     out = np.full((d.shape[0] + 2, d.shape[1] + 2), -1.0, dtype=np.float32)
-    _jump_field(d, float(safety), float(offset), float(scale), out)
-    return out
+    safe = _jump_field(d, float(safety), float(offset), float(scale), out)
+    return out, int(safe)
 
 
 @_kernel
@@ -1059,6 +1195,27 @@ def simplified_turns(pts: F64Array, sizes: I64Array, tol: float) -> I64Array:
 
 
 @_kernel
+def _bucket_members(
+    bucket: I64Array, nb: int, use: BoolArray
+) -> tuple[I64Array, I64Array]:  # pragma: no cover - compiled
+    """The nodes with ``use`` grouped by ``bucket`` (``nb`` buckets), ascending within each:
+    ``(start, member)``, bucket ``c`` holding ``member[start[c]:start[c + 1]]``."""
+    start = np.zeros(nb + 1, dtype=np.int64)
+    for b in range(bucket.shape[0]):
+        if use[b]:
+            start[bucket[b] + 1] += 1
+    for c in range(nb):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    member = np.empty(max(1, start[nb]), dtype=np.int64)
+    for b in range(bucket.shape[0]):
+        if use[b]:
+            member[fill[bucket[b]]] = b
+            fill[bucket[b]] += 1
+    return start, member
+
+
+@_kernel
 def _corner_pairs(
     x: F64Array,
     y: F64Array,
@@ -1077,11 +1234,15 @@ def _corner_pairs(
     k = 0
     usable = np.zeros(n, dtype=np.bool_)
     last_base = 0
+    first_opt = n
     for b in range(n):
         usable[b] = base[b] or optional[b]
         if base[b]:
             last_base = b + 1
-    # Buckets of the usable nodes, ``reach`` wide, for the pairs with an optional node.
+        if optional[b]:
+            first_opt = min(first_opt, b)
+    # Buckets of the usable nodes, ``reach`` wide, for the pairs of an optional node with a
+    # later one.
     x0 = 0.0
     y0 = 0.0
     x1 = 0.0
@@ -1097,20 +1258,12 @@ def _corner_pairs(
     bw = int((x1 - x0) / size) + 1
     bh = int((y1 - y0) / size) + 1
     bucket = np.full(n, -1, dtype=np.int64)
-    start = np.zeros(bw * bh + 1, dtype=np.int64)
     for b in range(n):
         if usable[b]:
             bucket[b] = int((y[b] - y0) / size) * bw + int((x[b] - x0) / size)
-            start[bucket[b] + 1] += 1
-    for c in range(bw * bh):
-        start[c + 1] += start[c]
-    fill = start[:-1].copy()
-    member = np.empty(max(1, start[bw * bh]), dtype=np.int64)
-    for b in range(n):
-        if usable[b]:
-            member[fill[bucket[b]]] = b
-            fill[bucket[b]] += 1
-    row = np.zeros(n, dtype=np.uint8)
+    start, member = _bucket_members(bucket, bw * bh, usable)
+    words = np.zeros(n // 8 + 1, dtype=np.uint64)
+    row = words.view(np.uint8)
     for a in range(n):
         if not usable[a]:
             continue
@@ -1122,7 +1275,8 @@ def _corner_pairs(
         qya = qyr[a]
         hi = a + 1
         if base[a]:
-            # Every base node after a, over views from a + 1 (a loop the compiler vectorises).
+            # Every base node after a, then every optional one within reach, each over views
+            # of a contiguous range (loops the compiler vectorises).
             _tangent_row(
                 x[a + 1 : last_base],
                 y[a + 1 : last_base],
@@ -1137,35 +1291,71 @@ def _corner_pairs(
                 pya,
                 qxa,
                 qya,
+                math.inf,
                 row[a + 1 : last_base],
             )
-            hi = max(hi, last_base)
-        # Pairs with an optional node: the buckets around a.
-        ca = bucket[a] % bw
-        ra = bucket[a] // bw
-        for rr in range(max(ra - 1, 0), min(ra + 2, bh)):
-            for cc in range(max(ca - 1, 0), min(ca + 2, bw)):
-                c = rr * bw + cc
-                for at in range(start[c], start[c + 1]):
-                    b = member[at]
-                    if b <= a or not (optional[a] or optional[b]):
-                        continue
-                    dx = x[b] - xa
-                    dy = y[b] - ya
-                    if not dx * dx + dy * dy <= reach2:
-                        continue
-                    ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
-                    tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
-                    if ta and tb:
-                        row[b] = 1
-                        hi = max(hi, b + 1)
-        for b in range(a + 1, hi):
-            if row[b]:
-                out[k, 0] = a
-                out[k, 1] = b
-                k += 1
-                row[b] = 0
+            lo = max(a + 1, first_opt)
+            _tangent_row(
+                x[lo:],
+                y[lo:],
+                pxr[lo:],
+                pyr[lo:],
+                qxr[lo:],
+                qyr[lo:],
+                optional[lo:],
+                xa,
+                ya,
+                pxa,
+                pya,
+                qxa,
+                qya,
+                reach2,
+                row[lo:],
+            )
+            hi = n
+        else:
+            # An optional node: every later usable one within reach, from the buckets around
+            # it, each walked down to a.
+            ca = bucket[a] % bw
+            ra = bucket[a] // bw
+            for rr in range(max(ra - 1, 0), min(ra + 2, bh)):
+                for cc in range(max(ca - 1, 0), min(ca + 2, bw)):
+                    c = rr * bw + cc
+                    for at in range(start[c + 1] - 1, start[c] - 1, -1):
+                        b = member[at]
+                        if b <= a:
+                            break
+                        dx = x[b] - xa
+                        dy = y[b] - ya
+                        near = dx * dx + dy * dy <= reach2
+                        ta = (dx * pya - dy * pxa) * (dx * qya - dy * qxa) >= 0.0
+                        tb = (dx * pyr[b] - dy * pxr[b]) * (dx * qyr[b] - dy * qxr[b]) >= 0.0
+                        ok = near & ta & tb
+                        row[b] |= ok
+                        hi = max(hi, (b + 1) * ok)
+        k = _collect_row(row, words, a, a + 1, hi, out, k)
     return out[:k].copy()
+
+
+@_kernel
+def _collect_row(
+    row: npt.NDArray[np.uint8], words: npt.NDArray[np.uint64], a: int, lo: int, hi: int, out: I64Array, k: int
+) -> int:  # pragma: no cover - compiled
+    """Appends ``(a, b)`` to ``out`` from ``k`` on for every ``b`` in ``[lo, hi)`` with
+    ``row[b]`` set, clearing it; returns the new count. ``words`` views ``row`` eight entries
+    at a time, so the long runs of unset entries are passed over a word at once."""
+    b = lo
+    while b < hi:
+        if b % 8 == 0 and b + 8 <= hi and words[b // 8] == 0:
+            b += 8
+            continue
+        if row[b]:
+            out[k, 0] = a
+            out[k, 1] = b
+            k += 1
+            row[b] = 0
+        b += 1
+    return k
 
 
 def corner_pairs(

@@ -63,6 +63,7 @@ from .compiled_geometry import (
     corner_pairs,
     iso_loops,
     jump_field,
+    measured_segments_clear,
     outline_loops,
     peel_staircase,
     replaced_edges,
@@ -70,7 +71,7 @@ from .compiled_geometry import (
     segments_clear_cells,
     simplified_turns,
 )
-from .compiled_paths import dijkstra_trees, path_sums
+from .compiled_paths import dijkstra_trees, in_parallel, path_sums
 from .errors import RoadmapError
 from .geometry import sample_segments
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
@@ -332,12 +333,14 @@ class Roadmap:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _Field:
-    """Per-cell jump radius in cells (``-1`` where unsafe), padded by one unsafe cell."""
+    """Per-cell jump radius in cells (``-1`` where unsafe), padded by one unsafe cell, and
+    how many cells are safe."""
 
     jump: F32Array  # (H + 2, W + 2), flattened view in ``flat``
     flat: F32Array
     width: int
     height: int
+    safe_cells: int
 
 
 def _make_field(grid: SemanticGrid, safety: float) -> _Field:
@@ -347,8 +350,8 @@ def _make_field(grid: SemanticGrid, safety: float) -> _Field:
     if not COMPILED:
         return _make_field_numpy(grid, safety)
     offset = safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution
-    padded = jump_field(grid.distance, safety, offset, 1.0 / grid.resolution)
-    return _Field(padded, padded.ravel(), grid.width, grid.height)
+    padded, safe = jump_field(grid.distance, safety, offset, 1.0 / grid.resolution)
+    return _Field(padded, padded.ravel(), grid.width, grid.height, safe)
 
 
 def _make_field_numpy(grid: SemanticGrid, safety: float) -> _Field:
@@ -356,7 +359,7 @@ def _make_field_numpy(grid: SemanticGrid, safety: float) -> _Field:
     h, w = d.shape
     padded = np.full((h + 2, w + 2), -1.0, dtype=np.float32)
     _jump_cells(d, safety, grid.resolution, padded[1:-1, 1:-1])
-    return _Field(padded, padded.ravel(), grid.width, grid.height)
+    return _Field(padded, padded.ravel(), grid.width, grid.height, int(np.count_nonzero(d >= safety)))
 
 
 def _jump_cells(d: FloatArray, safety: float, resolution: float, out: F32Array) -> None:
@@ -372,8 +375,10 @@ def _refresh_field(f: _Field, grid: SemanticGrid, safety: float, rows: slice, co
     field of ``grid`` where its distances changed only there."""
     padded = f.jump.copy()
     window = padded[rows.start + 1 : rows.stop + 1, cols.start + 1 : cols.stop + 1]
+    safe = f.safe_cells - int(np.count_nonzero(window >= 0))
     _jump_cells(grid.distance[rows, cols], safety, grid.resolution, window)
-    return _Field(padded, padded.ravel(), f.width, f.height)
+    safe += int(np.count_nonzero(window >= 0))
+    return _Field(padded, padded.ravel(), f.width, f.height, safe)
 
 
 def _box_min(f: _Field, ux: FloatArray, uy: FloatArray, *, inside: bool = False) -> F32Array:
@@ -540,6 +545,15 @@ def _check_segments(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
     return segments_clear_cells(f.jump, p, q)
 
 
+def _check_measured(f: _Field, p: FloatArray, q: FloatArray) -> tuple[BoolArray, FloatArray]:
+    """:func:`_check_segments`, and each segment's length in cells (``hypot`` of ``q - p``;
+    the compiled check finds it anyway)."""
+    if COMPILED:
+        return measured_segments_clear(f.jump, p, q)
+    d = q - p
+    return _check_segments_numpy(f, p, q), np.hypot(d[:, 0], d[:, 1])
+
+
 def _check_segments_numpy(f: _Field, p: FloatArray, q: FloatArray) -> BoolArray:
     """:func:`_check_segments` vectorised with numpy, chunk by chunk (the reference)."""
     n = p.shape[0]
@@ -704,31 +718,34 @@ def _terminal_pairs(tu: FloatArray, max_cells: float | None) -> IntArray:
 # --------------------------------------------------------------------------- corner graph
 
 
-def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> list[FloatArray]:
+#: Closed loops of points, loop after loop: ``(points (m, 2), each loop's number of points)``.
+_Loops = tuple[FloatArray, IntArray]
+
+
+def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> _Loops:
     """Closed iso-lines at ``level`` of a field sampled every ``stride`` cells (``sub`` holds
     the samples at cells ``stride // 2 + k * stride``).
 
-    Each loop is an (m, 2) array of cell coordinates (x, y), not repeating its first point,
-    walked with the side below ``level`` on the right. Beyond the samples the field is
-    ``outside`` (below ``level``), so every loop closes.
+    Each loop is a run of cell coordinates (x, y), not repeating its first point, walked
+    with the side below ``level`` on the right. Beyond the samples the field is ``outside``
+    (below ``level``), so every loop closes.
     """
     o = stride // 2
     padded = np.pad(sub, 1, constant_values=outside)
-    out: list[FloatArray] = []
     rc_none, sizes_none = np.zeros((0, 2)), np.zeros(0, dtype=np.int64)
     done, rc, sizes = iso_loops(padded, level) if COMPILED else (False, rc_none, sizes_none)
     if done:
-        # The same loops as skimage's tracer gives, from a compiled sweep.
-        for c in np.split(rc, np.cumsum(sizes)[:-1]) if sizes.size else []:
-            if c.shape[0] < 3:
-                continue
-            xy = np.empty((c.shape[0], 2), dtype=np.float64)
-            xy[:, 0] = (c[:, 1] - 1.0) * stride + o + 0.5
-            xy[:, 1] = (c[:, 0] - 1.0) * stride + o + 0.5
-            out.append(xy)
-        return out
+        # The same loops as skimage's tracer gives, from a compiled sweep, all at once.
+        big = sizes >= 3
+        if not big.all():
+            rc, sizes = rc[np.repeat(big, sizes)], sizes[big]
+        xy = np.empty((rc.shape[0], 2), dtype=np.float64)
+        xy[:, 0] = (rc[:, 1] - 1.0) * stride + o + 0.5
+        xy[:, 1] = (rc[:, 0] - 1.0) * stride + o + 0.5
+        return xy, sizes.astype(np.intp)
     from skimage.measure import find_contours
 
+    out: list[FloatArray] = []
     for c in find_contours(padded, level, positive_orientation="low"):  # type: ignore[no-untyped-call]
         if c.shape[0] < 4 or not np.array_equal(c[0], c[-1]):
             continue
@@ -736,10 +753,12 @@ def _contours(sub: FloatArray, level: float, stride: int, outside: float) -> lis
         xy[:, 0] = (c[:-1, 1] - 1.0) * stride + o + 0.5
         xy[:, 1] = (c[:-1, 0] - 1.0) * stride + o + 0.5
         out.append(xy)
-    return out
+    if not out:
+        return np.zeros((0, 2), dtype=np.float64), np.zeros(0, dtype=np.intp)
+    return np.concatenate(out), np.array([lp.shape[0] for lp in out], dtype=np.intp)
 
 
-def _convex_vertices(loops: list[FloatArray], tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+def _convex_vertices(loops: _Loops, tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """Douglas-Peucker simplification of closed loops to within ``tol`` cells (compiled), each
     split first at its first point and the first point farthest from it.
 
@@ -748,24 +767,24 @@ def _convex_vertices(loops: list[FloatArray], tol: float) -> tuple[FloatArray, F
     with each one's previous and next vertex on its simplified loop: ``(v, prev, next)``.
     """
     empty = np.zeros((0, 2), dtype=np.float64)
-    if not loops:
+    pts, sizes = loops
+    if sizes.size == 0:
         return empty, empty, empty
     if not COMPILED:
         return _convex_vertices_numpy(loops, tol)
-    pts = np.concatenate(loops)
-    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.int64)
-    vpq = simplified_turns(pts, sizes, tol)
-    return pts[vpq[:, 0]], pts[vpq[:, 1]], pts[vpq[:, 2]]
+    vpq = simplified_turns(pts, sizes.astype(np.int64), tol)
+    return pts.take(vpq[:, 0], axis=0), pts.take(vpq[:, 1], axis=0), pts.take(vpq[:, 2], axis=0)
 
 
-def _convex_vertices_numpy(loops: list[FloatArray], tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+def _convex_vertices_numpy(loops: _Loops, tol: float) -> tuple[FloatArray, FloatArray, FloatArray]:
     """:func:`_convex_vertices` with numpy: every loop split at once, round by round."""
     empty = np.zeros((0, 2), dtype=np.float64)
-    if not loops:
+    every, sizes = loops
+    if sizes.size == 0:
         return empty, empty, empty
-    sizes = np.array([lp.shape[0] for lp in loops], dtype=np.intp)
+    sizes = sizes.astype(np.intp)
     # Each loop once around, its first point repeated at the end.
-    pts = np.concatenate([np.concatenate([lp, lp[:1]]) for lp in loops])
+    pts = np.concatenate([np.concatenate([lp, lp[:1]]) for lp in np.split(every, np.cumsum(sizes)[:-1])])
     first = np.cumsum(sizes + 1) - (sizes + 1)
     last = first + sizes
     # Split every loop at its first point and the point farthest from it.
@@ -957,23 +976,26 @@ def _outline_corners(
         return empty, empty, empty
     loop_of = np.repeat(np.arange(sizes.size, dtype=np.intp), sizes)
     first = np.cumsum(sizes) - sizes
-    pos = np.arange(pts.shape[0], dtype=np.intp) - first[loop_of]
+    pos: IntArray = np.arange(pts.shape[0], dtype=np.intp) - first[loop_of]
     ol = _Outline(pts, loop_of, sizes, first, pos)
     prev = first[loop_of] + (pos - 1) % sizes[loop_of]
     nxt = first[loop_of] + (pos + 1) % sizes[loop_of]
-    convex = _cross(pts[prev], pts, pts[nxt]) < 0  # a right turn: the unsafe side is convex there
+    # (Rows gathered with take: fancy indexing of (n, 2) arrays is several times slower.)
+    before, after = pts.take(prev, axis=0), pts.take(nxt, axis=0)
+    convex = _cross(before, pts, after) < 0  # a right turn: the unsafe side is convex there
     # Into the safe cell beyond each corner: away from both of its outline sides.
-    away = np.sign(pts - pts[prev]) + np.sign(pts - pts[nxt])
+    away = np.sign(pts - before) + np.sign(pts - after)
     node = pts + _CORNER_OFFSET * np.sign(away)
     kept = np.nonzero(_staircase_hull(ol, f, node, convex, terminals_u, recess))[0]
     p_i, n_i = _chain_neighbours(kept, loop_of[kept])
     # A corner's sides for the tangent test: its neighbour on the peeled outline where their
     # chord stands for the outline between them, else the next corner of the outline itself.
+    # The chord after a corner is the one before its successor: one test serves both.
     stair_back = _chord_side(ol, f, node, kept[p_i], kept, terminals_u)
-    stair_fwd = _chord_side(ol, f, node, kept, kept[n_i], terminals_u)
+    stair_fwd = stair_back[n_i]
     side_p = np.where(stair_back, kept[p_i], prev[kept])
     side_n = np.where(stair_fwd, kept[n_i], nxt[kept])
-    return node[kept], pts[side_p], pts[side_n]
+    return node.take(kept, axis=0), pts.take(side_p, axis=0), pts.take(side_n, axis=0)
 
 
 def _chord_side(
@@ -1443,6 +1465,45 @@ def _corner_stride(grid: SemanticGrid, params: RoadmapParams) -> tuple[float, in
     return margin, max(1, int((params.safety_distance / res + margin) * _TRACE_STEP))
 
 
+#: Nodes of one kind: ``(points, prev, next, kind)``, the points with their sides' far ends
+#: for the tangent test (NaN: any direction), in cell coordinates.
+_Part = tuple[FloatArray, FloatArray, FloatArray, int]
+
+
+def _ring_trace(grid: SemanticGrid, params: RoadmapParams, margin: float, ring: float) -> tuple[float, int]:
+    """A clearance ring's margin (cells beyond the safety distance) and tracing stride."""
+    ring_margin = margin + ring / grid.resolution
+    return ring_margin, max(1, int((params.safety_distance / grid.resolution + ring_margin) * _TRACE_STEP))
+
+
+def _outline_nodes(
+    grid: SemanticGrid, f: _Field, tu: FloatArray, params: RoadmapParams, margin: float, stride: int
+) -> tuple[list[_Part], list[_Part]]:
+    """The corner graph's corners: those of the safe cells' outline and of terrain regions,
+    and apart, each clearance ring's (traced as the safety outline is but ``ring`` metres
+    beyond it)."""
+    s = float(params.safety_distance)
+    parts: list[_Part] = [(*_outline_corners(f, tu, _STAIR_RECESS), NODE_CORNER)]
+    if params.terrain_corners:
+        parts.append((*_terrain_corners(grid, margin, stride), NODE_TERRAIN))
+    rings: list[_Part] = []
+    for ring in params.clearance_rings:
+        ring_margin, ring_stride = _ring_trace(grid, params, margin, ring)
+        rings.append((*_obstacle_corners(grid, s, ring_margin, ring_stride, margin), NODE_CLEARANCE))
+    return parts, rings
+
+
+def _ring_gaps(grid: SemanticGrid, params: RoadmapParams, margin: float) -> list[_Part]:
+    """For each clearance ring, the middle of every gap it closes over (no sides: any direction)."""
+    s = float(params.safety_distance)
+    out: list[_Part] = []
+    for ring in params.clearance_rings:
+        _, ring_stride = _ring_trace(grid, params, margin, ring)
+        mv = _gap_points(grid, s + margin * grid.resolution, ring / grid.resolution, 2 * ring_stride)
+        out.append((mv, np.full_like(mv, np.nan), np.full_like(mv, np.nan), NODE_CLEARANCE))
+    return out
+
+
 def _build_corner_graph(
     grid: SemanticGrid, pts: FloatArray, params: RoadmapParams, anchors: tuple[int, ...]
 ) -> Roadmap:
@@ -1452,32 +1513,35 @@ def _build_corner_graph(
     f = _make_field(grid, s)
     margin, stride = _corner_stride(grid, params)
     tu = _to_cells(grid, pts)
-    parts = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
-    safe = f.jump[1:-1, 1:-1] >= 0  # distance >= s: the jump field is -1 elsewhere
-    cv, cp, cq = _outline_corners(f, tu, _STAIR_RECESS)
-    parts.append((cv, cp, cq, NODE_CORNER))
-    if params.terrain_corners:
-        tv, tp, tq = _terrain_corners(grid, margin, stride)
-        parts.append((tv, tp, tq, NODE_TERRAIN))
-    for ring in params.clearance_rings:
-        # Corners further out, traced as the safety outline is but ``ring`` metres beyond it,
-        # and the middle of every gap that ring closes over.
-        ring_margin = margin + ring / res
-        ring_stride = max(1, int((s / res + ring_margin) * _TRACE_STEP))
-        rv, rp, rq = _obstacle_corners(grid, s, ring_margin, ring_stride, margin)
-        parts.append((rv, rp, rq, NODE_CLEARANCE))
-        mv = _gap_points(grid, s + margin * res, ring / res, 2 * ring_stride)
-        parts.append((mv, np.full_like(mv, np.nan), np.full_like(mv, np.nan), NODE_CLEARANCE))
+    parts: list[_Part] = [(tu, np.full_like(tu, np.nan), np.full_like(tu, np.nan), NODE_TERMINAL)]
+    # The gap points (one compiled pass over the grid, without the GIL) on another core where
+    # there is one, the corners meanwhile on this thread.
+    corners: list[tuple[list[_Part], list[_Part]]] = []
+    gaps: list[list[_Part]] = []
+
+    def run(lo: int, hi: int) -> None:
+        for task in range(lo, hi):
+            if task == 0:
+                corners.append(_outline_nodes(grid, f, tu, params, margin, stride))
+            else:
+                gaps.append(_ring_gaps(grid, params, margin))
+
+    in_parallel(run, 2, grid.width * grid.height)
+    head, rings = corners[0]
+    parts += head
+    for ring_corners, ring_gaps in zip(rings, gaps[0], strict=True):
+        parts += [ring_corners, ring_gaps]
     nodes_u = np.concatenate([p[0] for p in parts])
     prev = np.concatenate([p[1] for p in parts])
     nxt = np.concatenate([p[2] for p in parts])
     node_kind = np.concatenate([np.full(p[0].shape[0], p[3], np.uint8) for p in parts])
     clear = _box_min(f, nodes_u[:, 0], nodes_u[:, 1]) >= 0
     keep = clear | (np.arange(nodes_u.shape[0]) < n_term)  # corners that are not clear are dropped
-    nodes_u, prev, nxt, node_kind, clear = nodes_u[keep], prev[keep], nxt[keep], node_kind[keep], clear[keep]
+    nodes_u, prev, nxt = (xy.compress(keep, axis=0) for xy in (nodes_u, prev, nxt))
+    node_kind, clear = node_kind[keep], clear[keep]
     # Terminals and outline corners see each other at any distance (within edge_reach);
     # terrain corners and clearance rings, for some searches only, within optional_reach.
-    spacing = math.sqrt(float(np.count_nonzero(safe)) / max(int(np.count_nonzero(clear)), 1))
+    spacing = math.sqrt(float(f.safe_cells) / max(int(np.count_nonzero(clear)), 1))
     reach = None if params.edge_reach is None else params.edge_reach * spacing
     reach_opt = None if params.optional_reach is None else params.optional_reach * spacing
     optional = _optional_class(node_kind)
@@ -1503,11 +1567,12 @@ def _build_corner_graph(
             cand = np.concatenate([cand, np.stack([i[ok], j[ok]], axis=1)])
             cand = cand[np.lexsort((cand[:, 1], cand[:, 0]))]
     kind = np.full(cand.shape[0], CANDIDATE_VISIBLE, np.uint8)
-    valid = _check_segments(f, nodes_u[cand[:, 0]], nodes_u[cand[:, 1]])
-    length = np.hypot(*(nodes_u[cand[:, 1]] - nodes_u[cand[:, 0]]).T) * res
+    ends = nodes_u.take(cand, axis=0)  # (E, 2, 2): each candidate's end points
+    valid, span = _check_measured(f, ends[:, 0], ends[:, 1])
+    length = span * res
     redundant = _redundant(nodes_u.shape[0], cand, length, valid, params, optional)
     g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant)
-    return _assemble(grid, params, f, safe, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
+    return _assemble(grid, params, f, None, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
 
 
 def _check_candidates(f: _Field, nodes_u: FloatArray, cand: IntArray) -> BoolArray:
@@ -1532,7 +1597,7 @@ def _assemble(
     grid: SemanticGrid,
     params: RoadmapParams,
     f: _Field,
-    safe: BoolArray,
+    safe: BoolArray | None,
     g: _Graph,
     n_term: int,
     anchors: tuple[int, ...],
@@ -1544,15 +1609,15 @@ def _assemble(
     tu = g.nodes_u[:n_term]
     clearance = _terminal_clearance(grid, tu)
     term_ok = _box_min(f, tu[:, 0], tu[:, 1]) >= 0
-    comp = _components(g.nodes_u.shape[0], g.cand[g.valid & ~g.redundant])
+    comp = _components(g.nodes_u.shape[0], g.cand.compress(g.valid & ~g.redundant, axis=0))
     tcomp = comp[:n_term][term_ok]
     if np.unique(tcomp).size > 1:
-        labels, _ = ndimage.label(safe)
+        labels, _ = ndimage.label(f.jump[1:-1, 1:-1] >= 0 if safe is None else safe)
         _bridge(f, g, comp, labels, n_term, term_ok, anchors)
-        comp = _components(g.nodes_u.shape[0], g.cand[g.valid & ~g.redundant])
+        comp = _components(g.nodes_u.shape[0], g.cand.compress(g.valid & ~g.redundant, axis=0))
     else:
         labels = None
-    unconnected = _unconnected(grid, params, tu, clearance, term_ok, comp, anchors, labels, safe)
+    unconnected = _unconnected(grid, params, tu, clearance, term_ok, comp, anchors, labels)
     res = grid.resolution
     nodes = np.asarray(grid.origin, dtype=np.float64) + g.nodes_u * res
     nodes[:n_term] = g.terminal_xy
@@ -1571,7 +1636,7 @@ def _assemble(
         clearance,
     ):
         arr.setflags(write=False)
-    edges = g.cand[edge_candidate]
+    edges = g.cand.take(edge_candidate, axis=0)
     edge_length = g.length[edge_candidate]
     edges.setflags(write=False)
     edge_length.setflags(write=False)
@@ -1607,14 +1672,14 @@ def _terminal_clearance(grid: SemanticGrid, tu: FloatArray) -> FloatArray:
     """Smallest distance-field value over the cells each terminal touches (0 outside)."""
     d = grid.distance
     w, h = grid.width, grid.height
-    vals = []
-    for ex in (-_EPS, _EPS):
-        for ey in (-_EPS, _EPS):
-            ix = np.clip(np.floor(tu[:, 0] + ex).astype(np.intp), -1, w)
-            iy = np.clip(np.floor(tu[:, 1] + ey).astype(np.intp), -1, h)
-            inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
-            vals.append(np.where(inside, d[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)], 0.0))
-    out: FloatArray = np.min(np.stack(vals), axis=0)
+    off = np.array([-_EPS, _EPS])
+    # (T, 2, 2): the cells at the corners of each terminal's box, by x offset then y offset.
+    shape = (tu.shape[0], 2, 2)
+    ix = np.broadcast_to(np.clip(np.floor(tu[:, 0, None] + off).astype(np.intp), -1, w)[:, :, None], shape)
+    iy = np.broadcast_to(np.clip(np.floor(tu[:, 1, None] + off).astype(np.intp), -1, h)[:, None, :], shape)
+    inside = (ix >= 0) & (ix < w) & (iy >= 0) & (iy < h)
+    vals = np.where(inside, d[np.clip(iy, 0, h - 1), np.clip(ix, 0, w - 1)], 0.0)
+    out: FloatArray = vals.reshape(-1, 4).min(axis=1)
     return out
 
 
@@ -1627,7 +1692,6 @@ def _unconnected(
     comp: IntArray,
     anchors: tuple[int, ...],
     labels: npt.NDArray[np.int32] | None,
-    safe: BoolArray,
 ) -> tuple[Unconnected, ...]:
     s = params.safety_distance
     res = grid.resolution
@@ -1639,21 +1703,25 @@ def _unconnected(
     names = ", ".join(str(a) for a in anchors)
     what = f"terminal {names}" if len(anchors) == 1 else f"any of terminals {names}"
     out: list[Unconnected] = []
+
+    def at(i: int) -> str:  # formatted only for the terminals reported
+        return f"terminal {i} at ({xy[i, 0]:.2f}, {xy[i, 1]:.2f})"
+
+    inside_l, ok_l, comp_l = inside.tolist(), term_ok.tolist(), comp[:n].tolist()
     for i in range(n):
-        at = f"terminal {i} at ({xy[i, 0]:.2f}, {xy[i, 1]:.2f})"
-        if not inside[i]:
+        if not inside_l[i]:
             x1, y1 = grid.origin[0] + grid.width * res, grid.origin[1] + grid.height * res
             reason = (
-                f"{at} lies outside the map (x {grid.origin[0]:.2f} to {x1:.2f}, "
+                f"{at(i)} lies outside the map (x {grid.origin[0]:.2f} to {x1:.2f}, "
                 f"y {grid.origin[1]:.2f} to {y1:.2f})"
             )
-        elif not term_ok[i]:
-            reason = f"{at} is {clearance[i]:.2f} m from an obstacle, under the safety distance {s:.2f} m"
+        elif not ok_l[i]:
+            reason = f"{at(i)} is {clearance[i]:.2f} m from an obstacle, under the safety distance {s:.2f} m"
         elif not anchors or i in good_anchors:
             continue
         elif not good_anchors:
-            reason = f"{at} cannot reach {what}: no anchor terminal keeps the safety distance {s:.2f} m"
-        elif int(comp[i]) in anchor_comps:
+            reason = f"{at(i)} cannot reach {what}: no anchor terminal keeps the safety distance {s:.2f} m"
+        elif comp_l[i] in anchor_comps:
             continue
         else:
             same_region = False
@@ -1666,9 +1734,9 @@ def _unconnected(
                     ay = min(int(tu[a, 1]), grid.height - 1)
                     same_region |= bool(labels[ay, ax] == mine)
             if same_region:
-                reason = f"{at} is not joined to {what} by the roadmap at safety distance {s:.2f} m"
+                reason = f"{at(i)} is not joined to {what} by the roadmap at safety distance {s:.2f} m"
             else:
-                reason = f"{at} lies in a free region not connected to {what} at safety distance {s:.2f} m"
+                reason = f"{at(i)} lies in a free region not connected to {what} at safety distance {s:.2f} m"
         out.append(Unconnected(i, reason))
     return tuple(out)
 

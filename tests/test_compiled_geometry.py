@@ -83,6 +83,7 @@ def test_jump_field_matches_numpy(grid: SemanticGrid) -> None:
         f = rm._make_field(grid, safety)
         assert np.array_equal(f.jump, rm._make_field_numpy(grid, safety).jump)
         assert f.jump.dtype == np.float32
+        assert f.safe_cells == rm._make_field_numpy(grid, safety).safe_cells == np.count_nonzero(f.jump >= 0)
 
 
 @pytest.mark.parametrize("grid", GRIDS, ids=lambda g: g.source)
@@ -94,9 +95,18 @@ def test_segments_match_numpy(grid: SemanticGrid) -> None:
     got = cg.segments_clear_cells(f.jump, p, q)
     assert 0.05 < want.mean() < 0.95
     assert np.array_equal(got, want)
+    ok, span = cg.measured_segments_clear(f.jump, p, q)
+    assert np.array_equal(ok, want)
+    assert np.array_equal(span, np.hypot(q[:, 0] - p[:, 0], q[:, 1] - p[:, 1]))
     # Batches of any size (the lockstep tracing stops early for few segments).
     for size in (1, 7, 300, 600):
         assert np.array_equal(cg.segments_clear_cells(f.jump, p[:size], q[:size]), want[:size])
+    # Segments within the grid's box, whose cells the kernel does not clamp to the field.
+    box = np.array([grid.width, grid.height])
+    inside = ((p >= 0) & (p <= box) & (q >= 0) & (q <= box)).all(axis=1)
+    assert inside.sum() > 1000
+    got = cg.segments_clear_cells(f.jump, p[inside], q[inside])
+    assert np.array_equal(got, rm._check_segments_numpy(f, p[inside], q[inside]))
     assert cg.segments_clear_cells(f.jump, p[:0], q[:0]).shape == (0,)
 
 
@@ -129,7 +139,7 @@ def random_masks() -> list[np.ndarray]:
 def field_of(safe: np.ndarray) -> rm._Field:
     jump = np.full((safe.shape[0] + 2, safe.shape[1] + 2), -1.0, dtype=np.float32)
     jump[1:-1, 1:-1] = np.where(safe, 0.0, -1.0)
-    return rm._Field(jump, jump.ravel(), safe.shape[1], safe.shape[0])
+    return rm._Field(jump, jump.ravel(), safe.shape[1], safe.shape[0], int(safe.sum()))
 
 
 def test_outline_loops_match_numpy() -> None:
@@ -219,24 +229,29 @@ def sampled_fields() -> list[tuple[np.ndarray, float, int, float]]:
     return out
 
 
+def as_loops(loops: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """A list of loops as ``rm._contours`` gives them: all points, and each loop's count."""
+    pts = np.concatenate(loops) if loops else np.zeros((0, 2))
+    return pts, np.array([lp.shape[0] for lp in loops], dtype=np.intp)
+
+
 def test_iso_loops_match_skimage() -> None:
     for sub, level, stride, outside in sampled_fields():
         got = rm._contours(sub, level, stride, outside)
-        want = contours_skimage(sub, level, stride, outside)
-        assert len(got) == len(want)
-        assert all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+        want = as_loops(contours_skimage(sub, level, stride, outside))
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
     # A sample on the level, or NaN, is left to skimage's tracer.
     for bad in (0.5, np.nan):
         sub = np.array([[0.0, bad, 1.0], [1.0, 0.5, 0.0], [0.0, 0.0, 0.0]])
         assert not cg.iso_loops(np.pad(sub, 1), 0.5)[0]
         got = rm._contours(sub, 0.5, 1, 0.0)
-        want = contours_skimage(sub, 0.5, 1, 0.0)
-        assert len(got) == len(want) and all(np.array_equal(a, b) for a, b in zip(got, want, strict=True))
+        want = as_loops(contours_skimage(sub, 0.5, 1, 0.0))
+        assert np.array_equal(got[0], want[0]) and np.array_equal(got[1], want[1])
 
 
 def test_simplified_turns_match_numpy() -> None:
     for sub, level, stride, outside in sampled_fields():
-        loops = contours_skimage(sub, level, stride, outside)
+        loops = as_loops(contours_skimage(sub, level, stride, outside))
         for tol in (0.0, 0.3, 1.0, 2.5):
             got = rm._convex_vertices(loops, tol)
             want = rm._convex_vertices_numpy(loops, tol)

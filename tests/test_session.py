@@ -233,8 +233,9 @@ def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadm
     base = next(reversed(session._bases.values()))
     # The segment-check field, refreshed only near each area, never jumps farther than the
     # blocked map's own allows, and is unsafe exactly where that one is.
-    exact = _make_field(block_grid(grid, list(areas.values())), safety).jump
-    assert (base.field.jump <= exact).all() and np.array_equal(base.field.jump < 0, exact < 0)
+    exact = _make_field(block_grid(grid, list(areas.values())), safety)
+    assert (base.field.jump <= exact.jump).all() and np.array_equal(base.field.jump < 0, exact.jump < 0)
+    assert base.field.safe_cells == exact.safe_cells
     rm = base.roadmap
     for kind in base.kinds.values():
         pairs = kind.pairs
