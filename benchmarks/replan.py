@@ -195,19 +195,24 @@ def run_map(
         gaps.append(gap)
         print(f"  {name} {i + 1:>2}: {what:<48} {latency_ms:7.0f} ms  gap {gap:+.1%}", flush=True)
         sit.adopt(plan)
-    ratios = incremental_ratios(sit, spec, rng)
+    ratios, kept_only = incremental_ratios(sit, spec, rng)
     return {
         "latency_ms": {"median": statistics.median(lat), "p95": float(np.percentile(lat, 95))},
         "objective_gap": {"median": statistics.median(gaps), "max": max(gaps)},
         "incremental_ratio": statistics.median(ratios),
         "incremental_ratios": ratios,
+        "roadmap_update_ratio": statistics.median(kept_only),
         "events": rows,
     }
 
 
-def incremental_ratios(sit: Situation, spec: MissionSpec, rng: random.Random, places: int = 5) -> list[float]:
-    """For a 1 m radius block at ``places`` random free places: the planning session's local
-    update of its roadmap and paths, over building them afresh on the blocked map."""
+def incremental_ratios(
+    sit: Situation, spec: MissionSpec, rng: random.Random, places: int = 5
+) -> tuple[list[float], list[float]]:
+    """For a 1 m radius block at ``places`` random free places: the planning call with the
+    session's roadmap and paths kept and updated locally, over the same call building them
+    afresh on the blocked map (both join the robots' starts); and the update of the kept
+    roadmap and paths alone over their fresh build (the session's ``session_base`` timings)."""
     from planners.session import PlanningSession
 
     grid = sit.world.grid
@@ -215,6 +220,7 @@ def incremental_ratios(sit: Situation, spec: MissionSpec, rng: random.Random, pl
     starts = [sit.positions[r.name] for r in sit.team.robots]
     free = np.argwhere(grid.distance >= spec.safety_distance + 1.5)
     out = []
+    kept_only = []
     for _ in range(places):
         iy, ix = free[rng.randrange(len(free))]
         x, y = (float(v) for v in grid.centres(ix, iy))
@@ -222,17 +228,18 @@ def incremental_ratios(sit: Situation, spec: MissionSpec, rng: random.Random, pl
         kept = PlanningSession()
         kept.cost_model(grid, sit.team, targets, safety_distance=spec.safety_distance, starts=starts)
         t0 = time.perf_counter()
-        kept.cost_model(
+        updated = kept.cost_model(
             grid, sit.team, targets, safety_distance=spec.safety_distance, starts=starts, blocks=area
         )
         local = time.perf_counter() - t0
         t0 = time.perf_counter()
-        PlanningSession().cost_model(
+        built = PlanningSession().cost_model(
             grid, sit.team, targets, safety_distance=spec.safety_distance, starts=starts, blocks=area
         )
         fresh = time.perf_counter() - t0
         out.append(local / fresh)
-    return out
+        kept_only.append(updated.timings_ms["session_base"] / built.timings_ms["session_base"])
+    return out, kept_only
 
 
 def table_text(results: dict[str, dict[str, Any]]) -> str:
@@ -243,15 +250,16 @@ def table_text(results: dict[str, dict[str, Any]]) -> str:
         "objective against a cold solve of the same situation, and a 1 m block applied to the kept roadmap "
         "against a fresh build",
         "| map | events | latency median ms | latency p95 ms | objective gap median | gap max "
-        "| block update / fresh build |",
+        "| block update / fresh build | kept roadmap's update / its fresh build |",
         "|-----|-------:|------------------:|---------------:|---------------------:|--------:"
-        "|--------------------------:|",
+        "|--------------------------:|----------------------------------------:|",
     ]
     for name, r in results.items():
         lat, gap = r["latency_ms"], r["objective_gap"]
         lines.append(
             f"| {name} | {len(r['events'])} | {lat['median']:.0f} | {lat['p95']:.0f} | "
-            f"{gap['median']:+.1%} | {gap['max']:+.1%} | {r['incremental_ratio']:.2f} |"
+            f"{gap['median']:+.1%} | {gap['max']:+.1%} | {r['incremental_ratio']:.2f} | "
+            f"{r['roadmap_update_ratio']:.2f} |"
         )
     return "\n".join(lines)
 

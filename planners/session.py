@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+import time
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
@@ -184,8 +185,6 @@ class PlanningSession:
         blocks: Mapping[int, BlockedArea] | None = None,
     ) -> CostModel:
         """The cost model of ``team`` starting at ``starts``; raises :class:`StartNotJoined`."""
-        import time
-
         t0 = time.perf_counter()
         blocks = dict(blocks or {})
         groups: dict[tuple[int, ...], list[int]] = {}
@@ -261,6 +260,7 @@ class PlanningSession:
             and all(wanted[i] == a for i, a in k.areas)
             and usable(b)
         ]
+        t0 = time.perf_counter()
         if fewer:
             k, older = max(fewer, key=lambda kb: len(kb[0].areas))
             added = [a for i, a in areas if i not in dict(k.areas)]
@@ -274,6 +274,7 @@ class PlanningSession:
                 block_grid(grid, [a for _, a in areas]), targets, team, method, safety_distance
             )
             self.builds += 1
+        base = replace(base, build_ms=(time.perf_counter() - t0) * 1000.0)  # the blocked map's too
         self._bases[key] = base
         self._bases.move_to_end(key)
         while len(self._bases) > self._keep:
@@ -670,9 +671,6 @@ def _with_obstacles(
     roadmap along their tangents, and each kind's trees are searched again only below the
     edges that changed (:func:`planners.tree_repair.repair`; the paths that stand keep their
     costs)."""
-    import time
-
-    t0 = time.perf_counter()
     old = base.grid
     s = base.safety_distance
     rm = base.roadmap
@@ -791,16 +789,12 @@ def _with_obstacles(
         )  # fmt: skip
         alpha = None if method is Method.HOMOGENEOUS else base.alpha
         kinds[key] = _kind(robot, rm2, weight, lam, trees, alpha)
-    build_ms = (time.perf_counter() - t0) * 1000.0
-    return replace(base, grid=grid, field=f, roadmap=rm2, kinds=kinds, build_ms=build_ms)
+    return replace(base, grid=grid, field=f, roadmap=rm2, kinds=kinds)
 
 
 def _build_base(
     grid: SemanticGrid, targets: Sequence[Target], team: Team, method: Method, safety_distance: float
 ) -> _Base:
-    import time
-
-    t0 = time.perf_counter()
     unserved: list[UnservedTarget] = []
     points: list[Point] = []
     terminal_of_target: dict[int, int] = {}
@@ -864,6 +858,6 @@ def _build_base(
         terminal_of_target=terminal_of_target,
         unserved=tuple(unserved),
         reach_cells=reach,
-        build_ms=(time.perf_counter() - t0) * 1000.0,
+        build_ms=0.0,  # timed by the session, the blocked map included
         targets={t.id: (t.inspect_xy, t.kind.value) for t in targets},
     )
