@@ -20,6 +20,8 @@ from choral_daemon.daemon import Daemon
 from choral_daemon.journal import EventRecord
 from choral_daemon.mission import CommandError, MissionPhase, MissionSpec, ReplanPolicy
 from choral_daemon.mission import events as ev
+from choral_daemon.view import MissionFeed, Recorder
+from choral_daemon.view import channels as ch
 from planners.errors import MapError
 from planners.grid import make_grid
 from planners.maps import grid_from_payload, load_map, map_payload, save_map, updated_map
@@ -27,6 +29,7 @@ from planners.team import Platform, RobotSpec
 from tests.conftest import CLASSES, OBSTACLE
 from tests.test_blocking import RES, SAFETY, two_rooms
 from tests.test_fold import Sim
+from tests.test_view import decode_all
 
 CORRIDOR = (slice(int(4.0 / RES), int(5.4 / RES)), slice(int(8 / RES), int(13 / RES)))
 
@@ -148,7 +151,8 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
     events: list[EventRecord] = []
     first = daemon()
     first.subscribe(events.append)
-    async with first:
+    feed = MissionFeed(first)
+    async with first, feed, Recorder(feed, first.config.recordings, flush_s=0.1):
         spec = MissionSpec(name="rubble", map=str(map_file), safety_distance=SAFETY, time_limit_s=1.0)
         await first.submit(spec)
         runner = first.running("t")
@@ -176,6 +180,12 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
             await asyncio.sleep(0.05)
         plan = runner.state.plans[-1]
         assert "map_updated" in plan.triggers, "it replanned on the update"
+    # The mission's recording (what the live view shows) has the map as updated.
+    (recording,) = sorted(first.config.recordings.glob("*.mcap"))
+    shown = [np.frombuffer(g.data, dtype=np.uint8).reshape(-1, g.column_count, 5)[..., 4] for g in
+             decode_all(recording, ch.GRID)]  # fmt: skip
+    assert len(shown) >= 2 and np.array_equal(shown[0], grid.labels)
+    assert np.array_equal(shown[-1], closed.labels), "the last grid shown is the updated map"
     second = daemon()
     second.subscribe(events.append)
     async with second:
