@@ -1898,7 +1898,6 @@ class PairPaths:
     active: IntArray
     source: IntArray
     predecessors: npt.NDArray[np.int32]
-    _cache: dict[str, tuple[IntArray, list[IntArray]]] = field(default_factory=dict, init=False, repr=False)
     _edge_cache: dict[str, IntArray] = field(default_factory=dict, init=False, repr=False)
 
     def _pair(self, i: int, j: int) -> tuple[int, int]:
@@ -1975,39 +1974,6 @@ class PairPaths:
             edge = _tree_edges(self)
             self._edge_cache["edges"] = edge  # one assignment: safe to share between threads
         return edge
-
-    def _tree(self) -> tuple[IntArray, list[IntArray]]:
-        """The edge into each (tree, node) and the pointer-jumping tables, computed once."""
-        tables = self._cache.get("trees")
-        if tables is None:
-            tables = _tree_tables(self)
-            self._cache["trees"] = tables  # one assignment: safe to share between threads
-        return tables
-
-
-def _tree_tables(pp: PairPaths) -> tuple[IntArray, list[IntArray]]:
-    """For the flattened (tree, node) grid: the roadmap edge from each node's parent (the
-    number of edges, E, at roots and unreached nodes), and successive ancestor tables
-    ``2^k`` levels up, until all point to their root (roots and unreached nodes point to
-    themselves).
-    """
-    pred = pp.predecessors
-    t, m = pred.shape
-    tm = t * m
-    has = pred >= 0
-    flat = np.arange(tm, dtype=np.intp).reshape(t, m)
-    parent = np.where(has, pred + flat[:, :1], flat).ravel()
-    edge = pp._edges()
-    # Ancestor tables 2^k levels up; intp indices, since np.take is fastest with them.
-    jumps: list[IntArray] = []
-    jump = parent
-    while True:
-        jumps.append(jump)
-        nxt = np.take(jump, jump)
-        if np.array_equal(nxt, jump):
-            break
-        jump = nxt
-    return edge, jumps
 
 
 def _tree_edges(pp: PairPaths) -> IntArray:
