@@ -56,6 +56,30 @@ def two_rooms():  # type: ignore[no-untyped-def]
     return make_grid(labels, CLASSES, resolution=RES, depot=(1.5, 1.5), source="two_rooms")
 
 
+def two_rooms_daemon(tmp_path: Path, *, hidden: tuple[tuple[float, float, float], ...] = ()) -> Daemon:
+    """A daemon at 20x with two simulated ground robots next to :func:`two_rooms`' depot, its
+    state in ``tmp_path / "state"`` (a second one there resumes the first's mission);
+    ``hidden`` obstacles (x, y, radius) stop the robots but are not on the map."""
+    scale = 20.0
+    team = (
+        RobotSpec("ugv1", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
+        RobotSpec("ugv2", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
+    )
+    clock = ScaledClock(scale)
+    adapters = [
+        SimulatedRobot(SimRobotSpec(r.name, (1.5 + i, 1.5), r.speed, hidden=hidden), clock)
+        for i, r in enumerate(team)
+    ]
+    config = DaemonConfig(
+        socket=tmp_path / "c.sock",
+        state_dir=tmp_path / "state",
+        time_scale=scale,
+        robots=tuple(RobotConfig(r) for r in team),
+        policy=ReplanPolicy(lost_after_s=8.0, replan_time_limit_s=0.5, behind_schedule_s=1e6),
+    )
+    return Daemon(config, clock=clock, adapters=adapters)
+
+
 def test_areas_touch_the_cells_they_cover_and_refuse_nonsense() -> None:
     grid = grid_from_rows(["......", "......", "......"])
     circle = BlockedArea(centre=(3.0, 1.5), radius=0.4)
@@ -159,27 +183,8 @@ def _refusal(sim: Sim, fact: ev.Fact) -> str:
 async def test_a_robot_stopped_by_a_hidden_obstacle_blocks_the_corridor_and_the_room_behind_is_unserved(
     tmp_path: Path,
 ) -> None:
-    grid = two_rooms()
-    map_file = save_map(grid, tmp_path / "map")
-    scale = 20.0
-    team = (
-        RobotSpec("ugv1", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
-        RobotSpec("ugv2", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
-    )
-    robots = tuple(RobotConfig(r) for r in team)
-    clock = ScaledClock(scale)
-    adapters = [
-        SimulatedRobot(SimRobotSpec(r.name, (1.5 + i, 1.5), r.speed, hidden=(HIDDEN,)), clock)
-        for i, r in enumerate(team)
-    ]
-    config = DaemonConfig(
-        socket=tmp_path / "c.sock",
-        state_dir=tmp_path / "state",
-        time_scale=scale,
-        robots=robots,
-        policy=ReplanPolicy(lost_after_s=8.0, replan_time_limit_s=0.5, behind_schedule_s=1e6),
-    )
-    daemon = Daemon(config, clock=clock, adapters=adapters)
+    map_file = save_map(two_rooms(), tmp_path / "map")
+    daemon = two_rooms_daemon(tmp_path, hidden=(HIDDEN,))
     events: list[EventRecord] = []
     daemon.subscribe(events.append)
     async with daemon:

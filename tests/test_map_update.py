@@ -13,21 +13,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from adapters.clock import ScaledClock
-from adapters.sim import SimRobotSpec, SimulatedRobot
-from choral_daemon.config import DaemonConfig, RobotConfig
-from choral_daemon.daemon import Daemon
 from choral_daemon.journal import EventRecord
-from choral_daemon.mission import CommandError, MissionPhase, MissionSpec, ReplanPolicy
+from choral_daemon.mission import CommandError, MissionPhase, MissionSpec
 from choral_daemon.mission import events as ev
 from choral_daemon.view import MissionFeed, Recorder
 from choral_daemon.view import channels as ch
 from planners.errors import MapError
 from planners.grid import make_grid
 from planners.maps import grid_from_payload, load_map, map_payload, save_map, updated_map
-from planners.team import Platform, RobotSpec
 from tests.conftest import CLASSES, OBSTACLE
-from tests.test_blocking import RES, SAFETY, two_rooms
+from tests.test_blocking import RES, SAFETY, two_rooms, two_rooms_daemon
+from tests.test_daemon_supervision import until
 from tests.test_fold import Sim
 from tests.test_view import decode_all
 
@@ -127,40 +123,16 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
 ) -> None:
     grid = two_rooms()
     map_file = save_map(grid, tmp_path / "map")
-    scale = 20.0
-    team = (
-        RobotSpec("ugv1", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
-        RobotSpec("ugv2", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
-    )
-
-    def daemon() -> Daemon:
-        clock = ScaledClock(scale)
-        adapters = [
-            SimulatedRobot(SimRobotSpec(r.name, (1.5 + i, 1.5), r.speed), clock) for i, r in enumerate(team)
-        ]
-        config = DaemonConfig(
-            socket=tmp_path / "c.sock",
-            state_dir=tmp_path / "state",
-            time_scale=scale,
-            robots=tuple(RobotConfig(r) for r in team),
-            policy=ReplanPolicy(lost_after_s=8.0, replan_time_limit_s=0.5, behind_schedule_s=1e6),
-        )
-        return Daemon(config, clock=clock, adapters=adapters)
-
     closed = closed_corridor()
     events: list[EventRecord] = []
-    first = daemon()
+    first = two_rooms_daemon(tmp_path)
     first.subscribe(events.append)
     feed = MissionFeed(first)
     async with first, feed, Recorder(feed, first.config.recordings, flush_s=0.1):
         spec = MissionSpec(name="rubble", map=str(map_file), safety_distance=SAFETY, time_limit_s=1.0)
         await first.submit(spec)
         runner = first.running("t")
-        for _ in range(600):  # bounded: 30 s
-            if runner.phase is MissionPhase.MONITOR:
-                break
-            await asyncio.sleep(0.05)
-        assert runner.phase is MissionPhase.MONITOR, "the first plan is dispatched"
+        await until(lambda: runner.phase is MissionPhase.MONITOR, 30, "the first plan is dispatched")
         before = runner.state
         # A map beyond the mission's, or the same map, changes nothing.
         wide = make_grid(closed.labels[:, :150].copy(), CLASSES, resolution=RES, origin=(10.0, 0.0))
@@ -174,27 +146,23 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
         assert runner.world is not None and np.array_equal(runner.world.grid.labels, closed.labels)
         file = runner.state.map_file
         assert file is not None and np.array_equal(load_map(tmp_path / "state" / file).labels, closed.labels)
-        for _ in range(600):
-            if runner.state.plans and "map_updated" in runner.state.plans[-1].triggers:
-                break
-            await asyncio.sleep(0.05)
-        plan = runner.state.plans[-1]
-        assert "map_updated" in plan.triggers, "it replanned on the update"
+        await until(
+            lambda: any("map_updated" in p.triggers for p in runner.state.plans[-1:]),
+            30,
+            "it replanned on the update",
+        )
     # The mission's recording (what the live view shows) has the map as updated.
     (recording,) = sorted(first.config.recordings.glob("*.mcap"))
     shown = [np.frombuffer(g.data, dtype=np.uint8).reshape(-1, g.column_count, 5)[..., 4] for g in
              decode_all(recording, ch.GRID)]  # fmt: skip
     assert len(shown) >= 2 and np.array_equal(shown[0], grid.labels)
     assert np.array_equal(shown[-1], closed.labels), "the last grid shown is the updated map"
-    second = daemon()
+    second = two_rooms_daemon(tmp_path)
     second.subscribe(events.append)
     async with second:
         runner = second.running("t")
         assert runner.resumed
-        for _ in range(600):
-            if runner.world is not None:
-                break
-            await asyncio.sleep(0.05)
+        await until(lambda: runner.world is not None, 30, "the restarted mission has its map")
         assert runner.world is not None and np.array_equal(runner.world.grid.labels, closed.labels)
         await asyncio.wait_for(runner.finished.wait(), 90)
         report = second.status()
