@@ -343,13 +343,19 @@ class _Field:
     safe_cells: int
 
 
+def _jump_offset(safety: float, resolution: float) -> float:
+    """Metres a cell's distance gives up for its jump: the safety distance, a cell's diagonal
+    and the slack, so that a jump of ``(distance - offset) / resolution`` cells stays safe."""
+    return safety + (_SQRT2 + _JUMP_SLACK) * resolution
+
+
 def _make_field(grid: SemanticGrid, safety: float) -> _Field:
     # float32, in one compiled pass over the grid (or a few numpy ones). The jump gives up
     # _JUMP_SLACK cells, far more than float32 rounding, so it stays conservative; safety
     # itself is decided on the float64 distances.
     if not COMPILED:
         return _make_field_numpy(grid, safety)
-    offset = safety + (_SQRT2 + _JUMP_SLACK) * grid.resolution
+    offset = _jump_offset(safety, grid.resolution)
     padded, safe = jump_field(grid.distance, safety, offset, 1.0 / grid.resolution)
     return _Field(padded, padded.ravel(), grid.width, grid.height, safe)
 
@@ -364,7 +370,7 @@ def _make_field_numpy(grid: SemanticGrid, safety: float) -> _Field:
 
 def _jump_cells(d: FloatArray, safety: float, resolution: float, out: F32Array) -> None:
     """The field's cells for distances ``d``, written to ``out`` (as the compiled pass makes them)."""
-    np.subtract(d, safety + (_SQRT2 + _JUMP_SLACK) * resolution, out=out, casting="same_kind")
+    np.subtract(d, _jump_offset(safety, resolution), out=out, casting="same_kind")
     out *= np.float32(1.0 / resolution)
     np.maximum(out, 0.0, out=out)
     out[d < safety] = -1.0

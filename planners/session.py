@@ -32,7 +32,6 @@ from .costs import Method, safety_cost, search_arc_cost, segment_risk_integrals,
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
 from .planning import CostModel, UnservedTarget, _path_key, clearance_rings
 from .roadmap import (
-    _JUMP_SLACK,
     NODE_CLEARANCE,
     NODE_CORNER,
     NODE_TERRAIN,
@@ -43,6 +42,7 @@ from .roadmap import (
     _check_segments,
     _components,
     _Field,
+    _jump_offset,
     _make_field,
     _refresh_field,
     _segments_hit_box,
@@ -640,7 +640,7 @@ def _capped_field(f: _Field, grid: SemanticGrid, safety: float, cuts: Cuts) -> _
     if not cuts:
         return f
     res = grid.resolution
-    offset = safety + (math.sqrt(2.0) + _JUMP_SLACK) * res
+    offset = _jump_offset(safety, res)
     reach = math.ceil(float(f.jump.max()) + offset / res) + 1  # in cells
     y0 = min(by for by, _, _ in cuts)
     y1 = max(by + c.shape[0] for by, _, c in cuts) - 1
