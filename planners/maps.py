@@ -6,7 +6,7 @@ import base64
 import binascii
 import io
 import zlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
@@ -406,6 +406,8 @@ def updated_map(old: SemanticGrid, update: SemanticGrid, source: str) -> tuple[S
     changed = int((old.labels[window] != update.labels).sum())
     if changed == 0:
         raise MapError(f"{source}: changes no cell of the mission's map")
+    if update.labels.shape == old.labels.shape:  # the whole map: its distance field is the one
+        return replace(update, resolution=res, origin=old.origin, depot=old.depot, source=source), changed
     labels = old.labels.copy()
     labels[window] = update.labels
     grid = make_grid(labels, old.classes, resolution=res, origin=old.origin, depot=old.depot, source=source)

@@ -71,6 +71,9 @@ def test_an_update_replaces_the_cells_it_covers_and_must_lie_on_the_maps_cells()
     merged, changed = updated_map(grid, part, "part")
     assert np.array_equal(merged.labels, closed.labels) and np.array_equal(merged.distance, closed.distance)
     assert changed == int((grid.labels != closed.labels).sum()) and merged.depot == grid.depot
+    whole, changed_whole = updated_map(grid, closed, "whole")  # the whole map: taken as it is
+    assert np.array_equal(whole.distance, merged.distance) and changed_whole == changed
+    assert whole.origin == grid.origin and whole.depot == grid.depot and whole.source == "whole"
     shifted = make_grid(part.labels, CLASSES, resolution=RES, origin=(cols.start * RES + 0.05, 0.0))
     other = tuple(c if c.kind.value != "task" else type(c)(c.value, "crack", c.kind) for c in CLASSES)
     for bad, says in (
