@@ -491,7 +491,7 @@ def _search_from_leaves(
     weight = np.concatenate([kind.weight, leaf_weight])
     length = np.concatenate([rm.edge_length, leaf_length])
     terminals = np.concatenate([rm.terminal_nodes, np.arange(n, size)])
-    trees = grow(size, edges, weight, length, np.arange(n, size), terminals)
+    trees = grow(size, edges, weight, length, np.arange(n, size))
     d = trees.length[:, terminals]
     w = trees.cost[:, terminals]
     if method is Method.HOMOGENEOUS:
@@ -816,8 +816,7 @@ def _build_base(
     kinds: dict[tuple[object, ...], _Kind] = {}
     alpha = team.safety_weight
     if method is Method.HOMOGENEOUS:
-        ends = roadmap.terminal_nodes
-        trees = grow(len(roadmap.nodes), roadmap.edges, length, length, ends, ends, each_pair_once=True)
+        trees = grow(len(roadmap.nodes), roadmap.edges, length, length, roadmap.terminal_nodes)
         for key, robot in reps.items():
             kinds[key] = _kind(robot, roadmap, length, np.zeros_like(length), trees, None)
     else:
@@ -837,8 +836,7 @@ def _build_base(
             search = _search_weight(
                 roadmap, weight, terrain_matters(grid, robot), robot.collision is not None
             )
-            ends = roadmap.terminal_nodes
-            trees = grow(len(roadmap.nodes), roadmap.edges, search, length, ends, ends, each_pair_once=True)
+            trees = grow(len(roadmap.nodes), roadmap.edges, search, length, roadmap.terminal_nodes)
             kinds[key] = _kind(robot, roadmap, search, lam[:, col], trees, alpha)
     area = float(np.count_nonzero(grid.distance >= safety_distance))
     reach = None

@@ -2,17 +2,18 @@
 edges change.
 
 A :class:`Trees` holds, for every source, each node's cost, its parent, the edge it is reached
-by and the summed edge length along the way. :func:`grow` searches from scratch (Dijkstra with
-a binary heap); :func:`repair` takes the trees of a graph whose edges were removed, re-weighed
-or added and searches again only below what changed: the nodes whose tree path used a removed
-or re-weighed edge lose their costs, are offered again by their unchanged neighbours and by
-the changed edges, and a Dijkstra from those offers settles them (and anything that got
-cheaper). The result is a best-path tree of the new graph, as :func:`grow` would find it up to
-ties between paths of equal cost. Searches can be limited to the nodes that matter (the
-targets of a roadmap): they stop once those are settled, and leave the rest unreached.
+by and the summed edge length along the way. :func:`grow` searches from scratch (the bucket
+queue of :func:`planners.compiled_paths.dijkstra_trees`); :func:`repair` takes the trees of a
+graph whose edges were removed, re-weighed or added and searches again only below what
+changed: the nodes whose tree path used a removed or re-weighed edge lose their costs, are
+offered again by their unchanged neighbours and by the changed edges, and a Dijkstra (a binary
+heap) from those offers settles them and anything that got cheaper. The result is a best-path
+tree of the new graph, as :func:`grow` would find it up to ties between paths of equal cost.
+Repairs can be limited to the nodes that matter (the targets of a roadmap): they stop once
+those are settled, and leave the rest unreached.
 
-Where the kernels cannot be compiled (:data:`planners.jit.COMPILED`), every search is a full
-one (:func:`planners.compiled_paths.dijkstra_trees`) and a repair grows the trees afresh.
+Where the kernels cannot be compiled (:data:`planners.jit.COMPILED`), a repair grows the trees
+afresh.
 """
 
 from __future__ import annotations
@@ -409,31 +410,74 @@ def grow(
     weight: FloatArray,
     edge_len: FloatArray,
     sources: IntArray,
-    wanted: IntArray | None = None,
-    *,
-    each_pair_once: bool = False,
 ) -> Trees:
     """Best-path trees from each of ``sources`` over the undirected ``edges`` of ``weight``
-    (``inf``: left out), with ``edge_len`` summed along them. With ``wanted`` nodes, each search
-    stops once it has settled them all: nodes it had not settled by then are left unreached.
-
-    ``each_pair_once`` (``wanted`` is ``sources``): the search from ``sources[r]`` needs only
-    the wanted nodes after it, ``wanted[r + 1:]`` (the paths are undirected: the pair's path
-    is the later source's backwards); its costs to the others may be left out."""
-    if each_pair_once and (wanted is None or not np.array_equal(wanted, sources)):
-        raise ValueError("each_pair_once needs the sources as the wanted nodes")
+    (``inf``: left out), with ``edge_len`` summed along them: full searches by
+    :func:`planners.compiled_paths.dijkstra_trees` (its trees, ties as scipy's), lengths summed
+    from each source outwards."""
     _check(n_nodes, edges, weight, edge_len)
-    src = np.asarray(sources, dtype=np.intp)
-    if not COMPILED:
-        return _grow_uncompiled(n_nodes, edges, weight, edge_len, src)
-    none = np.zeros(edges.shape[0], dtype=np.bool_)
-    r = len(src)
-    old = (np.empty((r, 0)), np.empty((r, 0), np.int32), np.empty((r, 0), np.int32), np.empty((r, 0)))
-    no_edges = np.zeros(0, dtype=np.intp)
-    return _run(
-        n_nodes, edges, weight, edge_len, src, old, no_edges, none, np.zeros(0, dtype=np.int64), wanted,
-        False, each_pair_once,
-    )  # fmt: skip
+    indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
+    src = np.asarray(sources, dtype=np.int64)
+    cost, pred, into = dijkstra_trees(indptr, head, arc_w, arc_e, src, none=-1)
+    parent = np.where(pred >= 0, pred, -1).astype(np.int32)
+    edge = into.astype(np.int32)
+    lens = np.ascontiguousarray(edge_len, dtype=np.float64)
+    if COMPILED:
+        length = np.empty_like(cost)
+
+        def rows(lo: int, hi: int) -> None:
+            _tree_lengths(cost[lo:hi], parent[lo:hi], edge[lo:hi], lens, length[lo:hi])
+
+        in_parallel(rows, src.size, src.size * n_nodes * 4)
+    else:
+        length = _tree_lengths_numpy(cost, parent, edge, lens)
+    return Trees(np.asarray(sources, dtype=np.intp), cost, parent, edge, length)
+
+
+@jit()
+def _tree_lengths(
+    cost: FloatArray, parent: Int32Array, edge: Int32Array, edge_len: FloatArray, length: FloatArray
+) -> None:
+    """``length[r, v]``: ``edge_len`` summed along row ``r``'s tree path to ``v``, from the
+    source (0) outwards; ``inf`` where ``cost`` is (unreached)."""
+    rows, n = parent.shape
+    done = np.zeros(n, dtype=np.bool_)
+    stack = np.empty(n, dtype=np.int64)
+    for r in range(rows):
+        done[:] = False
+        for v in range(n):
+            top = 0
+            u = v
+            while not done[u]:
+                if parent[r, u] < 0:
+                    length[r, u] = 0.0 if np.isfinite(cost[r, u]) else np.inf
+                    done[u] = True
+                    break
+                stack[top] = u
+                top += 1
+                u = parent[r, u]
+            while top > 0:
+                top -= 1
+                w = stack[top]
+                length[r, w] = length[r, parent[r, w]] + edge_len[edge[r, w]]
+                done[w] = True
+
+
+def _tree_lengths_numpy(
+    cost: FloatArray, parent: Int32Array, edge: Int32Array, edge_len: FloatArray
+) -> FloatArray:
+    """:func:`_tree_lengths` by pointer jumping (sums in another order: equal up to rounding)."""
+    rows = np.arange(parent.shape[0])[:, None]
+    up = np.where(parent >= 0, parent, np.arange(parent.shape[1])[None, :]).astype(np.intp)
+    length = np.where(edge >= 0, edge_len[np.maximum(edge, 0)], 0.0)
+    while True:  # each round adds the length up to the ancestor twice as far up
+        higher = up[rows, up]
+        if np.array_equal(higher, up):
+            break
+        length = length + length[rows, up]
+        up = higher
+    length[~np.isfinite(cost)] = np.inf
+    return length
 
 
 def repair(
@@ -460,14 +504,17 @@ def repair(
     the searches stay within what the change cut off). With ``standing`` and ``wanted`` nodes,
     a source whose paths to them all stand is not searched again (the nodes below a change
     are left unreached), and a search stops once it has settled every wanted node whose path
-    changed, as :func:`grow` does. Without ``standing`` every search runs to the end (a new
-    node or a cheaper edge can make any node cheaper). ``each_pair_once`` as for :func:`grow`.
-    """
+    changed. Without ``standing`` every search runs to the end (a new node or a cheaper edge
+    can make any node cheaper).
+
+    ``each_pair_once`` (``wanted`` is the sources): the search from ``sources[r]`` needs only
+    the wanted nodes after it, ``wanted[r + 1:]`` (the paths are undirected: the pair's path
+    is the later source's backwards); its costs to the others may be left out."""
     if each_pair_once and (wanted is None or not np.array_equal(wanted, trees.sources)):
         raise ValueError("each_pair_once needs the sources as the wanted nodes")
     _check(n_nodes, edges, weight, edge_len)
     if not COMPILED:
-        return _grow_uncompiled(n_nodes, edges, weight, edge_len, trees.sources)
+        return grow(n_nodes, edges, weight, edge_len, trees.sources)
     n_old = trees.cost.shape[1]
     if n_old > n_nodes:
         raise ValueError(f"the new graph has {n_nodes} nodes, fewer than the trees' {n_old}")
@@ -477,25 +524,3 @@ def repair(
         n_nodes, edges, weight, edge_len, trees.sources, old, new_index, changed, offered, wanted, standing,
         each_pair_once,
     )  # fmt: skip
-
-
-def _grow_uncompiled(
-    n_nodes: int, edges: IntArray, weight: FloatArray, edge_len: FloatArray, sources: IntArray
-) -> Trees:
-    """:func:`grow` without the kernels: full searches, lengths summed by pointer jumping."""
-    indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
-    src = np.asarray(sources, dtype=np.int64)
-    cost, pred, into = dijkstra_trees(indptr, head, arc_w, arc_e, src, none=-1)
-    parent = np.where(pred >= 0, pred, -1).astype(np.int32)
-    edge = into.astype(np.int32)
-    rows = np.arange(src.size)[:, None]
-    up = np.where(parent >= 0, parent, np.arange(n_nodes)[None, :]).astype(np.intp)
-    length = np.where(edge >= 0, np.asarray(edge_len, dtype=np.float64)[np.maximum(edge, 0)], 0.0)
-    while True:  # each round adds the length up to the ancestor twice as far up
-        higher = up[rows, up]
-        if np.array_equal(higher, up):
-            break
-        length = length + length[rows, up]
-        up = higher
-    length[~np.isfinite(cost)] = np.inf
-    return Trees(np.asarray(sources, dtype=np.intp), cost, parent, edge, length)

@@ -117,7 +117,7 @@ def test_searches_limited_to_wanted_nodes_find_their_best_paths_through_every_re
     edges, weight, length = _graph(rng, n, 300)
     sources = rng.choice(n, size=10, replace=False)
     wanted = np.unique(np.r_[sources, rng.choice(n, size=12, replace=False)])
-    t = grow(n, edges, weight, length, sources, wanted)
+    t = grow(n, edges, weight, length, sources)
     for _ in range(4):  # block after block, repaired on what the last repair left
         ref = _reference(n, edges, weight, sources)
         assert np.allclose(t.cost[:, wanted], ref[:, wanted], rtol=1e-12, atol=1e-9)
@@ -137,14 +137,14 @@ def test_searches_limited_to_wanted_nodes_find_their_best_paths_through_every_re
 def test_each_pair_searched_once_stays_the_best_through_repairs_that_add_nodes(
     seed: int, kernels: str
 ) -> None:
-    """As a planning session repairs its trees block after block: each pair once (searches stop
+    """As a planning session repairs its trees block after block: each pair once (repairs stop
     early, leaving far nodes for later), edges removed or made dearer, new nodes joined by new
     edges; every pair's cost is a fresh search's after every repair."""
     rng = np.random.default_rng(700 + seed)
     n = 80
     edges, weight, length = _graph(rng, n, 300)
     sources = rng.choice(n, size=12, replace=False)
-    t = grow(n, edges, weight, length, sources, sources, each_pair_once=True)
+    t = grow(n, edges, weight, length, sources)
     for _ in range(4):
         ref = _reference(n, edges, weight, sources)
         upper = np.triu(np.ones((len(sources), len(sources)), dtype=bool), 1)
@@ -204,7 +204,7 @@ def test_each_pair_once_holds_every_pair_in_its_first_sources_tree(seed: int, ke
     edges, weight, length = _graph(rng, n, 260)
     sources = rng.choice(n, size=14, replace=False)
     upper = np.triu(np.ones((len(sources), len(sources)), dtype=bool), 1)
-    t = grow(n, edges, weight, length, sources, sources, each_pair_once=True)
+    t = grow(n, edges, weight, length, sources)
     for _ in range(3):
         ref = _reference(n, edges, weight, sources)[:, sources]
         assert np.allclose(t.cost[:, sources][upper], ref[upper], rtol=1e-12, atol=1e-9)
@@ -216,7 +216,7 @@ def test_each_pair_once_holds_every_pair_in_its_first_sources_tree(seed: int, ke
         t = repair(t, n, edges, w2, length, same, w2 != weight, sources, standing=True, each_pair_once=True)
         weight = w2
     with pytest.raises(ValueError, match="each_pair_once"):
-        grow(n, edges, weight, length, sources, sources[::-1], each_pair_once=True)
+        repair(t, n, edges, weight, length, same, w2 != weight, sources[::-1], each_pair_once=True)
 
 
 @pytest.mark.parametrize("seed", range(6))
