@@ -167,7 +167,7 @@ def clearance_rings(team: Team, safety_distance: float) -> tuple[float, ...]:
     return tuple(sorted(rings))
 
 
-def _normaliser(shortest: PairPaths, lam: FloatArray) -> float:
+def safety_normaliser(shortest: PairPaths, lam: FloatArray) -> float:
     """Safety in the units of the longest pair, as the paper's code normalises its matrices.
 
     With the longest shortest-path distance D and the largest accident probability S of any
@@ -293,7 +293,7 @@ def build_cost_model(
         alpha = team.safety_weight
         if team.safety_scale == "normalised" and alpha > 0:
             with _stopwatch(timings, "distances"):
-                alpha *= _normaliser(search(length, True), lam)
+                alpha *= safety_normaliser(search(length, True), lam)
         by_rep: dict[int, tuple[PairPaths, FloatArray, FloatArray]] = {}
         for col, i in enumerate(reps):
             robot = team.robots[i]

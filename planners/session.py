@@ -28,9 +28,9 @@ import numpy.typing as npt
 from scipy import ndimage
 
 from .blocking import BlockedArea, block_grid, block_grid_labels
-from .costs import Method, safety_cost, search_arc_cost, segment_risk_integrals, terrain_matters
+from .costs import Method, search_arc_cost, segment_risk_integrals, terrain_matters
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
-from .planning import CostModel, UnservedTarget, _path_key, clearance_rings
+from .planning import CostModel, UnservedTarget, _path_key, clearance_rings, safety_normaliser
 from .roadmap import (
     NODE_CLEARANCE,
     NODE_CORNER,
@@ -825,12 +825,7 @@ def _build_base(
         lam = segment_risk_integrals(grid, robots, tips[:, 0], tips[:, 1], grid.resolution)
         if team.safety_scale == "normalised" and alpha > 0:
             shortest = shortest_paths(roadmap, _search_weight(roadmap, length, True, False))
-            d = shortest.accumulate(length)
-            risk = shortest.accumulate(lam).reshape(d.shape[0], d.shape[1], -1)
-            finite = np.isfinite(d)
-            if finite.any():
-                riskiest = float(safety_cost(risk[finite]).max())
-                alpha *= float(d[finite].max()) / riskiest if riskiest > 0 else 1.0
+            alpha *= safety_normaliser(shortest, lam)
         for col, (key, robot) in enumerate(reps.items()):
             weight = length / robot.speed + alpha * lam[:, col]
             search = _search_weight(
