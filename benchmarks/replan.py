@@ -36,6 +36,7 @@ from benchmarks.paper_data import MAPS, paper_team
 from choral_daemon.mission.planning import PlanRequest, compute_plan
 from choral_daemon.mission.spec import MissionSpec
 from choral_daemon.mission.world import World, new_target
+from choral_daemon.planning_worker import warm_up
 from planners.blocking import BlockedArea
 from planners.costs import Method
 from planners.maps import load_map
@@ -160,6 +161,9 @@ def event(sit: Situation, kind: str, rng: random.Random, spec: MissionSpec) -> s
 def run_map(
     name: str, maps_dir: Path, *, events: int, cold_s: float, replan_s: float, seed: int
 ) -> dict[str, Any]:
+    # As the daemon's planning worker does before its first plan: no event's latency is the
+    # time numba takes to compile a kernel or load it from its cache.
+    warm_up()
     pmap = MAPS[name]
     grid = load_map(maps_dir / f"{name}.pgm", resolution=pmap.resolution)
     base = paper_team("ga", pmap)

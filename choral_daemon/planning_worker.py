@@ -54,7 +54,7 @@ def _init_worker(parent_pid: int) -> None:
         os._exit(1)  # orphaned already: nobody will send work or stop us
 
 
-def _warm_up() -> None:
+def warm_up() -> None:
     """Import the planning stack in the worker and run its compiled loops once on the built-in
     orchard (compiling them on a machine's first start, loading them from numba's cache after,
     about 0.3 s), so that the first plan pays for neither."""
@@ -99,7 +99,7 @@ class PlanWorker(Service):
         # The first submit spawns the worker, from this (the event loop's) thread: see _init_worker.
         # Start-up waits for the imports, so that a mission's first plan (and mission time, which
         # robots' own clocks follow) does not pay for them.
-        self._warming = asyncio.get_running_loop().run_in_executor(self._pool, _warm_up)
+        self._warming = asyncio.get_running_loop().run_in_executor(self._pool, warm_up)
         self._warming.add_done_callback(_report_warm_up)
         await asyncio.shield(self._warming)
 
