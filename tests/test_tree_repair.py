@@ -52,10 +52,11 @@ def _reference(n: int, edges: np.ndarray, weight: np.ndarray, sources: np.ndarra
 
 def _check_trees(t: Trees, edges: np.ndarray, weight: np.ndarray, length: np.ndarray) -> None:
     """Each reached node's parent edge joins it to its parent, and cost and length are the
-    parent's plus the edge's."""
+    parent's plus the edge's; a source's length is 0, an unreached node's infinite."""
     for r, s in enumerate(t.sources):
         reached = np.isfinite(t.cost[r])
-        assert t.cost[r, s] == 0.0 and t.parent[r, s] == -1
+        assert t.cost[r, s] == 0.0 and t.parent[r, s] == -1 and t.length[r, s] == 0.0
+        assert np.isinf(t.length[r, ~reached]).all()
         v = np.nonzero(reached & (np.arange(t.cost.shape[1]) != s))[0]
         p, e = t.parent[r, v], t.edge[r, v]
         assert (p >= 0).all() and (e >= 0).all()
