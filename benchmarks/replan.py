@@ -6,11 +6,11 @@ through ``--events`` random events: the robots drive their routes for a while (i
 what they pass), then a robot is lost (it comes back at the next event), a target is added at
 a random free place, an open target is removed, or an area of 1 m radius is blocked on a
 ground robot's current route (for ground robots). After each event the daemon's own planning
-call (:func:`choral_daemon.mission.planning.compute_plan`, with the request pickled as it is
-sent to the planning worker) replans from where the robots are, warm-started from their
-current routes, within the daemon's replan budget; the latency is that call's wall time. The
-same situation is then solved cold for ``--cold-s`` seconds, and the replan's objective is
-compared with it.
+call (:func:`choral_daemon.planning_worker.compute_plan_in_worker`, with the request pickled
+as it is sent to the planning worker, and its partner solve on the other core) replans from
+where the robots are, warm-started from their current routes, within the daemon's replan
+budget; the latency is that call's wall time. The same situation is then solved cold for
+``--cold-s`` seconds by the same call, and the replan's objective is compared with it.
 
     python -m benchmarks.replan [--maps park,cave] [--events 20] [--cold-s 10] [--seed 0]
 """
@@ -33,10 +33,10 @@ import numpy as np
 
 from benchmarks.machine import machine_line
 from benchmarks.paper_data import MAPS, paper_team
-from choral_daemon.mission.planning import PlanRequest, compute_plan
+from choral_daemon.mission.planning import PlanRequest
 from choral_daemon.mission.spec import MissionSpec
 from choral_daemon.mission.world import World, new_target
-from choral_daemon.planning_worker import warm_up
+from choral_daemon.planning_worker import compute_plan_in_worker, warm_up
 from planners.blocking import BlockedArea
 from planners.costs import Method
 from planners.maps import load_map
@@ -178,7 +178,9 @@ def run_map(
         World(grid, tuple(targets)), team, {r.name: depot for r in team.robots}, {}, {}, set(tasks)
     )
     rng = random.Random(seed)
-    first = compute_plan(sit.request(safety=pmap.safety_distance, time_limit_s=10.0, warm=False))
+    first = compute_plan_in_worker(
+        sit.request(safety=pmap.safety_distance, time_limit_s=10.0, warm=False)
+    )
     sit.adopt(first)
     rows: list[dict[str, Any]] = []
     lat: list[float] = []
@@ -189,9 +191,9 @@ def run_map(
         what = event(sit, kind, rng, spec)
         request = sit.request(safety=pmap.safety_distance, time_limit_s=replan_s, warm=True)
         t0 = time.perf_counter()
-        plan = compute_plan(pickle.loads(pickle.dumps(request)))  # as the worker receives it
+        plan = compute_plan_in_worker(pickle.loads(pickle.dumps(request)))  # as the worker receives it
         latency_ms = (time.perf_counter() - t0) * 1000.0
-        cold = compute_plan(replace(request, warm_start=None, time_limit_s=cold_s))
+        cold = compute_plan_in_worker(replace(request, warm_start=None, time_limit_s=cold_s))
         gap = _cost(plan) / _cost(cold) - 1.0 if _cost(cold) > 0 else 0.0
         rows.append({"event": kind, "what": what, "latency_ms": latency_ms, "objective_gap": gap,
                      "timings_ms": dict(plan.timings_ms)})  # fmt: skip

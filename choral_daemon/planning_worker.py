@@ -8,11 +8,14 @@ import multiprocessing
 import os
 import signal
 import sys
-from concurrent.futures import ProcessPoolExecutor
+from collections.abc import Sequence
+from concurrent.futures import Future, ProcessPoolExecutor
+from dataclasses import replace
 
 import structlog
 
 from planners.planning import Plan
+from planners.routing import RoutingOptions, RoutingProblem, RoutingSolution, solve_routing, warm_share
 
 from .mission.planning import PlanRequest, compute_plan
 from .service import Service
@@ -54,10 +57,126 @@ def _init_worker(parent_pid: int) -> None:
         os._exit(1)  # orphaned already: nobody will send work or stop us
 
 
+#: A replan warm-started from the current routes gets a partner solve from this many visits
+#: on. Measured on cave (266 targets; one drone, two ground robots; 1 s) over the 20 replans
+#: of `benchmarks.replan`'s mission: warm replans came back a median 3.1% (at worst 8.8%) above
+#: a cold 10 s solve, cold 1 s solves 2.5%, the better of the two 1.6% (at worst 5.5%). On park
+#: (94 targets) warm replans stop within tens of milliseconds at the cold solve's objective,
+#: and their routes go out at once.
+PARTNER_WARM_VISITS = 120
+#: The partner of a warm replan ends this share of the replan's time before it (its plan comes
+#: back while the warm solve is still at work, so a replan that uses its whole time is not
+#: made later by waiting).
+PARTNER_EARLY_SHARE = 0.1
+#: Seconds past its limit that a partner solve's plan is waited for.
+PARTNER_GRACE_S = 0.25
+
+
+def _better(a: RoutingSolution, b: RoutingSolution) -> RoutingSolution:
+    """The plan that serves more visits, then has the lower objective, then the lower total
+    (as a solve ranks its own plans); ``a`` on a tie."""
+    def rank(s: RoutingSolution) -> tuple[int, float, float]:
+        return len(s.unserved), s.objective, s.total_cost
+
+    return b if rank(b) < rank(a) else a
+
+
+def _partner_ready() -> int:
+    import planners.routing  # noqa: F401  (the solvers' imports, before the first plan)
+
+    return os.getpid()
+
+
+def partner_options(
+    problem: RoutingProblem, options: RoutingOptions, warm_start: Sequence[Sequence[int]] | None
+) -> RoutingOptions | None:
+    """How the partner of a solve of ``problem`` with ``options`` searches (always cold), or
+    None where the solve goes alone: a first plan's partner takes the next seed; a warm
+    replan's, of :data:`PARTNER_WARM_VISITS` visits or more, the time the replan may take
+    (less :data:`PARTNER_EARLY_SHARE`)."""
+    if warm_start is None:
+        return replace(options, seed=options.seed + 1)
+    if len(problem.visits) < PARTNER_WARM_VISITS:
+        return None
+    share = warm_share(len(problem.visits)) * (1.0 - PARTNER_EARLY_SHARE)
+    return replace(options, time_limit_s=options.time_limit_s * share)
+
+
+class PartnerSolve:
+    """Routing on the machine's two cores: the solve asked for here, and beside it, in a helper
+    process, a cold solve of the same problem (the next seed for a first plan; for a replan
+    warm-started from the current routes, a search from scratch that does not inherit their
+    shape); the better plan is returned (the one solve's at once when it is proven optimal).
+    A problem a replan stops early on, a machine of one core, or a helper that fails or is
+    late get the one solve. The helper dies with this process."""
+
+    def __init__(self) -> None:
+        self._pool: ProcessPoolExecutor | None = None
+
+    def start(self) -> None:
+        """Spawn the helper and import the solvers in it (a second or so), once."""
+        if self._pool is not None or _cores() < 2:
+            return
+        pool = ProcessPoolExecutor(
+            max_workers=1,
+            mp_context=multiprocessing.get_context("spawn"),
+            initializer=_init_worker,
+            initargs=(os.getpid(),),
+        )
+        pool.submit(_partner_ready).result()
+        self._pool = pool
+
+    def stop(self) -> None:
+        pool, self._pool = self._pool, None
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    def __call__(
+        self, problem: RoutingProblem, options: RoutingOptions, warm_start: Sequence[Sequence[int]] | None
+    ) -> RoutingSolution:
+        partner = partner_options(problem, options, warm_start) if self._pool is not None else None
+        future: Future[RoutingSolution] | None = None
+        if partner is not None and self._pool is not None:
+            try:
+                future = self._pool.submit(solve_routing, problem, partner)
+            except RuntimeError as err:  # a broken or shut-down pool
+                log.warning("partner_solve_unavailable", error=repr(err))
+                self._pool = None
+        mine = solve_routing(problem, options, warm_start=warm_start)
+        if future is None or partner is None or mine.optimal:  # nothing beats a proven optimum
+            return mine
+        try:
+            theirs = future.result(timeout=partner.time_limit_s + PARTNER_GRACE_S)
+        except TimeoutError:
+            log.warning("partner_solve_late", limit_s=options.time_limit_s)
+            return mine
+        except Exception as err:  # the helper died: go on alone
+            log.warning("partner_solve_failed", error=repr(err))
+            self._pool = None
+            return mine
+        return _better(mine, theirs)
+
+
+def _cores() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # pragma: no cover - not Linux
+        return os.cpu_count() or 1
+
+
+#: The worker process's partner solve (started by :func:`warm_up`).
+_PARTNER = PartnerSolve()
+
+
+def compute_plan_in_worker(request: PlanRequest) -> Plan:
+    """What the worker runs for a plan: :func:`compute_plan` routing with :data:`_PARTNER`."""
+    return compute_plan(request, _PARTNER)
+
+
 def warm_up() -> None:
-    """Import the planning stack in the worker and run its compiled loops once on the built-in
-    orchard (compiling them on a machine's first start, loading them from numba's cache after,
-    about 0.3 s), so that the first plan pays for neither."""
+    """Import the planning stack in the worker, start its partner solve and run its compiled
+    loops once on the built-in orchard (compiling them on a machine's first start, loading
+    them from numba's cache after, about 0.3 s), so that the first plan pays for none of it."""
     import planners.routing  # noqa: F401
     from planners.blocking import BlockedArea
     from planners.scenarios import scenario
@@ -67,6 +186,7 @@ def warm_up() -> None:
     sc = scenario("orchard")
     targets = find_targets(sc.grid, TargetParams(safety_distance=sc.safety_distance))
     starts = [(1.5, 1.5)] * len(sc.team.robots)
+    _PARTNER.start()
     session = PlanningSession()
     for blocks in ({}, {1: BlockedArea(centre=(14.0, 6.0), radius=1.0)}):
         session.cost_model(
@@ -136,4 +256,4 @@ class PlanWorker(Service):
     async def compute(self, request: PlanRequest) -> Plan:
         if self._pool is None:
             raise RuntimeError("the planning worker is not started")
-        return await asyncio.get_running_loop().run_in_executor(self._pool, compute_plan, request)
+        return await asyncio.get_running_loop().run_in_executor(self._pool, compute_plan_in_worker, request)

@@ -10,7 +10,7 @@ from __future__ import annotations
 import itertools
 import math
 import time
-from collections.abc import Iterator, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field, replace
 from typing import Literal
@@ -38,7 +38,7 @@ from .roadmap import (
     build_roadmap,
     shortest_paths,
 )
-from .routing import RoutingOptions, RoutingProblem, solve_routing
+from .routing import RoutingOptions, RoutingProblem, RoutingSolution, solve_routing
 from .targets import Target, TargetKind, TargetParams, find_targets, inspection_point
 from .team import RobotSpec, Team
 
@@ -330,6 +330,17 @@ def build_cost_model(
     )
 
 
+#: What routes a team: :func:`planners.routing.solve_routing`'s signature.
+RoutingSolver = Callable[[RoutingProblem, RoutingOptions, Sequence[Sequence[int]] | None], RoutingSolution]
+
+
+def single_solve(
+    problem: RoutingProblem, options: RoutingOptions, warm_start: Sequence[Sequence[int]] | None
+) -> RoutingSolution:
+    """One solve on this core: :func:`planners.routing.solve_routing`."""
+    return solve_routing(problem, options, warm_start=warm_start)
+
+
 def solve_plan(
     model: CostModel,
     *,
@@ -338,11 +349,14 @@ def solve_plan(
     engine: Literal["ortools", "pyvrp"] = "pyvrp",
     visit: Sequence[int] | None = None,
     warm_start: Mapping[str, Sequence[int]] | None = None,
+    solver: RoutingSolver = single_solve,
 ) -> Plan:
     """Route the team over ``model`` and score every route with :func:`route_metrics`.
 
     ``visit`` restricts the targets to serve (default: every task); ``warm_start`` gives
-    each robot's previous target order by robot name.
+    each robot's previous target order by robot name. ``solver`` routes the team
+    (:func:`planners.routing.solve_routing` by default; the daemon's planning worker passes
+    one that also solves on the machine's other core).
     """
     timings = dict(model.timings_ms)
     team = model.team
@@ -375,7 +389,7 @@ def solve_plan(
         ]
     options = RoutingOptions(time_limit_s=time_limit_s, engine=engine, seed=seed)
     with _stopwatch(timings, "solve"):
-        solution = solve_routing(problem, options, warm_start=warm)
+        solution = solver(problem, options, warm)
 
     target_of = model.target_of_terminal
     robots: list[RobotPlan] = []

@@ -1214,7 +1214,7 @@ class _PyVrpEngine(_Engine):
 # --------------------------------------------------------------------------------------
 
 
-def _warm_share(visits: int) -> float:
+def warm_share(visits: int) -> float:
     """The share of the limit a warm-started replan of ``visits`` visits may use."""
     return min(1.0, max(_WARM_MIN_SHARE, visits / _WARM_FULL_VISITS))
 
@@ -1317,7 +1317,7 @@ class _Driver:
         self.improved_at = time.perf_counter()
         self.patience = patience = opts.patience(warm is not None, len(inst.solvable))
         if warm is not None and math.isfinite(patience):
-            self.limit_s = opts.time_limit_s * _warm_share(len(inst.solvable))
+            self.limit_s = opts.time_limit_s * warm_share(len(inst.solvable))
         best = _Plan(tuple(() for _ in range(n_robots)), tuple(0.0 for _ in range(n_robots)), 0)
         best = self.improve(best, warm)
         if not inst.solvable:

@@ -1,4 +1,5 @@
-"""The planning worker, and the resource tracker with it, die when the daemon is SIGKILLed."""
+"""The planning worker, its partner solve's helper and the resource tracker die when the daemon
+is SIGKILLed."""
 
 from __future__ import annotations
 
@@ -15,8 +16,8 @@ ROOT = Path(__file__).resolve().parents[1]
 
 pytestmark = pytest.mark.skipif(sys.platform != "linux", reason="PR_SET_PDEATHSIG and /proc are Linux's")
 
-#: A stand-in for the daemon: starts a PlanWorker as the daemon does, prints its children's
-#: pids, then waits to be killed (and gives up by itself after a minute).
+#: A stand-in for the daemon: starts a PlanWorker as the daemon does, prints the pids of its
+#: children and theirs, then waits to be killed (and gives up by itself after a minute).
 PARENT = """\
 import asyncio, glob, os
 from choral_daemon.planning_worker import PlanWorker
@@ -24,10 +25,13 @@ from choral_daemon.planning_worker import PlanWorker
 async def main():
     worker = PlanWorker()
     await worker.start()
-    children = set()
-    for path in glob.glob(f"/proc/{os.getpid()}/task/*/children"):
-        with open(path) as f:
-            children.update(int(pid) for pid in f.read().split())
+    children, todo = set(), [os.getpid()]
+    while todo:  # the worker's own helper (its partner solve) too
+        for path in glob.glob(f"/proc/{todo.pop()}/task/*/children"):
+            with open(path) as f:
+                found = {int(pid) for pid in f.read().split()} - children
+            children |= found
+            todo += found
     print("CHILDREN", *sorted(children), flush=True)
     await asyncio.sleep(60)
 
@@ -62,7 +66,7 @@ def wait_for_line(path: Path, prefix: str, timeout_s: float, proc: subprocess.Po
 
 
 @pytest.mark.timeout(120)
-def test_worker_and_resource_tracker_die_with_a_sigkilled_parent(tmp_path: Path) -> None:
+def test_worker_helper_and_resource_tracker_die_with_a_sigkilled_parent(tmp_path: Path) -> None:
     if not Path(f"/proc/{os.getpid()}/task/{os.getpid()}/children").exists():
         pytest.skip("this kernel does not list /proc/<pid>/task/<tid>/children")
     script, out = tmp_path / "parent.py", tmp_path / "parent.out"
@@ -74,7 +78,8 @@ def test_worker_and_resource_tracker_die_with_a_sigkilled_parent(tmp_path: Path)
         line = wait_for_line(out, "CHILDREN", 60, parent)
         children = {pid: start_time(pid) for pid in map(int, line.split()[1:])}
         commands = [cmdline(pid) for pid in children]
-        assert any("spawn_main" in c for c in commands), commands
+        workers = 2 if len(os.sched_getaffinity(0)) >= 2 else 1  # the worker, and its partner solve's helper
+        assert sum("spawn_main" in c for c in commands) == workers, commands
         assert any("resource_tracker" in c for c in commands), commands
         parent.send_signal(signal.SIGKILL)
         parent.wait(10)

@@ -16,7 +16,7 @@ from adapters.types import Route
 from planners.blocking import BlockedArea, blocked_cost_model, explain_unserved
 from planners.costs import Method
 from planners.grid import SemanticGrid
-from planners.planning import Plan, solve_plan
+from planners.planning import Plan, RoutingSolver, single_solve, solve_plan
 from planners.roadmap import segments_clear
 from planners.session import PlanningSession, StartNotJoined
 from planners.team import RobotSpec, Team
@@ -52,8 +52,9 @@ class PlanRequest:
 _SESSION = PlanningSession()
 
 
-def compute_plan(req: PlanRequest) -> Plan:
-    """The plan for ``req``, reusing the session's roadmap and target paths when it can."""
+def compute_plan(req: PlanRequest, solver: RoutingSolver = single_solve) -> Plan:
+    """The plan for ``req``, reusing the session's roadmap and target paths when it can;
+    ``solver`` routes the team (default: one solve on this core)."""
     world = req.world
     method, safety, starts = req.method, req.safety_distance, req.starts
     try:
@@ -76,7 +77,9 @@ def compute_plan(req: PlanRequest) -> Plan:
             safety_distance=safety,
             starts=starts,
         )
-    plan = solve_plan(model, time_limit_s=req.time_limit_s, visit=req.visit, warm_start=req.warm_start)
+    plan = solve_plan(
+        model, time_limit_s=req.time_limit_s, visit=req.visit, warm_start=req.warm_start, solver=solver
+    )
     if req.blocks and plan.unserved:
         unserved = explain_unserved(
             plan.unserved, world.grid, req.blocks, world.targets, req.starts, req.safety_distance
