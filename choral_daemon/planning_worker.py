@@ -112,19 +112,24 @@ class PartnerSolve:
 
     def __init__(self) -> None:
         self._pool: ProcessPoolExecutor | None = None
+        self._ready: Future[int] | None = None
 
     def start(self) -> None:
-        """Spawn the helper and import the solvers in it (a second or so), once."""
+        """Spawn the helper and have it import the solvers (a second or so; :meth:`wait_ready`
+        waits for that), once."""
         if self._pool is not None or _cores() < 2:
             return
-        pool = ProcessPoolExecutor(
+        self._pool = ProcessPoolExecutor(
             max_workers=1,
             mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker,
             initargs=(os.getpid(),),
         )
-        pool.submit(_partner_ready).result()
-        self._pool = pool
+        self._ready = self._pool.submit(_partner_ready)
+
+    def wait_ready(self) -> None:
+        if self._ready is not None:
+            self._ready.result()
 
     def stop(self) -> None:
         pool, self._pool = self._pool, None
@@ -183,15 +188,16 @@ def warm_up() -> None:
     from planners.session import PlanningSession
     from planners.targets import TargetParams, find_targets
 
+    _PARTNER.start()  # the helper starts while this process warms up
     sc = scenario("orchard")
     targets = find_targets(sc.grid, TargetParams(safety_distance=sc.safety_distance))
     starts = [(1.5, 1.5)] * len(sc.team.robots)
-    _PARTNER.start()
     session = PlanningSession()
     for blocks in ({}, {1: BlockedArea(centre=(14.0, 6.0), radius=1.0)}):
         session.cost_model(
             sc.grid, sc.team, targets, safety_distance=sc.safety_distance, starts=starts, blocks=blocks
         )
+    _PARTNER.wait_ready()
 
 
 def _report_warm_up(future: asyncio.Future[None]) -> None:

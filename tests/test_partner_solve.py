@@ -23,6 +23,7 @@ REPRODUCIBLE = RoutingOptions(time_limit_s=30.0, iterations=20, exact=False)
 def partner() -> Iterator[pw.PartnerSolve]:
     solve = pw.PartnerSolve()
     solve.start()
+    solve.wait_ready()
     yield solve
     solve.stop()
 
