@@ -5,6 +5,7 @@ from __future__ import annotations
 import asyncio
 import ctypes
 import multiprocessing
+import multiprocessing.util
 import os
 import signal
 import sys
@@ -125,6 +126,9 @@ class PartnerSolve:
             initializer=_init_worker,
             initargs=(os.getpid(),),
         )
+        # A process that exits joins its children before it shuts their pools down: stop the
+        # helper first (it holds nothing), or an idle worker would wait for it until killed.
+        multiprocessing.util.Finalize(None, _stop_helper, args=(self._pool,), exitpriority=10)
         self._ready = self._pool.submit(_partner_ready)
 
     def wait_ready(self) -> None:
@@ -160,6 +164,13 @@ class PartnerSolve:
             self._pool = None
             return mine
         return _better(mine, theirs)
+
+
+def _stop_helper(pool: ProcessPoolExecutor) -> None:
+    """Kill ``pool``'s process (a partner solve in flight is of no use any more) and let go."""
+    for process in list((getattr(pool, "_processes", None) or {}).values()):
+        process.kill()
+    pool.shutdown(wait=False, cancel_futures=True)
 
 
 def _cores() -> int:

@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 import pytest
+import structlog.testing
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -129,3 +130,33 @@ def test_a_worker_whose_parent_died_before_the_initializer_exits() -> None:
         timeout=60,
     )
     assert (out.returncode, out.stdout) == (1, "")
+
+
+def _children(pid: int) -> set[int]:
+    found: set[int] = set()
+    for path in Path(f"/proc/{pid}/task").glob("*/children"):
+        found |= {int(p) for p in path.read_text().split()}
+    return found
+
+
+@pytest.mark.timeout(120)
+async def test_an_idle_worker_exits_when_told_and_its_helper_with_it() -> None:
+    """Stopped while idle, the worker exits by itself (it is not terminated as a busy one is),
+    and its partner solve's helper is gone with it."""
+    from choral_daemon.planning_worker import PlanWorker
+
+    worker = PlanWorker()
+    await worker.start()
+    processes = list(worker._pool._processes.values())  # type: ignore[union-attr]
+    assert len(processes) == 1
+    helpers = {pid: start_time(pid) for pid in _children(processes[0].pid)}
+    if len(os.sched_getaffinity(0)) >= 2:
+        assert any("spawn_main" in cmdline(pid) for pid in helpers), helpers
+    with structlog.testing.capture_logs() as logs:
+        await worker.stop()
+    assert [e for e in logs if e["event"] == "planning_worker_terminated"] == []
+    assert processes[0].exitcode == 0
+    deadline = time.monotonic() + 5
+    while time.monotonic() < deadline and any(start_time(p) == t for p, t in helpers.items()):
+        time.sleep(0.05)
+    assert not [p for p, t in helpers.items() if start_time(p) == t]
