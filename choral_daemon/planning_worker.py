@@ -11,6 +11,7 @@ import signal
 import sys
 from collections.abc import Sequence
 from concurrent.futures import Future, ProcessPoolExecutor
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import replace
 
 import structlog
@@ -108,12 +109,14 @@ class PartnerSolve:
     process, a cold solve of the same problem (the next seed for a first plan; for a replan
     warm-started from the current routes, a search from scratch that does not inherit their
     shape); the better plan is returned (the one solve's at once when it is proven optimal).
-    A problem a replan stops early on, a machine of one core, or a helper that fails or is
-    late get the one solve. The helper dies with this process."""
+    A problem a replan stops early on, a machine of one core, a helper still at an earlier
+    partner, or one that fails or is late get the one solve. The helper dies with this
+    process."""
 
     def __init__(self) -> None:
         self._pool: ProcessPoolExecutor | None = None
         self._ready: Future[int] | None = None
+        self._last: Future[RoutingSolution] | None = None  # the partner solve sent last
 
     def start(self) -> None:
         """Spawn the helper and have it import the solvers (a second or so; :meth:`wait_ready`
@@ -138,16 +141,19 @@ class PartnerSolve:
     def stop(self) -> None:
         pool, self._pool = self._pool, None
         if pool is not None:
-            pool.shutdown(wait=True, cancel_futures=True)
+            _stop_helper(pool)
 
     def __call__(
         self, problem: RoutingProblem, options: RoutingOptions, warm_start: Sequence[Sequence[int]] | None
     ) -> RoutingSolution:
-        partner = partner_options(problem, options, warm_start) if self._pool is not None else None
+        # The helper still at an earlier partner (one outlived by a proven optimum, or late):
+        # this solve goes alone rather than queue behind it.
+        idle = self._pool is not None and (self._last is None or self._last.done())
+        partner = partner_options(problem, options, warm_start) if idle else None
         future: Future[RoutingSolution] | None = None
         if partner is not None and self._pool is not None:
             try:
-                future = self._pool.submit(solve_routing, problem, partner)
+                future = self._last = self._pool.submit(solve_routing, problem, partner)
             except RuntimeError as err:  # a broken or shut-down pool
                 log.warning("partner_solve_unavailable", error=repr(err))
                 self._pool = None
@@ -157,11 +163,14 @@ class PartnerSolve:
         try:
             theirs = future.result(timeout=partner.time_limit_s + PARTNER_GRACE_S)
         except TimeoutError:
-            log.warning("partner_solve_late", limit_s=options.time_limit_s)
+            log.warning("partner_solve_late", limit_s=partner.time_limit_s)
             return mine
-        except Exception as err:  # the helper died: go on alone
+        except BrokenProcessPool as err:  # the helper died: the next solves go alone
             log.warning("partner_solve_failed", error=repr(err))
             self._pool = None
+            return mine
+        except Exception as err:  # the partner's solve failed; this one stands
+            log.warning("partner_solve_failed", error=repr(err))
             return mine
         return _better(mine, theirs)
 

@@ -4,6 +4,7 @@ plan kept; a helper that dies or is busy leaves the solve to go on alone."""
 from __future__ import annotations
 
 import os
+import time
 from collections.abc import Iterator
 from dataclasses import replace
 
@@ -88,3 +89,16 @@ def test_a_dead_helper_leaves_the_solve_alone(partner: pw.PartnerSolve) -> None:
     assert partner._pool is None  # the next solves go alone at once
     again = partner(problem, RoutingOptions(time_limit_s=0.3), None)
     assert _served(again) == sorted(problem.visits)
+
+
+def test_a_busy_helper_is_not_queued_behind(partner: pw.PartnerSolve) -> None:
+    """While the helper is still at an earlier partner (one that outlived a proven optimum, or
+    came late), a solve goes alone instead of waiting behind it."""
+    assert partner._pool is not None
+    busy = partner._last = partner._pool.submit(time.sleep, 60)
+    problem = random_problem(6, 30)
+    t0 = time.monotonic()
+    solution = partner(problem, RoutingOptions(time_limit_s=0.5), None)
+    assert time.monotonic() - t0 < 30  # not the minute the helper is busy for
+    assert _served(solution) == sorted(problem.visits)
+    assert partner._last is busy  # nothing else was sent to queue behind it
