@@ -115,6 +115,7 @@ class DaemonConfig:
     source: str = "<config>"
     view: ViewSection = field(default_factory=ViewSection)
     origin: GeoOrigin | None = None  # [daemon] origin: where the planning frame is on the globe
+    second_solve: bool = True  # [daemon] second_solve: the planning worker's partner solve
 
     @property
     def recordings(self) -> Path:
@@ -147,7 +148,9 @@ FilePath = Annotated[Path, BeforeValidator(_usable_path)]
 
 @dataclass(frozen=True, slots=True)
 class DaemonSection:
-    """The ``[daemon]`` table; ``origin`` is the drones' planning-frame origin when they give none."""
+    """The ``[daemon]`` table; ``origin`` is the drones' planning-frame origin when they give none;
+    ``second_solve``: the planning worker solves first plans and large replans a second time
+    from scratch on another core (a helper process), and the better plan goes out."""
 
     __pydantic_config__ = FILE_CONFIG
 
@@ -156,6 +159,7 @@ class DaemonSection:
     group: Annotated[str, Field(min_length=1, max_length=256, description="a group name")] | None = None
     time_scale: Annotated[float, Field(gt=0, le=1000)] = 1.0
     origin: Origin | None = None
+    second_solve: bool = True
 
 
 @dataclass(frozen=True, slots=True)
@@ -287,6 +291,7 @@ def daemon_config_from_dict(doc: dict[str, Any], source: str, base: Path) -> Dae
         source=source,
         view=view,
         origin=daemon.origin,
+        second_solve=daemon.second_solve,
     )
 
 

@@ -82,7 +82,7 @@ class Daemon(Service):
         members = [FleetMember(a, r.spec) for a, r in zip(adapters, config.robots, strict=True)]
         self.fleet = Fleet(members, reconnect_s=config.policy.reconnect_s)
         self.mission: MissionRunner | None = None
-        self.planner = PlanWorker()
+        self.planner = PlanWorker(second_solve=config.second_solve)
         self.recording: str | None = None  # the MCAP file the mission is recorded to (set by the view)
         self._subscribers: list[Callable[[EventRecord], None]] = []
 

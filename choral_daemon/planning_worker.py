@@ -198,17 +198,19 @@ def compute_plan_in_worker(request: PlanRequest) -> Plan:
     return compute_plan(request, _PARTNER)
 
 
-def warm_up() -> None:
-    """Import the planning stack in the worker, start its partner solve and run its compiled
-    loops once on the built-in orchard (compiling them on a machine's first start, loading
-    them from numba's cache after, about 0.3 s), so that the first plan pays for none of it."""
+def warm_up(second_solve: bool = True) -> None:
+    """Import the planning stack in the worker, start its partner solve (with ``second_solve``)
+    and run its compiled loops once on the built-in orchard (compiling them on a machine's
+    first start, loading them from numba's cache after, about 0.3 s), so that the first plan
+    pays for none of it."""
     import planners.routing  # noqa: F401
     from planners.blocking import BlockedArea
     from planners.scenarios import scenario
     from planners.session import PlanningSession
     from planners.targets import TargetParams, find_targets
 
-    _PARTNER.start()  # the helper starts while this process warms up
+    if second_solve:
+        _PARTNER.start()  # the helper starts while this process warms up
     sc = scenario("orchard")
     targets = find_targets(sc.grid, TargetParams(safety_distance=sc.safety_distance))
     starts = [(1.5, 1.5)] * len(sc.team.robots)
@@ -226,14 +228,16 @@ def _report_warm_up(future: asyncio.Future[None]) -> None:
 
 
 class PlanWorker(Service):
-    """A one-process pool that computes plans; started and stopped with the daemon."""
+    """A one-process pool that computes plans; started and stopped with the daemon. With
+    ``second_solve`` the worker's :class:`PartnerSolve` runs (on a machine of two cores or more)."""
 
     name = "planner"
 
-    def __init__(self) -> None:
+    def __init__(self, *, second_solve: bool = True) -> None:
         super().__init__()
         self._pool: ProcessPoolExecutor | None = None
         self._warming: asyncio.Future[None] | None = None
+        self._second_solve = second_solve
 
     async def on_start(self) -> None:
         self._pool = ProcessPoolExecutor(
@@ -245,7 +249,7 @@ class PlanWorker(Service):
         # The first submit spawns the worker, from this (the event loop's) thread: see _init_worker.
         # Start-up waits for the imports, so that a mission's first plan (and mission time, which
         # robots' own clocks follow) does not pay for them.
-        self._warming = asyncio.get_running_loop().run_in_executor(self._pool, warm_up)
+        self._warming = asyncio.get_running_loop().run_in_executor(self._pool, warm_up, self._second_solve)
         self._warming.add_done_callback(_report_warm_up)
         await asyncio.shield(self._warming)
 

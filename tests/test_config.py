@@ -20,10 +20,23 @@ def test_field_config_loads_with_mavsdk_and_zenoh_robots() -> None:
 def test_example_config_and_mission_load() -> None:
     config = load_daemon_config(CONFIG / "choral.example.toml")
     assert [r.spec.name for r in config.robots] == ["uav1", "ugv1", "ugv2"]
+    assert config.second_solve
     mission = load_mission(CONFIG / "mission.example.toml")
     assert mission.scenario == "orchard" and mission.safety_scale == "absolute"
     again = mission_from_dict(mission.to_dict(), "round trip")
     assert again == mission
+
+
+def test_second_solve_is_a_switch(tmp_path: Path) -> None:
+    example = (CONFIG / "choral.example.toml").read_text()
+    off = tmp_path / "off.toml"
+    off.write_text(example.replace("second_solve = true", "second_solve = false"))
+    assert not load_daemon_config(off).second_solve
+    bad = tmp_path / "bad.toml"
+    bad.write_text(example.replace("second_solve = true", 'second_solve = "yes"'))
+    expected = r"bad.toml: daemon.second_solve: expected true or false, got 'yes'"
+    with pytest.raises(ConfigError, match=expected):
+        load_daemon_config(bad)
 
 
 @pytest.mark.parametrize(

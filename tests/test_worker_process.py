@@ -140,18 +140,19 @@ def _children(pid: int) -> set[int]:
 
 
 @pytest.mark.timeout(120)
-async def test_an_idle_worker_exits_when_told_and_its_helper_with_it() -> None:
+@pytest.mark.parametrize("second_solve", [True, False])
+async def test_an_idle_worker_exits_when_told_and_its_helper_with_it(second_solve: bool) -> None:
     """Stopped while idle, the worker exits by itself (it is not terminated as a busy one is),
-    and its partner solve's helper is gone with it."""
+    and its partner solve's helper is gone with it; ``second_solve = false`` starts none."""
     from choral_daemon.planning_worker import PlanWorker
 
-    worker = PlanWorker()
+    worker = PlanWorker(second_solve=second_solve)
     await worker.start()
     processes = list(worker._pool._processes.values())  # type: ignore[union-attr]
     assert len(processes) == 1
     helpers = {pid: start_time(pid) for pid in _children(processes[0].pid)}
-    if len(os.sched_getaffinity(0)) >= 2:
-        assert any("spawn_main" in cmdline(pid) for pid in helpers), helpers
+    spawned = sum("spawn_main" in cmdline(pid) for pid in helpers)
+    assert spawned == (1 if second_solve and len(os.sched_getaffinity(0)) >= 2 else 0), helpers
     with structlog.testing.capture_logs() as logs:
         await worker.stop()
     assert [e for e in logs if e["event"] == "planning_worker_terminated"] == []
