@@ -14,14 +14,14 @@ from choral_daemon import planning_worker as pw
 from planners.routing import RoutingOptions, RoutingSolution, Unserved, solve_routing
 from tests.test_routing import random_problem
 
-pytestmark = pytest.mark.skipif(pw._cores() < 2, reason="a partner solve needs a second core")
-
 #: Runs that stop after a number of iterations, not on the clock: the same plan every time.
 REPRODUCIBLE = RoutingOptions(time_limit_s=30.0, iterations=20, exact=False)
 
 
 @pytest.fixture
 def partner() -> Iterator[pw.PartnerSolve]:
+    if pw._cores() < 2:
+        pytest.skip("a partner solve needs a second core")
     solve = pw.PartnerSolve()
     solve.start()
     solve.wait_ready()
