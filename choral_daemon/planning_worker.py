@@ -16,6 +16,7 @@ from dataclasses import replace
 
 import structlog
 
+from planners.compiled_paths import usable_cores
 from planners.planning import Plan
 from planners.routing import RoutingOptions, RoutingProblem, RoutingSolution, solve_routing, warm_share
 
@@ -121,7 +122,7 @@ class PartnerSolve:
     def start(self) -> None:
         """Spawn the helper and have it import the solvers (a second or so; :meth:`wait_ready`
         waits for that), once."""
-        if self._pool is not None or _cores() < 2:
+        if self._pool is not None or usable_cores() < 2:
             return
         self._pool = ProcessPoolExecutor(
             max_workers=1,
@@ -180,13 +181,6 @@ def _stop_helper(pool: ProcessPoolExecutor) -> None:
     for process in list((getattr(pool, "_processes", None) or {}).values()):
         process.kill()
     pool.shutdown(wait=False, cancel_futures=True)
-
-
-def _cores() -> int:
-    try:
-        return len(os.sched_getaffinity(0))
-    except AttributeError:  # pragma: no cover - not Linux
-        return os.cpu_count() or 1
 
 
 #: The worker process's partner solve (started by :func:`warm_up`).

@@ -51,6 +51,7 @@ __all__ = [
     "pairwise_sum",
     "path_sums",
     "risk_integrals",
+    "usable_cores",
 ]
 
 #: Predecessor of a source and of unreached nodes (scipy's value).
@@ -74,7 +75,8 @@ def _forget_pool() -> None:
 os.register_at_fork(after_in_child=_forget_pool)
 
 
-def _workers() -> int:
+def usable_cores() -> int:
+    """The processors this process may run on."""
     try:
         return max(1, len(os.sched_getaffinity(0)))
     except AttributeError:  # pragma: no cover - not Linux
@@ -89,13 +91,13 @@ def in_parallel(
     Blocks hold equally many items, or equal shares of ``cumulative`` (the running total of
     each item's work) when given."""
     global _POOL
-    k = min(_workers(), n) if work >= _PARALLEL_WORK else 1
+    k = min(usable_cores(), n) if work >= _PARALLEL_WORK else 1
     if k <= 1:
         run(0, n)
         return
     with _POOL_LOCK:
         if _POOL is None:
-            _POOL = ThreadPoolExecutor(max_workers=_workers() - 1, thread_name_prefix="planners-kernel")
+            _POOL = ThreadPoolExecutor(max_workers=usable_cores() - 1, thread_name_prefix="planners-kernel")
         pool = _POOL
     if cumulative is None:
         cuts = [n * i // k for i in range(k + 1)]

@@ -11,6 +11,7 @@ from dataclasses import replace
 import pytest
 
 from choral_daemon import planning_worker as pw
+from planners.compiled_paths import usable_cores
 from planners.routing import RoutingOptions, RoutingSolution, Unserved, solve_routing
 from tests.test_routing import random_problem
 
@@ -20,7 +21,7 @@ REPRODUCIBLE = RoutingOptions(time_limit_s=30.0, iterations=20, exact=False)
 
 @pytest.fixture
 def partner() -> Iterator[pw.PartnerSolve]:
-    if pw._cores() < 2:
+    if usable_cores() < 2:
         pytest.skip("a partner solve needs a second core")
     solve = pw.PartnerSolve()
     solve.start()
