@@ -73,6 +73,10 @@ PARTNER_WARM_VISITS = 120
 PARTNER_EARLY_SHARE = 0.1
 #: Seconds past its limit that a partner solve's plan is waited for.
 PARTNER_GRACE_S = 0.25
+#: The helper runs this much nicer than the worker: a second opinion on routes yields the CPU to
+#: what cannot wait (a survey's camera and fusion, telemetry, the worker's own solve), and one
+#: that comes back late is not waited for.
+PARTNER_NICENESS = 10
 
 
 def _better(a: RoutingSolution, b: RoutingSolution) -> RoutingSolution:
@@ -82,6 +86,12 @@ def _better(a: RoutingSolution, b: RoutingSolution) -> RoutingSolution:
         return len(s.unserved), s.objective, s.total_cost
 
     return b if rank(b) < rank(a) else a
+
+
+def _init_helper(parent_pid: int) -> None:
+    """The helper's initializer: the worker's, then :data:`PARTNER_NICENESS` nicer."""
+    _init_worker(parent_pid)
+    os.nice(PARTNER_NICENESS)
 
 
 def _partner_ready() -> int:
@@ -111,8 +121,8 @@ class PartnerSolve:
     warm-started from the current routes, a search from scratch that does not inherit their
     shape); the better plan is returned (the one solve's at once when it is proven optimal).
     A problem a replan stops early on, a machine of one core, a helper still at an earlier
-    partner, or one that fails or is late get the one solve. The helper dies with this
-    process."""
+    partner, or one that fails or is late get the one solve. The helper is
+    :data:`PARTNER_NICENESS` nicer than this process, and dies with it."""
 
     def __init__(self) -> None:
         self._pool: ProcessPoolExecutor | None = None
@@ -127,7 +137,7 @@ class PartnerSolve:
         self._pool = ProcessPoolExecutor(
             max_workers=1,
             mp_context=multiprocessing.get_context("spawn"),
-            initializer=_init_worker,
+            initializer=_init_helper,
             initargs=(os.getpid(),),
         )
         # A process that exits joins its children before it shuts their pools down: stop the

@@ -144,7 +144,7 @@ def _children(pid: int) -> set[int]:
 async def test_an_idle_worker_exits_when_told_and_its_helper_with_it(second_solve: bool) -> None:
     """Stopped while idle, the worker exits by itself (it is not terminated as a busy one is),
     and its partner solve's helper is gone with it; ``second_solve = false`` starts none."""
-    from choral_daemon.planning_worker import PlanWorker
+    from choral_daemon.planning_worker import PARTNER_NICENESS, PlanWorker
 
     worker = PlanWorker(second_solve=second_solve)
     await worker.start()
@@ -153,6 +153,10 @@ async def test_an_idle_worker_exits_when_told_and_its_helper_with_it(second_solv
     helpers = {pid: start_time(pid) for pid in _children(processes[0].pid)}
     spawned = sum("spawn_main" in cmdline(pid) for pid in helpers)
     assert spawned == (1 if second_solve and len(os.sched_getaffinity(0)) >= 2 else 0), helpers
+    # The helper yields the CPU to the worker (and to the daemon's survey, telemetry, ...).
+    for pid in (p for p in helpers if "spawn_main" in cmdline(p)):
+        niceness = os.getpriority(os.PRIO_PROCESS, pid) - os.getpriority(os.PRIO_PROCESS, processes[0].pid)
+        assert niceness == PARTNER_NICENESS, (pid, niceness)
     with structlog.testing.capture_logs() as logs:
         await worker.stop()
     assert [e for e in logs if e["event"] == "planning_worker_terminated"] == []
