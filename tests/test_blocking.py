@@ -56,11 +56,13 @@ def two_rooms():  # type: ignore[no-untyped-def]
     return make_grid(labels, CLASSES, resolution=RES, depot=(1.5, 1.5), source="two_rooms")
 
 
-def two_rooms_daemon(tmp_path: Path, *, hidden: tuple[tuple[float, float, float], ...] = ()) -> Daemon:
-    """A daemon at 20x with two simulated ground robots next to :func:`two_rooms`' depot, its
-    state in ``tmp_path / "state"`` (a second one there resumes the first's mission);
-    ``hidden`` obstacles (x, y, radius) stop the robots but are not on the map."""
-    scale = 20.0
+def two_rooms_daemon(
+    tmp_path: Path, *, hidden: tuple[tuple[float, float, float], ...] = (), scale: float = 20.0
+) -> Daemon:
+    """A daemon at ``scale`` (mission seconds per wall second) with two simulated ground robots
+    next to :func:`two_rooms`' depot, its state in ``tmp_path / "state"`` (a second one there
+    resumes the first's mission); ``hidden`` obstacles (x, y, radius) stop the robots but are not
+    on the map."""
     team = (
         RobotSpec("ugv1", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),
         RobotSpec("ugv2", Platform.GROUND, 0.5, terrain_rates={"default": 1e-5}),

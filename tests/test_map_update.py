@@ -128,7 +128,10 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
     map_file = save_map(grid, tmp_path / "map")
     closed = closed_corridor()
     events: list[EventRecord] = []
-    first = two_rooms_daemon(tmp_path)
+    # At 10x the robots are over a second (wall) from the corridor when the first plan goes
+    # out, and the simulated world has no rubble: the update must land, and its replan go out,
+    # before a robot is through (on a busy machine at 20x one was, and inspected the east room).
+    first = two_rooms_daemon(tmp_path, scale=10.0)
     first.subscribe(events.append)
     feed = MissionFeed(first)
     async with first, feed, Recorder(feed, first.config.recordings, flush_s=0.1):
@@ -136,19 +139,20 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
         await first.submit(spec)
         runner = first.running("t")
         await until(lambda: runner.phase is MissionPhase.MONITOR, 30, "the first plan is dispatched")
-        before = runner.state
-        # A map beyond the mission's, or the same map, changes nothing.
-        wide = make_grid(closed.labels[:, :150].copy(), CLASSES, resolution=RES, origin=(10.0, 0.0))
-        with pytest.raises(CommandError, match=r"map: wide: 100 x 150 cells at cell \(100, 0\) reach beyond"):
-            await runner.update_map(wide, "wide")
-        with pytest.raises(CommandError, match="changes no cell"):
-            await runner.update_map(grid, "same")
-        assert runner.state.map_update == 0 and runner.state.epoch == before.epoch
         number, changed = await runner.update_map(closed, "rubble survey")
         assert number == 1 and changed == int((closed.labels != grid.labels).sum()) > 0
         assert runner.world is not None and np.array_equal(runner.world.grid.labels, closed.labels)
         file = runner.state.map_file
         assert file is not None and np.array_equal(load_map(tmp_path / "state" / file).labels, closed.labels)
+        after = runner.state
+        # A map beyond the mission's, or the same map again, changes nothing.
+        wide = make_grid(closed.labels[:, :150].copy(), CLASSES, resolution=RES, origin=(10.0, 0.0))
+        with pytest.raises(CommandError, match=r"map: wide: 100 x 150 cells at cell \(100, 0\) reach beyond"):
+            await runner.update_map(wide, "wide")
+        with pytest.raises(CommandError, match="changes no cell"):
+            await runner.update_map(closed, "same")
+        assert runner.state.map_update == 1 and runner.state.epoch == after.epoch
+        assert runner.state.map_file == file
         await until(
             lambda: any("map_updated" in p.triggers for p in runner.state.plans[-1:]),
             30,
@@ -160,7 +164,7 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
              decode_all(recording, ch.GRID)]  # fmt: skip
     assert len(shown) >= 2 and np.array_equal(shown[0], grid.labels)
     assert np.array_equal(shown[-1], closed.labels), "the last grid shown is the updated map"
-    second = two_rooms_daemon(tmp_path)
+    second = two_rooms_daemon(tmp_path, scale=10.0)
     second.subscribe(events.append)
     async with second:
         runner = second.running("t")
