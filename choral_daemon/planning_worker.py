@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ctypes
 import multiprocessing
 import multiprocessing.util
@@ -58,6 +59,18 @@ def _init_worker(parent_pid: int) -> None:
         _die_with_parent()
     if os.getppid() != parent_pid:
         os._exit(1)  # orphaned already: nobody will send work or stop us
+    # Last of the process's exit (after its helper is stopped and its queues are closed):
+    # the interpreter's own finalization of the planning stack (numba's compiled code, the
+    # solvers' modules) takes 0.4-0.6 s, most of the time an idle worker is given to exit.
+    multiprocessing.util.Finalize(None, _exit_now, exitpriority=-100)
+
+
+def _exit_now() -> None:
+    """End the process at once, its output flushed: it holds nothing else to finalize."""
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(0)
 
 
 #: A replan warm-started from the current routes gets a partner solve from this many visits
