@@ -185,6 +185,7 @@ class PartnerSolve:
         if future is None or partner is None or mine.optimal:  # nothing beats a proven optimum
             return mine
         try:
+            self.wait_ready()  # a helper just started (the CLI's) starts the partner once imported
             theirs = future.result(timeout=partner.time_limit_s + PARTNER_GRACE_S)
         except TimeoutError:
             log.warning("partner_solve_late", limit_s=partner.time_limit_s)

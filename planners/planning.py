@@ -433,8 +433,11 @@ def solve_plan(
     )
 
 
-def plan_mission(grid: SemanticGrid, team: Team, params: PlanParams = PlanParams()) -> Plan:
-    """Targets, roadmap, costs and routes for ``team`` on ``grid`` in one call."""
+def plan_mission(
+    grid: SemanticGrid, team: Team, params: PlanParams = PlanParams(), solver: RoutingSolver = single_solve
+) -> Plan:
+    """Targets, roadmap, costs and routes for ``team`` on ``grid`` in one call (routed by
+    ``solver``, as :func:`solve_plan` is)."""
     t0 = time.perf_counter()
     targets = find_targets(grid, params.target_params())
     targets_ms = (time.perf_counter() - t0) * 1000.0
@@ -447,5 +450,7 @@ def plan_mission(grid: SemanticGrid, team: Team, params: PlanParams = PlanParams
         waypoint_spacing=params.waypoint_spacing,
         seed=params.seed,
     )
-    plan = solve_plan(model, time_limit_s=params.time_limit_s, seed=params.seed, engine=params.engine)
+    plan = solve_plan(
+        model, time_limit_s=params.time_limit_s, seed=params.seed, engine=params.engine, solver=solver
+    )
     return replace(plan, timings_ms={"targets": targets_ms, **plan.timings_ms})

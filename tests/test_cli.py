@@ -67,3 +67,33 @@ def test_cli_lists_the_builtin_scenarios() -> None:
     from planners import scenarios
 
     assert cli.SCENARIOS == scenarios.SCENARIOS
+
+
+@pytest.mark.parametrize("second_solve", [True, False])
+def test_plan_keeps_the_better_of_two_solves_on_two_cores(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, second_solve: bool
+) -> None:
+    import multiprocessing
+    import os
+
+    from choral_daemon import planning_worker
+
+    ranked = []
+
+    def better(a, b):  # type: ignore[no-untyped-def]
+        ranked.append((a, b))
+        return planning_worker_better(a, b)
+
+    planning_worker_better = planning_worker._better
+    monkeypatch.setattr(planning_worker, "_better", better)
+    flag = "--second-solve" if second_solve else "--no-second-solve"
+    assert main(["plan", "--out", str(tmp_path), "--time-limit", "1", flag]) == 0
+    doc = json.loads((tmp_path / "plan.json").read_text())
+    check_plan(doc, scenario("orchard").grid)
+    two_cores = len(os.sched_getaffinity(0)) >= 2
+    assert len(ranked) == (1 if second_solve and two_cores else 0)
+    if ranked:  # the plan written is the better one's
+        (mine, theirs), = ranked
+        kept = planning_worker_better(mine, theirs)
+        assert doc["objective"] == pytest.approx(kept.objective)
+    assert not multiprocessing.active_children(), "the helper is stopped with the command"

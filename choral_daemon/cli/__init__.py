@@ -30,6 +30,13 @@ def _add_plan(sub: argparse._SubParsersAction[argparse.ArgumentParser]) -> None:
     )
     p.add_argument("--time-limit", type=_positive, default=5.0, help="solver time limit, seconds")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--second-solve",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="solve again from the next seed in a helper process on a second core and keep the better "
+        "plan, as the daemon's first plan is (default: on)",
+    )
     p.add_argument("--safety-distance", type=_non_negative, help="metres; default 0.4")
     p.add_argument("--eps", type=_positive, help="DBSCAN eps for task cells, metres (default 1.5 cells)")
     p.add_argument("--min-samples", type=int, default=1, help="DBSCAN min_samples")
@@ -42,7 +49,7 @@ def _run_plan(args: argparse.Namespace) -> int:
     from planners.costs import Method
     from planners.grid import SemanticGrid
     from planners.maps import load_map
-    from planners.planning import PlanParams, plan_mission
+    from planners.planning import PlanParams, RoutingSolver, plan_mission, single_solve
     from planners.scenarios import scenario
     from planners.team import Team, load_team
 
@@ -72,7 +79,17 @@ def _run_plan(args: argparse.Namespace) -> int:
         min_samples=args.min_samples,
         standoff=args.standoff,
     )
-    plan = plan_mission(grid, team, params)
+    from ..planning_worker import PartnerSolve
+
+    partner = PartnerSolve()
+    solver: RoutingSolver = single_solve
+    if args.second_solve:
+        partner.start()  # its imports overlap the cost model's build (none on a single core)
+        solver = partner
+    try:
+        plan = plan_mission(grid, team, params, solver)
+    finally:
+        partner.stop()
     from ..plan_report import summary_table, write_plan
 
     json_path, png_path = write_plan(plan, grid, args.out)
