@@ -84,8 +84,10 @@ PARTNER_WARM_VISITS = 120
 #: back while the warm solve is still at work, so a replan that uses its whole time is not
 #: made later by waiting).
 PARTNER_EARLY_SHARE = 0.1
-#: Seconds past its limit that a partner solve's plan is waited for.
+#: Seconds past its limit that a partner solve's plan is waited for, and that a helper still
+#: importing the solvers (one just started) is waited for before that.
 PARTNER_GRACE_S = 0.25
+PARTNER_READY_S = 10.0
 #: The helper runs this much nicer than the worker: a second opinion on routes yields the CPU to
 #: what cannot wait (a survey's camera and fusion, telemetry, the worker's own solve), and one
 #: that comes back late is not waited for.
@@ -158,9 +160,9 @@ class PartnerSolve:
         multiprocessing.util.Finalize(None, _stop_helper, args=(self._pool,), exitpriority=10)
         self._ready = self._pool.submit(_partner_ready)
 
-    def wait_ready(self) -> None:
+    def wait_ready(self, timeout: float | None = None) -> None:
         if self._ready is not None:
-            self._ready.result()
+            self._ready.result(timeout)
 
     def stop(self) -> None:
         pool, self._pool = self._pool, None
@@ -185,7 +187,8 @@ class PartnerSolve:
         if future is None or partner is None or mine.optimal:  # nothing beats a proven optimum
             return mine
         try:
-            self.wait_ready()  # a helper just started (the CLI's) starts the partner once imported
+            # A helper just started (the CLI's) starts the partner once it has imported the solvers.
+            self.wait_ready(PARTNER_READY_S)
             theirs = future.result(timeout=partner.time_limit_s + PARTNER_GRACE_S)
         except TimeoutError:
             log.warning("partner_solve_late", limit_s=partner.time_limit_s)
