@@ -75,17 +75,19 @@ def test_plan_keeps_the_better_of_two_solves_on_two_cores(
 ) -> None:
     import multiprocessing
     import os
+    import time
 
     from choral_daemon import planning_worker
 
+    rank = planning_worker._better
     ranked = []
 
     def better(a, b):  # type: ignore[no-untyped-def]
         ranked.append((a, b))
-        return planning_worker_better(a, b)
+        return rank(a, b)
 
-    planning_worker_better = planning_worker._better
     monkeypatch.setattr(planning_worker, "_better", better)
+    before = set(multiprocessing.active_children())
     flag = "--second-solve" if second_solve else "--no-second-solve"
     assert main(["plan", "--out", str(tmp_path), "--time-limit", "1", flag]) == 0
     doc = json.loads((tmp_path / "plan.json").read_text())
@@ -93,7 +95,9 @@ def test_plan_keeps_the_better_of_two_solves_on_two_cores(
     two_cores = len(os.sched_getaffinity(0)) >= 2
     assert len(ranked) == (1 if second_solve and two_cores else 0)
     if ranked:  # the plan written is the better one's
-        (mine, theirs), = ranked
-        kept = planning_worker_better(mine, theirs)
-        assert doc["objective"] == pytest.approx(kept.objective)
-    assert not multiprocessing.active_children(), "the helper is stopped with the command"
+        ((mine, theirs),) = ranked
+        assert doc["objective"] == pytest.approx(rank(mine, theirs).objective)
+    deadline = time.monotonic() + 5  # the helper is killed when the command ends
+    while time.monotonic() < deadline and not set(multiprocessing.active_children()) <= before:
+        time.sleep(0.02)
+    assert set(multiprocessing.active_children()) <= before, "the helper is stopped with the command"
