@@ -109,10 +109,8 @@ def _init_helper(parent_pid: int) -> None:
     os.nice(PARTNER_NICENESS)
 
 
-def _partner_ready() -> int:
+def _partner_ready() -> None:
     import planners.routing  # noqa: F401  (the solvers' imports, before the first plan)
-
-    return os.getpid()
 
 
 def partner_options(
@@ -141,7 +139,7 @@ class PartnerSolve:
 
     def __init__(self) -> None:
         self._pool: ProcessPoolExecutor | None = None
-        self._ready: Future[int] | None = None
+        self._ready: Future[None] | None = None
         self._last: Future[RoutingSolution] | None = None  # the partner solve sent last
 
     def start(self) -> None:
@@ -174,24 +172,26 @@ class PartnerSolve:
     ) -> RoutingSolution:
         # The helper still at an earlier partner (one outlived by a proven optimum, or late):
         # this solve goes alone rather than queue behind it.
-        idle = self._pool is not None and (self._last is None or self._last.done())
-        partner = partner_options(problem, options, warm_start) if idle else None
+        busy = self._last is not None and not self._last.done()
+        partner = None if self._pool is None or busy else partner_options(problem, options, warm_start)
         future: Future[RoutingSolution] | None = None
+        limit_s = 0.0
         if partner is not None and self._pool is not None:
+            limit_s = partner.time_limit_s
             try:
                 future = self._last = self._pool.submit(solve_routing, problem, partner)
             except RuntimeError as err:  # a broken or shut-down pool
                 log.warning("partner_solve_unavailable", error=repr(err))
                 self._pool = None
         mine = solve_routing(problem, options, warm_start=warm_start)
-        if future is None or partner is None or mine.optimal:  # nothing beats a proven optimum
+        if future is None or mine.optimal:  # nothing beats a proven optimum
             return mine
         try:
             # A helper just started (the CLI's) starts the partner once it has imported the solvers.
             self.wait_ready(PARTNER_READY_S)
-            theirs = future.result(timeout=partner.time_limit_s + PARTNER_GRACE_S)
+            theirs = future.result(timeout=limit_s + PARTNER_GRACE_S)
         except TimeoutError:
-            log.warning("partner_solve_late", limit_s=partner.time_limit_s)
+            log.warning("partner_solve_late", limit_s=limit_s)
             return mine
         except BrokenProcessPool as err:  # the helper died: the next solves go alone
             log.warning("partner_solve_failed", error=repr(err))
