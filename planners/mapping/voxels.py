@@ -227,7 +227,8 @@ def _box(s: IntArray, f: IntArray) -> tuple[IntArray, IntArray, IntArray]:
 
 
 def _unflatten(flat: IntArray, lo: IntArray, dims: IntArray, strides: IntArray) -> IntArray:
-    return np.stack([flat // strides[0], (flat // strides[1]) % dims[1], flat % dims[2]], axis=1) + lo
+    cells: IntArray = np.stack([flat // strides[0], (flat // strides[1]) % dims[1], flat % dims[2]], axis=1)
+    return cells + lo
 
 
 def trace_rays(origin: FloatArray, ends: FloatArray) -> tuple[IntArray, IntArray]:
