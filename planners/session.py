@@ -562,8 +562,8 @@ def _ring(area: BlockedArea, offset: float) -> FloatArray:
     centre = poly.mean(axis=0)
     away = poly - centre
     norm = np.hypot(away[:, 0], away[:, 1])
-    out = poly + away / np.maximum(norm, 1e-9)[:, None] * offset * math.sqrt(2.0)
-    return out
+    pushed: FloatArray = poly + away / np.maximum(norm, 1e-9)[:, None] * offset * math.sqrt(2.0)
+    return pushed
 
 
 Cuts = list[tuple[int, int, npt.NDArray[np.bool_]]]  # (row, column, mask) of new obstacle cells
