@@ -3,13 +3,14 @@
 A mission plans many times on the same map and targets; from plan to plan mostly the robots'
 positions change. :class:`PlanningSession` builds, once per map, set of targets, set of
 blocked areas and kinds of robot, the roadmap among the targets' inspection points with every
-robot kind's edge weights and its best paths between every pair of targets (a *base*). A plan
-then joins each robot's start to that roadmap — straight edges to the nodes it sees within
-the roadmap's reach, checked against the safety distance like every other edge — and searches
-from the starts alone.
+robot kind's edge weights and its best paths from every target to every node (a *base*). A
+plan then joins each robot's start to that roadmap — straight edges to the nodes it sees
+within the roadmap's reach, checked against the safety distance like every other edge.
 
 A start is a leaf of the graph: no best path between two targets runs through it (a best path
-in a graph of obstacle corners bends only at corners), so the targets' paths stay as they are.
+in a graph of obstacle corners bends only at corners), so the targets' paths stay as they are,
+and a start's best path to a target is one of its edges and then the target's own best path
+to that edge's node, backwards: no search runs from a start.
 When a start sees no node at all (it stands in a pocket the roadmap does not reach), the
 session says so and the caller builds the cost model in full instead.
 """
@@ -76,7 +77,7 @@ class _Kind:
     robot: RobotSpec
     weight: FloatArray
     risk: FloatArray
-    trees: Trees  # best-path trees from each target to the targets after it (others may be left out)
+    trees: Trees  # best-path trees from each target to every node
     pairs: PairPaths  # node_path(i, j) for i < j only: a pair's path is its first target's
     distance: FloatArray  # (T, T) along its paths
     cost: FloatArray  # (T, T) arc costs
@@ -377,19 +378,29 @@ def _with_leaves(
             c = np.full((n, n), np.inf)
             d[:n_base, :n_base] = kind.distance
             c[:n_base, :n_base] = kind.cost
-            if joins:
-                rows_d, rows_c, trees = _search_from_leaves(base, kind, joins, method)
-                d[n_base:, :] = rows_d
-                c[n_base:, :] = rows_c
+            n_added = n_targets - n_base
+            trees = None
+            if n_added:
+                rows_d, rows_c, trees = _search_from_leaves(base, kind, joins[:n_added], method)
+                d[n_base:n_targets, :n_targets] = rows_d
+                c[n_base:n_targets, :n_targets] = rows_c
                 # Best paths are undirected: a target joined as a leaf is reached from the others
-                # by its own paths backwards (starts are never reached).
-                d[:n_targets, n_base:n_targets] = rows_d[: n_targets - n_base, :n_targets].T
-                c[:n_targets, n_base:n_targets] = rows_c[: n_targets - n_base, :n_targets].T
-            else:
-                trees = None
+                # by its own paths backwards.
+                d[:n_targets, n_base:n_targets] = rows_d.T
+                c[:n_targets, n_base:n_targets] = rows_c.T
+            via = None
+            if start_leaves:  # starts are never reached, from targets or from each other
+                rows_d, rows_c, via = _rows_from_starts(base, kind, joins[n_added:], trees, method)
+                d[n_targets:, :n_targets] = rows_d
+                c[n_targets:, :n_targets] = rows_c
             np.fill_diagonal(d, 0.0)
             np.fill_diagonal(c, 0.0)
-            by_kind[kkey] = (d, c, _SessionPaths(kind.pairs, n_base, n_targets, trees))
+            starts_xy = np.asarray(start_leaves, dtype=np.float64).reshape(-1, 2)
+            by_kind[kkey] = (
+                d,
+                c,
+                _SessionPaths(kind.pairs, kind.trees.parent, n_base, n_targets, trees, starts_xy, via),
+            )
         d, c, sp = by_kind[kkey]
         distance[k], cost[k] = d, c
         paths.append(sp)
@@ -427,15 +438,6 @@ class _Join:
     length: FloatArray
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class _Tree:
-    """Best paths from one leaf over a kind's graph: predecessors over nodes plus the leaf."""
-
-    point: Point
-    predecessors: npt.NDArray[np.int32]
-    leaf: int  # the leaf's index in the search graph (the roadmap's node count)
-
-
 def _join(base: _Base, p: Point, f: _Field) -> _Join:
     """Edges from ``p`` to the nodes it sees on the base's field ``f`` (:func:`_make_field`)."""
     rm = base.roadmap
@@ -456,88 +458,158 @@ def _join(base: _Base, p: Point, f: _Field) -> _Join:
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _Trees:
-    """Best paths from every leaf over one kind's graph (the roadmap's nodes, then the leaves)."""
+    """Best paths from every target joined as a leaf over one kind's graph (the roadmap's nodes,
+    then those leaves): costs, lengths and predecessors over that graph."""
 
     nodes: FloatArray  # (N + L, 2)
+    cost: FloatArray  # (L, N + L)
+    length: FloatArray  # (L, N + L)
     predecessors: npt.NDArray[np.int32]  # (L, N + L)
     n_nodes: int
+
+
+def _join_weights(base: _Base, kind: _Kind, joins: Sequence[_Join], method: Method) -> FloatArray:
+    """The kind's search weights of the leaves' edges to the roadmap, leaf after leaf."""
+    rm = base.roadmap
+    ends = np.concatenate([j.nodes for j in joins])
+    length = np.concatenate([j.length for j in joins])
+    if method is Method.HOMOGENEOUS:
+        return length
+    robot = kind.robot
+    points = np.repeat(np.asarray([j.point for j in joins], dtype=np.float64).reshape(-1, 2),
+                       [len(j.nodes) for j in joins], axis=0)  # fmt: skip
+    risk = segment_risk_integrals(base.grid, [robot], points, rm.nodes[ends], base.grid.resolution)[:, 0]
+    weight: FloatArray = length / robot.speed + base.alpha * risk
+    kinds = rm.node_kind[ends]
+    if not terrain_matters(base.grid, robot):
+        weight = np.where(kinds == NODE_TERRAIN, np.inf, weight)
+    if robot.collision is None:
+        weight = np.where(kinds == NODE_CLEARANCE, np.inf, weight)
+    return weight
+
+
+def _arc_costs(kind: _Kind, base: _Base, w: FloatArray, d: FloatArray, method: Method) -> FloatArray:
+    if method is Method.HOMOGENEOUS:
+        return w
+    return search_arc_cost(w, d, speed=kind.robot.speed, safety_weight=base.alpha)
 
 
 def _search_from_leaves(
     base: _Base, kind: _Kind, joins: Sequence[_Join], method: Method
 ) -> tuple[FloatArray, FloatArray, _Trees]:
-    """Distances and arc costs from each leaf to every terminal (base targets, then leaves), and
-    the leaves' search trees. The search graph holds every leaf with its edges."""
+    """Distances and arc costs from each target joined as a leaf to every target (the base's,
+    then those leaves), and the leaves' search trees over the roadmap and those leaves."""
     rm = base.roadmap
     n = rm.nodes.shape[0]
     n_leaves = len(joins)
-    robot = kind.robot
     ends = np.concatenate([j.nodes for j in joins])
     leaf = n + np.repeat(np.arange(n_leaves, dtype=np.intp), [len(j.nodes) for j in joins])
-    leaf_length = np.concatenate([j.length for j in joins])
-    if method is Method.HOMOGENEOUS:
-        leaf_weight = leaf_length
-    else:
-        points = np.asarray([j.point for j in joins], dtype=np.float64)[leaf - n]
-        risk = segment_risk_integrals(base.grid, [robot], points, rm.nodes[ends], base.grid.resolution)[:, 0]
-        leaf_weight = leaf_length / robot.speed + base.alpha * risk
-        kinds = rm.node_kind[ends]
-        if not terrain_matters(base.grid, robot):
-            leaf_weight = np.where(kinds == NODE_TERRAIN, np.inf, leaf_weight)
-        if robot.collision is None:
-            leaf_weight = np.where(kinds == NODE_CLEARANCE, np.inf, leaf_weight)
     size = n + n_leaves
     edges = np.concatenate([rm.edges, np.stack([ends, leaf], axis=1)]).astype(np.intp)
-    weight = np.concatenate([kind.weight, leaf_weight])
-    length = np.concatenate([rm.edge_length, leaf_length])
+    weight = np.concatenate([kind.weight, _join_weights(base, kind, joins, method)])
+    length = np.concatenate([rm.edge_length, *(j.length for j in joins)])
     terminals = np.concatenate([rm.terminal_nodes, np.arange(n, size)])
     trees = grow(size, edges, weight, length, np.arange(n, size))
     d = trees.length[:, terminals]
-    w = trees.cost[:, terminals]
-    if method is Method.HOMOGENEOUS:
-        c = w
-    else:
-        c = search_arc_cost(w, d, speed=robot.speed, safety_weight=base.alpha)
+    c = _arc_costs(kind, base, trees.cost[:, terminals], d, method)
     xy = np.concatenate([rm.nodes, np.asarray([j.point for j in joins], dtype=np.float64)])
-    return d, c, _Trees(xy, trees.parent, n)
+    return d, c, _Trees(xy, trees.cost, trees.length, trees.parent, n)
+
+
+def _rows_from_starts(
+    base: _Base, kind: _Kind, joins: Sequence[_Join], leaf_trees: _Trees | None, method: Method
+) -> tuple[FloatArray, FloatArray, npt.NDArray[np.int32]]:
+    """Distances and arc costs from each start to every target, with no search: a start is a
+    leaf, so its best path to a target is one of its edges to a node ``j`` the start sees and
+    then the target's own best path to ``j`` (in the kind's trees, every target's best paths to
+    every node), backwards. Also the node ``j`` each path joins the roadmap at (-1: none)."""
+    n_base = base.roadmap.n_terminals
+    n_added = 0 if leaf_trees is None else leaf_trees.cost.shape[0]
+    weight = _join_weights(base, kind, joins, method)
+    rows_d = np.full((len(joins), n_base + n_added), np.inf)
+    rows_w = np.full_like(rows_d, np.inf)
+    via = np.full(rows_d.shape, -1, dtype=np.int32)
+    at = 0
+    for s, join in enumerate(joins):
+        w = weight[at : at + len(join.nodes)]
+        at += len(join.nodes)
+        for lo, cost, length in (
+            (0, kind.trees.cost, kind.trees.length),
+            *(() if leaf_trees is None else ((n_base, leaf_trees.cost, leaf_trees.length),)),
+        ):
+            total = cost[:, join.nodes] + w[None, :]
+            best = np.argmin(total, axis=1)
+            rows = np.arange(total.shape[0])
+            hi = lo + total.shape[0]
+            rows_w[s, lo:hi] = total[rows, best]
+            reached = np.isfinite(rows_w[s, lo:hi])
+            rows_d[s, lo:hi] = np.where(reached, length[rows, join.nodes[best]] + join.length[best], np.inf)
+            via[s, lo:hi] = np.where(reached, join.nodes[best], -1)
+    return rows_d, _arc_costs(kind, base, rows_w, rows_d, method), via
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _SessionPaths:
-    """Polylines between terminals: the base targets' pairs from the base, everything that
-    involves a leaf (a target added since, a start) from the leaves' search trees."""
+    """Polylines between terminals: the base targets' pairs from the base's trees, a target
+    added since from its own search tree, and a start's by its edge to the roadmap node ``via``
+    names and the target's path to that node, backwards."""
 
     pairs: PairPaths
+    parent: npt.NDArray[np.int32]  # the kind's trees: (base targets, roadmap nodes)
     n_base: int
     n_targets: int
-    trees: _Trees | None
+    trees: _Trees | None  # of the targets added since the base
+    starts: FloatArray  # (S, 2): the starts joined as leaves
+    via: npt.NDArray[np.int32] | None  # (S, targets)
 
     def polyline(self, i: int, j: int) -> FloatArray:
         if i < self.n_base and j < self.n_base:  # the base holds each pair's path from its first
             return self.pairs.polyline(i, j) if i < j else self.pairs.polyline(j, i)[::-1]
-        assert self.trees is not None
-        if i < self.n_base:  # to a target joined as a leaf: its own path backwards
-            return self.polyline(j, i)[::-1]
-        trees = self.trees
-        u = i - self.n_base
-        node = self._node(j)
-        out = [node]
-        root = trees.n_nodes + u
-        for _ in range(trees.predecessors.shape[1]):
-            if node == root:
-                break
-            node = int(trees.predecessors[u, node])
-            if node < 0:
-                raise ValueError(f"terminal {j} is not reached from terminal {i}")
-            out.append(node)
-        result: FloatArray = trees.nodes[np.asarray(out[::-1], dtype=np.intp)]
-        return result
+        if j >= self.n_targets:
+            raise ValueError(f"terminal {j} is a start: no path leads to one")
+        if i < self.n_targets:
+            if i < self.n_base:  # to a target joined as a leaf: its own path backwards
+                return self.polyline(j, i)[::-1]
+            assert self.trees is not None
+            trees = self.trees
+            return _follow(trees.predecessors[i - self.n_base], trees.n_nodes + i - self.n_base,
+                           self._node(j), trees.nodes, i, j)[::-1]  # fmt: skip
+        assert self.via is not None
+        node = int(self.via[i - self.n_targets, j])
+        if node < 0:
+            raise ValueError(f"terminal {j} is not reached from terminal {i}")
+        if j < self.n_base:
+            rm = self.pairs.roadmap
+            back = _follow(self.parent[j], int(rm.terminal_nodes[j]), node, rm.nodes, j, i)
+        else:
+            assert self.trees is not None
+            trees = self.trees
+            back = _follow(trees.predecessors[j - self.n_base], self._node(j), node, trees.nodes, j, i)
+        out: FloatArray = np.concatenate([self.starts[i - self.n_targets][None, :], back])
+        return out
 
     def _node(self, terminal: int) -> int:
         if terminal < self.n_base:
             return int(self.pairs.roadmap.terminal_nodes[terminal])
         assert self.trees is not None
         return self.trees.n_nodes + terminal - self.n_base
+
+
+def _follow(
+    predecessors: npt.NDArray[np.int32], root: int, node: int, xy: FloatArray, i: int, j: int
+) -> FloatArray:
+    """The points from ``node`` up a search tree to its ``root`` (terminal ``i``'s; ``j`` names
+    the other end, for the error)."""
+    out = [node]
+    for _ in range(predecessors.shape[0]):
+        if node == root:
+            break
+        node = int(predecessors[node])
+        if node < 0:
+            raise ValueError(f"terminal {j} is not reached from terminal {i}")
+        out.append(node)
+    result: FloatArray = xy[np.asarray(out, dtype=np.intp)]
+    return result
 
 
 #: Collision rates fall under about 3e-4 per metre this many d_half + 8 / beta metres from an
@@ -783,10 +855,8 @@ def _with_obstacles(
         changed[: len(kept)] = ~np.isclose(weight[: len(kept)], old_w, rtol=0, atol=1e-12) & (
             np.isfinite(weight[: len(kept)]) | np.isfinite(old_w)
         )
-        trees = repair(
-            kind.trees, len(nodes), edges2, weight, length2, new_index, changed, rm2.terminal_nodes,
-            standing=True, each_pair_once=True,
-        )  # fmt: skip
+        # Full rows: a start joins the targets' trees at whichever node it sees.
+        trees = repair(kind.trees, len(nodes), edges2, weight, length2, new_index, changed, standing=True)
         alpha = None if method is Method.HOMOGENEOUS else base.alpha
         kinds[key] = _kind(robot, rm2, weight, lam, trees, alpha)
     return replace(base, grid=grid, field=f, roadmap=rm2, kinds=kinds)

@@ -263,3 +263,44 @@ def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadm
             ]
             assert None not in ids
             assert sum(kind.weight[k] for k in ids) == pytest.approx(pairs.weight[i, j], rel=1e-9)
+
+
+def test_a_start_joins_the_targets_best_paths_where_it_sees_the_roadmap() -> None:
+    """A start's costs to the targets, taken from the targets' trees at the nodes it sees, are
+    what a search from the start over the roadmap finds (exactly on a fresh roadmap; within the
+    kept paths' 1% after a block, never below); its polylines run from the start to the target
+    and add up to its distances."""
+    from planners.planning import _path_key
+    from planners.session import _join, _search_from_leaves
+
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    session = PlanningSession()
+    area = BlockedArea(centre=(14.0, 6.0), radius=1.0)
+    for blocks, slack in (({}, 1e-9), ({1: area}, 0.01)):
+        model = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=blocks)
+        base = next(reversed(session._bases.values()))
+        n_base = base.roadmap.n_terminals
+        leaves = [k for k, t in enumerate(model.start_terminals) if t >= n_base]
+        assert len(leaves) == 2, "the robots away from the depot start from leaves"
+        for k in leaves:
+            robot, start = team.robots[k], model.start_terminals[k]
+            # The search from the start as a leaf of the roadmap, as a reference.
+            join = _join(base, STARTS[k], base.field)
+            d, c, _ = _search_from_leaves(base, base.kinds[_path_key(robot)], [join], Method.HETEROGENEOUS)
+            mine, theirs = model.cost[k, start, :n_base], c[0, :n_base]
+            ok = np.isfinite(theirs)
+            assert np.array_equal(np.isfinite(mine), ok), f"{robot.name} reaches other targets"
+            assert ok.sum() > n_base // 2
+            assert (mine[ok] >= theirs[ok] * (1 - 1e-9) - 1e-9).all(), "never cheaper than the best path"
+            assert (mine[ok] <= theirs[ok] * (1 + slack) + 1e-9).all(), f"{robot.name}: beyond {slack:.0%}"
+            if not blocks:
+                assert np.allclose(model.distance[k, start, :n_base][ok], d[0, :n_base][ok], rtol=1e-9)
+            for col in np.nonzero(ok)[0][::7]:
+                line = model.paths[k].polyline(start, int(col))
+                end = model.roadmap.nodes[model.roadmap.terminal_nodes[col]]
+                assert np.allclose(line[0], STARTS[k]) and np.allclose(line[-1], end)
+                length = float(np.hypot(*np.diff(line, axis=0).T).sum())
+                assert length == pytest.approx(model.distance[k, start, col], rel=1e-9)
+            assert np.isinf(model.cost[k, :, start][np.arange(model.cost.shape[1]) != start]).all(), (
+                "no path leads to a start"
+            )
