@@ -9,8 +9,6 @@ changed: the nodes whose tree path used a removed or re-weighed edge lose their 
 offered again by their unchanged neighbours and by the changed edges, and a Dijkstra (a binary
 heap) from those offers settles them and anything that got cheaper. The result is a best-path
 tree of the new graph, as :func:`grow` would find it up to ties between paths of equal cost.
-Repairs can be limited to the nodes that matter (the targets of a roadmap): they stop once
-those are settled, and leave the rest unreached.
 
 Where the kernels cannot be compiled (:data:`planners.jit.COMPILED`), a repair grows the trees
 afresh.
@@ -175,8 +173,6 @@ def _search_row(
     new_w: FloatArray,
     invalid: npt.NDArray[np.bool_],
     offered: IntArray,
-    rank: IntArray,
-    floor: int,
     standing: bool,
     s: int,
     old: Trees4,
@@ -230,20 +226,16 @@ def _search_row(
         while top > 0:
             top -= 1
             state[stack[top]] = res
-    need = 0
     for v in range(n):
         if state[v] == 1:
             cost[r, v] = np.inf
             parent[r, v] = -1
             edge[r, v] = -1
             length[r, v] = np.inf
-            if rank[v] > floor:
-                need += 1
     size = 0
-    # Without ``standing``, a changed edge or a new node may make a kept node cheaper, found
-    # only once the search gets there: it runs to the end (everything below may change). Kept
-    # nodes a changed edge between two of them makes cheaper are offered at once.
-    to_the_end = not standing
+    # Without ``standing``, a changed edge or a new node may make a kept node cheaper: kept
+    # nodes a changed edge between two of them makes cheaper are offered at once, and the
+    # search goes on through kept nodes.
     for k in range(0 if standing else offered.size):
         e = offered[k]
         w = new_w[e]
@@ -255,8 +247,6 @@ def _search_row(
                 edge[r, b_] = e
                 length[r, b_] = length[r, a_] + edge_len[e]
                 size = _push(keys, vals, size, cost[r, b_], b_)
-    if need == 0 and not to_the_end:
-        return  # every wanted node keeps its path; the others below a change stay unreached
     for v in range(n):
         if state[v] != 1:
             continue
@@ -283,10 +273,6 @@ def _search_row(
             continue
         if state[v] == 1:
             state[v] = 3
-            if rank[v] > floor:
-                need -= 1
-                if need == 0 and not to_the_end:
-                    break
         for a in range(indptr[v], indptr[v + 1]):
             u = head[a]
             nc = c + arc_w[a]
@@ -298,13 +284,6 @@ def _search_row(
                 edge[r, u] = arc_e[a]
                 length[r, u] = length[r, v] + edge_len[arc_e[a]]
                 size = _push(keys, vals, size, nc, u)
-    # Stopped once every wanted node was settled: what was not settled stays unreached.
-    for v in range(n):
-        if state[v] == 1:
-            cost[r, v] = np.inf
-            parent[r, v] = -1
-            edge[r, v] = -1
-            length[r, v] = np.inf
 
 
 @jit()
@@ -318,8 +297,6 @@ def _search(
     new_w: FloatArray,
     invalid: npt.NDArray[np.bool_],
     offered: IntArray,
-    rank: IntArray,
-    floors: IntArray,
     standing: bool,
     sources: IntArray,
     old: Trees4,
@@ -331,8 +308,8 @@ def _search(
 ) -> None:
     for r in range(sources.size):
         _search_row(
-            r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, invalid, offered, rank, floors[r],
-            standing, sources[r], old, new_index, cost, parent, edge, length,
+            r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, invalid, offered, standing, sources[r],
+            old, new_index, cost, parent, edge, length,
         )  # fmt: skip
 
 
@@ -346,22 +323,13 @@ def _run(
     new_index: IntArray,
     invalid: npt.NDArray[np.bool_],
     offered: IntArray,
-    wanted: IntArray | None,
-    standing: bool = False,
-    each_pair_once: bool = False,
+    standing: bool,
 ) -> Trees:
     """Searches from ``sources``, each row starting from its ``old`` row (costs, parents, edges
     numbered as ``new_index`` maps them, lengths; narrower than ``n_nodes`` where nodes were
     added) and searching again below ``invalid`` edges."""
     indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
-    # Node v is wanted by row r when rank[v] > floors[r].
     rows_n = sources.size
-    if wanted is None:
-        rank = np.zeros(n_nodes, dtype=np.int64)
-    else:
-        rank = np.full(n_nodes, -1, dtype=np.int64)
-        rank[wanted] = np.arange(len(wanted)) if each_pair_once else 0
-    floors = np.arange(rows_n, dtype=np.int64) if each_pair_once else np.full(rows_n, -1, dtype=np.int64)
     ends = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
     lens = np.ascontiguousarray(edge_len, dtype=np.float64)
     new_w = np.ascontiguousarray(weight, dtype=np.float64)
@@ -379,8 +347,8 @@ def _run(
 
     def rows(lo: int, hi: int) -> None:
         _search(
-            indptr, head, arc_w, arc_e, lens, ends, new_w, bad, offer, rank, floors[lo:hi], standing,
-            src[lo:hi], _rows(old, lo, hi), remap,
+            indptr, head, arc_w, arc_e, lens, ends, new_w, bad, offer, standing, src[lo:hi],
+            _rows(old, lo, hi), remap,
             out.cost[lo:hi], out.parent[lo:hi], out.edge[lo:hi], out.length[lo:hi],
         )  # fmt: skip
 
@@ -488,10 +456,8 @@ def repair(
     edge_len: FloatArray,
     new_index: IntArray,
     changed: npt.NDArray[np.bool_],
-    wanted: IntArray | None = None,
     *,
     standing: bool = False,
-    each_pair_once: bool = False,
 ) -> Trees:
     """The trees on a changed graph: ``edges``/``weight``/``edge_len`` describe the new graph,
     whose nodes are the old ones (same indices) followed by new ones; ``new_index[e]`` is old
@@ -501,17 +467,8 @@ def repair(
     ``standing``: a node whose path uses no changed edge keeps it, even where new or cheaper
     edges would now offer a cheaper one (when the change only removes edges, makes them
     dearer and adds edges around what it removed, a path that stands is rarely beaten, and
-    the searches stay within what the change cut off). With ``standing`` and ``wanted`` nodes,
-    a source whose paths to them all stand is not searched again (the nodes below a change
-    are left unreached), and a search stops once it has settled every wanted node whose path
-    changed. Without ``standing`` every search runs to the end (a new node or a cheaper edge
-    can make any node cheaper).
-
-    ``each_pair_once`` (``wanted`` is the sources): the search from ``sources[r]`` needs only
-    the wanted nodes after it, ``wanted[r + 1:]`` (the paths are undirected: the pair's path
-    is the later source's backwards); its costs to the others may be left out."""
-    if each_pair_once and (wanted is None or not np.array_equal(wanted, trees.sources)):
-        raise ValueError("each_pair_once needs the sources as the wanted nodes")
+    the searches stay within what the change cut off). Without ``standing`` a search goes on
+    wherever a new node or a cheaper edge makes a kept node cheaper."""
     _check(n_nodes, edges, weight, edge_len)
     if not COMPILED:
         return grow(n_nodes, edges, weight, edge_len, trees.sources)
@@ -520,7 +477,4 @@ def repair(
         raise ValueError(f"the new graph has {n_nodes} nodes, fewer than the trees' {n_old}")
     old = (trees.cost, trees.parent, trees.edge, trees.length)
     offered = np.nonzero(changed & np.isfinite(weight))[0]
-    return _run(
-        n_nodes, edges, weight, edge_len, trees.sources, old, new_index, changed, offered, wanted, standing,
-        each_pair_once,
-    )  # fmt: skip
+    return _run(n_nodes, edges, weight, edge_len, trees.sources, old, new_index, changed, offered, standing)

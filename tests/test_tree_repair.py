@@ -110,46 +110,22 @@ def test_repaired_trees_cost_what_a_fresh_search_finds(seed: int, kernels: str) 
 
 
 @pytest.mark.parametrize("seed", range(10))
-def test_searches_limited_to_wanted_nodes_find_their_best_paths_through_every_repair(
-    seed: int, kernels: str
-) -> None:
-    rng = np.random.default_rng(300 + seed)
-    n = 80
-    edges, weight, length = _graph(rng, n, 300)
-    sources = rng.choice(n, size=10, replace=False)
-    wanted = np.unique(np.r_[sources, rng.choice(n, size=12, replace=False)])
-    t = grow(n, edges, weight, length, sources)
-    for _ in range(4):  # block after block, repaired on what the last repair left
-        ref = _reference(n, edges, weight, sources)
-        assert np.allclose(t.cost[:, wanted], ref[:, wanted], rtol=1e-12, atol=1e-9)
-        _check_trees(t, edges, weight, length)
-        up = rng.random(len(edges)) < 0.1
-        w2 = weight.copy()
-        w2[up] *= rng.uniform(1.0, 4.0, size=int(up.sum()))
-        w2[rng.random(len(edges)) < 0.03] = np.inf
-        t = repair(t, n, edges, w2, length, np.arange(len(edges)), w2 != weight, wanted)
-        weight = w2
-    ref = _reference(n, edges, weight, sources)
-    assert np.allclose(t.cost[:, wanted], ref[:, wanted], rtol=1e-12, atol=1e-9)
-    _check_trees(t, edges, weight, length)
-
-
-@pytest.mark.parametrize("seed", range(10))
-def test_each_pair_searched_once_stays_the_best_through_repairs_that_add_nodes(
-    seed: int, kernels: str
-) -> None:
-    """As a planning session repairs its trees block after block: each pair once (repairs stop
-    early, leaving far nodes for later), edges removed or made dearer, new nodes joined by new
-    edges; every pair's cost is a fresh search's after every repair."""
+def test_repairs_after_repairs_that_add_nodes_stay_the_best(seed: int, kernels: str) -> None:
+    """As a planning session repairs its trees block after block: edges removed or made dearer,
+    new nodes joined by new edges, each repair made on what the last one left; every node's
+    cost is a fresh search's after every repair."""
     rng = np.random.default_rng(700 + seed)
     n = 80
     edges, weight, length = _graph(rng, n, 300)
     sources = rng.choice(n, size=12, replace=False)
+    standing = bool(seed % 2)  # standing paths may miss a new edge's shortcut: never cheaper then
     t = grow(n, edges, weight, length, sources)
-    for _ in range(4):
+    for _ in range(5):
         ref = _reference(n, edges, weight, sources)
-        upper = np.triu(np.ones((len(sources), len(sources)), dtype=bool), 1)
-        assert np.allclose(t.cost[:, sources][upper], ref[:, sources][upper], rtol=1e-12, atol=1e-9)
+        assert np.array_equal(np.isfinite(t.cost), np.isfinite(ref))
+        if not standing:
+            assert np.allclose(t.cost, ref, rtol=1e-12, atol=1e-9)
+        assert (t.cost >= ref - 1e-9).all()
         _check_trees(t, edges, weight, length)
         w2 = weight.copy()
         up = rng.random(len(edges)) < 0.1
@@ -162,13 +138,8 @@ def test_each_pair_searched_once_stays_the_best_through_repairs_that_add_nodes(
         length = np.concatenate([length, extra_len])
         weight2 = np.concatenate([w2, extra_len * rng.uniform(1.0, 3.0, size=len(extra))])
         changed = np.r_[w2 != weight, np.ones(len(extra), dtype=bool)]
-        t = repair(
-            t, grown, edges, weight2, length, np.arange(len(w2)), changed, sources, each_pair_once=True
-        )
+        t = repair(t, grown, edges, weight2, length, np.arange(len(w2)), changed, standing=standing)
         weight, n = weight2, grown
-    ref = _reference(n, edges, weight, sources)
-    upper = np.triu(np.ones((len(sources), len(sources)), dtype=bool), 1)
-    assert np.allclose(t.cost[:, sources][upper], ref[:, sources][upper], rtol=1e-12, atol=1e-9)
 
 
 @pytest.mark.parametrize("seed", range(8))
@@ -196,28 +167,6 @@ def test_standing_paths_are_kept_and_cut_ones_found_again(seed: int, kernels: st
     _check_trees(fixed, edges2, weight2, length2)
     best = _reference(n, edges2, weight2, sources)
     assert (fixed.cost >= best - 1e-9).all()
-
-
-@pytest.mark.parametrize("seed", range(6))
-def test_each_pair_once_holds_every_pair_in_its_first_sources_tree(seed: int, kernels: str) -> None:
-    rng = np.random.default_rng(700 + seed)
-    n = 70
-    edges, weight, length = _graph(rng, n, 260)
-    sources = rng.choice(n, size=14, replace=False)
-    upper = np.triu(np.ones((len(sources), len(sources)), dtype=bool), 1)
-    t = grow(n, edges, weight, length, sources)
-    for _ in range(3):
-        ref = _reference(n, edges, weight, sources)[:, sources]
-        assert np.allclose(t.cost[:, sources][upper], ref[upper], rtol=1e-12, atol=1e-9)
-        _check_trees(t, edges, weight, length)
-        w2 = weight.copy()
-        up = rng.random(len(edges)) < 0.1
-        w2[up] *= rng.uniform(1.0, 4.0, size=int(up.sum()))
-        same = np.arange(len(edges))
-        t = repair(t, n, edges, w2, length, same, w2 != weight, sources, standing=True, each_pair_once=True)
-        weight = w2
-    with pytest.raises(ValueError, match="each_pair_once"):
-        repair(t, n, edges, weight, length, same, w2 != weight, sources[::-1], each_pair_once=True)
 
 
 @pytest.mark.parametrize("seed", range(6))
