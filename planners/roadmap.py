@@ -1193,19 +1193,24 @@ def _gap_points(grid: SemanticGrid, safety: float, margin: float, block: int) ->
     These are the gaps between obstacles that the corner outlines (traced at ``safety +
     margin``) close over; a node in each keeps them usable.
     """
+    return _ridges(grid.distance, grid.resolution, safety, margin, block)
+
+
+def _ridges(d: FloatArray, resolution: float, safety: float, margin: float, block: int) -> FloatArray:
+    """:func:`_gap_points` of the distances ``d`` (cells of ``resolution`` metres; beyond
+    them 0)."""
     # A gap's ridge: the clearance falls off almost as fast as the distance on both sides
     # (walls facing each other), r cells away; dents in one wall fall off more slowly.
     r = math.ceil(margin) + 1
-    offsets = ((1, 0), (0, 1), (1, 1), (1, -1))
-    drops = np.array([_GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution for ox, oy in offsets])
     if not COMPILED:
-        return _gap_points_numpy(grid, safety, margin, block)
-    return ridge_points(grid.distance, safety, safety + margin * grid.resolution, r, drops, block)
+        return _ridges_numpy(d, resolution, safety, margin, block)
+    offsets = ((1, 0), (0, 1), (1, 1), (1, -1))
+    drops = np.array([_GAP_SLOPE * r * math.hypot(ox, oy) * resolution for ox, oy in offsets])
+    return ridge_points(d, safety, safety + margin * resolution, r, drops, block)
 
 
-def _gap_points_numpy(grid: SemanticGrid, safety: float, margin: float, block: int) -> FloatArray:
-    """:func:`_gap_points` with numpy."""
-    d = grid.distance
+def _ridges_numpy(d: FloatArray, resolution: float, safety: float, margin: float, block: int) -> FloatArray:
+    """:func:`_ridges` with numpy."""
     h, w = d.shape
     # A gap's ridge: the clearance falls off almost as fast as the distance on both sides
     # (walls facing each other), r cells away; dents in one wall fall off more slowly.
@@ -1213,14 +1218,14 @@ def _gap_points_numpy(grid: SemanticGrid, safety: float, margin: float, block: i
     padded = np.zeros((h + 2 * r, w + 2 * r), dtype=np.float64)  # beyond the grid: 0
     padded[r:-r, r:-r] = d
     pw = w + 2 * r
-    at = np.flatnonzero(((padded >= safety) & (padded < safety + margin * grid.resolution)).ravel())
+    at = np.flatnonzero(((padded >= safety) & (padded < safety + margin * resolution)).ravel())
     if at.size == 0:
         return np.zeros((0, 2), dtype=np.float64)
     flat = padded.ravel()
     c = flat[at]
     ridge = np.zeros(at.size, dtype=bool)
     for ox, oy in ((1, 0), (0, 1), (1, 1), (1, -1)):
-        drop = _GAP_SLOPE * r * math.hypot(ox, oy) * grid.resolution
+        drop = _GAP_SLOPE * r * math.hypot(ox, oy) * resolution
         off = r * (oy * pw + ox)
         ridge |= (c - flat[at + off] >= drop) & (c - flat[at - off] >= drop)
     at, c = at[ridge], c[ridge]

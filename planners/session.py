@@ -33,6 +33,7 @@ from .costs import Method, search_arc_cost, segment_risk_integrals, terrain_matt
 from .grid import CellKind, FloatArray, IntArray, SemanticGrid
 from .planning import CostModel, UnservedTarget, _path_key, clearance_rings, safety_normaliser
 from .roadmap import (
+    _STAIR_RECESS,
     NODE_CLEARANCE,
     NODE_CORNER,
     NODE_TERRAIN,
@@ -42,10 +43,16 @@ from .roadmap import (
     _box_min,
     _check_segments,
     _components,
+    _contours,
+    _convex_vertices,
+    _corner_stride,
     _Field,
     _jump_offset,
     _make_field,
+    _outline_corners,
     _refresh_field,
+    _ridges,
+    _ring_trace,
     _segments_hit_box,
     _tangent_at_both,
     _to_cells,
@@ -94,6 +101,7 @@ class _Base:
     terminal_of_target: Mapping[int, int]
     unserved: tuple[UnservedTarget, ...]
     reach_cells: float | None
+    optional_reach_cells: float | None  # of edges with a terrain-corner or clearance-ring end
     build_ms: float
     targets: Mapping[int, tuple[Point | None, str]]  # the targets it was built with
 
@@ -302,11 +310,10 @@ class PlanningSession:
         if not older or not usable(older[-1]):
             return None
         labelled = block_grid_labels(grid, [a for _, a in key.areas])
-        added = _map_cuts(older[-1].grid, labelled)
-        if added is None:
+        cuts = _map_cuts(older[-1].grid, labelled)
+        if cuts is None:
             return None
-        cuts, around = added
-        return _with_obstacles(older[-1], labelled, cuts, around, team, method)
+        return _with_obstacles(older[-1], labelled, cuts, team, method)
 
 
 def _with_leaves(
@@ -618,26 +625,6 @@ def _risk_reach(team: Team) -> float:
     return max((r.collision.d_half + 8.0 / r.collision.beta for r in team.robots if r.collision), default=0.0)
 
 
-#: Points around a blocked circle that new paths may bend at (like the corners of obstacles).
-RING_POINTS = 12
-
-
-def _ring(area: BlockedArea, offset: float) -> FloatArray:
-    """Bend points around ``area``, ``offset`` metres out: on a circle around a circle, and at
-    each vertex of a polygon pushed out along its bisector."""
-    if area.centre is not None:
-        a = np.linspace(0.0, 2.0 * np.pi, RING_POINTS, endpoint=False)
-        r = area.radius + offset
-        out: FloatArray = np.stack([area.centre[0] + r * np.cos(a), area.centre[1] + r * np.sin(a)], axis=1)
-        return out
-    poly = np.asarray(area.polygon, dtype=np.float64)
-    centre = poly.mean(axis=0)
-    away = poly - centre
-    norm = np.hypot(away[:, 0], away[:, 1])
-    pushed: FloatArray = poly + away / np.maximum(norm, 1e-9)[:, None] * offset * math.sqrt(2.0)
-    return pushed
-
-
 Cuts = list[tuple[int, int, npt.NDArray[np.bool_]]]  # (row, column, mask) of new obstacle cells
 
 
@@ -655,10 +642,10 @@ def _area_cuts(grid: SemanticGrid, areas: Sequence[BlockedArea]) -> tuple[Semant
     return block_grid_labels(grid, areas), cuts
 
 
-def _map_cuts(old: SemanticGrid, new: SemanticGrid) -> tuple[Cuts, list[BlockedArea]] | None:
+def _map_cuts(old: SemanticGrid, new: SemanticGrid) -> Cuts | None:
     """The cells ``new`` (the same map's layout) turns into obstacles, grouped in connected
-    pieces, and a circle around each piece for bend points; None when it changes any other
-    cell (frees one, or changes its terrain): that takes a full build."""
+    pieces; None when it changes any other cell (frees one, or changes its terrain): that
+    takes a full build."""
     if new.labels.shape != old.labels.shape or new.classes != old.classes:
         return None
     diff = new.labels != old.labels
@@ -667,16 +654,10 @@ def _map_cuts(old: SemanticGrid, new: SemanticGrid) -> tuple[Cuts, list[BlockedA
         return None
     cut_all = diff & ~obstacle[old.labels]
     pieces, _ = ndimage.label(cut_all, structure=np.ones((3, 3), dtype=bool))
-    cuts: Cuts = []
-    circles = []
-    res = old.resolution
-    for k, (rows, cols) in enumerate(ndimage.find_objects(pieces), start=1):
-        cuts.append((rows.start, cols.start, pieces[rows, cols] == k))
-        x0, x1 = old.origin[0] + cols.start * res, old.origin[0] + cols.stop * res
-        y0, y1 = old.origin[1] + rows.start * res, old.origin[1] + rows.stop * res
-        centre = (0.5 * (x0 + x1), 0.5 * (y0 + y1))
-        circles.append(BlockedArea(centre=centre, radius=0.5 * math.hypot(x1 - x0, y1 - y0)))
-    return cuts, circles
+    return [
+        (rows.start, cols.start, pieces[rows, cols] == k)
+        for k, (rows, cols) in enumerate(ndimage.find_objects(pieces), start=1)
+    ]
 
 
 def _distance_near(
@@ -729,25 +710,153 @@ def _capped_field(f: _Field, grid: SemanticGrid, safety: float, cuts: Cuts) -> _
 
 
 def _with_blocks(base: _Base, areas: Sequence[BlockedArea], team: Team, method: Method) -> _Base:
-    """``base`` with more areas blocked (:func:`_with_obstacles`, with bend points around each)."""
+    """``base`` with more areas blocked (:func:`_with_obstacles`)."""
     labelled, cuts = _area_cuts(base.grid, areas)
-    return _with_obstacles(base, labelled, cuts, areas, team, method)
+    return _with_obstacles(base, labelled, cuts, team, method)
 
 
-def _with_obstacles(
-    base: _Base, labelled: SemanticGrid, cuts: Cuts, around: Sequence[BlockedArea], team: Team, method: Method
-) -> _Base:
+def _new_corners(
+    f: _Field, window: tuple[slice, slice], terminals_u: FloatArray, known_u: FloatArray
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """The corners of the safe cells' outline (:func:`planners.roadmap._outline_corners`, cell
+    coordinates, with their neighbours along it) within ``window``, where ``f`` was made again,
+    that are not among ``known_u``. The outline is traced on the window alone, beyond it
+    unsafe: the corners at its edge are left out."""
+    empty = np.zeros((0, 2))
+    wy, wx = window
+    h, w = wy.stop - wy.start, wx.stop - wx.start
+    if h <= 0 or w <= 0:
+        return empty, empty, empty
+    jump = np.full((h + 2, w + 2), -1.0, dtype=np.float32)
+    jump[1:-1, 1:-1] = f.jump[wy.start + 1 : wy.stop + 1, wx.start + 1 : wx.stop + 1]
+    local = _Field(jump, jump.ravel(), w, h, int(np.count_nonzero(jump >= 0)))
+    shift = np.array([wx.start, wy.start], dtype=np.float64)
+    node, side_p, side_n = _outline_corners(local, terminals_u - shift, _STAIR_RECESS)
+    node, side_p, side_n = node + shift, side_p + shift, side_n + shift
+    ok = _inside(node, window, _EDGE_CELLS, (f.height, f.width)) & ~_among(node, known_u)
+    return node[ok], side_p[ok], side_n[ok]
+
+
+#: Cells from the edge of a traced window within which corners are left out (the window's own).
+_EDGE_CELLS = 3
+
+
+def _new_ring_corners(
+    grid: SemanticGrid,
+    known_u: FloatArray,
+    box: tuple[slice, slice],
+    safety: float,
+    ring_margin: float,
+    stride: int,
+    tol: float,
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A clearance ring's corners near the cells ``box`` (as
+    :func:`planners.roadmap._obstacle_corners` traces them on the whole map: the distance
+    sampled every ``stride`` cells, its iso-line ``ring_margin`` cells beyond ``safety``,
+    simplified to ``tol`` cells) not within two ``tol`` of one the roadmap has (``known_u``).
+    The ring is traced on a window around ``box`` alone, whose edge it takes as an obstacle's:
+    the corners that edge gives lie a ring's width inside it, and are left out."""
+    empty = np.zeros((0, 2))
+    o = stride // 2
+    width = math.ceil(safety / grid.resolution + ring_margin) + stride + _EDGE_CELLS
+    wy, wx = _grown(box, 2 * width, grid.labels.shape)
+    ky0, kx0 = -(-(wy.start - o) // stride), -(-(wx.start - o) // stride)  # the first samples inside
+    ky1, kx1 = (wy.stop - 1 - o) // stride + 1, (wx.stop - 1 - o) // stride + 1
+    if ky1 - ky0 < 2 or kx1 - kx0 < 2:
+        return empty, empty, empty
+    rows = slice(o + ky0 * stride, o + (ky1 - 1) * stride + 1, stride)
+    cols = slice(o + kx0 * stride, o + (kx1 - 1) * stride + 1, stride)
+    loops = _contours(grid.distance[rows, cols], safety + ring_margin * grid.resolution, stride, 0.0)
+    node, side_p, side_n = _convex_vertices(loops, tol)
+    shift = np.array([kx0 * stride, ky0 * stride], dtype=np.float64)
+    node, side_p, side_n = node + shift, side_p + shift, side_n + shift
+    ok = _inside(node, (wy, wx), width, grid.labels.shape)
+    node, side_p, side_n = node[ok], side_p[ok], side_n[ok]
+    # The ring's unchanged stretches give corners the roadmap has already (near enough: the
+    # simplification of a loop depends on all of it).
+    if len(node) and len(known_u):
+        near = np.hypot(node[:, None, 0] - known_u[None, :, 0], node[:, None, 1] - known_u[None, :, 1])
+        new = near.min(axis=1) > 2.0 * tol
+        node, side_p, side_n = node[new], side_p[new], side_n[new]
+    return node, side_p, side_n
+
+
+def _grown(box: tuple[slice, slice], cells: int, shape: tuple[int, int]) -> tuple[slice, slice]:
+    """The rows and columns ``box`` spans, ``cells`` more on every side, within a grid of
+    ``shape`` (rows, columns)."""
+    wy, wx = box
+    return (
+        slice(max(wy.start - cells, 0), min(wy.stop + cells, shape[0])),
+        slice(max(wx.start - cells, 0), min(wx.stop + cells, shape[1])),
+    )
+
+
+def _inside(
+    pts: FloatArray, window: tuple[slice, slice], edge: float, shape: tuple[int, int]
+) -> npt.NDArray[np.bool_]:
+    """Points (cell coordinates) farther than ``edge`` cells inside ``window``'s edges, where
+    those are not the edges of the grid (of ``shape``, rows and columns)."""
+    wy, wx = window
+    lo_x = wx.start + edge if wx.start > 0 else -np.inf
+    hi_x = wx.stop - edge if wx.stop < shape[1] else np.inf
+    lo_y = wy.start + edge if wy.start > 0 else -np.inf
+    hi_y = wy.stop - edge if wy.stop < shape[0] else np.inf
+    x, y = pts[:, 0], pts[:, 1]
+    out: npt.NDArray[np.bool_] = (x >= lo_x) & (x < hi_x) & (y >= lo_y) & (y < hi_y)
+    return out
+
+
+def _among(pts: FloatArray, known: FloatArray) -> npt.NDArray[np.bool_]:
+    """Which points are exactly points of ``known``."""
+    if len(pts) == 0:
+        return np.zeros(0, dtype=bool)
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    known = known[((known >= lo) & (known <= hi)).all(axis=1)]
+    out: npt.NDArray[np.bool_] = np.isin(pts[:, 0] + 1j * pts[:, 1], known[:, 0] + 1j * known[:, 1])
+    return out
+
+
+def _new_gap_points(
+    grid: SemanticGrid, known_u: FloatArray, box: tuple[slice, slice], safety: float, ring: float, block: int
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """A clearance ring's gap points near the cells ``box`` (:func:`planners.roadmap._gap_points`:
+    medial-axis cells within ``ring`` metres beyond ``safety``, one per ``block`` x ``block``
+    cells, blocks as on the whole map) not among ``known_u``; any direction (NaN sides). Found
+    on a window around ``box``, whose edge counts as an obstacle's: the ridges within reach of
+    it are left out."""
+    reach = math.ceil(ring / grid.resolution) + 2  # the cells a ridge is judged over, and one
+    wy, wx = _grown(box, math.ceil((safety + ring) / grid.resolution) + 2 * reach + block, grid.labels.shape)
+    y0, x0 = wy.start - wy.start % block, wx.start - wx.start % block  # blocks as the map's
+    d = np.ascontiguousarray(grid.distance[y0 : wy.stop, x0 : wx.stop])
+    pts = _ridges(d, grid.resolution, safety, ring / grid.resolution, block) + np.array(
+        [x0, y0], dtype=np.float64
+    )
+    pts = pts[
+        _inside(pts, (slice(y0, wy.stop), slice(x0, wx.stop)), reach, grid.labels.shape)
+        & ~_among(pts, known_u)
+    ]
+    nan = np.full_like(pts, np.nan)
+    return pts, nan, nan.copy()
+
+
+def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team, method: Method) -> _Base:
     """``base`` on ``labelled`` (its map with the ``cuts`` made obstacles), changing only what
     they touch: the edges that cross them are dropped, the edges whose risk the new obstacles
-    change are weighed again, bend points on a circle around each of ``around`` join the
-    roadmap along their tangents, and each kind's trees are searched again only below the
-    edges that changed (:func:`planners.tree_repair.repair`; the paths that stand keep their
-    costs)."""
+    change are weighed again, the nodes a fresh roadmap would have near them (the corners
+    they give the safe outline and the clearance rings, the gaps they narrow) join the roadmap
+    along their tangents, and each kind's trees are searched again only below the edges that
+    changed (:func:`planners.tree_repair.repair`; the paths that stand keep their costs)."""
     old = base.grid
     s = base.safety_distance
     rm = base.roadmap
     res = old.resolution
     reach = _risk_reach(team)
+    # The clearance rings the roadmap traces for robots that fear collisions, with the tracing
+    # stride and margin of each, in cells.
+    rings = clearance_rings(team, s) if method is Method.HETEROGENEOUS else ()
+    params = RoadmapParams(safety_distance=s, clearance_rings=rings)
+    margin = _corner_stride(old, params)[0]
+    traces = [_ring_trace(old, params, margin, ring) for ring in rings]
     grid, (wy, wx) = _distance_near(old, labelled, cuts, max(s, reach) + 2.0 * res)
     f = _capped_field(_refresh_field(base.field, grid, s, wy, wx), grid, s, cuts)
     # Cells whose safety or whose risk can have changed.
@@ -765,27 +874,25 @@ def _with_obstacles(
     recheck = np.nonzero(near)[0]
     valid = np.ones(len(edges), dtype=bool)
     valid[recheck] = _check_segments(f, p[recheck], q[recheck])
-    # Bend points around the new areas, and their edges to every node they see within reach.
-    margin = 2.0 * res
-    rings = [_ring(a, s + margin) for a in around]
-    ring = np.concatenate(rings) if rings else np.zeros((0, 2))
-    # Each bend point's neighbours around its own area, for the tangent test.
-    first = np.repeat(np.cumsum([0, *map(len, rings)])[:-1], [len(r) for r in rings]).astype(np.intp)
-    size = np.repeat([len(r) for r in rings], [len(r) for r in rings]).astype(np.intp)
-    at = np.arange(len(ring), dtype=np.intp) - first
-    ring_prev = _to_cells(grid, ring[first + (at - 1) % np.maximum(size, 1)]) if len(ring) else ring
-    ring_next = _to_cells(grid, ring[first + (at + 1) % np.maximum(size, 1)]) if len(ring) else ring
-    ring_u = _to_cells(grid, ring)
-    inside = (
-        (ring_u[:, 0] >= 0) & (ring_u[:, 0] < grid.width) & (ring_u[:, 1] >= 0) & (ring_u[:, 1] < grid.height)
+    # Bend points: the corners the new obstacles give the safe cells' outline (as the roadmap's
+    # are traced), with their edges to every node they see within reach.
+    parts = [(*_new_corners(f, (wy, wx), rm.node_cells[rm.terminal_nodes], rm.node_cells), NODE_CORNER)]
+    known = rm.node_cells[rm.node_kind == NODE_CLEARANCE]
+    box = (
+        slice(min(by for by, _, _ in cuts), max(by + c.shape[0] for by, _, c in cuts)),
+        slice(min(bx for _, bx, _ in cuts), max(bx + c.shape[1] for _, bx, c in cuts)),
     )
-    if len(ring_u):
-        inside[inside] = _box_min(f, ring_u[inside, 0], ring_u[inside, 1]) >= 0
-    ring_u, ring_prev, ring_next = ring_u[inside], ring_prev[inside], ring_next[inside]
+    for ring, (ring_margin, stride) in zip(rings, traces, strict=True):  # and the clearance rings'
+        corners = _new_ring_corners(grid, known, box, s, ring_margin, stride, margin)
+        gaps = _new_gap_points(grid, known, box, s + margin * res, ring, 2 * stride)
+        parts += [(*corners, NODE_CLEARANCE), (*gaps, NODE_CLEARANCE)]
+    ring_u = np.concatenate([p[0] for p in parts])
+    ring_prev = np.concatenate([p[1] for p in parts])
+    ring_next = np.concatenate([p[2] for p in parts])
     n_old = rm.nodes.shape[0]
     node_cells = np.concatenate([rm.node_cells, ring_u])
     nodes = np.concatenate([rm.nodes, np.asarray(grid.origin) + ring_u * res])
-    node_kind = np.concatenate([rm.node_kind, np.full(len(ring_u), NODE_CORNER, np.uint8)])
+    node_kind = np.concatenate([rm.node_kind, *(np.full(len(p[0]), p[3], np.uint8) for p in parts)])
     clear = _box_min(f, node_cells[:, 0], node_cells[:, 1]) >= 0
     # Sides at every node for the tangent test: NaN (any direction) but at the bend points.
     side_p = np.full_like(node_cells, np.nan)
@@ -795,7 +902,10 @@ def _with_obstacles(
     bend = n_old + np.arange(len(ring_u), dtype=np.intp)
     dist = np.hypot(node_cells[None, :, 0] - ring_u[:, None, 0], node_cells[None, :, 1] - ring_u[:, None, 1])
     near_bend = clear[None, :] & (np.arange(len(node_cells))[None, :] < bend[:, None])
-    near_bend &= (dist > 0) & (dist <= (base.reach_cells or np.inf))
+    # Edges with an end that only some robots' searches use reach less far (as the roadmap's).
+    optional = (node_kind == NODE_TERRAIN) | (node_kind == NODE_CLEARANCE)
+    far = np.where(optional[bend][:, None] | optional[None, :], base.optional_reach_cells or np.inf, np.inf)
+    near_bend &= (dist > 0) & (dist <= np.minimum(far, base.reach_cells or np.inf))
     k, others = np.nonzero(near_bend)
     cand = np.stack([others, bend[k]], axis=1).astype(np.intp)
     if len(cand):  # a best path bends at a bend point only along a tangent of its area
@@ -904,9 +1014,9 @@ def _build_base(
             trees = grow(len(roadmap.nodes), roadmap.edges, search, length, roadmap.terminal_nodes)
             kinds[key] = _kind(robot, roadmap, search, lam[:, col], trees, alpha)
     area = float(np.count_nonzero(grid.distance >= safety_distance))
-    reach = None
-    if params.edge_reach is not None:
-        reach = params.edge_reach * math.sqrt(area / max(int(roadmap.nodes.shape[0]), 1))
+    spacing = math.sqrt(area / max(int(roadmap.nodes.shape[0]), 1))
+    reach = None if params.edge_reach is None else params.edge_reach * spacing
+    reach_opt = None if params.optional_reach is None else params.optional_reach * spacing
     for u in roadmap.unconnected:
         tid = next((tid for tid, term in terminal_of_target.items() if term == u.terminal), None)
         if tid is not None and targets[tid].kind is TargetKind.TASK:
@@ -921,6 +1031,7 @@ def _build_base(
         terminal_of_target=terminal_of_target,
         unserved=tuple(unserved),
         reach_cells=reach,
+        optional_reach_cells=reach_opt,
         build_ms=0.0,  # timed by the session, the blocked map included
         targets={t.id: (t.inspect_xy, t.kind.value) for t in targets},
     )

@@ -265,7 +265,7 @@ def test_simplified_turns_match_numpy() -> None:
 def test_gap_points_match_numpy(grid: SemanticGrid) -> None:
     for safety, margin, block in ((0.2, 6.0, 8), (0.1, 2.0, 3), (0.25, 12.0, 1), (0.05, 0.5, 5)):
         got = rm._gap_points(grid, safety, margin, block)
-        assert np.array_equal(got, rm._gap_points_numpy(grid, safety, margin, block))
+        assert np.array_equal(got, rm._ridges_numpy(grid.distance, grid.resolution, safety, margin, block))
 
 
 def corner_pairs_numpy(

@@ -304,3 +304,27 @@ def test_a_start_joins_the_targets_best_paths_where_it_sees_the_roadmap() -> Non
             assert np.isinf(model.cost[k, :, start][np.arange(model.cost.shape[1]) != start]).all(), (
                 "no path leads to a start"
             )
+
+
+def test_a_block_on_the_kept_roadmap_costs_what_a_fresh_build_finds_around_it() -> None:
+    """The nodes a block adds to the kept roadmap are those a fresh roadmap traces around it
+    (the safe outline's corners, the clearance rings' corners, the gaps it narrows), so every
+    pair costs within 2.5% of a fresh build's, wherever the block falls: near obstacles, near
+    targets, in the open."""
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    rng = np.random.default_rng(0)
+    free = np.argwhere(grid.distance >= safety + 1.2)
+    for k in range(10):
+        iy, ix = free[rng.integers(len(free))]
+        area = {1: BlockedArea(centre=tuple(float(v) for v in grid.centres(ix, iy)), radius=1.0)}
+        session = PlanningSession()
+        session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+        kept = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=area)
+        assert session.updates == 1, "blocked on the kept roadmap"
+        fresh = PlanningSession().cost_model(
+            grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=area
+        )
+        assert np.array_equal(np.isfinite(kept.cost), np.isfinite(fresh.cost))
+        ok = np.isfinite(fresh.cost) & (fresh.cost > 0)
+        ratio = kept.cost[ok] / fresh.cost[ok]
+        assert ratio.max() < 1.025 and np.percentile(ratio, 99) < 1.005, f"block {k} at {area[1].centre}"
