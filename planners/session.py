@@ -874,8 +874,8 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
     recheck = np.nonzero(near)[0]
     valid = np.ones(len(edges), dtype=bool)
     valid[recheck] = _check_segments(f, p[recheck], q[recheck])
-    # Bend points: the corners the new obstacles give the safe cells' outline (as the roadmap's
-    # are traced), with their edges to every node they see within reach.
+    # New bend points, as a fresh roadmap traces them: the corners the new obstacles give the
+    # safe cells' outline, and for each clearance ring its corners and the gaps it narrows.
     parts = [(*_new_corners(f, (wy, wx), rm.node_cells[rm.terminal_nodes], rm.node_cells), NODE_CORNER)]
     known = rm.node_cells[rm.node_kind == NODE_CLEARANCE]
     box = (
@@ -886,21 +886,20 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
         corners = _new_ring_corners(grid, known, box, s, ring_margin, stride, margin)
         gaps = _new_gap_points(grid, known, box, s + margin * res, ring, 2 * stride)
         parts += [(*corners, NODE_CLEARANCE), (*gaps, NODE_CLEARANCE)]
-    ring_u = np.concatenate([p[0] for p in parts])
-    ring_prev = np.concatenate([p[1] for p in parts])
-    ring_next = np.concatenate([p[2] for p in parts])
+    bend_u = np.concatenate([p[0] for p in parts])
     n_old = rm.nodes.shape[0]
-    node_cells = np.concatenate([rm.node_cells, ring_u])
-    nodes = np.concatenate([rm.nodes, np.asarray(grid.origin) + ring_u * res])
+    node_cells = np.concatenate([rm.node_cells, bend_u])
+    nodes = np.concatenate([rm.nodes, np.asarray(grid.origin) + bend_u * res])
     node_kind = np.concatenate([rm.node_kind, *(np.full(len(p[0]), p[3], np.uint8) for p in parts)])
     clear = _box_min(f, node_cells[:, 0], node_cells[:, 1]) >= 0
     # Sides at every node for the tangent test: NaN (any direction) but at the bend points.
     side_p = np.full_like(node_cells, np.nan)
     side_n = np.full_like(node_cells, np.nan)
-    side_p[n_old:], side_n[n_old:] = ring_prev, ring_next
+    side_p[n_old:] = np.concatenate([p[1] for p in parts])
+    side_n[n_old:] = np.concatenate([p[2] for p in parts])
     # Each bend point with every clear node before it within reach.
-    bend = n_old + np.arange(len(ring_u), dtype=np.intp)
-    dist = np.hypot(node_cells[None, :, 0] - ring_u[:, None, 0], node_cells[None, :, 1] - ring_u[:, None, 1])
+    bend = n_old + np.arange(len(bend_u), dtype=np.intp)
+    dist = np.hypot(node_cells[None, :, 0] - bend_u[:, None, 0], node_cells[None, :, 1] - bend_u[:, None, 1])
     near_bend = clear[None, :] & (np.arange(len(node_cells))[None, :] < bend[:, None])
     # Edges with an end that only some robots' searches use reach less far (as the roadmap's).
     optional = (node_kind == NODE_TERRAIN) | (node_kind == NODE_CLEARANCE)
@@ -908,7 +907,7 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
     near_bend &= (dist > 0) & (dist <= np.minimum(far, base.reach_cells or np.inf))
     k, others = np.nonzero(near_bend)
     cand = np.stack([others, bend[k]], axis=1).astype(np.intp)
-    if len(cand):  # a best path bends at a bend point only along a tangent of its area
+    if len(cand):  # a best path bends at a corner only along a tangent of its outline
         cand = cand[_tangent_at_both(node_cells, side_p, side_n, cand[:, 0], cand[:, 1])]
     ok = (
         _check_segments(f, node_cells[cand[:, 0]], node_cells[cand[:, 1]]) if len(cand) else np.zeros(0, bool)
