@@ -95,8 +95,8 @@ class Daemon(Service):
         except BaseException:
             self.state_lock.release()
             raise
-        await self.planner.start()
-        await asyncio.to_thread(warm_up)
+        # The planning worker's warm-up runs in its own process while this one warms up.
+        await asyncio.gather(self.planner.start(), asyncio.to_thread(warm_up))
         await self.fleet.start()
         latest = self.journal.latest_mission()
         if latest is not None:

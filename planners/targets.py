@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 import numpy as np
-from sklearn.cluster import DBSCAN
 
 from .errors import PlanningError
 from .grid import CellKind, SemanticGrid
@@ -119,6 +118,8 @@ def find_targets(grid: SemanticGrid, params: TargetParams) -> tuple[Target, ...]
         return tuple(targets)
     points = grid.centres(ix, iy)
     eps = params.eps if params.eps is not None else 1.5 * grid.resolution
+    from sklearn.cluster import DBSCAN  # here: importing scikit-learn takes about a second
+
     labels = DBSCAN(eps=eps, min_samples=params.min_samples).fit_predict(points)
     kept = labels >= 0
     if not kept.any():

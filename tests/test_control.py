@@ -651,7 +651,9 @@ def test_choral_daemon_process_answers_status_and_stops_on_sigterm(short_dir: Pa
         cwd=short_dir, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
     )  # fmt: skip
     try:
-        deadline = time.monotonic() + 30
+        # Start-up waits for the planning worker's warm-up; on a fresh install that compiles the
+        # planning kernels (about 30 s on two cores), later starts load them from numba's cache.
+        deadline = time.monotonic() + 120
         while True:
             assert proc.poll() is None, proc.communicate()
             try:
@@ -659,7 +661,7 @@ def test_choral_daemon_process_answers_status_and_stops_on_sigterm(short_dir: Pa
                     report = client.request("status")["report"]
                 break
             except ctl.CtlError:
-                assert time.monotonic() < deadline, "the daemon did not answer in 30 s"
+                assert time.monotonic() < deadline, "the daemon did not answer in 120 s"
                 time.sleep(0.1)
         assert report["phase"] == "IDLE" and [r["name"] for r in report["robots"]] == ["uav1", "ugv1", "ugv2"]
         assert stat.S_IMODE(sock.stat().st_mode) == 0o660

@@ -206,11 +206,15 @@ def route_from_here(
 
 def warm_up() -> None:
     """Run the daemon process's own compiled loop (the straight-way check of
-    :func:`route_from_here`) once, so that a mission's event loop never waits for numba to
-    compile it or load it from its cache. Call it off the event loop."""
+    :func:`route_from_here`) once and find the targets of a built-in map, so that a mission's
+    event loop never waits for numba to compile that loop or load it from its cache, nor for
+    the clustering's import. Call it off the event loop."""
     from planners.scenarios import scenario
+    from planners.targets import TargetParams, find_targets
 
-    _clear(scenario("orchard").grid, (1.5, 1.5), [(3.0, 1.5)], 0.4)
+    sc = scenario("orchard")
+    find_targets(sc.grid, TargetParams(safety_distance=sc.safety_distance))
+    _clear(sc.grid, (1.5, 1.5), [(3.0, 1.5)], 0.4)
 
 
 def _clear(
