@@ -2,8 +2,9 @@
 
 For each map (park: 94 targets, cave: 266 by default), a team of one drone and two ground
 robots (the paper's robots and parameters) plans its mission from the depot, then lives
-through ``--events`` random events: the robots drive their routes for a while (inspecting
-what they pass), then a robot is lost (it comes back at the next event), a target is added at
+through ``--events`` random events: the robots drive their routes for a while (20-60 s, at
+most 15% of the longest route left, so that every kind of event still finds a mission going;
+inspecting what they pass), then a robot is lost (it comes back at the next event), a target is added at
 a random free place, an open target is removed, or an area of 1 m radius is blocked on a
 ground robot's current route (for ground robots). After each event the daemon's own planning
 call (:func:`choral_daemon.planning_worker.compute_plan_in_worker`, with the request pickled
@@ -48,7 +49,8 @@ EVENTS = ("robot_lost", "target_added", "target_removed", "area_blocked")
 #: The maps and number of events of ``choral bench --tables replan``.
 REPLAN_MAPS = ("park", "cave")
 EVENT_COUNT = 20
-DRIVE_S = (20.0, 60.0)  # mission seconds the robots drive between two events
+DRIVE_S = (20.0, 60.0)  # mission seconds the robots drive between two events,
+DRIVE_SHARE = 0.15  # and at most this share of the longest route left: the mission goes on to the last event
 
 
 @dataclass
@@ -85,6 +87,14 @@ class Situation:
     def adopt(self, plan: Plan) -> None:
         self.routes = {r.robot.name: list(r.targets) for r in plan.robots}
         self.paths = {r.robot.name: list(r.path) for r in plan.robots}
+
+    def time_left(self) -> float:
+        """Mission seconds until the last robot ends its route."""
+        speeds = {r.name: r.speed for r in self.team.robots}
+        return max(
+            (sum(map(math.dist, path, path[1:])) / speeds[name] for name, path in self.paths.items()),
+            default=0.0,
+        )
 
     def drive(self, seconds: float) -> None:
         """Every robot follows its path for ``seconds``; targets it passes are inspected."""
@@ -186,7 +196,7 @@ def run_map(
     lat: list[float] = []
     gaps: list[float] = []
     for i in range(events):
-        sit.drive(rng.uniform(*DRIVE_S))
+        sit.drive(min(rng.uniform(*DRIVE_S), DRIVE_SHARE * sit.time_left()))
         kind = EVENTS[i % len(EVENTS)]
         what = event(sit, kind, rng, spec)
         request = sit.request(safety=pmap.safety_distance, time_limit_s=replan_s, warm=True)

@@ -112,6 +112,8 @@ class Progress:
         if e.type == "target_inspected":
             self.done += 1
             line = f"target {d['target']:>3} inspected by {d['robot']}  [{self.done}/{self.total}]"
+        elif e.type == "target_unserved":
+            line = f"target {d['target']:>3} unserved: {d['reason']}"
         elif e.type == "phase":
             line = f"phase {d['phase']}"
         elif e.type == "survey_started":
