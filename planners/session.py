@@ -85,7 +85,7 @@ class _Kind:
     weight: FloatArray
     risk: FloatArray
     trees: Trees  # best-path trees from each target to every node
-    pairs: PairPaths  # node_path(i, j) for i < j only: a pair's path is its first target's
+    pairs: PairPaths  # a pair's path is its first target's, both ways
     distance: FloatArray  # (T, T) along its paths
     cost: FloatArray  # (T, T) arc costs
 
@@ -146,7 +146,7 @@ def _kind(
     alpha: float | None,
 ) -> _Kind:
     """A kind's paths between the targets from its trees (``alpha`` None: distances only), each
-    pair's from the tree of its first target (the trees hold each pair once)."""
+    pair's from the tree of its first target, so that both ways are the same path."""
     terminals = roadmap.terminal_nodes
     w = np.triu(trees.cost[:, terminals], 1)
     w += w.T
@@ -406,7 +406,7 @@ def _with_leaves(
             by_kind[kkey] = (
                 d,
                 c,
-                _SessionPaths(kind.pairs, kind.trees.parent, n_base, n_targets, trees, starts_xy, via),
+                _SessionPaths(kind.pairs, n_base, n_targets, trees, starts_xy, via),
             )
         d, c, sp = by_kind[kkey]
         distance[k], cost[k] = d, c
@@ -536,14 +536,15 @@ def _rows_from_starts(
     rows_d = np.full((len(joins), n_base + n_added), np.inf)
     rows_w = np.full_like(rows_d, np.inf)
     via = np.full(rows_d.shape, -1, dtype=np.int32)
+    # The targets' trees with the first column of their targets: the base's, then those added.
+    trees = [(0, kind.trees.cost, kind.trees.length)]
+    if leaf_trees is not None:
+        trees.append((n_base, leaf_trees.cost, leaf_trees.length))
     at = 0
     for s, join in enumerate(joins):
         w = weight[at : at + len(join.nodes)]
         at += len(join.nodes)
-        for lo, cost, length in (
-            (0, kind.trees.cost, kind.trees.length),
-            *(() if leaf_trees is None else ((n_base, leaf_trees.cost, leaf_trees.length),)),
-        ):
+        for lo, cost, length in trees:
             total = cost[:, join.nodes] + w[None, :]
             best = np.argmin(total, axis=1)
             rows = np.arange(total.shape[0])
@@ -561,8 +562,7 @@ class _SessionPaths:
     added since from its own search tree, and a start's by its edge to the roadmap node ``via``
     names and the target's path to that node, backwards."""
 
-    pairs: PairPaths
-    parent: npt.NDArray[np.int32]  # the kind's trees: (base targets, roadmap nodes)
+    pairs: PairPaths  # its predecessors: the kind's trees, (base targets, roadmap nodes)
     n_base: int
     n_targets: int
     trees: _Trees | None  # of the targets added since the base
@@ -587,7 +587,7 @@ class _SessionPaths:
             raise ValueError(f"terminal {j} is not reached from terminal {i}")
         if j < self.n_base:
             rm = self.pairs.roadmap
-            back = _follow(self.parent[j], int(rm.terminal_nodes[j]), node, rm.nodes, j, i)
+            back = _follow(self.pairs.predecessors[j], int(rm.terminal_nodes[j]), node, rm.nodes, j, i)
         else:
             assert self.trees is not None
             trees = self.trees
