@@ -76,7 +76,7 @@ class Service:
             return
         exc = task.exception()
         if exc is not None:
-            log.error("task_crashed", service=self.name, task=task.get_name(), error=repr(exc))
+            log.error("task_crashed", service=self.name, task=task.get_name(), error=repr(exc), exc_info=exc)
             self.on_crash(exc)
 
     def on_crash(self, exc: BaseException) -> None:

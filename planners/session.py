@@ -846,6 +846,8 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
     they give the safe outline and the clearance rings, the gaps they narrow) join the roadmap
     along their tangents, and each kind's trees are searched again only below the edges that
     changed (:func:`planners.tree_repair.repair`; the paths that stand keep their costs)."""
+    if not cuts:  # no cell turns into an obstacle (an area on obstacles alone): nothing moves
+        return replace(base, grid=labelled)
     old = base.grid
     s = base.safety_distance
     rm = base.roadmap

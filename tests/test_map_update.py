@@ -16,13 +16,15 @@ import pytest
 from choral_daemon.journal import EventRecord
 from choral_daemon.mission import CommandError, MissionPhase, MissionSpec
 from choral_daemon.mission import events as ev
+from choral_daemon.mission.planning import PlanRequest
 from choral_daemon.view import MissionFeed, Recorder
 from choral_daemon.view import channels as ch
 from planners.errors import MapError
 from planners.grid import make_grid
 from planners.maps import grid_from_payload, load_map, map_payload, save_map, updated_map
+from planners.planning import Plan
 from tests.conftest import CLASSES, OBSTACLE
-from tests.test_blocking import RES, SAFETY, two_rooms, two_rooms_daemon
+from tests.test_blocking import HIDDEN, RES, SAFETY, two_rooms, two_rooms_daemon
 from tests.test_daemon_supervision import until
 from tests.test_fold import Sim
 from tests.test_view import decode_all
@@ -128,10 +130,10 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
     map_file = save_map(grid, tmp_path / "map")
     closed = closed_corridor()
     events: list[EventRecord] = []
-    # At 10x the robots are over a second (wall) from the corridor when the first plan goes
-    # out, and the simulated world has no rubble: the update must land, and its replan go out,
-    # before a robot is through (on a busy machine at 20x one was, and inspected the east room).
-    first = two_rooms_daemon(tmp_path, scale=10.0)
+    # The rubble is in the simulated world too (a hidden obstacle in the corridor): on a busy
+    # machine the update's replan has gone out after a robot was through (CI, at 10x), and a
+    # robot that reaches the rubble first is stopped there, as it would be, and blocks the way.
+    first = two_rooms_daemon(tmp_path, hidden=(HIDDEN,), scale=10.0)
     first.subscribe(events.append)
     feed = MissionFeed(first)
     async with first, feed, Recorder(feed, first.config.recordings, flush_s=0.1):
@@ -154,7 +156,7 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
         assert runner.state.map_update == 1 and runner.state.epoch == after.epoch
         assert runner.state.map_file == file
         await until(
-            lambda: any("map_updated" in p.triggers for p in runner.state.plans[-1:]),
+            lambda: any("map_updated" in p.triggers for p in runner.state.plans),
             30,
             "it replanned on the update",
         )
@@ -164,7 +166,7 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
              decode_all(recording, ch.GRID)]  # fmt: skip
     assert len(shown) >= 2 and np.array_equal(shown[0], grid.labels)
     assert np.array_equal(shown[-1], closed.labels), "the last grid shown is the updated map"
-    second = two_rooms_daemon(tmp_path, scale=10.0)
+    second = two_rooms_daemon(tmp_path, hidden=(HIDDEN,), scale=10.0)
     second.subscribe(events.append)
     async with second:
         runner = second.running("t")
@@ -193,7 +195,44 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
                 continue
             samples = np.concatenate([a + pts * (b - a) for a, b in itertools.pairwise(path)])
             x, y = samples[:, 0], samples[:, 1]
-            assert not ((x > 8.0) & (x < 13.0) & (y > 4.0) & (y < 5.4)).any(), "through the rubble"
+            inside = (x > 8.0) & (x < 13.0) & (y > 4.0) & (y < 5.4)
+            if not inside[0]:
+                assert not inside.any(), "through the rubble"
+            else:  # a robot the rubble stopped in the corridor (a late replan) goes back west
+                assert not (x > 13.0).any(), "through the rubble"
+
+
+async def test_a_robot_that_meets_the_rubble_before_the_updates_replan_is_planned_on(tmp_path: Path) -> None:
+    """The other order: the update's replan goes out after a robot has reached the rubble
+    (held back here, as a loaded machine can). Its failed goal blocks an area of cells the
+    update made obstacles already; the mission plans on, and the east room is unserved."""
+    map_file = save_map(two_rooms(), tmp_path / "map")
+    daemon = two_rooms_daemon(tmp_path, hidden=(HIDDEN,), scale=10.0)
+    events: list[EventRecord] = []
+    daemon.subscribe(events.append)
+    compute = daemon.planner.compute
+
+    async def held_back(request: PlanRequest) -> Plan:
+        if any(e.type == "map_updated" for e in events):
+            await until(lambda: any(e.type == "way_blocked" for e in events), 30, "a robot meets the rubble")
+        return await compute(request)
+
+    daemon.planner.compute = held_back  # type: ignore[method-assign]
+    async with daemon:
+        spec = MissionSpec(name="rubble", map=str(map_file), safety_distance=SAFETY, time_limit_s=1.0)
+        await daemon.submit(spec)
+        runner = daemon.running("t")
+        await until(lambda: runner.phase is MissionPhase.MONITOR, 30, "the first plan is dispatched")
+        await runner.update_map(closed_corridor(), "rubble survey")
+        await asyncio.wait_for(runner.finished.wait(), 90)
+        report = daemon.status()
+    assert report["outcome"] == "done"
+    (updated,) = [e for e in events if e.type == "map_updated"]
+    blocked = [e for e in events if e.type == "way_blocked"]
+    assert blocked and all(e.id > updated.id for e in blocked)
+    status = {tuple(t["xy"]): t for t in report["targets"]}
+    assert all(t["status"] == "inspected" for xy, t in status.items() if xy[0] < 8)
+    assert all(t["status"] == "unserved" for xy, t in status.items() if xy[0] > 13)
 
 
 def test_ctl_refuses_a_map_too_large_for_one_request(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:

@@ -188,6 +188,26 @@ def test_an_area_blocked_later_is_applied_to_the_kept_roadmap() -> None:
     assert (session.builds, session.updates) == (1, 1)
 
 
+def test_an_area_on_obstacles_alone_changes_no_cost() -> None:
+    """An area that covers only cells that are obstacles already (a robot's failed goal inside
+    rubble that a survey update had put on the map) blocks nothing more."""
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    obstacle = next(i for i, c in enumerate(grid.classes) if c.kind.value == "obstacle")
+    iy, ix = np.argwhere(grid.labels == obstacle)[0]
+    labels = grid.labels.copy()
+    labels[max(iy - 12, 0) : iy + 13, max(ix - 12, 0) : ix + 13] = obstacle  # a 2.5 m pile
+    piled = make_grid(labels, grid.classes, resolution=grid.resolution, origin=grid.origin, depot=grid.depot)
+    session = PlanningSession()
+    before = session.cost_model(piled, team, TARGETS, safety_distance=safety, starts=STARTS)
+    inside = BlockedArea(centre=tuple(float(v) for v in piled.centres(ix, iy)), radius=0.5)
+    after = session.cost_model(
+        piled, team, TARGETS, safety_distance=safety, starts=STARTS, blocks={1: inside}
+    )
+    assert (session.builds, session.updates) == (1, 1)
+    assert np.array_equal(after.cost, before.cost)
+    assert after.terminal_of_target == before.terminal_of_target
+
+
 def test_a_map_that_only_adds_obstacles_is_applied_to_the_kept_roadmap() -> None:
     """A survey update that found new obstacles takes the blocks' local path; one that frees
     a cell builds afresh. Either way the plan is valid on the new map."""
