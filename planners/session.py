@@ -967,7 +967,9 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
             np.isfinite(weight[: len(kept)]) | np.isfinite(old_w)
         )
         # Full rows: a start joins the targets' trees at whichever node it sees.
-        trees = repair(kind.trees, len(nodes), edges2, weight, length2, new_index, changed, standing=True)
+        trees = repair(
+            kind.trees, len(nodes), edges2, weight, length2, edges, new_index, changed, standing=True
+        )
         alpha = None if method is Method.HOMOGENEOUS else base.alpha
         kinds[key] = _kind(robot, rm2, weight, lam, trees, alpha)
     return replace(base, grid=grid, field=f, roadmap=rm2, kinds=kinds)

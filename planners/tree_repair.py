@@ -1,13 +1,14 @@
 """Best-path trees from many sources over an undirected graph, grown once and repaired after
 edges change.
 
-A :class:`Trees` holds, for every source, each node's cost, its parent, the edge it is reached
-by and the summed edge length along the way. :func:`grow` searches from scratch (the bucket
-queue of :func:`planners.compiled_paths.dijkstra_trees`); :func:`repair` takes the trees of a
-graph whose edges were removed, re-weighed or added and searches again only below what
-changed: the nodes whose tree path used a removed or re-weighed edge lose their costs, are
-offered again by their unchanged neighbours and by the changed edges, and a Dijkstra (a binary
-heap) from those offers settles them and anything that got cheaper. The result is a best-path
+A :class:`Trees` holds, for every source, each node's cost, its parent and the summed edge
+length along the way. :func:`grow` searches from scratch (the bucket queue of
+:func:`planners.compiled_paths.dijkstra_trees`); :func:`repair` takes the trees of a graph
+whose edges were removed, re-weighed or added and searches again only below what changed: the
+nodes whose tree path used a removed or re-weighed edge (found from that edge's ends, walking
+down the tree: no pass over the whole row) lose their costs, are offered again by their
+unchanged neighbours and by the changed edges, and a Dijkstra (a binary heap) from those offers
+settles them and anything that got cheaper. The result is a best-path
 tree of the new graph, as :func:`grow` would find it up to ties between paths of equal cost.
 
 Where the kernels cannot be compiled (:data:`planners.jit.COMPILED`), a repair grows the trees
@@ -26,8 +27,8 @@ from .grid import FloatArray, IntArray
 from .jit import COMPILED, jit
 
 Int32Array = npt.NDArray[np.int32]
-#: A tree's arrays, as the kernels take them: cost, parent, edge, length.
-Trees4 = tuple[FloatArray, Int32Array, Int32Array, FloatArray]
+#: A tree's arrays, as the kernels take them: cost, parent, length.
+Trees3 = tuple[FloatArray, Int32Array, FloatArray]
 
 __all__ = ["Trees", "grow", "repair"]
 
@@ -35,13 +36,12 @@ __all__ = ["Trees", "grow", "repair"]
 @dataclass(frozen=True, slots=True, eq=False)
 class Trees:
     """Best-path trees, one row per source: ``cost[r, v]`` (``inf``: unreached), ``parent[r, v]``
-    and ``edge[r, v]`` (the edge from the parent; ``-1`` at the source and unreached nodes), and
-    ``length[r, v]``, the sum of the edges' lengths along the tree path."""
+    (``-1`` at the source and unreached nodes), and ``length[r, v]``, the sum of the edges'
+    lengths along the tree path."""
 
     sources: IntArray
     cost: FloatArray
     parent: Int32Array
-    edge: Int32Array
     length: FloatArray
 
 
@@ -171,67 +171,67 @@ def _search_row(
     edge_len: FloatArray,
     ends: IntArray,
     new_w: FloatArray,
-    invalid: npt.NDArray[np.bool_],
+    cut_pairs: IntArray,
     offered: IntArray,
     standing: bool,
     s: int,
-    old: Trees4,
-    new_index: Int32Array,
+    old: Trees3,
     cost: FloatArray,
     parent: Int32Array,
-    edge: Int32Array,
     length: FloatArray,
+    state: npt.NDArray[np.int8],
+    cut: IntArray,
+    keys: FloatArray,
+    vals: IntArray,
 ) -> None:
     n = indptr.size - 1
-    # The row as it was, its edges renumbered, then the new nodes unreached.
-    old_cost, old_parent, old_edge, old_length = old
+    # The row as it was, then the new nodes unreached (and to search).
+    old_cost, old_parent, old_length = old
     n_old = old_cost.shape[1]
     for v in range(n_old):
         cost[r, v] = old_cost[r, v]
         parent[r, v] = old_parent[r, v]
-        e = old_edge[r, v]
-        edge[r, v] = new_index[e] if e >= 0 else -1
         length[r, v] = old_length[r, v]
+    state[:] = 0  # 0 kept (or unreached), 1 to search again, 3 settled again
+    n_cut = 0
     for v in range(n_old, n):
         cost[r, v] = np.inf
         parent[r, v] = -1
-        edge[r, v] = -1
         length[r, v] = np.inf
-    state = np.zeros(n, dtype=np.int8)  # 0 unknown, 1 to search again, 2 kept, 3 settled again
-    stack = np.empty(n, dtype=np.int64)
-    cap = head.size + n + 2 * offered.size + 1
-    keys = np.empty(cap, dtype=np.float64)
-    vals = np.empty(cap, dtype=np.int64)
-    state[s] = 2
+        state[v] = 1
+        cut[n_cut] = v
+        n_cut += 1
+    # The nodes whose tree path uses a changed edge: below each changed edge the tree uses,
+    # found by walking down from it (a child through another changed edge is found as well).
+    top = n_cut
+    for k in range(cut_pairs.shape[0]):
+        a_, b_ = cut_pairs[k, 0], cut_pairs[k, 1]
+        for side in range(2):
+            u, v = (a_, b_) if side == 0 else (b_, a_)
+            if parent[r, v] == u and state[v] == 0:
+                state[v] = 1
+                cut[top] = v
+                top += 1
+    while n_cut < top:
+        u = cut[n_cut]
+        n_cut += 1
+        if u >= n_old:
+            continue
+        for a in range(indptr[u], indptr[u + 1]):
+            w = head[a]
+            if state[w] == 0 and parent[r, w] == u:
+                state[w] = 1
+                cut[top] = w
+                top += 1
+    for i in range(n_cut):
+        v = cut[i]
+        cost[r, v] = np.inf
+        parent[r, v] = -1
+        length[r, v] = np.inf
+    state[s] = 0
     cost[r, s] = 0.0
     length[r, s] = 0.0
     parent[r, s] = -1
-    edge[r, s] = -1
-    # A node keeps its cost when its tree path uses no invalid edge.
-    for v in range(n):
-        if state[v] != 0:
-            continue
-        top = 0
-        u = v
-        while state[u] == 0:
-            p = parent[r, u]
-            e = edge[r, u]
-            if p < 0 or e < 0 or invalid[e]:
-                state[u] = 1
-                break
-            stack[top] = u
-            top += 1
-            u = p
-        res = state[u]
-        while top > 0:
-            top -= 1
-            state[stack[top]] = res
-    for v in range(n):
-        if state[v] == 1:
-            cost[r, v] = np.inf
-            parent[r, v] = -1
-            edge[r, v] = -1
-            length[r, v] = np.inf
     size = 0
     # Without ``standing``, a changed edge or a new node may make a kept node cheaper: kept
     # nodes a changed edge between two of them makes cheaper are offered at once, and the
@@ -241,28 +241,25 @@ def _search_row(
         w = new_w[e]
         for side in range(2):
             a_, b_ = ends[e, side], ends[e, 1 - side]
-            if state[a_] == 2 and state[b_] == 2 and cost[r, a_] + w < cost[r, b_]:
+            if state[a_] == 0 and state[b_] == 0 and cost[r, a_] + w < cost[r, b_]:
                 cost[r, b_] = cost[r, a_] + w
                 parent[r, b_] = a_
-                edge[r, b_] = e
                 length[r, b_] = length[r, a_] + edge_len[e]
                 size = _push(keys, vals, size, cost[r, b_], b_)
-    for v in range(n):
-        if state[v] != 1:
-            continue
+    for i in range(n_cut):
+        v = cut[i]
         best = np.inf
         bp = -1
         be = -1
         for a in range(indptr[v], indptr[v + 1]):
             u = head[a]
-            if state[u] == 2:
+            if state[u] == 0:
                 c = cost[r, u] + arc_w[a]
                 if c < best:
                     best, bp, be = c, u, arc_e[a]
         if bp >= 0:
             cost[r, v] = best
             parent[r, v] = bp
-            edge[r, v] = be
             length[r, v] = length[r, bp] + edge_len[be]
             size = _push(keys, vals, size, best, v)
     while size > 0:
@@ -277,11 +274,13 @@ def _search_row(
             u = head[a]
             nc = c + arc_w[a]
             if nc < cost[r, u]:
-                if state[u] == 2 and standing:
-                    continue  # a path that stands is kept
+                if state[u] == 0:
+                    if standing and cost[r, u] < np.inf:
+                        continue  # a path that stands is kept
+                    if cost[r, u] == np.inf:
+                        state[u] = 1  # unreached before: searched like a cut node
                 cost[r, u] = nc
                 parent[r, u] = v
-                edge[r, u] = arc_e[a]
                 length[r, u] = length[r, v] + edge_len[arc_e[a]]
                 size = _push(keys, vals, size, nc, u)
 
@@ -295,21 +294,25 @@ def _search(
     edge_len: FloatArray,
     ends: IntArray,
     new_w: FloatArray,
-    invalid: npt.NDArray[np.bool_],
+    cut_pairs: IntArray,
     offered: IntArray,
     standing: bool,
     sources: IntArray,
-    old: Trees4,
-    new_index: Int32Array,
+    old: Trees3,
     cost: FloatArray,
     parent: Int32Array,
-    edge: Int32Array,
     length: FloatArray,
 ) -> None:
+    n = indptr.size - 1
+    state = np.zeros(n, dtype=np.int8)
+    cut = np.empty(n, dtype=np.int64)
+    cap = head.size + n + 2 * offered.size + 1
+    keys = np.empty(cap, dtype=np.float64)
+    vals = np.empty(cap, dtype=np.int64)
     for r in range(sources.size):
         _search_row(
-            r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, invalid, offered, standing, sources[r],
-            old, new_index, cost, parent, edge, length,
+            r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, cut_pairs, offered, standing, sources[r],
+            old, cost, parent, length, state, cut, keys, vals,
         )  # fmt: skip
 
 
@@ -319,46 +322,42 @@ def _run(
     weight: FloatArray,
     edge_len: FloatArray,
     sources: IntArray,
-    old: Trees4,
-    new_index: IntArray,
-    invalid: npt.NDArray[np.bool_],
+    old: Trees3,
+    cut_pairs: IntArray,
     offered: IntArray,
     standing: bool,
 ) -> Trees:
-    """Searches from ``sources``, each row starting from its ``old`` row (costs, parents, edges
-    numbered as ``new_index`` maps them, lengths; narrower than ``n_nodes`` where nodes were
-    added) and searching again below ``invalid`` edges."""
+    """Searches from ``sources``, each row starting from its ``old`` row (costs, parents,
+    lengths; narrower than ``n_nodes`` where nodes were added) and searching again below the
+    ``cut_pairs`` (the node pairs of the edges removed or re-weighed)."""
     indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
     rows_n = sources.size
     ends = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
     lens = np.ascontiguousarray(edge_len, dtype=np.float64)
     new_w = np.ascontiguousarray(weight, dtype=np.float64)
-    bad = np.ascontiguousarray(invalid, dtype=np.bool_)
+    pairs = np.ascontiguousarray(cut_pairs, dtype=np.int64).reshape(-1, 2)
     offer = np.ascontiguousarray(offered, dtype=np.int64)
     src = np.ascontiguousarray(sources, dtype=np.int64)
-    remap = np.ascontiguousarray(new_index, dtype=np.int32)
     out = Trees(
         sources=np.asarray(sources, dtype=np.intp),
         cost=np.empty((rows_n, n_nodes)),
         parent=np.empty((rows_n, n_nodes), dtype=np.int32),
-        edge=np.empty((rows_n, n_nodes), dtype=np.int32),
         length=np.empty((rows_n, n_nodes)),
     )
 
     def rows(lo: int, hi: int) -> None:
         _search(
-            indptr, head, arc_w, arc_e, lens, ends, new_w, bad, offer, standing, src[lo:hi],
-            _rows(old, lo, hi), remap,
-            out.cost[lo:hi], out.parent[lo:hi], out.edge[lo:hi], out.length[lo:hi],
+            indptr, head, arc_w, arc_e, lens, ends, new_w, pairs, offer, standing, src[lo:hi],
+            _rows(old, lo, hi), out.cost[lo:hi], out.parent[lo:hi], out.length[lo:hi],
         )  # fmt: skip
 
     in_parallel(rows, src.size, src.size * (head.size + n_nodes))
     return out
 
 
-def _rows(trees: Trees4, lo: int, hi: int) -> Trees4:
-    cost, parent, edge, length = trees
-    return cost[lo:hi], parent[lo:hi], edge[lo:hi], length[lo:hi]
+def _rows(trees: Trees3, lo: int, hi: int) -> Trees3:
+    cost, parent, length = trees
+    return cost[lo:hi], parent[lo:hi], length[lo:hi]
 
 
 def _check(n_nodes: int, edges: IntArray, weight: FloatArray, edge_len: FloatArray) -> None:
@@ -399,7 +398,7 @@ def grow(
         in_parallel(rows, src.size, src.size * n_nodes * 4)
     else:
         length = _tree_lengths_numpy(cost, parent, edge, lens)
-    return Trees(np.asarray(sources, dtype=np.intp), cost, parent, edge, length)
+    return Trees(np.asarray(sources, dtype=np.intp), cost, parent, length)
 
 
 @jit()
@@ -454,15 +453,21 @@ def repair(
     edges: IntArray,
     weight: FloatArray,
     edge_len: FloatArray,
+    old_edges: IntArray,
     new_index: IntArray,
     changed: npt.NDArray[np.bool_],
     *,
     standing: bool = False,
 ) -> Trees:
     """The trees on a changed graph: ``edges``/``weight``/``edge_len`` describe the new graph,
-    whose nodes are the old ones (same indices) followed by new ones; ``new_index[e]`` is old
-    edge ``e``'s index among the new edges (``-1``: removed) and ``changed[e']`` marks new edges
-    whose weight is not what it was (new edges included). ``trees`` is not modified.
+    whose nodes are the old ones (same indices) followed by new ones; ``old_edges`` are the
+    graph's edges the trees were searched on, ``new_index[e]`` is old edge ``e``'s index among
+    the new edges (``-1``: removed) and ``changed[e']`` marks new edges whose weight is not what
+    it was (new edges included). ``trees`` is not modified.
+
+    The work is in what the change cuts off: each row's nodes below an old edge that is gone
+    or re-weighed (found from those edges' ends, walking down the tree) are searched again;
+    the rest of the row is copied as it was.
 
     ``standing``: a node whose path uses no changed edge keeps it, even where new or cheaper
     edges would now offer a cheaper one (when the change only removes edges, makes them
@@ -470,11 +475,17 @@ def repair(
     the searches stay within what the change cut off). Without ``standing`` a search goes on
     wherever a new node or a cheaper edge makes a kept node cheaper."""
     _check(n_nodes, edges, weight, edge_len)
-    if not COMPILED:
-        return grow(n_nodes, edges, weight, edge_len, trees.sources)
     n_old = trees.cost.shape[1]
     if n_old > n_nodes:
         raise ValueError(f"the new graph has {n_nodes} nodes, fewer than the trees' {n_old}")
-    old = (trees.cost, trees.parent, trees.edge, trees.length)
+    if new_index.shape != (old_edges.shape[0],):
+        m = old_edges.shape[0]
+        raise ValueError(f"expected a new index for each of the {m} old edges, got {new_index.shape}")
+    if not COMPILED:
+        return grow(n_nodes, edges, weight, edge_len, trees.sources)
+    # The old edges removed or re-weighed, as node pairs (nodes keep their numbers).
+    gone = new_index < 0
+    gone[~gone] = changed[new_index[~gone]]
+    old = (trees.cost, trees.parent, trees.length)
     offered = np.nonzero(changed & np.isfinite(weight))[0]
-    return _run(n_nodes, edges, weight, edge_len, trees.sources, old, new_index, changed, offered, standing)
+    return _run(n_nodes, edges, weight, edge_len, trees.sources, old, old_edges[gone], offered, standing)

@@ -51,20 +51,26 @@ def _reference(n: int, edges: np.ndarray, weight: np.ndarray, sources: np.ndarra
 
 
 def _check_trees(t: Trees, edges: np.ndarray, weight: np.ndarray, length: np.ndarray) -> None:
-    """Each reached node's parent edge joins it to its parent, and cost and length are the
-    parent's plus the edge's; a source's length is 0, an unreached node's infinite."""
+    """Each reached node is joined to its parent by an edge whose weight and length are the
+    node's cost and length less the parent's; a source's length is 0, an unreached node's
+    infinite."""
+    joins: dict[tuple[int, int], list[tuple[float, float]]] = {}
+    for (a, b), w, d in zip(edges.tolist(), weight.tolist(), length.tolist(), strict=True):
+        if np.isfinite(w):
+            joins.setdefault((min(a, b), max(a, b)), []).append((w, d))
     for r, s in enumerate(t.sources):
         reached = np.isfinite(t.cost[r])
         assert t.cost[r, s] == 0.0 and t.parent[r, s] == -1 and t.length[r, s] == 0.0
         assert np.isinf(t.length[r, ~reached]).all()
-        v = np.nonzero(reached & (np.arange(t.cost.shape[1]) != s))[0]
-        p, e = t.parent[r, v], t.edge[r, v]
-        assert (p >= 0).all() and (e >= 0).all()
-        ends = np.sort(edges[e], axis=1)
-        assert np.array_equal(ends, np.sort(np.stack([p, v], axis=1), axis=1))
-        assert np.allclose(t.cost[r, v], t.cost[r, p] + weight[e], rtol=1e-12, atol=1e-12)
-        assert np.allclose(t.length[r, v], t.length[r, p] + length[e], rtol=1e-12, atol=1e-12)
         assert (t.parent[r, ~reached] == -1).all()
+        for v in np.nonzero(reached & (np.arange(t.cost.shape[1]) != s))[0].tolist():
+            p = int(t.parent[r, v])
+            assert p >= 0
+            dw, dd = t.cost[r, v] - t.cost[r, p], t.length[r, v] - t.length[r, p]
+            assert any(
+                np.isclose(dw, w, rtol=1e-9, atol=1e-9) and np.isclose(dd, d, rtol=1e-9, atol=1e-9)
+                for w, d in joins.get((min(p, v), max(p, v)), [])
+            ), f"row {r}: no edge {p}-{v} of weight {dw} and length {dd}"
 
 
 @pytest.mark.parametrize("seed", range(8))
@@ -102,7 +108,7 @@ def test_repaired_trees_cost_what_a_fresh_search_finds(seed: int, kernels: str) 
     changed = np.ones(len(edges2), dtype=bool)
     changed[: len(kept)] = weight2[: len(kept)] != weight[kept]
     before = t.cost.copy()
-    fixed = repair(t, n_new, edges2, weight2, length2, new_index, changed)
+    fixed = repair(t, n_new, edges2, weight2, length2, edges, new_index, changed)
     assert np.array_equal(t.cost, before), "the old trees are left as they were"
     ref = _reference(n_new, edges2, weight2, sources)
     assert np.allclose(fixed.cost, ref, rtol=1e-12, atol=1e-9)
@@ -134,11 +140,12 @@ def test_repairs_after_repairs_that_add_nodes_stay_the_best(seed: int, kernels: 
         grown = n + 3  # three new nodes, each joined to a few old ones
         extra = np.stack([rng.integers(0, n, size=12), np.repeat(np.arange(n, grown), 4)], axis=1)
         extra_len = rng.uniform(0.5, 5.0, size=len(extra))
-        edges = np.concatenate([edges, extra])
+        old_edges, edges = edges, np.concatenate([edges, extra])
         length = np.concatenate([length, extra_len])
         weight2 = np.concatenate([w2, extra_len * rng.uniform(1.0, 3.0, size=len(extra))])
         changed = np.r_[w2 != weight, np.ones(len(extra), dtype=bool)]
-        t = repair(t, grown, edges, weight2, length, np.arange(len(w2)), changed, standing=standing)
+        same = np.arange(len(w2))
+        t = repair(t, grown, edges, weight2, length, old_edges, same, changed, standing=standing)
         weight, n = weight2, grown
 
 
@@ -156,14 +163,14 @@ def test_standing_paths_are_kept_and_cut_ones_found_again(seed: int, kernels: st
     dearer[hit] *= rng.uniform(1.0, 3.0, size=int(hit.sum()))
     dearer[rng.random(len(edges)) < 0.05] = np.inf
     same = np.arange(len(edges))
-    fixed = repair(t, n, edges, dearer, length, same, dearer != weight, standing=True)
+    fixed = repair(t, n, edges, dearer, length, edges, same, dearer != weight, standing=True)
     assert np.allclose(fixed.cost, _reference(n, edges, dearer, sources), rtol=1e-12, atol=1e-9)
     _check_trees(fixed, edges, dearer, length)
     extra, extra_w, extra_len = _graph(rng, n, 20)
     edges2 = np.concatenate([edges, extra])
     weight2, length2 = np.concatenate([dearer, extra_w]), np.concatenate([length, extra_len])
     changed = np.r_[dearer != weight, np.ones(len(extra), dtype=bool)]
-    fixed = repair(t, n, edges2, weight2, length2, same, changed, standing=True)
+    fixed = repair(t, n, edges2, weight2, length2, edges, same, changed, standing=True)
     _check_trees(fixed, edges2, weight2, length2)
     best = _reference(n, edges2, weight2, sources)
     assert (fixed.cost >= best - 1e-9).all()
@@ -197,3 +204,6 @@ def test_bad_graphs_are_named() -> None:
         grow(3, edges, np.ones(2), np.ones(2), np.array([0]))
     with pytest.raises(ValueError, match="non-negative"):
         grow(6, edges, np.array([1.0, -1.0]), np.ones(2), np.array([0]))
+    t = grow(6, edges, np.ones(2), np.ones(2), np.array([0]))
+    with pytest.raises(ValueError, match="a new index for each of the 2 old edges"):
+        repair(t, 6, edges, np.ones(2), np.ones(2), edges, np.arange(3), np.zeros(2, dtype=bool))
