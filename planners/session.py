@@ -150,22 +150,60 @@ def _kind(
     terminals = roadmap.terminal_nodes
     w = np.triu(trees.cost[:, terminals], 1)
     w += w.T
-    w.setflags(write=False)
     d = np.triu(trees.length[:, terminals], 1)
     d += d.T
+    c = d.copy() if alpha is None else search_arc_cost(w, d, speed=robot.speed, safety_weight=alpha)
+    return _assembled(robot, roadmap, weight, risk, trees, w, d, c)
+
+
+def _assembled(
+    robot: RobotSpec,
+    roadmap: Roadmap,
+    weight: FloatArray,
+    risk: FloatArray,
+    trees: Trees,
+    w: FloatArray,
+    d: FloatArray,
+    c: FloatArray,
+) -> _Kind:
+    w.setflags(write=False)
     ro = weight.copy()
     ro.setflags(write=False)
-    n = roadmap.nodes.shape[0]
     pairs = PairPaths(
         weight=w,
         roadmap=roadmap,
         edge_weight=ro,
-        active=np.arange(n, dtype=np.intp),
-        source=np.asarray(terminals, dtype=np.intp),
+        active=np.arange(roadmap.nodes.shape[0], dtype=np.intp),
+        source=np.asarray(roadmap.terminal_nodes, dtype=np.intp),
         predecessors=trees.parent,
     )
-    c = d.copy() if alpha is None else search_arc_cost(w, d, speed=robot.speed, safety_weight=alpha)
     return _Kind(robot, weight, risk, trees, pairs, d, c)
+
+
+def _kind_repaired(
+    kind: _Kind,
+    roadmap: Roadmap,
+    weight: FloatArray,
+    risk: FloatArray,
+    trees: Trees,
+    alpha: float | None,
+    searched: npt.NDArray[np.bool_],
+) -> _Kind:
+    """:func:`_kind` on repaired ``trees``, from ``kind`` (the trees before) where the repair
+    did not search again: ``searched[i, j]`` says whether row ``i`` did for target ``j``'s node,
+    and pair ``i < j`` is row ``i``'s."""
+    i, j = np.nonzero(np.triu(searched, 1))
+    at = roadmap.terminal_nodes[j]
+    w = kind.pairs.weight.copy()
+    d = kind.distance.copy()
+    c = kind.cost.copy()
+    w[i, j] = w[j, i] = trees.cost[i, at]
+    d[i, j] = d[j, i] = trees.length[i, at]
+    if alpha is None:
+        c[i, j] = c[j, i] = d[i, j]
+    else:
+        c[i, j] = c[j, i] = search_arc_cost(w[i, j], d[i, j], speed=kind.robot.speed, safety_weight=alpha)
+    return _assembled(kind.robot, roadmap, weight, risk, trees, w, d, c)
 
 
 class PlanningSession:
@@ -967,11 +1005,12 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
             np.isfinite(weight[: len(kept)]) | np.isfinite(old_w)
         )
         # Full rows: a start joins the targets' trees at whichever node it sees.
-        trees = repair(
-            kind.trees, len(nodes), edges2, weight, length2, edges, new_index, changed, standing=True
-        )
+        trees, searched = repair(
+            kind.trees, len(nodes), edges2, weight, length2, edges, new_index, changed,
+            standing=True, watch=rm.terminal_nodes,
+        )  # fmt: skip
         alpha = None if method is Method.HOMOGENEOUS else base.alpha
-        kinds[key] = _kind(robot, rm2, weight, lam, trees, alpha)
+        kinds[key] = _kind_repaired(kind, rm2, weight, lam, trees, alpha, searched)
     return replace(base, grid=grid, field=f, roadmap=rm2, kinds=kinds)
 
 

@@ -183,6 +183,8 @@ def _search_row(
     cut: IntArray,
     keys: FloatArray,
     vals: IntArray,
+    watch_of: IntArray,
+    searched: npt.NDArray[np.bool_],
 ) -> None:
     n = indptr.size - 1
     # The row as it was, then the new nodes unreached (and to search).
@@ -228,6 +230,8 @@ def _search_row(
         cost[r, v] = np.inf
         parent[r, v] = -1
         length[r, v] = np.inf
+        if watch_of[v] >= 0:
+            searched[r, watch_of[v]] = True
     state[s] = 0
     cost[r, s] = 0.0
     length[r, s] = 0.0
@@ -245,6 +249,8 @@ def _search_row(
                 cost[r, b_] = cost[r, a_] + w
                 parent[r, b_] = a_
                 length[r, b_] = length[r, a_] + edge_len[e]
+                if watch_of[b_] >= 0:
+                    searched[r, watch_of[b_]] = True
                 size = _push(keys, vals, size, cost[r, b_], b_)
     for i in range(n_cut):
         v = cut[i]
@@ -282,6 +288,8 @@ def _search_row(
                 cost[r, u] = nc
                 parent[r, u] = v
                 length[r, u] = length[r, v] + edge_len[arc_e[a]]
+                if watch_of[u] >= 0:
+                    searched[r, watch_of[u]] = True
                 size = _push(keys, vals, size, nc, u)
 
 
@@ -302,6 +310,8 @@ def _search(
     cost: FloatArray,
     parent: Int32Array,
     length: FloatArray,
+    watch_of: IntArray,
+    searched: npt.NDArray[np.bool_],
 ) -> None:
     n = indptr.size - 1
     state = np.zeros(n, dtype=np.int8)
@@ -312,7 +322,7 @@ def _search(
     for r in range(sources.size):
         _search_row(
             r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, cut_pairs, offered, standing, sources[r],
-            old, cost, parent, length, state, cut, keys, vals,
+            old, cost, parent, length, state, cut, keys, vals, watch_of, searched,
         )  # fmt: skip
 
 
@@ -326,10 +336,12 @@ def _run(
     cut_pairs: IntArray,
     offered: IntArray,
     standing: bool,
-) -> Trees:
+    watch: IntArray,
+) -> tuple[Trees, npt.NDArray[np.bool_]]:
     """Searches from ``sources``, each row starting from its ``old`` row (costs, parents,
     lengths; narrower than ``n_nodes`` where nodes were added) and searching again below the
-    ``cut_pairs`` (the node pairs of the edges removed or re-weighed)."""
+    ``cut_pairs`` (the node pairs of the edges removed or re-weighed); and which of the
+    ``watch`` nodes each row searched again."""
     indptr, head, arc_w, arc_e = _csr(n_nodes, edges, weight)
     rows_n = sources.size
     ends = np.ascontiguousarray(edges, dtype=np.int64).reshape(-1, 2)
@@ -344,15 +356,19 @@ def _run(
         parent=np.empty((rows_n, n_nodes), dtype=np.int32),
         length=np.empty((rows_n, n_nodes)),
     )
+    watch_of = np.full(n_nodes, -1, dtype=np.int64)
+    watch_of[watch] = np.arange(len(watch))
+    searched = np.zeros((rows_n, len(watch)), dtype=np.bool_)
 
     def rows(lo: int, hi: int) -> None:
         _search(
             indptr, head, arc_w, arc_e, lens, ends, new_w, pairs, offer, standing, src[lo:hi],
             _rows(old, lo, hi), out.cost[lo:hi], out.parent[lo:hi], out.length[lo:hi],
+            watch_of, searched[lo:hi],
         )  # fmt: skip
 
     in_parallel(rows, src.size, src.size * (head.size + n_nodes))
-    return out
+    return out, searched
 
 
 def _rows(trees: Trees3, lo: int, hi: int) -> Trees3:
@@ -458,7 +474,8 @@ def repair(
     changed: npt.NDArray[np.bool_],
     *,
     standing: bool = False,
-) -> Trees:
+    watch: IntArray | None = None,
+) -> tuple[Trees, npt.NDArray[np.bool_]]:
     """The trees on a changed graph: ``edges``/``weight``/``edge_len`` describe the new graph,
     whose nodes are the old ones (same indices) followed by new ones; ``old_edges`` are the
     graph's edges the trees were searched on, ``new_index[e]`` is old edge ``e``'s index among
@@ -467,7 +484,10 @@ def repair(
 
     The work is in what the change cuts off: each row's nodes below an old edge that is gone
     or re-weighed (found from those edges' ends, walking down the tree) are searched again;
-    the rest of the row is copied as it was.
+    the rest of the row is copied as it was. Also returned: ``searched[r, j]``, whether row
+    ``r`` searched again for node ``watch[j]`` (new nodes are; where not, its cost, parent
+    and length are the old ones), so that what is gathered from the trees can be updated
+    where they changed.
 
     ``standing``: a node whose path uses no changed edge keeps it, even where new or cheaper
     edges would now offer a cheaper one (when the change only removes edges, makes them
@@ -481,11 +501,14 @@ def repair(
     if new_index.shape != (old_edges.shape[0],):
         m = old_edges.shape[0]
         raise ValueError(f"expected a new index for each of the {m} old edges, got {new_index.shape}")
+    watched = np.zeros(0, dtype=np.intp) if watch is None else np.asarray(watch, dtype=np.intp)
     if not COMPILED:
-        return grow(n_nodes, edges, weight, edge_len, trees.sources)
+        grown = grow(n_nodes, edges, weight, edge_len, trees.sources)
+        return grown, np.ones((trees.sources.size, watched.size), dtype=np.bool_)
     # The old edges removed or re-weighed, as node pairs (nodes keep their numbers).
     gone = new_index < 0
     gone[~gone] = changed[new_index[~gone]]
     old = (trees.cost, trees.parent, trees.length)
     offered = np.nonzero(changed & np.isfinite(weight))[0]
-    return _run(n_nodes, edges, weight, edge_len, trees.sources, old, old_edges[gone], offered, standing)
+    cut_pairs = old_edges[gone]
+    return _run(n_nodes, edges, weight, edge_len, trees.sources, old, cut_pairs, offered, standing, watched)

@@ -15,7 +15,7 @@ from planners.grid import make_grid
 from planners.planning import build_cost_model, solve_plan
 from planners.roadmap import _make_field
 from planners.scenarios import scenario
-from planners.session import PlanningSession, StartNotJoined
+from planners.session import PlanningSession, StartNotJoined, _kind
 from planners.targets import Target, TargetKind, TargetParams, find_targets
 from planners.team import Platform, RobotSpec, Team
 from tests.conftest import CLASSES, OBSTACLE, TASK
@@ -258,6 +258,11 @@ def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadm
     assert base.field.safe_cells == exact.safe_cells
     rm = base.roadmap
     for kind in base.kinds.values():
+        # The pairs' matrices, updated where the repairs searched again, are what the trees
+        # give in full.
+        whole = _kind(kind.robot, rm, kind.weight, kind.risk, kind.trees, base.alpha)
+        assert np.array_equal(kind.pairs.weight, whole.pairs.weight)
+        assert np.array_equal(kind.distance, whole.distance) and np.array_equal(kind.cost, whole.cost)
         pairs = kind.pairs
         ok_e = np.isfinite(kind.weight)
         e, w = rm.edges[ok_e], kind.weight[ok_e]

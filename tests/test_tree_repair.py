@@ -73,6 +73,22 @@ def _check_trees(t: Trees, edges: np.ndarray, weight: np.ndarray, length: np.nda
             ), f"row {r}: no edge {p}-{v} of weight {dw} and length {dd}"
 
 
+def _check_searched(old: Trees, new: Trees, searched: np.ndarray, watch: np.ndarray, kernels: str) -> None:
+    """A watched node a row did not search again has its old cost, parent and length there;
+    new nodes were all searched (and, without the compiled repair, every node)."""
+    n_old = old.cost.shape[1]
+    assert searched.shape == (len(old.sources), len(watch))
+    assert searched[:, watch >= n_old].all()
+    if kernels == "numpy":
+        assert searched.all()
+    r, j = np.nonzero(~searched)
+    v = watch[j]
+    for a, b in ((old.cost, new.cost), (old.parent, new.parent), (old.length, new.length)):
+        assert np.array_equal(a[r, v], b[r, v])
+    if kernels == "compiled":
+        assert searched.any() and not searched.all(), "a repair searches part of the rows again"
+
+
 @pytest.mark.parametrize("seed", range(8))
 def test_grown_trees_cost_what_dijkstra_finds(seed: int, kernels: str) -> None:
     rng = np.random.default_rng(seed)
@@ -108,8 +124,10 @@ def test_repaired_trees_cost_what_a_fresh_search_finds(seed: int, kernels: str) 
     changed = np.ones(len(edges2), dtype=bool)
     changed[: len(kept)] = weight2[: len(kept)] != weight[kept]
     before = t.cost.copy()
-    fixed = repair(t, n_new, edges2, weight2, length2, edges, new_index, changed)
+    watch = rng.choice(n_new, size=30, replace=False)
+    fixed, searched = repair(t, n_new, edges2, weight2, length2, edges, new_index, changed, watch=watch)
     assert np.array_equal(t.cost, before), "the old trees are left as they were"
+    _check_searched(t, fixed, searched, watch, kernels)
     ref = _reference(n_new, edges2, weight2, sources)
     assert np.allclose(fixed.cost, ref, rtol=1e-12, atol=1e-9)
     _check_trees(fixed, edges2, weight2, length2)
@@ -145,7 +163,12 @@ def test_repairs_after_repairs_that_add_nodes_stay_the_best(seed: int, kernels: 
         weight2 = np.concatenate([w2, extra_len * rng.uniform(1.0, 3.0, size=len(extra))])
         changed = np.r_[w2 != weight, np.ones(len(extra), dtype=bool)]
         same = np.arange(len(w2))
-        t = repair(t, grown, edges, weight2, length, old_edges, same, changed, standing=standing)
+        watch = np.arange(grown)
+        fixed, searched = repair(
+            t, grown, edges, weight2, length, old_edges, same, changed, standing=standing, watch=watch
+        )
+        _check_searched(t, fixed, searched, watch, kernels)
+        t = fixed
         weight, n = weight2, grown
 
 
@@ -163,14 +186,14 @@ def test_standing_paths_are_kept_and_cut_ones_found_again(seed: int, kernels: st
     dearer[hit] *= rng.uniform(1.0, 3.0, size=int(hit.sum()))
     dearer[rng.random(len(edges)) < 0.05] = np.inf
     same = np.arange(len(edges))
-    fixed = repair(t, n, edges, dearer, length, edges, same, dearer != weight, standing=True)
+    fixed, _ = repair(t, n, edges, dearer, length, edges, same, dearer != weight, standing=True)
     assert np.allclose(fixed.cost, _reference(n, edges, dearer, sources), rtol=1e-12, atol=1e-9)
     _check_trees(fixed, edges, dearer, length)
     extra, extra_w, extra_len = _graph(rng, n, 20)
     edges2 = np.concatenate([edges, extra])
     weight2, length2 = np.concatenate([dearer, extra_w]), np.concatenate([length, extra_len])
     changed = np.r_[dearer != weight, np.ones(len(extra), dtype=bool)]
-    fixed = repair(t, n, edges2, weight2, length2, edges, same, changed, standing=True)
+    fixed, _ = repair(t, n, edges2, weight2, length2, edges, same, changed, standing=True)
     _check_trees(fixed, edges2, weight2, length2)
     best = _reference(n, edges2, weight2, sources)
     assert (fixed.cost >= best - 1e-9).all()
