@@ -237,15 +237,19 @@ def _search_row(
     length[r, s] = 0.0
     parent[r, s] = -1
     size = 0
-    # Without ``standing``, a changed edge or a new node may make a kept node cheaper: kept
-    # nodes a changed edge between two of them makes cheaper are offered at once, and the
-    # search goes on through kept nodes.
-    for k in range(0 if standing else offered.size):
+    # A changed edge between two kept nodes offers the farther one a cheaper path: taken where
+    # no path reached it before, and without ``standing`` wherever it is cheaper (then the
+    # search goes on through kept nodes).
+    for k in range(offered.size):
         e = offered[k]
         w = new_w[e]
         for side in range(2):
             a_, b_ = ends[e, side], ends[e, 1 - side]
             if state[a_] == 0 and state[b_] == 0 and cost[r, a_] + w < cost[r, b_]:
+                if cost[r, b_] == np.inf:
+                    state[b_] = 1
+                elif standing:
+                    continue
                 cost[r, b_] = cost[r, a_] + w
                 parent[r, b_] = a_
                 length[r, b_] = length[r, a_] + edge_len[e]

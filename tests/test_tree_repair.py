@@ -197,6 +197,7 @@ def test_standing_paths_are_kept_and_cut_ones_found_again(seed: int, kernels: st
     _check_trees(fixed, edges2, weight2, length2)
     best = _reference(n, edges2, weight2, sources)
     assert (fixed.cost >= best - 1e-9).all()
+    assert np.array_equal(np.isfinite(fixed.cost), np.isfinite(best)), "a new edge reaches what it joins"
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -230,3 +231,20 @@ def test_bad_graphs_are_named() -> None:
     t = grow(6, edges, np.ones(2), np.ones(2), np.array([0]))
     with pytest.raises(ValueError, match="a new index for each of the 2 old edges"):
         repair(t, 6, edges, np.ones(2), np.ones(2), edges, np.arange(3), np.zeros(2, dtype=bool))
+
+
+def test_a_new_edge_reaches_a_node_no_path_reached(kernels: str) -> None:
+    """Node 3 was cut off; an edge to it from a node whose path stands reaches it, and the
+    node beyond it, with or without ``standing``."""
+    edges = np.array([[0, 1], [1, 2], [3, 4]])
+    t = grow(5, edges, np.ones(3), np.ones(3), np.array([0]))
+    assert np.isinf(t.cost[0, 3:]).all()
+    joined = np.array([[0, 1], [1, 2], [3, 4], [2, 3]])
+    for standing in (True, False):
+        fixed, searched = repair(
+            t, 5, joined, np.ones(4), np.ones(4), edges, np.arange(3), np.array([False, False, False, True]),
+            standing=standing, watch=np.arange(5),
+        )  # fmt: skip
+        assert fixed.cost[0].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0] and fixed.parent[0, 4] == 3
+        assert searched[0, 3:].all() or kernels == "numpy"
+        _check_trees(fixed, joined, np.ones(4), np.ones(4))
