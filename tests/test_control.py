@@ -372,11 +372,14 @@ async def test_mission_commands_over_the_socket(live: Live, short_dir: Path, qui
     follower = asyncio.create_task(_follow(path, followed))
     async with asyncio.timeout(90), connect(path) as c:
         # A first mission, inline: sent home and aborted right after its first dispatch, so
-        # the robots are back near the depot for the second (see the report on why).
+        # the robots are back near the depot for the second (see the report on why). Paused
+        # first: with every robot sent home a running mission is done once they confirm (on
+        # a loaded machine before the abort came).
         reply = await c.ok({"cmd": "submit", "mission": {"name": "first", "scenario": "orchard"}})
         assert reply["mission"] == "first" and isinstance(reply["mission_id"], int)
         await wait_report(c, lambda r: r["phase"] == "MONITOR", 30, "the first dispatch")
         await c.error({"cmd": "submit", "mission": {"name": "again", "scenario": "orchard"}}, "still running")
+        assert (await c.ok({"cmd": "pause"}))["phase"] == "PAUSED"
         assert (await c.ok({"cmd": "return-home", "name": "uav1"}))["robots"] == ["uav1"]
         assert (await c.ok({"cmd": "return-home", "name": "all"}))["robots"] == ["uav1", "ugv1", "ugv2"]
         assert (await c.ok({"cmd": "abort"}))["phase"] == "ABORTED"
