@@ -8,8 +8,8 @@ whose edges were removed, re-weighed or added and searches again only below what
 nodes whose tree path used a removed or re-weighed edge (found from that edge's ends, walking
 down the tree: no pass over the whole row) lose their costs, are offered again by their
 unchanged neighbours and by the changed edges, and a Dijkstra (a binary heap) from those offers
-settles them and anything that got cheaper. The result is a best-path
-tree of the new graph, as :func:`grow` would find it up to ties between paths of equal cost.
+settles them and anything that got cheaper. The result is a best-path tree of the new graph,
+as :func:`grow` would find it up to ties between paths of equal cost.
 
 Where the kernels cannot be compiled (:data:`planners.jit.COMPILED`), a repair grows the trees
 afresh.
