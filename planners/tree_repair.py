@@ -194,7 +194,7 @@ def _search_row(
         cost[r, v] = old_cost[r, v]
         parent[r, v] = old_parent[r, v]
         length[r, v] = old_length[r, v]
-    state[:] = 0  # 0 kept (or unreached), 1 to search again, 3 settled again
+    state[:] = 0  # 0 kept (or unreached), 1 to search again
     n_cut = 0
     for v in range(n_old, n):
         cost[r, v] = np.inf
@@ -232,11 +232,7 @@ def _search_row(
         length[r, v] = np.inf
         if watch_of[v] >= 0:
             searched[r, watch_of[v]] = True
-    state[s] = 0
-    cost[r, s] = 0.0
-    length[r, s] = 0.0
-    parent[r, s] = -1
-    size = 0
+    size = 0  # (the source is never cut: it has no parent)
     # A changed edge between two kept nodes offers the farther one a cheaper path: taken where
     # no path reached it before, and without ``standing`` wherever it is cheaper (then the
     # search goes on through kept nodes).
@@ -278,8 +274,6 @@ def _search_row(
         v = vals[size]
         if c > cost[r, v]:
             continue
-        if state[v] == 1:
-            state[v] = 3
         for a in range(indptr[v], indptr[v + 1]):
             u = head[a]
             nc = c + arc_w[a]

@@ -246,5 +246,5 @@ def test_a_new_edge_reaches_a_node_no_path_reached(kernels: str) -> None:
             standing=standing, watch=np.arange(5),
         )  # fmt: skip
         assert fixed.cost[0].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0] and fixed.parent[0, 4] == 3
-        assert searched[0, 3:].all() or kernels == "numpy"
+        assert searched[0, 3:].all()
         _check_trees(fixed, joined, np.ones(4), np.ones(4))
