@@ -6,6 +6,7 @@ import asyncio
 import itertools
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from adapters.sim import SimulatedRobot
@@ -174,14 +175,40 @@ async def test_a_pause_does_not_make_robots_late(tmp_path: Path) -> None:
     assert {t["status"] for t in report["targets"]} == {"inspected"}  # type: ignore[attr-defined]
 
 
-def test_camera_trigger_shoots_every_spacing_along_the_reported_track() -> None:
+def test_camera_trigger_shoots_the_routes_points_as_the_track_passes_them() -> None:
     from choral_daemon.mission.survey import CameraTrigger
 
-    trigger = CameraTrigger((0.0, 0.0), spacing=1.0)
-    shots = trigger.advance(2.5, 0.0) + trigger.advance(2.5, 1.0) + trigger.advance(2.5, 1.2)
-    assert shots == [(0.0, 0.0), (1.0, 0.0), (2.0, 0.0), (2.5, 0.5)]
-    assert trigger.to_next == pytest.approx(0.3)
-    assert trigger.advance(2.5, 1.2) == []  # standing still takes no frames
+    # Out along y = 0, up to y = 1, back along y = 1 to x = 0.
+    route = [(0.0, 0.0), (2.0, 0.0), (2.0, 1.0), (0.0, 1.0)]
+    trigger = CameraTrigger(route, spacing=1.0)
+    assert trigger.advance(0.0, 0.0) == [(0.0, 0.0)]
+    assert trigger.advance(1.5, 0.0) == [(1.0, 0.0)]
+    # A report past the corner takes the corner's shot, not a chord's.
+    assert trigger.advance(2.0, 0.6) == [(2.0, 0.0)]
+    assert trigger.advance(2.0, 0.6) == []  # standing still takes no frames
+    # The back leg runs 1 m from the out leg: a report on it is not taken for the out leg.
+    assert trigger.advance(0.9, 1.0) == [(2.0, 1.0), (1.0, 1.0)]
+    assert trigger.advance(0.0, 1.0) == [(0.0, 1.0)]
+    assert trigger.taken == len(trigger.shots) == 6
+    assert trigger.rest() == []
+    # A route flown to its end before its last reports came: the rest is taken at once.
+    early = CameraTrigger(route, spacing=1.0)
+    assert early.advance(1.2, 0.0) == [(0.0, 0.0), (1.0, 0.0)]
+    assert early.rest() == [(2.0, 0.0), (2.0, 1.0), (1.0, 1.0), (0.0, 1.0)]
+
+
+def test_camera_trigger_takes_the_same_shots_from_sparse_or_dense_reports() -> None:
+    from choral_daemon.mission.survey import CameraTrigger
+    from planners.mapping.coverage import frame_positions
+
+    route = [(0.0, 0.0), (10.0, 0.0), (10.0, 3.0), (0.0, 3.0), (0.0, 6.0), (10.0, 6.0), (0.0, 0.0)]
+    track = frame_positions(route, 0.05)
+    rng = np.random.default_rng(3)
+    for every in (1, 7, 40, 150):
+        trigger = CameraTrigger(route, spacing=0.8)
+        keep = sorted({0, len(track) - 1, *rng.choice(len(track), len(track) // every).tolist()})
+        shots = [xy for i in keep for xy in trigger.advance(*track[i])]
+        assert np.allclose(shots, frame_positions(route, 0.8)), every
 
 
 async def test_survey_maps_the_orchard_and_the_mission_plans_on_that_map(tmp_path: Path) -> None:
@@ -207,6 +234,13 @@ async def test_survey_maps_the_orchard_and_the_mission_plans_on_that_map(tmp_pat
     (survey,) = [e for e in events if e.type == "survey"]
     assert started.data["robot"] == survey.data["robot"] == "uav1"
     assert survey.data["recovered"] == survey.data["true_targets"] and survey.data["spurious"] == 0
+    # Every frame of the route, whatever the rate of the surveyor's reports.
+    from choral_daemon.mission.survey import CameraTrigger, survey_session
+    from choral_daemon.mission.world import load_grid
+
+    route = (DEPOT, *(tuple(p) for p in started.data["waypoints"]))
+    spacing = survey_session(load_grid(spec), spec).plan.frame_spacing
+    assert survey.data["frames"] == len(CameraTrigger(route, spacing).shots)
     saved = tmp_path / "surveys" / f"mission-{runner.mission_id}" / "map.yaml"
     from planners.maps import load_map
 

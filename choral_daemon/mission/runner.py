@@ -529,7 +529,7 @@ class MissionRunner(Service):
             await self._fly_survey(camera, name)
             survey = self.state.survey
             if not self.ended() and survey is not None and survey.status in ("flown", "cut"):
-                await camera.drain()
+                await camera.drain(flown=survey.status == "flown")
                 abandon = False
                 why = camera.lost(final=True) if survey.status == "flown" else None
                 if why is not None:  # it stopped before the end, unnoticed in flight

@@ -3,8 +3,9 @@
 Two cameras share one shape (:class:`SurveyCamera`), which the runner's survey drives:
 
 - :class:`SimulatedSurvey` (``survey = "simulated"``): the daemon's own simulated camera shoots
-  every frame spacing along the surveyor's reported track (:class:`CameraTrigger`) and the
-  frames are rendered and fused off the event loop, one at a time (:class:`FrameFuser`);
+  every frame spacing along the survey route as the surveyor's reports pass it
+  (:class:`CameraTrigger`), and the frames are rendered and fused off the event loop, one at a
+  time (:class:`FrameFuser`);
 - :class:`CameraSurvey` (``survey = "camera"``): a real camera's ROS 2 topics over Zenoh
   (:class:`adapters.zenoh_camera.CameraSubscription`), paired and fused as they arrive by a
   :class:`planners.mapping.live.LiveMapper` on a worker thread; the pose from the camera's pose
@@ -19,9 +20,9 @@ Either gives the map over the mission map's extent and what the survey did
 from __future__ import annotations
 
 import asyncio
-import math
 import threading
 import time
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, replace
 from typing import Any, Protocol
@@ -34,7 +35,7 @@ from planners.grid import SemanticGrid
 from planners.mapping import SurveyParams, SurveySession
 from planners.mapping.bag import frame_of, message_types, pose_of, stamp_ns
 from planners.mapping.collapse import CollapseParams, GridExtent, collapse, observed_columns
-from planners.mapping.coverage import CoveragePlan, coverage_path, rectangle
+from planners.mapping.coverage import CoveragePlan, coverage_path, frame_positions, rectangle
 from planners.mapping.errors import MappingError
 from planners.mapping.frames import PinholeCamera
 from planners.mapping.live import LiveMapper, LiveStats
@@ -50,26 +51,53 @@ class SurveyError(Exception):
     """The survey could not be flown or was cut short; the mission fails with this reason."""
 
 
-@dataclass(slots=True)
 class CameraTrigger:
-    """A camera that shoots every ``spacing`` metres flown, the track known from position
-    reports: between two reports the shots lie on the straight line joining them."""
+    """A camera that shoots every ``spacing`` metres along the planned route (each leg split
+    evenly, as :func:`planners.mapping.coverage.frame_positions` does), a shot once the
+    surveyor's reported track has passed it.
 
-    at: tuple[float, float]
-    spacing: float
-    to_next: float = 0.0  # metres still to fly before the next shot
+    The track's progress is its nearest point on the route's legs from the current leg on (the
+    earliest leg within a quarter of the shortest leg or spacing of the nearest, so that a track
+    at a corner or at home, where legs meet, stays on the leg it is flying). The shots are fixed
+    points, so a thinner stream of reports (a loaded ground station) takes the same frames, not
+    chords across the pattern's corners.
+    """
+
+    def __init__(self, route: Sequence[tuple[float, float]], spacing: float) -> None:
+        w = np.asarray(route, dtype=np.float64).reshape(-1, 2)
+        self._from = w[:-1]
+        self._step = w[1:] - w[:-1]
+        self._len = np.hypot(self._step[:, 0], self._step[:, 1])
+        self._at = np.concatenate([[0.0], np.cumsum(self._len)])  # arc length at each leg start
+        self.shots = frame_positions(route, spacing)  # every waypoint among them
+        gaps = np.diff(self.shots, axis=0)
+        self._shot_at = np.concatenate([[0.0], np.cumsum(np.hypot(gaps[:, 0], gaps[:, 1]))])
+        moves = self._len[self._len > 0]
+        self._tolerance = 0.25 * min(spacing, float(moves.min()) if moves.size else spacing)
+        self.leg = 0
+        self.taken = 0  # shots taken so far
 
     def advance(self, x: float, y: float) -> list[tuple[float, float]]:
-        """The shots taken flying from the last reported position to ``(x, y)``."""
-        x0, y0 = self.at
-        step = math.hypot(x - x0, y - y0)
-        out: list[tuple[float, float]] = []
-        along = self.to_next
-        while along <= step:
-            f = along / step if step > 0 else 1.0
-            out.append((x0 + f * (x - x0), y0 + f * (y - y0)))
-            along += self.spacing
-        self.at, self.to_next = (x, y), along - step
+        """The shots passed flying from the last reported position to ``(x, y)``."""
+        if self.leg >= self._len.size:  # a one-point route
+            progress = 0.0
+        else:
+            a, d, length = self._from[self.leg :], self._step[self.leg :], self._len[self.leg :]
+            along = ((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) / np.maximum(length, 1e-12) ** 2
+            t = np.clip(along, 0.0, 1.0)
+            miss = np.hypot(a[:, 0] + t * d[:, 0] - x, a[:, 1] + t * d[:, 1] - y)
+            j = int(np.argmax(miss <= miss.min() + self._tolerance))
+            self.leg += j
+            progress = float(self._at[self.leg] + t[j] * length[j])
+        end = int(np.searchsorted(self._shot_at, progress + 1e-6, side="right"))
+        out = [(float(px), float(py)) for px, py in self.shots[self.taken : end]]
+        self.taken = max(self.taken, end)
+        return out
+
+    def rest(self) -> list[tuple[float, float]]:
+        """The shots not yet taken, all at once (the route is flown to its end)."""
+        out = [(float(px), float(py)) for px, py in self.shots[self.taken :]]
+        self.taken = len(self.shots)
         return out
 
 
@@ -85,14 +113,20 @@ def survey_session(truth: SemanticGrid, spec: MissionSpec) -> SurveySession:
 class FrameFuser:
     """Fuses the frames shot along the track, one at a time, off the event loop."""
 
-    def __init__(self, session: SurveySession, start: tuple[float, float]) -> None:
+    def __init__(self, session: SurveySession, home: tuple[float, float]) -> None:
         self.session = session
-        self.trigger = CameraTrigger(start, session.plan.frame_spacing)
+        route = (home, *session.plan.waypoints, home)
+        self.trigger = CameraTrigger(route, session.plan.frame_spacing)
         self.busy_s = 0.0
         self._shots: asyncio.Queue[tuple[float, float] | None] = asyncio.Queue()
 
     def moved_to(self, x: float, y: float) -> None:
         for xy in self.trigger.advance(x, y):
+            self._shots.put_nowait(xy)
+
+    def finish(self) -> None:
+        """The route is flown: the shots not yet taken are taken."""
+        for xy in self.trigger.rest():
             self._shots.put_nowait(xy)
 
     def close(self) -> None:
@@ -140,7 +174,9 @@ class SurveyCamera(Protocol):
 
     async def run(self) -> None: ...
 
-    async def drain(self) -> None: ...
+    async def drain(self, *, flown: bool) -> None:
+        """The flight is over (``flown``: the surveyor completed the route; else it was cut)."""
+        ...
 
     async def close(self, *, abandon: bool = False) -> None: ...
 
@@ -175,8 +211,9 @@ class SimulatedSurvey:
     async def run(self) -> None:
         await self.fuser.run()
 
-    async def drain(self) -> None:
-        return None
+    async def drain(self, *, flown: bool) -> None:
+        if flown:  # the surveyor's last reports may come after its word that the route is done
+            self.fuser.finish()
 
     async def close(self, *, abandon: bool = False) -> None:
         self.fuser.close()
@@ -390,7 +427,7 @@ class CameraSurvey:
             self.mapper.stop()  # the thread ends after its frame
             raise
 
-    async def drain(self) -> None:
+    async def drain(self, *, flown: bool) -> None:
         """The flight is over: take the frames still on their way for ``settle_s`` (those
         queued are fused before the map is made)."""
         self._clock.flown = time.monotonic()

@@ -431,7 +431,7 @@ class _Survey:
         fw, fh = SurveyParams().camera().footprint(altitude)
         spacing = float(data.get("frame_spacing_m") or fh)
         coverage = ch.Coverage.around(waypoints, max(fw, fh) / 2) if waypoints else None
-        trigger = CameraTrigger(home, spacing) if home is not None else None
+        trigger = CameraTrigger((home, *waypoints), spacing) if home is not None else None
         return cls(str(data.get("robot")), waypoints, (fw / 2, fh / 2), spacing, coverage, trigger)
 
     def frame(self, x: float, y: float) -> bool:
@@ -439,7 +439,7 @@ class _Survey:
         if self.coverage is None:
             return False
         if self.trigger is None:
-            self.trigger = CameraTrigger((x, y), self.spacing)
+            self.trigger = CameraTrigger(((x, y), *self.waypoints), self.spacing)
         shots = self.trigger.advance(x, y)
         for sx, sy in shots:
             self.coverage.add_frame(sx, sy, *self.half)
