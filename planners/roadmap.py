@@ -284,7 +284,9 @@ class Roadmap:
     (``node_kind``); ``node_cells`` are the nodes in cell coordinates. ``edges`` are the
     valid candidates in candidate order; ``edge_candidate`` gives each edge's candidate
     index, which local updates keep stable. ``terminal_clearance`` is the smallest
-    distance-field value of the cells each terminal touches.
+    distance-field value of the cells each terminal touches. ``node_sides[i]``: the two
+    neighbours of corner ``i`` along its outline (cell coordinates), which an edge bending
+    there is tangent to; NaN for nodes that take any direction.
     """
 
     nodes: FloatArray
@@ -309,6 +311,7 @@ class Roadmap:
     lattice_cell0: tuple[int, int]
     lattice_step: int
     candidate_redundant: BoolArray
+    node_sides: FloatArray
 
     @property
     def n_terminals(self) -> int:
@@ -1383,6 +1386,7 @@ class _Graph:
     resolution: float
     terminal_xy: FloatArray  # (T, 2) world points, kept exactly
     redundant: BoolArray  # valid candidates left out of the edges (see _redundant)
+    sides: FloatArray  # (N, 2, 2) each corner's neighbours along its outline (NaN: any direction)
 
 
 def _validate_terminals(grid: SemanticGrid, terminals: npt.ArrayLike) -> FloatArray:
@@ -1464,7 +1468,8 @@ def build_roadmap(
     valid = _check_candidates(f, nodes_u, cand)
     length = np.hypot(*(nodes_u[cand[:, 1]] - nodes_u[cand[:, 0]]).T) * grid.resolution
     none = np.zeros_like(valid)
-    g = _Graph(nodes_u, node_kind, cand, kind, length, valid, grid.resolution, pts.copy(), none)
+    sides = np.full((nodes_u.shape[0], 2, 2), np.nan)
+    g = _Graph(nodes_u, node_kind, cand, kind, length, valid, grid.resolution, pts.copy(), none, sides)
     spacing = step * grid.resolution
     return _assemble(grid, params, f, safe, g, n_term, anchor_t, spacing, step, (ny, nx), (x0, y0))
 
@@ -1582,7 +1587,8 @@ def _build_corner_graph(
     valid, span = _check_measured(f, ends[:, 0], ends[:, 1])
     length = span * res
     redundant = _redundant(nodes_u.shape[0], cand, length, valid, params, optional)
-    g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant)
+    sides = np.stack([prev, nxt], axis=1)
+    g = _Graph(nodes_u, node_kind, cand, kind, length, valid, res, pts.copy(), redundant, sides)
     return _assemble(grid, params, f, None, g, n_term, anchors, stride * res, 0, (0, 0), (0, 0))
 
 
@@ -1642,6 +1648,7 @@ def _assemble(
         g.length,
         g.valid,
         g.redundant,
+        g.sides,
         edge_candidate,
         comp,
         clearance,
@@ -1676,6 +1683,7 @@ def _assemble(
         lattice_cell0=lattice_cell0,
         lattice_step=step,
         candidate_redundant=g.redundant,
+        node_sides=g.sides,
     )
 
 
@@ -1863,6 +1871,7 @@ def _add_bridge(g: _Graph, pts: FloatArray, f_node: int, k_node: int) -> None:
     ids = np.concatenate([[f_node], n0 + np.arange(inner.shape[0]), [k_node]]).astype(np.intp)
     g.nodes_u = np.concatenate([g.nodes_u, inner])
     g.node_kind = np.concatenate([g.node_kind, np.full(inner.shape[0], NODE_BRIDGE, np.uint8)])
+    g.sides = np.concatenate([g.sides, np.full((inner.shape[0], 2, 2), np.nan)])
     n = g.nodes_u.shape[0]
     a, b = ids[:-1], ids[1:]
     pairs = np.stack([np.minimum(a, b), np.maximum(a, b)], axis=1)
@@ -2293,6 +2302,7 @@ def update_roadmap(roadmap: Roadmap, grid: SemanticGrid, changed_cells: npt.Arra
         res,
         roadmap.nodes[:n_term].copy(),
         np.zeros_like(valid),
+        roadmap.node_sides,
     )
     if not params.uses_lattice:
         g.redundant = _redundant(

@@ -932,11 +932,10 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
     nodes = np.concatenate([rm.nodes, np.asarray(grid.origin) + bend_u * res])
     node_kind = np.concatenate([rm.node_kind, *(np.full(len(p[0]), p[3], np.uint8) for p in parts)])
     clear = _box_min(f, node_cells[:, 0], node_cells[:, 1]) >= 0
-    # Sides at every node for the tangent test: NaN (any direction) but at the bend points.
-    side_p = np.full_like(node_cells, np.nan)
-    side_n = np.full_like(node_cells, np.nan)
-    side_p[n_old:] = np.concatenate([p[1] for p in parts])
-    side_n[n_old:] = np.concatenate([p[2] for p in parts])
+    # Sides at every node for the tangent test (NaN: any direction), as a fresh roadmap has them.
+    new_sides = np.stack([np.concatenate([p[1] for p in parts]), np.concatenate([p[2] for p in parts])], 1)
+    sides = np.concatenate([rm.node_sides, new_sides])
+    side_p, side_n = sides[:, 0], sides[:, 1]
     # Each bend point with every clear node before it within reach.
     bend = n_old + np.arange(len(bend_u), dtype=np.intp)
     dist = np.hypot(node_cells[None, :, 0] - bend_u[:, None, 0], node_cells[None, :, 1] - bend_u[:, None, 1])
@@ -974,6 +973,7 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
         candidate_valid=np.ones(m, bool),
         edge_candidate=np.arange(m, dtype=np.intp),
         candidate_redundant=np.zeros(m, bool),
+        node_sides=sides,
     )
     # Edges to weigh again: those near the change among the kept ones, and the new ones.
     new_index = np.full(len(edges), -1, dtype=np.intp)

@@ -117,6 +117,11 @@ def test_corner_graph_edges_are_safe_and_join_corners_of_the_obstacles() -> None
     # Corner nodes keep the safety distance themselves, a little more than it.
     corners = rm.nodes[rm.node_kind == NODE_CORNER]
     assert (grid.distance_at(corners) >= s).all()
+    # Each corner keeps its outline neighbours (a cell or more away); terminals take any direction.
+    sides = rm.node_sides
+    at_corner = sides[rm.node_kind == NODE_CORNER]
+    assert np.isfinite(at_corner).all() and np.isnan(sides[rm.terminal_nodes]).all()
+    assert (np.hypot(*(at_corner - rm.node_cells[rm.node_kind == NODE_CORNER][:, None, :]).T) > 0).all()
     # Edges are the valid candidates that are not redundant; a redundant one has a two-edge
     # detour through another node at most prune_tolerance longer.
     valid = rm.candidate_valid

@@ -13,7 +13,7 @@ from planners.blocking import BlockedArea, block_grid
 from planners.costs import Method
 from planners.grid import make_grid
 from planners.planning import build_cost_model, solve_plan
-from planners.roadmap import _make_field
+from planners.roadmap import _make_field, _tangent_at_both
 from planners.scenarios import scenario
 from planners.session import PlanningSession, StartNotJoined, _kind
 from planners.targets import Target, TargetKind, TargetParams, find_targets
@@ -343,9 +343,17 @@ def test_a_block_on_the_kept_roadmap_costs_what_a_fresh_build_finds_around_it() 
         iy, ix = free[rng.integers(len(free))]
         area = {1: BlockedArea(centre=tuple(float(v) for v in grid.centres(ix, iy)), radius=1.0)}
         session = PlanningSession()
-        session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+        before = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS).roadmap
         kept = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=area)
         assert session.updates == 1, "blocked on the kept roadmap"
+        # Its new edges bend at corners along their outlines, old corners as well as new ones,
+        # as a fresh roadmap's edges do.
+        rm = kept.roadmap
+        had = {tuple(e) for e in before.edges.tolist()}
+        new = np.asarray([e for e in rm.edges.tolist() if tuple(e) not in had], dtype=np.intp)
+        assert len(new) and (new[:, 0] < before.node_cells.shape[0]).any()
+        sides = rm.node_sides
+        assert _tangent_at_both(rm.node_cells, sides[:, 0], sides[:, 1], new[:, 0], new[:, 1]).all()
         fresh = PlanningSession().cost_model(
             grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=area
         )
