@@ -248,6 +248,10 @@ def _report_warm_up(future: asyncio.Future[None]) -> None:
         log.error("planning_worker_warm_up_failed", error=repr(future.exception()))
 
 
+class PlanWorkerLost(RuntimeError):
+    """The planning worker died during a plan (a new one has been started)."""
+
+
 class PlanWorker(Service):
     """A one-process pool that computes plans; started and stopped with the daemon. With
     ``second_solve`` the worker's :class:`PartnerSolve` runs (on a machine of two cores or more)."""
@@ -261,6 +265,9 @@ class PlanWorker(Service):
         self._second_solve = second_solve
 
     async def on_start(self) -> None:
+        await self._open()
+
+    async def _open(self) -> None:
         self._pool = ProcessPoolExecutor(
             max_workers=1,
             mp_context=multiprocessing.get_context("spawn"),
@@ -305,6 +312,19 @@ class PlanWorker(Service):
         await asyncio.to_thread(pool.shutdown, wait=True)
 
     async def compute(self, request: PlanRequest) -> Plan:
-        if self._pool is None:
+        """The plan for ``request``, computed in the worker. A worker that dies meanwhile (killed,
+        out of memory, a solver's crash) is replaced by a new one, warmed up, before this
+        raises :class:`PlanWorkerLost`: the caller may ask again (the new worker's session
+        builds its roadmap afresh)."""
+        pool = self._pool
+        if pool is None:
             raise RuntimeError("the planning worker is not started")
-        return await asyncio.get_running_loop().run_in_executor(self._pool, compute_plan_in_worker, request)
+        try:
+            return await asyncio.get_running_loop().run_in_executor(pool, compute_plan_in_worker, request)
+        except BrokenProcessPool as err:
+            log.error("planning_worker_lost", error=repr(err))
+            if self._pool is pool:  # not replaced yet by another caller
+                self._pool = None
+                pool.shutdown(wait=False, cancel_futures=True)
+                await self._open()
+            raise PlanWorkerLost(f"the planning worker died ({err}); a new one is started") from err

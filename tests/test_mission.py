@@ -23,6 +23,7 @@ from choral_daemon.mission import (
     check_transition,
 )
 from planners.scenarios import orchard_team
+from tests.test_daemon_supervision import until
 
 DEPOT = (1.5, 1.5)  # the built-in orchard's depot
 P = MissionPhase
@@ -270,3 +271,69 @@ async def test_abort_during_the_survey_stops_the_surveyor(tmp_path: Path) -> Non
         await asyncio.sleep(0.5)  # 10 mission seconds: a drone still flying would have moved
         assert runner.phase is P.ABORTED and runner.world is None
         assert drone.position == at
+
+
+async def test_a_replan_that_fails_keeps_the_routes_and_is_asked_again(tmp_path: Path) -> None:
+    """A plan call that raises (a planning bug, its worker lost) is not the mission's end: the
+    robots keep their routes, the operator hears it, and the plan is asked again."""
+    from choral_daemon.mission.planning import PlanRequest
+    from choral_daemon.mission.runner import PLAN_ATTEMPTS
+    from planners.planning import Plan
+
+    daemon = make_daemon(tmp_path)
+    compute = daemon.planner.compute
+    calls: list[tuple[str, ...]] = []
+
+    async def fails_once(request: PlanRequest) -> Plan:
+        calls.append(tuple(request.triggers))
+        if len(calls) == 2:  # the operator's replan
+            raise RuntimeError("the solver broke")
+        return await compute(request)
+
+    daemon.planner.compute = fails_once  # type: ignore[method-assign]
+    events: list[EventRecord] = []
+    async with daemon:
+        daemon.subscribe(events.append)
+        await daemon.submit(MissionSpec(name="f", scenario="orchard", time_limit_s=0.5))
+        runner = daemon.running("f")
+        await until(lambda: runner.phase is P.MONITOR, 30, "the first plan is dispatched")
+        before = {r: runner.state.robots[r].route for r in runner.state.robots}
+        await runner.replan()
+        await until(lambda: any(e.type == "plan_failed" for e in events), 30, "the failure is told")
+        # The routes stand while the plan is asked again.
+        assert {r: runner.state.robots[r].route for r in runner.state.robots} == before
+        await asyncio.wait_for(runner.finished.wait(), 60)
+        report = daemon.status()
+    (failed,) = [e for e in events if e.type == "plan_failed"]
+    assert failed.data["attempt"] == 1 and failed.data["attempts"] == PLAN_ATTEMPTS
+    assert "the solver broke" in failed.data["error"] and failed.data["retry_s"] > 0
+    assert len(calls) >= 3 and "operator" in calls[2], "asked again, for the same trigger"
+    assert report["outcome"] == "done"
+    by = inspected_by(events)
+    assert all(len(v) == 1 for v in by.values()) and len(by) == len(report["targets"])  # type: ignore[arg-type]
+
+
+async def test_a_mission_whose_plans_keep_failing_fails_and_says_why(tmp_path: Path) -> None:
+    from choral_daemon.mission.planning import PlanRequest
+    from choral_daemon.mission.runner import PLAN_ATTEMPTS
+    from planners.planning import Plan
+
+    daemon = make_daemon(tmp_path, scale=40.0)
+
+    async def always_fails(request: PlanRequest) -> Plan:
+        raise ValueError("no cost model")
+
+    daemon.planner.compute = always_fails  # type: ignore[method-assign]
+    events: list[EventRecord] = []
+    async with daemon:
+        daemon.subscribe(events.append)
+        await daemon.submit(MissionSpec(name="g", scenario="orchard", time_limit_s=0.5))
+        runner = daemon.running("g")
+        await asyncio.wait_for(runner.finished.wait(), 60)
+        report = daemon.status()
+    failed = [e for e in events if e.type == "plan_failed"]
+    assert [e.data["attempt"] for e in failed] == list(range(1, PLAN_ATTEMPTS + 1))
+    assert failed[-1].data["retry_s"] is None
+    assert report["outcome"] == "failed"
+    (end,) = [e for e in events if e.type == "failed"]
+    assert "no cost model" in end.data["reason"] and f"{PLAN_ATTEMPTS} attempts" in end.data["reason"]

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import math
+import os
+import signal
+
+import pytest
 
 from adapters.types import Route, Waypoint
 from choral_daemon.mission import MissionSpec
@@ -15,7 +19,8 @@ from choral_daemon.mission.planning import (
     trivial_plan,
 )
 from choral_daemon.mission.world import target_specs, world_on
-from planners.scenarios import orchard_team
+from choral_daemon.planning_worker import PlanWorker, PlanWorkerLost
+from planners.scenarios import orchard_team, scenario
 from tests.conftest import grid_from_rows
 from tests.test_fold import Sim
 
@@ -61,8 +66,6 @@ def test_a_robot_that_moved_behind_a_wall_first_goes_back_to_where_it_was_planne
 def test_plan_request_and_fact_start_every_robot_at_its_last_report() -> None:
     team = {r.name: r for r in orchard_team().robots}
     spec = MissionSpec(name="p", scenario="orchard", time_limit_s=0.5)
-    from planners.scenarios import scenario
-
     world = world_on(scenario("orchard").grid, spec)
     sim = Sim()
     sim.step(ev.Started(sim.now(), tuple(team)))
@@ -101,3 +104,31 @@ def test_with_no_robot_to_plan_every_target_is_unserved_with_a_reason() -> None:
     sim.step(fact)
     assert sim.state.phase.value == "DONE"
     assert all(t.reason == "no robot is available" for t in sim.state.targets.values() if t.kind == "task")
+
+
+async def test_a_planning_worker_that_dies_is_replaced_and_the_next_plan_is_made() -> None:
+    team = {r.name: r for r in orchard_team().robots}
+    spec = MissionSpec(name="w", scenario="orchard", time_limit_s=0.2)
+    world = world_on(scenario("orchard").grid, spec)
+    sim = Sim()
+    sim.step(ev.Started(sim.now(), tuple(team)))
+    sim.step(ev.Mapped(sim.now(), target_specs(world)))
+    for name in team:
+        sim.step(ev.Reported(sim.now(), name, 1.5, 1.5, 1.0))
+    request = plan_request(sim.state, world, spec, team, time_limit_s=0.2, now=sim.now())
+    assert request is not None
+    worker = PlanWorker(second_solve=False)
+    async with worker:
+        (pid,) = (getattr(worker._pool, "_processes", None) or {}).keys()
+        os.kill(pid, signal.SIGKILL)  # as the kernel's out-of-memory killer would
+        with pytest.raises(PlanWorkerLost, match="a new one is started"):
+            await worker.compute(request)
+        (new_pid,) = (getattr(worker._pool, "_processes", None) or {}).keys()
+        assert new_pid != pid
+        plan = await worker.compute(request)
+    served = sorted(
+        t
+        for r in plan_fact(plan, request, mission_id=1, seq=1, now=sim.now()).routes.values()
+        for t in r.targets
+    )
+    assert served == sorted(t.id for t in world.targets if t.kind.value == "task")

@@ -139,6 +139,9 @@ class Progress:
             line = f"camera lost: {d['robot']}: {d['reason']}; the mission {then}"
         elif e.type == "failed":
             line = f"mission failed: {d['reason']}"
+        elif e.type == "plan_failed":
+            again = "the routes stand" if d.get("retry_s") is not None else "the last attempt"
+            line = f"no plan (attempt {d['attempt']} of {d['attempts']}; {again}): {d['error']}"
         elif e.type == "plan":
             n = {r: len(route["targets"]) for r, route in d["routes"].items()}
             line = f"plan #{d['seq']} ({','.join(d['triggers'])}): {n}, solve {d['solve_ms']:.0f} ms"

@@ -489,7 +489,15 @@ class Notice:
 
 #: Notice kinds; none of them is a fact kind.
 NOTICES = frozenset(
-    {"phase", "target_inspected", "target_unserved", "robot_found", "plan_superseded", "note"}
+    {
+        "phase",
+        "target_inspected",
+        "target_unserved",
+        "robot_found",
+        "plan_superseded",
+        "plan_failed",
+        "note",
+    }
 )
 assert not NOTICES & set(FACTS)
 

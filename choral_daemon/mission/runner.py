@@ -72,6 +72,11 @@ COMMAND_TIMEOUT_S = 30.0
 WATCH_PERIOD_S = 0.5
 #: Wall seconds between two looks at the survey camera's health.
 CAMERA_WATCH_S = 0.25
+#: Plans that may fail in a row (a planning error, its worker lost) before the mission fails;
+#: meanwhile the robots keep their routes, and the plan is asked again after PLAN_RETRY_S.
+PLAN_ATTEMPTS = 3
+#: Mission seconds before a failed plan is tried again.
+PLAN_RETRY_S = 2.0
 
 
 class CommandError(Exception):
@@ -126,6 +131,7 @@ class MissionRunner(Service):
         self._blocked_grids: dict[tuple[tuple[int, BlockedArea], ...], SemanticGrid] = {}
         self._queues: dict[str, asyncio.Queue[tuple[Command, asyncio.Future[ev.Fact | None]]]] = {}
         self._plan_wanted = asyncio.Event()
+        self._plan_failures = 0  # plans failed in a row
         self._changed = asyncio.Event()
         self._unsubscribe: Callable[[], None] | None = None
 
@@ -442,7 +448,15 @@ class MissionRunner(Service):
             if request is None:
                 self.step(trivial_plan(self.state, now=now))
                 continue
-            plan = await self.planner(request)
+            try:
+                plan = await self.planner(request)
+            except asyncio.CancelledError:
+                raise
+            except Exception as e:
+                if await self._plan_failed(request, e):
+                    continue
+                return
+            self._plan_failures = 0
             if self.state.epoch != request.epoch or not wants_plan(self.state):
                 # Superseded by a newer trigger, or paused or ended meanwhile: ask again.
                 self._notice("plan_superseded", triggers=list(request.triggers))
@@ -451,6 +465,29 @@ class MissionRunner(Service):
                 continue
             seq = self.state.plan_seq + 1
             self.step(plan_fact(plan, request, mission_id=self.mission_id, seq=seq, now=self.now()))
+
+    async def _plan_failed(self, request: PlanRequest, error: Exception) -> bool:
+        """A plan could not be made: the robots keep the routes they have, the operator hears
+        it (``plan_failed``), and it is asked again :data:`PLAN_RETRY_S` later; False when that
+        was the last of :data:`PLAN_ATTEMPTS` in a row (the mission has failed)."""
+        self._plan_failures += 1
+        n = self._plan_failures
+        log.error("plan_error", mission=self.spec.name, exc_info=error)
+        last = n >= PLAN_ATTEMPTS
+        self._notice(
+            "plan_failed",
+            triggers=list(request.triggers),
+            error=repr(error),
+            attempt=n,
+            attempts=PLAN_ATTEMPTS,
+            retry_s=None if last else PLAN_RETRY_S,
+        )
+        if last:
+            self._fail(f"no plan could be made ({n} attempts in a row); the last error: {error!r}")
+            return False
+        await self.clock.sleep(PLAN_RETRY_S)
+        self._plan_wanted.set()
+        return True
 
     # -- survey and map ------------------------------------------------------------------------
 

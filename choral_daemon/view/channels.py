@@ -658,6 +658,7 @@ DECISION_TYPES = frozenset(
     {
         "plan",
         "plan_superseded",
+        "plan_failed",
         "robot_lost",
         "robot_found",
         "battery_low",
@@ -753,6 +754,12 @@ def describe(kind: str, at_s: float, data: Mapping[str, Any]) -> str:
             return f"mapped: {len(d.get('targets', []))} targets"
         case "plan_superseded":
             return f"a plan for {', '.join(d.get('triggers', []))} was superseded before it was used"
+        case "plan_failed":
+            again = "" if d.get("retry_s") is None else f"; the routes stand, again in {d.get('retry_s')} s"
+            return (
+                f"no plan for {', '.join(d.get('triggers', []))} "
+                f"(attempt {d.get('attempt')} of {d.get('attempts')}): {d.get('error')}{again}"
+            )
         case "note":
             return str(d.get("text", ""))
     fields = ", ".join(f"{k} {_short(v)}" for k, v in d.items() if k != "robot")
