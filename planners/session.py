@@ -49,7 +49,9 @@ from .roadmap import (
     _Field,
     _jump_offset,
     _make_field,
+    _optional_class,
     _outline_corners,
+    _redundant,
     _refresh_field,
     _ridges,
     _ring_trace,
@@ -952,11 +954,23 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
         _check_segments(f, node_cells[cand[:, 0]], node_cells[cand[:, 1]]) if len(cand) else np.zeros(0, bool)
     )
     added = cand[ok].astype(np.intp)
+    added_length = np.hypot(*(node_cells[added[:, 1]] - node_cells[added[:, 0]]).T) * res
     kept = np.nonzero(valid)[0]
+    if len(added):
+        # A new edge that two shorter ones through another node replace (within the roadmap's
+        # prune tolerances) is left out, as a fresh roadmap leaves it out. Those two edges meet
+        # its ends: the graph of the edges at the new edges' ends is enough to tell.
+        at_end = np.zeros(len(nodes), dtype=bool)
+        at_end[added.ravel()] = True
+        local = kept[at_end[edges[kept, 0]] | at_end[edges[kept, 1]]]
+        star = np.concatenate([edges[local], added])
+        star_length = np.concatenate([rm.edge_length[local], added_length])
+        everywhere, optional_class = np.ones(len(star), dtype=bool), _optional_class(node_kind)
+        replaced = _redundant(len(nodes), star, star_length, everywhere, rm.params, optional_class)
+        fresh = ~replaced[len(local) :]
+        added, added_length = added[fresh], added_length[fresh]
     edges2 = np.concatenate([edges[kept], added])
-    length2 = np.concatenate(
-        [rm.edge_length[kept], np.hypot(*(node_cells[added[:, 1]] - node_cells[added[:, 0]]).T) * res]
-    )
+    length2 = np.concatenate([rm.edge_length[kept], added_length])
     m = len(edges2)
     rm2 = replace(
         rm,

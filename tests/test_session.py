@@ -13,7 +13,7 @@ from planners.blocking import BlockedArea, block_grid
 from planners.costs import Method
 from planners.grid import make_grid
 from planners.planning import build_cost_model, solve_plan
-from planners.roadmap import _make_field, _tangent_at_both
+from planners.roadmap import _make_field, _optional_class, _redundant, _tangent_at_both
 from planners.scenarios import scenario
 from planners.session import PlanningSession, StartNotJoined, _kind
 from planners.targets import Target, TargetKind, TargetParams, find_targets
@@ -354,6 +354,15 @@ def test_a_block_on_the_kept_roadmap_costs_what_a_fresh_build_finds_around_it() 
         assert len(new) and (new[:, 0] < before.node_cells.shape[0]).any()
         sides = rm.node_sides
         assert _tangent_at_both(rm.node_cells, sides[:, 0], sides[:, 1], new[:, 0], new[:, 1]).all()
+        # and none that two shorter ones through another node replace (a fresh roadmap prunes those).
+        is_new = np.isin(
+            rm.edges[:, 0] * len(rm.node_cells) + rm.edges[:, 1], new[:, 0] * len(rm.node_cells) + new[:, 1]
+        )
+        every = np.ones(len(rm.edges), dtype=bool)
+        redundant = _redundant(
+            len(rm.node_cells), rm.edges, rm.edge_length, every, rm.params, _optional_class(rm.node_kind)
+        )
+        assert not (redundant & is_new).any()
         fresh = PlanningSession().cost_model(
             grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=area
         )
