@@ -493,9 +493,18 @@ def _join(base: _Base, p: Point, f: _Field) -> _Join:
     cells = rm.node_cells
     clear = _box_min(f, cells[:, 0], cells[:, 1]) >= 0
     near = np.hypot(*(cells - pu).T)
-    candidates = np.nonzero(clear & (near > 0) & (near <= (base.reach_cells or np.inf)))[0]
+    # The nodes a fresh roadmap would join a terminal at ``p`` to: within reach (less far for
+    # the nodes only some searches use), and at a corner only along its outline's tangent.
+    optional = (rm.node_kind == NODE_TERRAIN) | (rm.node_kind == NODE_CLEARANCE)
+    reach = np.where(optional, base.optional_reach_cells or np.inf, base.reach_cells or np.inf)
+    candidates = np.nonzero(clear & (near > 0) & (near <= reach))[0]
     if candidates.size == 0 or _box_min(f, pu[:, 0], pu[:, 1])[0] < 0:
         raise StartNotJoined(f"({p[0]:.2f}, {p[1]:.2f}) keeps no safety distance on the roadmap")
+    k = candidates.size
+    ends = np.concatenate([cells[candidates], pu])
+    sides = np.concatenate([rm.node_sides[candidates], np.full((1, 2, 2), np.nan)])
+    tangent = _tangent_at_both(ends, sides[:, 0], sides[:, 1], np.arange(k), np.full(k, k))
+    candidates = candidates[tangent]
     ok = _check_segments(f, np.repeat(pu, candidates.size, axis=0), cells[candidates])
     if not ok.any():
         raise StartNotJoined(f"({p[0]:.2f}, {p[1]:.2f}) sees no node of the roadmap")

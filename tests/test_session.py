@@ -370,3 +370,46 @@ def test_a_block_on_the_kept_roadmap_costs_what_a_fresh_build_finds_around_it() 
         ok = np.isfinite(fresh.cost) & (fresh.cost > 0)
         ratio = kept.cost[ok] / fresh.cost[ok]
         assert ratio.max() < 1.025 and np.percentile(ratio, 99) < 1.005, f"block {k} at {area[1].centre}"
+
+
+def test_a_start_is_joined_as_a_fresh_roadmap_joins_a_terminal_there() -> None:
+    """A start's edges reach the nodes a roadmap built with the start among its terminals joins
+    it to (at a corner, only along its outline's tangent), so its shortest distances to the
+    targets are that roadmap's."""
+    from planners.roadmap import RoadmapParams, build_roadmap, shortest_paths
+
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    model = PlanningSession().cost_model(
+        grid, team, TARGETS, method=Method.HOMOGENEOUS, safety_distance=safety, starts=STARTS
+    )
+    rm = model.roadmap
+    n_base = len(model.terminal_of_target)  # the targets' terminals, then the starts'
+    points = rm.nodes[rm.terminal_nodes[:n_base]]
+    leaves = [k for k, t in enumerate(model.start_terminals) if t >= n_base]
+    assert len(leaves) == 2
+    for k in leaves:
+        fresh = build_roadmap(
+            grid,
+            np.vstack([points, [STARTS[k]]]),
+            RoadmapParams(safety_distance=safety),
+            anchors=range(n_base),
+        )
+        best = shortest_paths(fresh, fresh.edge_length).weight[n_base, :n_base]
+        mine = model.distance[k, model.start_terminals[k], :n_base]
+        assert np.array_equal(np.isfinite(mine), np.isfinite(best))
+        ok = np.isfinite(best)
+        assert np.allclose(mine[ok], best[ok], rtol=1e-9, atol=1e-9)
+    # The join's edges themselves: tangent at every corner they reach.
+    from planners.roadmap import _to_cells
+    from planners.session import _join
+
+    session = PlanningSession()
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    base = next(iter(session._bases.values()))
+    cells, sides = base.roadmap.node_cells, base.roadmap.node_sides
+    for k in leaves:
+        join = _join(base, STARTS[k], base.field)
+        m = join.nodes.size
+        ends = np.vstack([cells[join.nodes], _to_cells(grid, np.asarray([STARTS[k]]))])
+        at = np.concatenate([sides[join.nodes], np.full((1, 2, 2), np.nan)])
+        assert m and _tangent_at_both(ends, at[:, 0], at[:, 1], np.arange(m), np.full(m, m)).all()
