@@ -78,8 +78,14 @@ async def test_a_restart_keeps_disable_robot_and_return_home(tmp_path: Path) -> 
     assert late and set(late) == {"ugv1"}
 
 
-async def test_a_crashed_mission_ends_failed_and_the_daemon_keeps_serving(tmp_path: Path) -> None:
+async def test_a_mission_whose_plans_keep_failing_ends_failed_and_the_daemon_keeps_serving(
+    tmp_path: Path,
+) -> None:
+    from choral_daemon.mission.runner import PLAN_ATTEMPTS
+
     daemon = sim_daemon(tmp_path)
+    events: list[EventRecord] = []
+    daemon.subscribe(events.append)
     async with daemon:
 
         async def broken(request: object) -> Any:
@@ -91,6 +97,11 @@ async def test_a_crashed_mission_ends_failed_and_the_daemon_keeps_serving(tmp_pa
         await asyncio.wait_for(runner.finished.wait(), 30)
         report = daemon.status()
         assert report["outcome"] == "failed" and "solver exploded" in report["reason"]
+        assert f"{PLAN_ATTEMPTS} attempts" in report["reason"]
+        # Each failure was told, the last one as the last.
+        failed = [e for e in events if e.type == "plan_failed"]
+        assert [e.data["attempt"] for e in failed] == list(range(1, PLAN_ATTEMPTS + 1))
+        assert all(e.data["retry_s"] for e in failed[:-1]) and failed[-1].data["retry_s"] is None
         assert daemon.started, "the daemon is still up"
         # ... and takes the next mission.
         daemon.planner.compute = type(daemon.planner).compute.__get__(daemon.planner)  # type: ignore[method-assign]

@@ -280,7 +280,7 @@ async def test_a_replan_that_fails_keeps_the_routes_and_is_asked_again(tmp_path:
     from choral_daemon.mission.runner import PLAN_ATTEMPTS
     from planners.planning import Plan
 
-    daemon = make_daemon(tmp_path)
+    daemon = make_daemon(tmp_path, scale=40.0)
     compute = daemon.planner.compute
     calls: list[tuple[str, ...]] = []
 
@@ -311,29 +311,3 @@ async def test_a_replan_that_fails_keeps_the_routes_and_is_asked_again(tmp_path:
     assert report["outcome"] == "done"
     by = inspected_by(events)
     assert all(len(v) == 1 for v in by.values()) and len(by) == len(report["targets"])  # type: ignore[arg-type]
-
-
-async def test_a_mission_whose_plans_keep_failing_fails_and_says_why(tmp_path: Path) -> None:
-    from choral_daemon.mission.planning import PlanRequest
-    from choral_daemon.mission.runner import PLAN_ATTEMPTS
-    from planners.planning import Plan
-
-    daemon = make_daemon(tmp_path, scale=40.0)
-
-    async def always_fails(request: PlanRequest) -> Plan:
-        raise ValueError("no cost model")
-
-    daemon.planner.compute = always_fails  # type: ignore[method-assign]
-    events: list[EventRecord] = []
-    async with daemon:
-        daemon.subscribe(events.append)
-        await daemon.submit(MissionSpec(name="g", scenario="orchard", time_limit_s=0.5))
-        runner = daemon.running("g")
-        await asyncio.wait_for(runner.finished.wait(), 60)
-        report = daemon.status()
-    failed = [e for e in events if e.type == "plan_failed"]
-    assert [e.data["attempt"] for e in failed] == list(range(1, PLAN_ATTEMPTS + 1))
-    assert failed[-1].data["retry_s"] is None
-    assert report["outcome"] == "failed"
-    (end,) = [e for e in events if e.type == "failed"]
-    assert "no cost model" in end.data["reason"] and f"{PLAN_ATTEMPTS} attempts" in end.data["reason"]

@@ -12,13 +12,14 @@ from adapters.types import Route, Waypoint
 from choral_daemon.mission import MissionSpec
 from choral_daemon.mission import events as ev
 from choral_daemon.mission.planning import (
+    PlanRequest,
     compute_plan,
     plan_fact,
     plan_request,
     route_from_here,
     trivial_plan,
 )
-from choral_daemon.mission.world import target_specs, world_on
+from choral_daemon.mission.world import World, target_specs, world_on
 from choral_daemon.planning_worker import PlanWorker, PlanWorkerLost
 from planners.scenarios import orchard_team, scenario
 from tests.conftest import grid_from_rows
@@ -63,18 +64,25 @@ def test_a_robot_that_moved_behind_a_wall_first_goes_back_to_where_it_was_planne
     assert route_from_here(route, None, grid, 0.3) == route
 
 
-def test_plan_request_and_fact_start_every_robot_at_its_last_report() -> None:
+def orchard_request(here: dict[str, tuple[float, float]]) -> tuple[Sim, World, PlanRequest]:
+    """An orchard mission mapped, its robots reported at ``here``, and its plan request."""
     team = {r.name: r for r in orchard_team().robots}
     spec = MissionSpec(name="p", scenario="orchard", time_limit_s=0.5)
     world = world_on(scenario("orchard").grid, spec)
     sim = Sim()
     sim.step(ev.Started(sim.now(), tuple(team)))
     sim.step(ev.Mapped(sim.now(), target_specs(world)))
-    here = {"uav1": (20.0, 12.0), "ugv1": (1.5, 1.5), "ugv2": (10.2, 2.0)}
     for name, (x, y) in here.items():
         sim.step(ev.Reported(sim.now(), name, x, y, 1.0))
     request = plan_request(sim.state, world, spec, team, time_limit_s=0.5, now=sim.now())
     assert request is not None
+    return sim, world, request
+
+
+def test_plan_request_and_fact_start_every_robot_at_its_last_report() -> None:
+    team = {r.name: r for r in orchard_team().robots}
+    here = {"uav1": (20.0, 12.0), "ugv1": (1.5, 1.5), "ugv2": (10.2, 2.0)}
+    sim, world, request = orchard_request(here)
     assert dict(zip((r.name for r in request.team.robots), request.starts, strict=True)) == here
     assert all(r.start == here[r.name] for r in request.team.robots)
     plan = compute_plan(request)
@@ -107,16 +115,7 @@ def test_with_no_robot_to_plan_every_target_is_unserved_with_a_reason() -> None:
 
 
 async def test_a_planning_worker_that_dies_is_replaced_and_the_next_plan_is_made() -> None:
-    team = {r.name: r for r in orchard_team().robots}
-    spec = MissionSpec(name="w", scenario="orchard", time_limit_s=0.2)
-    world = world_on(scenario("orchard").grid, spec)
-    sim = Sim()
-    sim.step(ev.Started(sim.now(), tuple(team)))
-    sim.step(ev.Mapped(sim.now(), target_specs(world)))
-    for name in team:
-        sim.step(ev.Reported(sim.now(), name, 1.5, 1.5, 1.0))
-    request = plan_request(sim.state, world, spec, team, time_limit_s=0.2, now=sim.now())
-    assert request is not None
+    sim, world, request = orchard_request({r.name: (1.5, 1.5) for r in orchard_team().robots})
     worker = PlanWorker(second_solve=False)
     async with worker:
         (pid,) = (getattr(worker._pool, "_processes", None) or {}).keys()
