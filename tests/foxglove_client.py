@@ -37,6 +37,7 @@ class FoxgloveClient:
         self._ws: Any = None
         self._subs: dict[int, str] = {}
         self._next = 1
+        self._resent = 0
 
     async def __aenter__(self) -> Self:
         self._ws = await websockets.connect(self.url, subprotocols=[SUBPROTOCOL], max_size=None)  # type: ignore[list-item]
@@ -55,6 +56,23 @@ class FoxgloveClient:
             subs.append({"id": sid, "channelId": self.channels[topic]["id"]})
         await self._ws.send(json.dumps({"op": "subscribe", "subscriptions": subs}))
 
+    async def _subscribe_again(self, status: dict[str, Any]) -> None:
+        """The server sends a channel's advertisement before it takes subscriptions to it (its
+        client's channel table is filled after the send): a subscription in between is refused
+        with "Unknown channel ID: N". Subscribe again (a few times at most)."""
+        message = str(status.get("message", ""))
+        prefix = "Unknown channel ID: "
+        if not message.startswith(prefix) or self._resent >= 5:
+            return
+        cid = int(message[len(prefix) :])
+        topic = next((t for t, c in self.channels.items() if c["id"] == cid), None)
+        if topic is None:  # not advertised (any more): the refusal stands
+            return
+        self._resent += 1
+        sid = next(i for i, t in self._subs.items() if t == topic)
+        await asyncio.sleep(0.05)
+        await self._ws.send(json.dumps({"op": "subscribe", "subscriptions": [{"id": sid, "channelId": cid}]}))
+
     async def until_advertised(self, topics: Iterable[str], timeout_s: float) -> None:
         wanted = set(topics)
         async with asyncio.timeout(timeout_s):
@@ -71,6 +89,8 @@ class FoxgloveClient:
                     self.channels[c["topic"]] = c
             elif doc.get("op") == "serverInfo":
                 self.server_info = doc
+            elif doc.get("op") == "status":
+                await self._subscribe_again(doc)
             elif doc.get("op") == "unadvertise":
                 ids = set(doc["channelIds"])
                 self.channels = {t: c for t, c in self.channels.items() if c["id"] not in ids}
