@@ -110,12 +110,33 @@ class _Base:
 
 @dataclass(frozen=True, slots=True)
 class _Key:
-    """What a base depends on: the map, the areas blocked on it, and the robot kinds and
-    planning parameters (``rest``)."""
+    """What a base depends on: the map, the areas blocked on it, the robot kinds and the
+    planning parameters (``rest``: method, safety distance, safety weight and scale)."""
 
     digest: str
     areas: tuple[tuple[int, BlockedArea], ...]
+    kinds: tuple[tuple[object, ...], ...]
     rest: tuple[object, ...]
+
+
+def _serves(have: _Key, want: _Key) -> bool:
+    """Whether a base built for ``have`` serves a team that wants ``want`` (on the same map and
+    areas): the same planning parameters, and the robot kinds wanted among its own. Each
+    kind's searches are its own, unless safety is normalised over the team's kinds (then a
+    team that lost a kind weighs safety otherwise, and gets a base of its own)."""
+    if have.rest != want.rest:
+        return False
+    method, _, weight, scale = have.rest
+    own = method is Method.HOMOGENEOUS or scale != "normalised" or weight == 0
+    return have.kinds == want.kinds or (own and set(want.kinds) <= set(have.kinds))
+
+
+def _for_kinds(base: _Base, kinds: tuple[tuple[object, ...], ...]) -> _Base:
+    """``base`` with these robot kinds' searches only: what is derived from it for a team that
+    lost some kinds repairs no more than they need."""
+    if len(kinds) == len(base.kinds):
+        return base
+    return replace(base, kinds={k: base.kinds[k] for k in kinds})
 
 
 def _digest(grid: SemanticGrid) -> str:
@@ -287,24 +308,26 @@ class PlanningSession:
         built with are still there unchanged and few have been added since (they join it as
         leaves); otherwise a new one with every target."""
         kinds = tuple(sorted({_path_key(r) for r in team.robots}, key=repr))
-        key = _Key(digest, areas, (kinds, method, safety_distance, team.safety_weight, team.safety_scale))
+        key = _Key(digest, areas, kinds, (method, safety_distance, team.safety_weight, team.safety_scale))
         now = {t.id: (t.inspect_xy, t.kind.value) for t in targets}
 
         def usable(b: _Base) -> bool:
             kept = all(now.get(i) == v for i, v in b.targets.items())
             return kept and len(now) - len(b.targets) <= max(MAX_LEAF_TARGETS, len(b.targets) // 10)
 
-        base = self._bases.get(key)
-        if base is not None and usable(base):
-            self._bases.move_to_end(key)
-            return base
+        serving = [k for k, b in self._bases.items() if k.digest == digest and k.areas == areas
+                   and _serves(k, key) and usable(b)]  # fmt: skip
+        if serving:  # this team's own, or one with more robot kinds (a team that lost some)
+            found = key if key in serving else serving[-1]
+            self._bases.move_to_end(found)
+            return self._bases[found]
         # A base with some of these areas blocked already: block the others on it, locally.
         wanted = dict(areas)
         fewer = [
             (k, b)
             for k, b in self._bases.items()
             if k.digest == digest
-            and k.rest == key.rest
+            and _serves(k, key)
             and set(dict(k.areas)) < set(wanted)
             and all(wanted[i] == a for i, a in k.areas)
             and usable(b)
@@ -313,7 +336,7 @@ class PlanningSession:
         if fewer:
             k, older = max(fewer, key=lambda kb: len(kb[0].areas))
             added = [a for i, a in areas if i not in dict(k.areas)]
-            base = _with_blocks(older, added, team, method)
+            base = _with_blocks(_for_kinds(older, kinds), added, team, method)
             self.updates += 1
         elif (updated := self._on_updated_map(grid, digest, key, usable, team, method)) is not None:
             base = updated
@@ -345,7 +368,7 @@ class PlanningSession:
         older = [
             b
             for k, b in self._bases.items()
-            if k.digest != digest and k.areas == key.areas and k.rest == key.rest
+            if k.digest != digest and k.areas == key.areas and _serves(k, key)
         ]
         if not older or not usable(older[-1]):
             return None
@@ -353,7 +376,7 @@ class PlanningSession:
         cuts = _map_cuts(older[-1].grid, labelled)
         if cuts is None:
             return None
-        return _with_obstacles(older[-1], labelled, cuts, team, method)
+        return _with_obstacles(_for_kinds(older[-1], key.kinds), labelled, cuts, team, method)
 
 
 def _with_leaves(

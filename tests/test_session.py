@@ -4,6 +4,7 @@ and only what changed is built again."""
 from __future__ import annotations
 
 import itertools
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from choral_daemon.plan_report import plan_document
 from planners.blocking import BlockedArea, block_grid
 from planners.costs import Method
 from planners.grid import make_grid
-from planners.planning import build_cost_model, solve_plan
+from planners.planning import CostModel, build_cost_model, solve_plan
 from planners.roadmap import _make_field, _optional_class, _redundant, _tangent_at_both
 from planners.scenarios import scenario
 from planners.session import PlanningSession, StartNotJoined, _kind
@@ -413,3 +414,65 @@ def test_a_start_is_joined_as_a_fresh_roadmap_joins_a_terminal_there() -> None:
         ends = np.vstack([cells[join.nodes], _to_cells(grid, np.asarray([STARTS[k]]))])
         at = np.concatenate([sides[join.nodes], np.full((1, 2, 2), np.nan)])
         assert m and _tangent_at_both(ends, at[:, 0], at[:, 1], np.arange(m), np.full(m, m)).all()
+
+
+def test_a_team_that_lost_its_drone_keeps_the_roadmap_and_the_ground_robots_costs() -> None:
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    assert team.safety_scale == "absolute"
+    session = PlanningSession()
+    whole = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    ground = [k for k, r in enumerate(team.robots) if r.platform is Platform.GROUND]
+    assert 0 < len(ground) < len(team.robots)
+    left = replace(team, robots=tuple(team.robots[k] for k in ground))
+    starts = [STARTS[k] for k in ground]
+    model = session.cost_model(grid, left, TARGETS, safety_distance=safety, starts=starts)
+    assert session.builds == 1 and model.timings_ms["session_base"] == 0.0, "the kept base serves"
+    ids = sorted(whole.terminal_of_target)
+    for j, k in enumerate(ground):  # every ground robot costs what it did in the whole team
+        a = [whole.start_terminals[k], *(whole.terminal_of_target[t] for t in ids)]
+        b = [model.start_terminals[j], *(model.terminal_of_target[t] for t in ids)]
+        assert np.array_equal(model.cost[j][np.ix_(b, b)], whole.cost[k][np.ix_(a, a)])
+    plan = solve_plan(model, time_limit_s=0.5, seed=0)
+    check_plan(plan_document(plan, grid), grid)
+    assert_costs_like(
+        model, PlanningSession().cost_model(grid, left, TARGETS, safety_distance=safety, starts=starts)
+    )
+    # Back to the whole team: its own base again, nothing built.
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    assert (session.builds, session.updates) == (1, 0)
+    # A block for the team that lost its drone is applied to the kept base.
+    wall = {1: BlockedArea(centre=(10.0, 10.0), radius=1.0)}
+    blocked = session.cost_model(grid, left, TARGETS, safety_distance=safety, starts=starts, blocks=wall)
+    assert (session.builds, session.updates) == (1, 1)
+    fresh = PlanningSession().cost_model(
+        grid, left, TARGETS, safety_distance=safety, starts=starts, blocks=wall
+    )
+    assert_costs_like(blocked, fresh)
+
+
+def assert_costs_like(model: CostModel, fresh: CostModel) -> None:
+    """The targets' pair costs are a fresh build's, up to the roadmaps' other nodes."""
+    ids = sorted(fresh.terminal_of_target)
+    a, b = ([m.terminal_of_target[t] for t in ids] for m in (model, fresh))
+    mine, theirs = model.cost[:, a][:, :, a], fresh.cost[:, b][:, :, b]
+    assert np.array_equal(np.isfinite(mine), np.isfinite(theirs)), "the same pairs are reachable"
+    ok = np.isfinite(mine) & (theirs > 0)
+    ratio = mine[ok] / theirs[ok]
+    assert abs(float(np.median(ratio)) - 1.0) < 0.005 and ratio.min() > 0.95 and ratio.max() < 1.05
+
+
+def test_with_safety_normalised_over_the_team_a_team_that_lost_a_kind_gets_its_own_base() -> None:
+    grid, safety = ORCHARD.grid, ORCHARD.safety_distance
+    team = replace(ORCHARD.team, safety_scale="normalised")
+    session = PlanningSession()
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    ground = [k for k, r in enumerate(team.robots) if r.platform is Platform.GROUND]
+    left = replace(team, robots=tuple(team.robots[k] for k in ground))
+    model = session.cost_model(
+        grid, left, TARGETS, safety_distance=safety, starts=[STARTS[k] for k in ground]
+    )
+    assert session.builds == 2, "the safety weight depends on the team's kinds"
+    fresh = PlanningSession().cost_model(
+        grid, left, TARGETS, safety_distance=safety, starts=[STARTS[k] for k in ground]
+    )
+    assert np.array_equal(model.cost, fresh.cost)
