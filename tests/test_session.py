@@ -35,17 +35,8 @@ def test_a_session_plan_is_valid_and_costs_what_a_full_build_does() -> None:
     plan = solve_plan(model, time_limit_s=1.0, seed=0)
     check_plan(plan_document(plan, grid), grid)
     assert [r.start for r in plan.robots] == [tuple(s) for s in STARTS], "every robot starts where it is"
+    assert_costs_like(model, full)
     ids = sorted(model.terminal_of_target)
-    mine = model.cost[:, [model.terminal_of_target[t] for t in ids]][
-        :, :, [model.terminal_of_target[t] for t in ids]
-    ]
-    theirs = full.cost[:, [full.terminal_of_target[t] for t in ids]][
-        :, :, [full.terminal_of_target[t] for t in ids]
-    ]
-    both = np.isfinite(mine) & np.isfinite(theirs) & (theirs > 0)
-    assert np.array_equal(np.isfinite(mine), np.isfinite(theirs)), "the same pairs are reachable"
-    ratio = mine[both] / theirs[both]
-    assert abs(float(np.median(ratio)) - 1.0) < 0.005 and ratio.min() > 0.95 and ratio.max() < 1.05
     for k in range(len(team.robots)):
         a = model.cost[k, model.start_terminals[k], [model.terminal_of_target[t] for t in ids]]
         b = full.cost[k, full.start_terminals[k], [full.terminal_of_target[t] for t in ids]]
