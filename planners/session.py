@@ -336,7 +336,7 @@ class PlanningSession:
         if fewer:
             k, older = max(fewer, key=lambda kb: len(kb[0].areas))
             added = [a for i, a in areas if i not in dict(k.areas)]
-            base = _with_blocks(_for_kinds(older, kinds), added, team, method)
+            base = _with_blocks(_for_kinds(older, key.kinds), added, team, method)
             self.updates += 1
         elif (updated := self._on_updated_map(grid, digest, key, usable, team, method)) is not None:
             base = updated
@@ -518,7 +518,7 @@ def _join(base: _Base, p: Point, f: _Field) -> _Join:
     near = np.hypot(*(cells - pu).T)
     # The nodes a fresh roadmap would join a terminal at ``p`` to: within reach (less far for
     # the nodes only some searches use), and at a corner only along its outline's tangent.
-    optional = (rm.node_kind == NODE_TERRAIN) | (rm.node_kind == NODE_CLEARANCE)
+    optional = _optional_class(rm.node_kind) > 0
     reach = np.where(optional, base.optional_reach_cells or np.inf, base.reach_cells or np.inf)
     candidates = np.nonzero(clear & (near > 0) & (near <= reach))[0]
     if candidates.size == 0 or _box_min(f, pu[:, 0], pu[:, 1])[0] < 0:
@@ -975,7 +975,8 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
     dist = np.hypot(node_cells[None, :, 0] - bend_u[:, None, 0], node_cells[None, :, 1] - bend_u[:, None, 1])
     near_bend = clear[None, :] & (np.arange(len(node_cells))[None, :] < bend[:, None])
     # Edges with an end that only some robots' searches use reach less far (as the roadmap's).
-    optional = (node_kind == NODE_TERRAIN) | (node_kind == NODE_CLEARANCE)
+    optional_class = _optional_class(node_kind)
+    optional = optional_class > 0
     far = np.where(optional[bend][:, None] | optional[None, :], base.optional_reach_cells or np.inf, np.inf)
     near_bend &= (dist > 0) & (dist <= np.minimum(far, base.reach_cells or np.inf))
     k, others = np.nonzero(near_bend)
@@ -997,7 +998,7 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
         local = kept[at_end[edges[kept, 0]] | at_end[edges[kept, 1]]]
         star = np.concatenate([edges[local], added])
         star_length = np.concatenate([rm.edge_length[local], added_length])
-        everywhere, optional_class = np.ones(len(star), dtype=bool), _optional_class(node_kind)
+        everywhere = np.ones(len(star), dtype=bool)
         replaced = _redundant(len(nodes), star, star_length, everywhere, rm.params, optional_class)
         fresh = ~replaced[len(local) :]
         added, added_length = added[fresh], added_length[fresh]

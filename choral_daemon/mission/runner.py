@@ -450,9 +450,7 @@ class MissionRunner(Service):
                 continue
             try:
                 plan = await self.planner(request)
-            except asyncio.CancelledError:
-                raise
-            except Exception as e:
+            except Exception as e:  # a cancellation is no failure: it is a BaseException
                 if await self._plan_failed(request, e):
                     continue
                 return
