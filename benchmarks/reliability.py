@@ -19,9 +19,9 @@ Each category tries many cases and counts those that held:
   naming the file, what is wrong and how to move it aside; an intact journal resumes;
 - **connection flood**: 1,100 idle connections against a daemon limited to 1,024 open files:
   ``status`` keeps answering within 2 s;
-- **signals per phase**: SIGTERM (and a second one) right at start, in IDLE, SURVEY, MAP, PLAN
-  (a 45 s solve), MONITOR, PAUSED and DONE: the daemon exits 0 within 5 s and leaves no
-  process behind; a restarted one resumes;
+- **signals per phase**: SIGTERM (once, and again every 20 ms until it is gone) right at
+  start, in IDLE, SURVEY, MAP, PLAN (a 45 s solve), MONITOR, PAUSED and DONE: the daemon
+  exits 0 within 5 s and leaves no process behind; a restarted one resumes;
 - **bad files**: daemon configs, mission files and map files, each refused with the file and
   the field (at submit for missions and maps, before anything is acknowledged).
 
@@ -1371,7 +1371,12 @@ PHASES: dict[str, tuple[dict[str, Any] | None, str | float]] = {
 }
 
 
-def _signal_trial(tally: Tally, phase: str, *, twice: bool) -> None:
+#: A repeated stop signal: every this many seconds until the daemon is gone (as an impatient
+#: operator's Ctrl-C, or a service manager's stop sent again), through its whole stop and exit.
+AGAIN_EVERY_S = 0.02
+
+
+def _signal_trial(tally: Tally, phase: str, *, again: bool) -> None:
     mission, when = PHASES[phase]
     base = short_dir()
     procs: list[subprocess.Popen[bytes]] = []
@@ -1398,8 +1403,8 @@ def _signal_trial(tally: Tally, phase: str, *, twice: bool) -> None:
         kids = children_of(daemon.pid)
         t0 = time.monotonic()
         daemon.send_signal(signal.SIGTERM)
-        if twice:
-            time.sleep(0.05)
+        while again and daemon.poll() is None and time.monotonic() - t0 < 30:
+            time.sleep(AGAIN_EVERY_S)
             with contextlib.suppress(ProcessLookupError):
                 daemon.send_signal(signal.SIGTERM)
         try:
@@ -1414,7 +1419,7 @@ def _signal_trial(tally: Tally, phase: str, *, twice: bool) -> None:
         ok = reached and code == 0 and took < 5.0 and not left
         tally.check(
             ok,
-            f"SIGTERM{' x2' if twice else ''} in {phase}: reached {reached}, exit {code} "
+            f"SIGTERM{' again and again' if again else ''} in {phase}: reached {reached}, exit {code} "
             f"after {took:.2f} s, left {left}",
         )
         if mission is not None and ok and when not in ("DONE",):
@@ -1434,8 +1439,8 @@ def run_signals(phases: list[str] | None = None, *, repeats: int = 1) -> Tally:
     tally = Tally("signals per phase")
     for _ in range(repeats):
         for phase in phases or list(PHASES):
-            for twice in (False, True):
-                _signal_trial(tally, phase, twice=twice)
+            for again in (False, True):
+                _signal_trial(tally, phase, again=again)
     return tally
 
 

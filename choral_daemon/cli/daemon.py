@@ -256,4 +256,10 @@ def run(args: argparse.Namespace) -> int:
         return CONFIG_ERROR
     config = with_overrides(config, socket=args.socket, state_dir=args.state_dir, group=args.group)
     configure_logging(args.log_level)
-    return asyncio.run(serve(config))
+    code = asyncio.run(serve(config))
+    # All that is left is the interpreter's exit, which gives signals with a Python handler
+    # their default action back before it tears the modules down (0.4-0.6 s with the planning
+    # stack): a second SIGTERM then would kill the stopped daemon with -15. Ignored instead.
+    for sig in _STOP_SIGNALS:
+        signal.signal(sig, signal.SIG_IGN)
+    return code
