@@ -37,7 +37,7 @@ from benchmarks.paper_data import MAPS, paper_team
 from choral_daemon.mission.planning import PlanRequest
 from choral_daemon.mission.spec import MissionSpec
 from choral_daemon.mission.world import World, new_target
-from choral_daemon.planning_worker import compute_plan_in_worker, warm_up
+from choral_daemon.planning_worker import compute_plan_in_worker, keep_freed_memory, warm_up
 from planners.blocking import BlockedArea
 from planners.costs import Method
 from planners.maps import load_map
@@ -172,7 +172,8 @@ def run_map(
     name: str, maps_dir: Path, *, events: int, cold_s: float, replan_s: float, seed: int
 ) -> dict[str, Any]:
     # As the daemon's planning worker does before its first plan: no event's latency is the
-    # time numba takes to compile a kernel or load it from its cache.
+    # time numba takes to compile a kernel or load it from its cache, and freed memory is kept.
+    keep_freed_memory()
     warm_up()
     pmap = MAPS[name]
     grid = load_map(maps_dir / f"{name}.pgm", resolution=pmap.resolution)

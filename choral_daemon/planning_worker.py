@@ -45,7 +45,8 @@ def _die_with_parent() -> None:
 
 
 def _init_worker(parent_pid: int) -> None:
-    """The worker's initializer: it dies with the daemon, and leaves Ctrl-C to the daemon.
+    """The worker's initializer: it dies with the daemon, leaves Ctrl-C to the daemon and keeps
+    the memory its plans free (:func:`keep_freed_memory`).
 
     Without it, a daemon killed with SIGKILL leaves its worker behind, waiting for work on a
     call queue whose write end it holds itself, and with it the resource tracker, which
@@ -57,12 +58,35 @@ def _init_worker(parent_pid: int) -> None:
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     if sys.platform == "linux":
         _die_with_parent()
+    keep_freed_memory()
     if os.getppid() != parent_pid:
         os._exit(1)  # orphaned already: nobody will send work or stop us
     # Last of the process's exit (after its helper is stopped and its queues are closed):
     # the interpreter's own finalization of the planning stack (numba's compiled code, the
     # solvers' modules) takes 0.4-0.6 s, most of the time an idle worker is given to exit.
     multiprocessing.util.Finalize(None, _exit_now, exitpriority=-100)
+
+
+#: glibc's ``mallopt`` parameters (malloc.h), and what this process sets them to: blocks up to
+#: 32 MiB (the most it allows) come from the heap, and up to 512 MiB freed at its top stay there.
+M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+KEEP_FREED_BYTES, HEAP_BLOCKS_UP_TO = 512 << 20, 32 << 20
+
+
+def keep_freed_memory() -> None:
+    """Have the C allocator keep the memory a plan frees for the next one (glibc; elsewhere
+    nothing). By default glibc hands blocks from 128 KiB up (its threshold rising with what is
+    freed) back to the kernel once freed, and every page of the next such block faults in
+    again, zeroed: measured on a 2-core virtual machine, 2.5 us a page, about 5,000 pages (the
+    repaired trees, the blocked map's distance field) for cave's 1 m block update, which took
+    18 ms so and 11 ms with freed memory kept (its fresh build 108 ms and 95 ms). A worker
+    then holds on to its largest plan's memory."""
+    libc = ctypes.CDLL(None)
+    mallopt = getattr(libc, "mallopt", None)
+    if mallopt is None:  # not glibc (musl has it, as a no-op)
+        return
+    mallopt(M_MMAP_THRESHOLD, HEAP_BLOCKS_UP_TO)
+    mallopt(M_TRIM_THRESHOLD, KEEP_FREED_BYTES)
 
 
 def _exit_now() -> None:

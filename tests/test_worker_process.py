@@ -4,6 +4,7 @@ is SIGKILLed."""
 from __future__ import annotations
 
 import os
+import platform
 import signal
 import subprocess
 import sys
@@ -130,6 +131,38 @@ def test_a_worker_whose_parent_died_before_the_initializer_exits() -> None:
         timeout=60,
     )
     assert (out.returncode, out.stdout) == (1, "")
+
+
+#: Pages faulted in by a second 3 MiB block after the first was freed (below numpy's 4 MiB
+#: for huge pages), in a process that ran the worker's initializer or not (argv[2]).
+REUSE = """\
+import os, resource, sys
+import numpy as np
+if sys.argv[2] == "worker":
+    from choral_daemon.planning_worker import _init_worker
+    _init_worker(int(sys.argv[1]))
+faults = lambda: resource.getrusage(resource.RUSAGE_SELF).ru_minflt
+block = np.ones(3 << 20, dtype=np.uint8)
+del block
+before = faults()
+block = np.ones(3 << 20, dtype=np.uint8)
+print(faults() - before)
+"""
+
+
+@pytest.mark.skipif(platform.libc_ver()[0] != "glibc", reason="glibc's allocator")
+def test_a_worker_keeps_the_memory_a_plan_frees_for_the_next() -> None:
+    def pages(kind: str) -> int:
+        out = subprocess.run(
+            [sys.executable, "-c", REUSE, str(os.getpid()), kind],
+            capture_output=True, text=True, cwd=ROOT, timeout=60,
+        )  # fmt: skip
+        assert out.returncode == 0, out.stderr
+        return int(out.stdout)
+
+    block_pages = (3 << 20) // 4096
+    assert pages("worker") < block_pages // 10
+    assert pages("plain") > block_pages // 2  # glibc's default: handed back, faulted in again
 
 
 def _children(pid: int) -> set[int]:
