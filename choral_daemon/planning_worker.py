@@ -79,8 +79,8 @@ def keep_freed_memory() -> None:
     freed) back to the kernel once freed, and every page of the next such block faults in
     again, zeroed: measured on a 2-core virtual machine, 2.5 us a page, about 5,000 pages (the
     repaired trees, the blocked map's distance field) for cave's 1 m block update, which took
-    18 ms so and 11 ms with freed memory kept (its fresh build 108 ms and 95 ms). A worker
-    then holds on to its largest plan's memory."""
+    18 ms with glibc's default and 11 ms with freed memory kept (its fresh build 108 ms and
+    95 ms). A worker then holds on to its largest plan's memory."""
     libc = ctypes.CDLL(None)
     mallopt = getattr(libc, "mallopt", None)
     if mallopt is None:  # not glibc (musl has it, as a no-op)

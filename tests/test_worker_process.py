@@ -1,5 +1,5 @@
 """The planning worker, its partner solve's helper and the resource tracker die when the daemon
-is SIGKILLed."""
+is SIGKILLed; a worker keeps the memory its plans free."""
 
 from __future__ import annotations
 
