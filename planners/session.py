@@ -425,16 +425,16 @@ def _with_leaves(
     # A target added since the base was built may lie where the base's map is now blocked, or
     # see none of its nodes: it stays a terminal (the layout is shared between robot groups)
     # that no path reaches, and is unserved here; a start that cannot join raises.
-    field = base.field
+    reach = _join_reach(base)
     joins = []
     for t_id, p in zip(added, leaves, strict=True):
         try:
-            joins.append(_join(base, p, field))
+            joins.append(_join(base, p, reach))
         except StartNotJoined as err:
             unserved.append(UnservedTarget(t_id, f"its inspection point {err}"))
             joins.append(_Join(p, np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.float64)))
     leaves += start_leaves
-    joins += [_join(base, p, field) for p in start_leaves]
+    joins += [_join(base, p, reach) for p in start_leaves]
     n = n_base + len(leaves)
     distance = np.full((len(team.robots), n, n), np.inf)
     cost = np.full((len(team.robots), n, n), np.inf)
@@ -508,19 +508,28 @@ class _Join:
     length: FloatArray
 
 
-def _join(base: _Base, p: Point, f: _Field) -> _Join:
-    """Edges from ``p`` to the nodes it sees on the base's field ``f`` (:func:`_make_field`)."""
+def _join_reach(base: _Base) -> FloatArray:
+    """How far (cells) each roadmap node joins a leaf, as a fresh roadmap would join a terminal:
+    less far for the nodes only some searches use, and not at all (-1) where the base's field
+    leaves a node no clearance. The same for every leaf of one cost model."""
     rm = base.roadmap
-    grid = base.grid
-    pu = _to_cells(grid, np.asarray([p], dtype=np.float64))
     cells = rm.node_cells
-    clear = _box_min(f, cells[:, 0], cells[:, 1]) >= 0
-    near = np.hypot(*(cells - pu).T)
-    # The nodes a fresh roadmap would join a terminal at ``p`` to: within reach (less far for
-    # the nodes only some searches use), and at a corner only along its outline's tangent.
     optional = _optional_class(rm.node_kind) > 0
     reach = np.where(optional, base.optional_reach_cells or np.inf, base.reach_cells or np.inf)
-    candidates = np.nonzero(clear & (near > 0) & (near <= reach))[0]
+    out: FloatArray = np.where(_box_min(base.field, cells[:, 0], cells[:, 1]) >= 0, reach, -1.0)
+    return out
+
+
+def _join(base: _Base, p: Point, reach: FloatArray) -> _Join:
+    """Edges from ``p`` to the nodes it sees on the base's field, within each node's ``reach``
+    (:func:`_join_reach`) and at a corner only along its outline's tangent."""
+    rm = base.roadmap
+    grid = base.grid
+    f = base.field
+    pu = _to_cells(grid, np.asarray([p], dtype=np.float64))
+    cells = rm.node_cells
+    near = np.hypot(*(cells - pu).T)
+    candidates = np.nonzero((near > 0) & (near <= reach))[0]
     if candidates.size == 0 or _box_min(f, pu[:, 0], pu[:, 1])[0] < 0:
         raise StartNotJoined(f"({p[0]:.2f}, {p[1]:.2f}) keeps no safety distance on the roadmap")
     k = candidates.size

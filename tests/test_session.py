@@ -16,7 +16,7 @@ from planners.grid import make_grid
 from planners.planning import CostModel, build_cost_model, solve_plan
 from planners.roadmap import _make_field, _optional_class, _redundant, _tangent_at_both
 from planners.scenarios import scenario
-from planners.session import PlanningSession, StartNotJoined, _kind
+from planners.session import PlanningSession, StartNotJoined, _join_reach, _kind
 from planners.targets import Target, TargetKind, TargetParams, find_targets
 from planners.team import Platform, RobotSpec, Team
 from tests.conftest import CLASSES, OBSTACLE, TASK
@@ -302,7 +302,7 @@ def test_a_start_joins_the_targets_best_paths_where_it_sees_the_roadmap() -> Non
         for k in leaves:
             robot, start = team.robots[k], model.start_terminals[k]
             # The search from the start as a leaf of the roadmap, as a reference.
-            join = _join(base, STARTS[k], base.field)
+            join = _join(base, STARTS[k], _join_reach(base))
             d, c, _ = _search_from_leaves(base, base.kinds[_path_key(robot)], [join], Method.HETEROGENEOUS)
             mine, theirs = model.cost[k, start, :n_base], c[0, :n_base]
             ok = np.isfinite(theirs)
@@ -400,7 +400,7 @@ def test_a_start_is_joined_as_a_fresh_roadmap_joins_a_terminal_there() -> None:
     base = next(iter(session._bases.values()))
     cells, sides = base.roadmap.node_cells, base.roadmap.node_sides
     for k in leaves:
-        join = _join(base, STARTS[k], base.field)
+        join = _join(base, STARTS[k], _join_reach(base))
         m = join.nodes.size
         ends = np.vstack([cells[join.nodes], _to_cells(grid, np.asarray([STARTS[k]]))])
         at = np.concatenate([sides[join.nodes], np.full((1, 2, 2), np.nan)])
