@@ -23,16 +23,13 @@ from scipy import ndimage
 
 from .costs import Method
 from .errors import AreaError
-from .grid import CellKind, GridClass, SemanticGrid
+from .grid import BLOCKED_CLASS, CellKind, GridClass, SemanticGrid
 from .planning import CostModel, UnservedTarget, build_cost_model, robot_starts
 from .schema import FILE_CONFIG
 from .targets import Target
 from .team import Platform, Team
 
 Point = tuple[float, float]
-
-#: The class blocked cells take when the map has no class of that name.
-BLOCKED_CLASS = "blocked"
 
 
 @dataclass(frozen=True, slots=True)

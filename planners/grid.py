@@ -18,6 +18,10 @@ from scipy import ndimage
 FloatArray = npt.NDArray[np.float64]
 IntArray = npt.NDArray[np.intp]
 
+#: The class of the cells of a blocked area (:mod:`planners.blocking`) when the map has no class
+#: of that name: obstacles to the planner, open ground to the robots.
+BLOCKED_CLASS = "blocked"
+
 
 class CellKind(StrEnum):
     """What a class of cells means to the planner."""

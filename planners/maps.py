@@ -387,8 +387,12 @@ def updated_map(old: SemanticGrid, update: SemanticGrid, source: str) -> tuple[S
     if not np.isclose(update.resolution, res, rtol=1e-9, atol=0.0):
         raise MapError(f"{source}: resolution {update.resolution} m; the mission's map has {res} m")
     if update.classes != old.classes:
-        shown = ", ".join(f"{c.value} {c.name} ({c.kind.value})" for c in old.classes)
-        raise MapError(f"{source}: another class table; the mission's map has {shown}")
+
+        def table(classes: tuple[GridClass, ...]) -> str:
+            return ", ".join(f"{c.value} {c.name} ({c.kind.value})" for c in classes)
+
+        theirs, ours = table(update.classes), table(old.classes)
+        raise MapError(f"{source}: another class table: {theirs}; the mission's map has {ours}")
     at = (np.asarray(update.origin) - np.asarray(old.origin)) / res
     cell = np.round(at)
     if not np.allclose(at, cell, rtol=0.0, atol=1e-6):
@@ -399,8 +403,8 @@ def updated_map(old: SemanticGrid, update: SemanticGrid, source: str) -> tuple[S
     ox, oy = int(cell[0]), int(cell[1])
     if ox < 0 or oy < 0 or ox + update.width > old.width or oy + update.height > old.height:
         raise MapError(
-            f"{source}: {update.height} x {update.width} cells at cell ({ox}, {oy}) reach beyond the "
-            f"mission's map of {old.height} x {old.width} cells"
+            f"{source}: {update.width} x {update.height} cells (columns x rows) from column {ox}, row {oy} "
+            f"reach beyond the mission's map of {old.width} x {old.height} cells"
         )
     window = (slice(oy, oy + update.height), slice(ox, ox + update.width))
     changed = int((old.labels[window] != update.labels).sum())

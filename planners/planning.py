@@ -39,7 +39,7 @@ from .roadmap import (
     shortest_paths,
 )
 from .routing import RoutingOptions, RoutingProblem, RoutingSolution, solve_routing
-from .targets import Target, TargetKind, TargetParams, find_targets, inspection_point
+from .targets import Target, TargetKind, TargetParams, find_targets, way_out
 from .team import RobotSpec, Team
 
 FloatArray = npt.NDArray[np.float64]
@@ -231,9 +231,10 @@ def build_cost_model(
             start_terminals.append(terminal_of_target[depot.id])
             continue
         if bool(grid.cells_of(s)[2]) and float(grid.distance_at(s)) < safety_distance:
-            # A robot inside the safety margin (a drone drifted near a tree) first steps to the
-            # nearest point that keeps it; its path starts at where it really is.
-            safe = inspection_point(grid, s, standoff=0.0, safety_distance=safety_distance, search_radius=2.0)
+            # A robot inside the safety margin (a drone drifted near a tree, a robot in an area
+            # blocked around it) first steps to the nearest point that keeps it; its path
+            # starts at where it really is.
+            safe = way_out(grid, s, safety_distance)
             s = safe if safe is not None else s
         # Robots at the same spot share a terminal; one standing on a target's point gets its
         # own, since the target is still to be visited.

@@ -9,7 +9,7 @@ from enum import StrEnum
 import numpy as np
 
 from .errors import PlanningError
-from .grid import CellKind, SemanticGrid
+from .grid import BLOCKED_CLASS, CellKind, SemanticGrid
 
 
 class TargetKind(StrEnum):
@@ -91,6 +91,28 @@ def inspection_point(
     centres, r = centres[within], r[within]
     best = np.lexsort((r, np.abs(r - standoff)))[0]
     return (float(centres[best, 0]), float(centres[best, 1]))
+
+
+def way_out(
+    grid: SemanticGrid, xy: tuple[float, float], safety_distance: float
+) -> tuple[float, float] | None:
+    """Where a robot at ``xy`` inside the safety margin steps to first: the nearest cell centre
+    that keeps ``safety_distance`` within 2 m; None if there is none. A robot in an area blocked
+    around it (cells of :data:`~planners.grid.BLOCKED_CLASS`: open ground that the planner keeps
+    robots out of) is led out however far that is: the search goes on twice as far each time,
+    up to the whole map. Deep in an obstacle of the map it is not (a bad position fix, or a map
+    that is wrong there: no way out is safe to guess)."""
+    ix, iy, inside = grid.cells_of(xy)
+    in_area = bool(inside) and grid.classes[int(grid.labels[iy, ix])].name == BLOCKED_CLASS
+    radius = 2.0
+    extent = math.hypot(grid.width, grid.height) * grid.resolution
+    while True:
+        point = inspection_point(
+            grid, xy, standoff=0.0, safety_distance=safety_distance, search_radius=radius
+        )
+        if point is not None or not in_area or radius >= extent:
+            return point
+        radius *= 2.0
 
 
 def find_targets(grid: SemanticGrid, params: TargetParams) -> tuple[Target, ...]:

@@ -16,11 +16,15 @@ from choral_daemon.daemon import Daemon
 from choral_daemon.journal import EventRecord
 from choral_daemon.mission import MissionPhase, MissionSpec, ReplanPolicy
 from choral_daemon.mission import events as ev
+from choral_daemon.mission import planning as mission_planning
+from choral_daemon.mission.world import World
 from planners.blocking import BlockedArea, block_grid, blocked_cost_model
+from planners.costs import Method
 from planners.errors import AreaError
 from planners.grid import make_grid
 from planners.maps import save_map
 from planners.planning import solve_plan
+from planners.session import PlanningSession, StartNotJoined
 from planners.targets import TargetParams, find_targets
 from planners.team import Platform, RobotSpec, Team
 from tests.conftest import CLASSES, FREE, OBSTACLE, TASK, grid_from_rows
@@ -128,6 +132,71 @@ def test_a_blocked_corridor_cuts_off_the_room_behind_it_for_the_robots_it_applie
         path = np.asarray(ugv.path)
         samples = np.concatenate([a + pts * (b - a) for a, b in itertools.pairwise(path)])
         assert np.all(np.hypot(*(samples - np.asarray(corridor.centre)).T) >= corridor.radius)
+
+
+@pytest.mark.parametrize("build", ["session", "fresh"])
+def test_a_robot_deep_inside_an_area_blocked_around_it_is_led_out_by_the_nearest_way(build: str) -> None:
+    grid = two_rooms()
+    targets = find_targets(grid, TargetParams(safety_distance=SAFETY))
+    here = (4.3, 5.0)
+    area = BlockedArea(centre=(4.0, 5.0), radius=2.5)  # the way out is 2.5 m away, and further
+    team = Team((RobotSpec("ugv1", Platform.GROUND, 0.5, start=here),))
+    if build == "session":
+        model = PlanningSession().cost_model(
+            grid, team, targets, safety_distance=SAFETY, starts=[here], blocks={1: area}
+        )
+    else:
+        model = blocked_cost_model(grid, team, targets, {1: area}, safety_distance=SAFETY, starts=[here])
+    inside = {
+        t.id
+        for t in targets
+        if t.kind.value == "task" and area.cells(grid)[grid.cells_of(t.inspect_xy)[1::-1]]
+    }
+    plan = solve_plan(model, time_limit_s=1.0)
+    (route,) = plan.robots
+    tasks = {t.id for t in targets if t.kind.value == "task"}
+    assert set(route.targets) == tasks - inside and {u.id for u in plan.unserved} == inside
+    assert route.path[0] == here, "the path starts where the robot is"
+    out = np.asarray(route.path[1])
+    gap = float(np.hypot(*(out - np.asarray(area.centre)))) - area.radius
+    assert SAFETY - RES <= gap <= SAFETY + 2 * RES, (
+        "it steps straight out to the nearest safe cell (on cells)"
+    )
+    pts = np.linspace(0, 1, 100)[:, None]
+    rest = np.asarray(route.path[1:])
+    samples = np.concatenate([a + pts * (b - a) for a, b in itertools.pairwise(rest)])
+    assert np.all(np.hypot(*(samples - np.asarray(area.centre)).T) >= area.radius), "then keeps out"
+
+
+@pytest.mark.parametrize("build", ["session", "fresh"])
+def test_a_plan_names_the_area_that_cuts_a_target_off_once(
+    build: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    grid = two_rooms()
+    targets = find_targets(grid, TargetParams(safety_distance=SAFETY))
+    east = {t.id for t in targets if t.kind.value == "task" and t.xy[0] > 13}
+    if build == "fresh":  # as when a start is in a pocket the session's roadmap misses
+
+        def not_joined(*args: object, **kwargs: object) -> None:
+            raise StartNotJoined("(test)")
+
+        monkeypatch.setattr(mission_planning._SESSION, "cost_model", not_joined)
+    ugv = RobotSpec("ugv1", Platform.GROUND, 0.5, start=(1.5, 1.5))
+    request = mission_planning.PlanRequest(
+        world=World(grid, targets),
+        team=Team((ugv,)),
+        starts=((1.5, 1.5),),
+        visit=tuple(t.id for t in targets if t.kind.value == "task" and t.id != min(east)),
+        warm_start=None,
+        method=Method.HETEROGENEOUS,
+        safety_distance=SAFETY,
+        time_limit_s=0.5,
+        blocks={7: BlockedArea(centre=(11.0, 4.7), radius=1.0)},
+    )
+    plan = mission_planning.compute_plan(request)
+    fact = mission_planning.plan_fact(plan, request, mission_id=1, seq=1, now=0.0)
+    assert set(fact.unserved) == east - {min(east)}, "only targets it was asked to visit"
+    assert all(why.count("cut off by blocked area 7") == 1 for why in fact.unserved.values()), fact.unserved
 
 
 def test_the_fold_blocks_unblocks_and_replans() -> None:

@@ -373,8 +373,7 @@ async def test_mission_commands_over_the_socket(live: Live, short_dir: Path, qui
     async with asyncio.timeout(90), connect(path) as c:
         # A first mission, inline: sent home and aborted right after its first dispatch, so
         # the robots are back near the depot for the second (see the report on why). Paused
-        # first: with every robot sent home a running mission is done once they confirm (on
-        # a loaded machine before the abort came).
+        # first, so that nothing the robots do before the abort changes the mission.
         reply = await c.ok({"cmd": "submit", "mission": {"name": "first", "scenario": "orchard"}})
         assert reply["mission"] == "first" and isinstance(reply["mission_id"], int)
         await wait_report(c, lambda r: r["phase"] == "MONITOR", 30, "the first dispatch")
@@ -403,6 +402,9 @@ async def test_mission_commands_over_the_socket(live: Live, short_dir: Path, qui
         await c.error({"cmd": "remove-target", "id": 999}, "remove-target: no target 999")
         await c.error({"cmd": "add-target", "x": -50.0, "y": -50.0}, "add-target", "outside the map")
         await c.error({"cmd": "add-target", "x": "5", "y": 2}, "must be a number")
+        await c.error(
+            {"cmd": "block", "x": 500.0, "y": 500.0, "radius": 1.0}, "block: the area", "no cell of the map"
+        )
         await c.error({"cmd": "disable-robot", "name": "robbie"}, "disable-robot: unknown robot 'robbie'")
         await c.error({"cmd": "enable-robot", "name": "uav1"}, "already enabled")
         await c.error({"cmd": "return-home", "name": "robbie"}, "unknown robot")
@@ -513,9 +515,8 @@ async def test_ctl_against_a_live_server(
         code, out, err = await asyncio.to_thread(
             run_ctl, "--socket", sock, "map", str(short_dir / "smaller/map.yaml")
         )
-        assert code == 1 and f"{grid.height - 10} x {grid.width} cells at cell (0, 20) reach beyond" in err, (
-            err
-        )
+        spans = f"{grid.width} x {grid.height - 10} cells (columns x rows) from column 0, row 20 reach beyond"
+        assert code == 1 and spans in err, err
         code, out, err = await asyncio.to_thread(
             run_ctl, "--socket", sock, "map", str(short_dir / "nothing.yaml")
         )
@@ -691,3 +692,42 @@ def test_choral_daemon_process_answers_status_and_stops_on_sigterm(short_dir: Pa
     names = [e["event"] for e in logs]
     assert "daemon_ready" in names and "signal_received" in names and names[-1] == "daemon_stopped"
     assert all({"level", "timestamp"} <= set(e) for e in logs)
+
+
+@pytest.mark.parametrize(
+    ("argv", "argument", "bad"),
+    [
+        (["add-target", "nan", "5"], "x", "nan"),
+        (["add-target", "5", "inf"], "y", "inf"),
+        (["block", "5", "5", "Infinity"], "radius", "Infinity"),
+        (["block", "5", "5", "1", "--for-s", "nan"], "--for-s", "nan"),
+        (["add-target", "five", "5"], "x", "five"),
+    ],
+)
+def test_ctl_refuses_a_number_that_is_not_finite_naming_the_argument(
+    argv: list[str], argument: str, bad: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        build_parser().parse_args(["ctl", *argv])
+    assert exit_.value.code == 2
+    err = capsys.readouterr().err
+    what = "a number" if bad == "five" else "a finite number"
+    assert f"choral ctl {argv[0]}: error: argument {argument}: expected {what}, got {bad!r}" in err
+
+
+def test_status_lists_what_is_left_and_what_a_waiting_mission_waits_for() -> None:
+    report = {
+        "mission": "m",
+        "phase": "MONITOR",
+        "at_s": 5.0,
+        "targets": [{"id": 1, "status": "inspected"}, {"id": 2, "status": "removed"}],
+        "waiting_for": ["uav1 (lost: no telemetry for 10 s)", "blocked area 2 (lifts at 40 s)"],
+        "robots": [],
+    }
+    lines = ctl.format_status(report).splitlines()
+    assert lines[1] == "targets 1/1 inspected (1 removed)"
+    assert lines[2] == "waiting for uav1 (lost: no telemetry for 10 s), blocked area 2 (lifts at 40 s)"
+    report["targets"] = [{"id": 1, "status": "unserved"}, {"id": 2, "status": "removed"}]
+    report["waiting_for"] = []
+    lines = ctl.format_status(report).splitlines()
+    assert lines[1] == "targets 0/1 inspected (1 unserved, 1 removed)" and not lines[2].startswith("waiting")

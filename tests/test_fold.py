@@ -51,6 +51,7 @@ class Sim:
     t: float = 0.0
     inspected: Counter[int] = field(default_factory=Counter)
     reports: dict[str, ev.Reported] = field(default_factory=dict)  # last one since the last restart
+    notices: list[ev.Notice] = field(default_factory=list)
 
     def now(self, dt: float = 0.1) -> float:
         self.t += dt
@@ -62,6 +63,7 @@ class Sim:
         self.journal.append(fact)
         self.state = result.state
         self.inflight.extend(result.commands)
+        self.notices.extend(result.notices)
         check_step(self, before, fact, result)
         if isinstance(fact, ev.Reported) and fact.robot in before.robots:
             self.reports[fact.robot] = fact
@@ -142,12 +144,21 @@ class Sim:
         return True
 
     def finish(self, rounds: int = 300) -> None:
-        """Robots that all answer, report and drive, until the mission ends."""
+        """Robots that all answer, report and drive, until the mission ends; while it waits for
+        robots taken out of it or areas that lift, the operator enables them and time passes."""
         for _ in range(rounds):
             if self.state.phase.terminal:
                 return
             if self.state.phase is P.PAUSED:
                 self.step(ev.ResumeRequested(self.now()))
+            if self.state.waiting_for():
+                lifts = [b.until_s for b in self.state.blocks.values() if b.until_s is not None]
+                self.t = max([self.t, *lifts])
+                for f in watch(self.state, self.now(), ReplanPolicy(), {}):
+                    self.step(f)
+                for name in self.state.robots:
+                    if refusal(self.state, ev.RobotEnabled(self.t, name)) is None:
+                        self.step(ev.RobotEnabled(self.now(), name))
             self.answer_all()
             self.report_all()
             if wants_plan(self.state):
@@ -212,6 +223,8 @@ def check_end(sim: Sim) -> None:
     s = sim.state
     assert s.phase.terminal
     if s.phase is P.DONE:
+        if any(t.status is TargetStatus.UNSERVED for t in s.targets.values()):
+            assert not s.awaited(), "done with targets left while a robot or an area could come back"
         for t in s.targets.values():
             if t.kind == "task":
                 assert t.status in (TargetStatus.INSPECTED, TargetStatus.REMOVED, TargetStatus.UNSERVED), t
@@ -366,6 +379,90 @@ def test_plan_numbers_and_route_ids_continue_across_a_restart() -> None:
     second = sim.plan()
     assert second.seq == 2 and all(r.route_id.startswith("1.2.") for r in second.routes.values())
     assert "resumed" in second.triggers
+
+
+def test_a_mission_with_no_robot_left_waits_for_one_instead_of_ending() -> None:
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    sim.plan()
+    sim.answer_all()
+    sim.drive("uav1")
+    for r in ROBOTS:
+        sim.step(ev.RobotLost(sim.now(), r, "no telemetry for 10 s"))
+    sim.answer_all()
+    assert wants_plan(sim.state)
+    sim.plan()  # nobody to plan for: every target left is unserved
+    assert sim.state.phase is P.MONITOR, "not done: the targets left wait for a robot"
+    assert sim.state.waiting_for() == tuple(f"{r} (lost: no telemetry for 10 s)" for r in ROBOTS)
+    sim.step(ev.ReplanRequested(sim.now()))  # the operator asks again: nothing changes
+    sim.plan()
+    assert sim.state.phase is P.MONITOR
+    waits = [n.data for n in sim.notices if n.kind == "waiting"]
+    assert waits == [{"waiting_for": list(sim.state.waiting_for())}] * 2, "said after each plan that waits"
+    sim.step(ev.Reported(sim.now(), "ugv1", 0.0, 0.0, 1.0))
+    assert sim.state.phase is P.REPLAN and [t.kind for t in sim.state.triggers] == ["robot_found"]
+    assert list(plan_inputs(sim.state).starts) == ["ugv1"]
+    sim.plan()
+    sim.answer_all()
+    while sim.drive("ugv1"):
+        pass
+    assert sim.state.phase is P.DONE, "done once every target is inspected, although two are still lost"
+    assert all(t.status is TargetStatus.INSPECTED for t in sim.state.targets.values() if t.kind == "task")
+    check_end(sim)
+
+
+def test_the_operator_taking_out_every_robot_leaves_the_mission_waiting_for_one() -> None:
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    sim.plan()
+    sim.answer_all()
+    sim.step(ev.RobotDisabled(sim.now(), "uav1"))
+    sim.step(ev.SentHome(sim.now(), ("ugv1", "ugv2")))
+    sim.answer_all()
+    sim.plan()
+    sim.answer_all()
+    assert sim.state.phase is P.MONITOR
+    assert sim.state.waiting_for() == ("uav1 (disabled)", "ugv1 (sent home)", "ugv2 (sent home)")
+    assert refusal(sim.state, ev.RobotEnabled(sim.now(), "ugv2")) is None, "the mission still takes commands"
+    sim.step(ev.RobotEnabled(sim.now(), "ugv2"))
+    sim.report_all()
+    sim.plan()
+    assert set(sim.state.assigned()) == set(sim.state.open_targets()) and set(
+        sim.state.assigned().values()
+    ) == {"ugv2"}
+
+
+@pytest.mark.parametrize("lifts", [True, False])
+def test_a_target_behind_an_area_that_lifts_is_inspected_once_it_has(lifts: bool) -> None:
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
+    until = 40.0 if lifts else None
+    sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", until))
+    sim.plan(unserved=frozenset({0}))  # the area cuts target 0 off
+    sim.answer_all()
+    for _ in range(TASKS):
+        for name in ROBOTS:
+            sim.drive(name)
+    assert sim.state.targets[0].status is TargetStatus.UNSERVED
+    if not lifts:  # nothing can change by itself: done, the target named unserved
+        assert sim.state.phase is P.DONE and sim.state.targets[0].reason
+        check_end(sim)
+        return
+    assert sim.state.phase is P.MONITOR
+    assert sim.state.waiting_for() == ("blocked area 1 (lifts at 40 s)",)
+    assert watch(sim.state, sim.t + 1.0, ReplanPolicy(), dict.fromkeys(ROBOTS, sim.t)) == []
+    (lifted,) = watch(sim.state, 40.0, ReplanPolicy(), dict.fromkeys(ROBOTS, 40.0))
+    sim.step(lifted)
+    sim.report_all()
+    sim.plan()
+    assert 0 in sim.state.assigned()
+    sim.finish()
+    assert sim.state.targets[0].status is TargetStatus.INSPECTED
+    check_end(sim)
 
 
 def test_a_robot_that_never_reports_is_lost_and_planned_without() -> None:

@@ -84,7 +84,11 @@ def test_an_update_replaces_the_cells_it_covers_and_must_lie_on_the_maps_cells()
             make_grid(part.labels, CLASSES, resolution=0.2, origin=(8.0, 4.0)),
             "resolution 0.2 m; the mission's",
         ),
-        (make_grid(part.labels, other, resolution=RES, origin=(8.0, 4.0)), "another class table"),
+        (
+            make_grid(part.labels, other, resolution=RES, origin=(8.0, 4.0)),
+            "another class table: 0 free (free), 1 obstacle (obstacle), 2 rough (terrain), 3 crack (task);"
+            " the mission's map has 0 free (free), 1 obstacle (obstacle), 2 rough (terrain), 3 task (task)",
+        ),
         (make_grid(part.labels, CLASSES, resolution=RES, origin=(-0.1, 0.0)), "reach beyond"),
         (grid, "changes no cell"),
     ):
@@ -149,7 +153,10 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
         after = runner.state
         # A map beyond the mission's, or the same map again, changes nothing.
         wide = make_grid(closed.labels[:, :150].copy(), CLASSES, resolution=RES, origin=(10.0, 0.0))
-        with pytest.raises(CommandError, match=r"map: wide: 100 x 150 cells at cell \(100, 0\) reach beyond"):
+        with pytest.raises(
+            CommandError,
+            match=r"map: wide: 150 x 100 cells \(columns x rows\) from column 100, row 0 reach beyond",
+        ):
             await runner.update_map(wide, "wide")
         with pytest.raises(CommandError, match="changes no cell"):
             await runner.update_map(closed, "same")

@@ -110,7 +110,8 @@ def test_with_no_robot_to_plan_every_target_is_unserved_with_a_reason() -> None:
     fact = trivial_plan(sim.state, now=sim.now())
     assert not fact.routes and set(fact.unserved) == set(sim.state.open_targets())
     sim.step(fact)
-    assert sim.state.phase.value == "DONE"
+    assert sim.state.phase.value == "MONITOR", "it waits for a robot to be found"
+    assert len(sim.state.waiting_for()) == 3
     assert all(t.reason == "no robot is available" for t in sim.state.targets.values() if t.kind == "task")
 
 

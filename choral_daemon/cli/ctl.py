@@ -177,10 +177,12 @@ def format_status(report: Mapping[str, Any]) -> str:
         head += f"  at {report['at_s']:.1f} s"
     lines = [head]
     if mission:
-        others = ", ".join(f"{n} {s}" for s, n in sorted(counts.items()) if s != "inspected")
-        removed_text = f", {removed} removed" if removed else ""
-        extra = f" ({others}{removed_text})" if others or removed else ""
+        others = [f"{n} {s}" for s, n in sorted(counts.items()) if s != "inspected"]
+        others += [f"{removed} removed"] if removed else []
+        extra = f" ({', '.join(others)})" if others else ""
         lines.append(f"targets {counts.get('inspected', 0)}/{total} inspected{extra}")
+    if report.get("waiting_for"):
+        lines.append(f"waiting for {', '.join(report['waiting_for'])}")
     if report.get("recording"):
         lines.append(f"recording {report['recording']}")
     update = report.get("map_update")
@@ -249,6 +251,17 @@ def _say(reply: Mapping[str, Any], command: str) -> str:
 # -- the command line ------------------------------------------------------------------------
 
 
+def number(text: str) -> float:
+    """A finite number on the command line (``nan`` and ``inf`` are no coordinates)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
+    return value
+
+
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The arguments of ``choral ctl`` (its subcommands included)."""
     default = os.environ.get("CHORAL_SOCKET", str(DEFAULT_SOCKET))
@@ -256,7 +269,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--socket", type=Path, default=Path(default), help=f"the daemon's command socket (default: {default})"
     )
     parser.add_argument(
-        "--timeout", type=float, default=60.0, help="seconds to wait for a reply (default: 60)"
+        "--timeout", type=number, default=60.0, help="seconds to wait for a reply (default: 60)"
     )
     sub = parser.add_subparsers(dest="ctl_command", required=True, metavar="COMMAND")
     p = sub.add_parser("status", help="the mission's phase, targets and robots")
@@ -268,8 +281,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     sub.add_parser("abort", help="cancel every route and end the mission")
     sub.add_parser("replan", help="plan again from where the robots are now")
     p = sub.add_parser("add-target", help="add an inspection target at X Y (metres, map frame)")
-    p.add_argument("x", type=float)
-    p.add_argument("y", type=float)
+    p.add_argument("x", type=number)
+    p.add_argument("y", type=number)
     p = sub.add_parser("remove-target", help="drop a target that is not inspected yet")
     p.add_argument("id", type=int)
     p = sub.add_parser("disable-robot", help="stop using a robot and replan without it")
@@ -282,11 +295,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "block",
         help="keep robots out of the circle of RADIUS metres around X Y (map frame) and replan",
     )
-    p.add_argument("x", type=float)
-    p.add_argument("y", type=float)
-    p.add_argument("radius", type=float)
+    p.add_argument("x", type=number)
+    p.add_argument("y", type=number)
+    p.add_argument("radius", type=number)
     p.add_argument("--for", dest="platform", choices=["ground", "aerial"], help="only robots of this kind")
-    p.add_argument("--for-s", type=float, metavar="SECONDS", help="lift the block after this long")
+    p.add_argument("--for-s", type=number, metavar="SECONDS", help="lift the block after this long")
     p = sub.add_parser("unblock", help="lift blocked area ID (as block or status named it) and replan")
     p.add_argument("id", type=int)
     p = sub.add_parser(
@@ -296,7 +309,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument(
         "file", type=Path, help="map file (.yaml with its class table, or a paper .pgm); read here"
     )
-    p.add_argument("--resolution", type=float, help="metres per pixel of a .pgm map")
+    p.add_argument("--resolution", type=number, help="metres per pixel of a .pgm map")
     p = sub.add_parser("events", help="the mission's events, one JSON object per line")
     p.add_argument("--after", type=int, default=0, help="only events with an id greater than this")
     p.add_argument("--follow", "-f", action="store_true", help="keep printing events as they happen")

@@ -35,6 +35,8 @@ from .daemon import configure_logging
 
 #: m/s: the demo's survey flight is faster than its inspection flights.
 DEMO_SURVEY_SPEED = 4.0
+#: Mission seconds the demo lets a mission wait for a robot or an area to come back.
+DEMO_WAIT_S = 120.0
 #: Camera faults ``--inject`` takes (``camera_stop:uav1:60``): the drone's camera stops.
 CAMERA_FAULTS = {"camera_stop": "stop", "camera_no_depth": "no_depth"}
 #: The demo camera's frames per metre of the coverage pattern's frame spacing (above 1: overlap).
@@ -114,6 +116,8 @@ class Progress:
             line = f"target {d['target']:>3} inspected by {d['robot']}  [{self.done}/{self.total}]"
         elif e.type == "target_unserved":
             line = f"target {d['target']:>3} unserved: {d['reason']}"
+        elif e.type == "waiting":
+            line = f"waiting for {', '.join(d['waiting_for'])}"
         elif e.type == "phase":
             line = f"phase {d['phase']}"
         elif e.type == "survey_started":
@@ -390,7 +394,7 @@ async def run_demo(
                     progress(e)
 
                 daemon.subscribe(on_event)
-                await until_finished(runner)
+                await until_finished(runner, stream)
                 wall = time.monotonic() - t0
                 report = daemon.status()
                 plans = [e.data for e in daemon.journal.events(runner.mission_id) if e.type == "plan"]
@@ -440,12 +444,25 @@ async def _watch(
             )
 
 
-async def until_finished(runner: MissionRunner) -> None:
-    """Wait for the mission to end; a crash of the mission is raised here instead of hanging."""
+async def until_finished(runner: MissionRunner, stream: TextIO, wait_s: float = DEMO_WAIT_S) -> None:
+    """Wait for the mission to end; a crash of the mission is raised here instead of hanging.
+    A mission left waiting for ``wait_s`` mission seconds for a robot or an area to come back
+    (targets left that no robot can serve now) is aborted: the demo has no operator to bring
+    a robot back."""
     finished = asyncio.ensure_future(runner.finished.wait())
     crashed = asyncio.ensure_future(runner.wait_crashed())
+    since: float | None = None
     try:
-        await asyncio.wait({finished, crashed}, return_when=asyncio.FIRST_COMPLETED)
+        while not (finished.done() or crashed.done()):
+            await asyncio.wait({finished, crashed}, timeout=0.2)
+            waiting = runner.state.waiting_for()
+            since = None if not waiting else runner.now() if since is None else since
+            if since is not None and runner.now() - since >= wait_s and not runner.ended():
+                print(
+                    f"the mission waited {wait_s:g} s for {', '.join(waiting)}: the demo aborts it",
+                    file=stream,
+                )
+                await runner.abort()
     finally:
         for task in (finished, crashed):
             task.cancel()

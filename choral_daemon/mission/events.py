@@ -496,6 +496,7 @@ NOTICES = frozenset(
         "robot_found",
         "plan_superseded",
         "plan_failed",
+        "waiting",
         "note",
     }
 )

@@ -62,6 +62,9 @@ def apply(state: MissionState, fact: Fact) -> Step:
         return change.step()
     _HANDLERS[type(fact)](change, fact)
     _settle(change)
+    waiting = change.s.waiting_for()
+    if waiting and waiting != state.waiting_for():
+        change.notice("waiting", waiting_for=list(waiting))
     return change.step()
 
 
@@ -150,7 +153,7 @@ def refusal(state: MissionState, fact: Fact) -> str | None:
                 return f"remove-target: target {tid} is already {state.targets[tid].status}"
         case ev.RobotDisabled(robot=name) | ev.RobotEnabled(robot=name):
             if name not in state.robots:
-                return f"{cmd}: unknown robot {name!r}; robots: {sorted(state.robots)}"
+                return f"{cmd}: unknown robot {name!r}; the mission's robots: {sorted(state.robots)}"
             r = state.robots[name]
             if isinstance(fact, ev.RobotDisabled) and r.disabled:
                 return f"disable-robot: {name} is already disabled"
@@ -166,7 +169,7 @@ def refusal(state: MissionState, fact: Fact) -> str | None:
             unknown = [n for n in names if n not in state.robots]
             if unknown or not names:
                 name = unknown[0] if unknown else ""
-                return f"return-home: unknown robot {name!r}; robots: {sorted(state.robots)}"
+                return f"return-home: unknown robot {name!r}; the mission's robots: {sorted(state.robots)}"
     return None
 
 
@@ -484,7 +487,7 @@ def _way_blocked(c: _Change, f: ev.WayBlocked) -> None:
     route = _current(c, f.robot, f.route_id)
     if f.area_id > c.s.last_area_id:
         c.set(
-            blocks={**c.s.blocks, f.area_id: BlockState(f.area, f.reason, f.at_s, f.until_s)},
+            blocks={**c.s.blocks, f.area_id: BlockState(f.area, f.reason, f.at_s, f.until_s, f.robot)},
             last_area_id=f.area_id,
         )
     if route is None:
@@ -538,7 +541,7 @@ def _planned(c: _Change, f: ev.Planned) -> None:
                 c.target(t, status=T.PENDING, reason=None)
     for tid, why in f.unserved.items():
         target = c.s.targets.get(tid)
-        if target is not None and target.open and target.status is not T.UNSERVED:
+        if target is not None and target.open and (target.status is not T.UNSERVED or target.reason != why):
             c.target(tid, status=T.UNSERVED, reason=why)
             c.notice("target_unserved", target=tid, reason=why)
     summary = PlanSummary(
@@ -725,7 +728,8 @@ assert set(_HANDLERS) == set(ev.FACTS.values())
 
 def _settle(c: _Change) -> None:
     """The phase that follows from the state: replan when asked, monitor once every route is
-    accepted, done once nothing is left to inspect."""
+    accepted, done once nothing is left to inspect that a robot coming back or an area lifting
+    could let a plan serve (until then the mission waits for those)."""
     s = c.s
     if s.phase not in _PLANNING:
         return
@@ -743,6 +747,8 @@ def _settle(c: _Change) -> None:
     s = c.s
     pending = any(t.kind == "task" and t.status is T.PENDING for t in s.targets.values())
     if s.mapped and not s.triggers and not pending and not any(r.targets for r in routes):
+        if s.open_targets() and s.awaited():
+            return  # found, enabled, unblocked or lifted, it replans
         for name, r in s.robots.items():  # what is left of a route only leads past its last target
             if r.route is not None:
                 c.robot(name, route=None)

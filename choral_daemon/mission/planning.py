@@ -57,6 +57,7 @@ def compute_plan(req: PlanRequest, solver: RoutingSolver = single_solve) -> Plan
     ``solver`` routes the team (default: one solve on this core)."""
     world = req.world
     method, safety, starts = req.method, req.safety_distance, req.starts
+    explained = False  # whether the unserved targets name the areas that cut them off
     try:
         model = _SESSION.cost_model(
             world.grid,
@@ -77,10 +78,11 @@ def compute_plan(req: PlanRequest, solver: RoutingSolver = single_solve) -> Plan
             safety_distance=safety,
             starts=starts,
         )
+        explained = True
     plan = solve_plan(
         model, time_limit_s=req.time_limit_s, visit=req.visit, warm_start=req.warm_start, solver=solver
     )
-    if req.blocks and plan.unserved:
+    if req.blocks and plan.unserved and not explained:
         unserved = explain_unserved(
             plan.unserved, world.grid, req.blocks, world.targets, req.starts, req.safety_distance
         )
@@ -159,7 +161,8 @@ def plan_fact(plan: Plan, request: PlanRequest, *, mission_id: int, seq: int, no
             reached_at=tuple(pr.reached_at),
             eta_s=tuple(round(float(along[v]) / pr.robot.speed, 3) for v in pr.reached_at),
         )
-    unserved = {u.id: u.reason for u in plan.unserved}
+    visit = set(request.visit)  # (the cost model names every target it cannot serve, inspected or not)
+    unserved = {u.id: u.reason for u in plan.unserved if u.id in visit}
     served = {t for r in routes.values() for t in r.targets}
     for t in request.visit:
         if t not in served and t not in unserved:

@@ -52,6 +52,7 @@ def mission_report(
         "outcome": outcome,
         "at_s": round(at_s, 3),
         **({"reason": state.failure} if state.failure else {}),
+        "waiting_for": list(state.waiting_for()),
         "targets": [
             {
                 "id": t.id,

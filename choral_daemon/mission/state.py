@@ -139,12 +139,14 @@ class RobotState:
 
 @dataclass(frozen=True, slots=True)
 class BlockState:
-    """A blocked area in force: why, since when, until when (None: until unblocked)."""
+    """A blocked area in force: why, since when, until when (None: until unblocked), and the
+    robot whose own planner found no way through it (None: the operator's or the mission's)."""
 
     area: BlockedArea
     reason: str
     since_s: float
     until_s: float | None = None
+    robot: str | None = None
 
 
 @dataclass(frozen=True, slots=True)
@@ -215,6 +217,31 @@ class MissionState:
             if r.route is not None and r.route.stopping:
                 out.update(r.route.targets)
         return out
+
+    def awaited(self) -> tuple[str, ...]:
+        """What may yet let a plan serve targets it cannot serve now: each robot of the mission
+        that may not be given work (lost, not heard yet, disabled, sent home, faulted, being
+        stopped), and each area the operator blocked for a time. (Not the ways robots found
+        blocked: their time limit lets later plans try them again, but nothing waits for it.)"""
+        robots = tuple(f"{n} ({r.describe()})" for n, r in self.robots.items() if not r.available)
+        areas = tuple(
+            f"blocked area {i} (lifts at {b.until_s:.0f} s)"
+            for i, b in sorted(self.blocks.items())
+            if b.until_s is not None and b.robot is None
+        )
+        return robots + areas
+
+    def waiting_for(self) -> tuple[str, ...]:
+        """What the mission waits for, when no route has a target ahead and targets are left that
+        the last plan could not serve (see :meth:`awaited`); empty otherwise."""
+        if self.phase not in (P.DISPATCH, P.MONITOR, P.PAUSED) or not self.mapped:
+            return ()
+        if any(r.route is not None and r.route.targets for r in self.robots.values()):
+            return ()
+        left = [t for t in self.targets.values() if t.open]
+        if not left or any(t.status is TargetStatus.PENDING for t in left):
+            return ()
+        return self.awaited()
 
     def assigned(self) -> dict[int, str]:
         """Open target -> the robot whose route has it ahead."""

@@ -679,6 +679,7 @@ DECISION_TYPES = frozenset(
         "area_unblocked",
         "way_blocked",
         "target_unserved",
+        "waiting",
         "failed",
         "restarted",
         "phase",
@@ -686,7 +687,16 @@ DECISION_TYPES = frozenset(
 )
 _ERRORS = frozenset({"failed", "leg_failed", "refused"})
 _WARNINGS = frozenset(
-    {"robot_lost", "battery_low", "behind_schedule", "stalled", "target_unserved", "note", "way_blocked"}
+    {
+        "robot_lost",
+        "battery_low",
+        "behind_schedule",
+        "stalled",
+        "target_unserved",
+        "waiting",
+        "note",
+        "way_blocked",
+    }
 )
 _DEBUG = frozenset({"acked", "report"})
 
@@ -726,6 +736,9 @@ def describe(kind: str, at_s: float, data: Mapping[str, Any]) -> str:
             return f"target {d.get('target')} inspected by {robot}"
         case "target_unserved":
             return f"target {d.get('target')} cannot be served: {d.get('reason')}"
+        case "waiting":
+            awaited = ", ".join(d.get("waiting_for", []))
+            return f"targets are left that no robot can serve now; waiting for {awaited}"
         case "refused":
             return f"{robot} refused {d.get('command')}: {d.get('error')}"
         case "acked":
