@@ -61,7 +61,7 @@ from .roadmap import (
     build_roadmap,
     shortest_paths,
 )
-from .targets import Target, TargetKind, inspection_point
+from .targets import Target, TargetKind, way_out
 from .team import RobotSpec, Team
 from .tree_repair import Trees, grow, repair
 
@@ -417,7 +417,7 @@ def _with_leaves(
             continue
         p = s
         if bool(base.grid.cells_of(s)[2]) and float(base.grid.distance_at(s)) < safety:
-            safe = inspection_point(base.grid, s, standoff=0.0, safety_distance=safety, search_radius=2.0)
+            safe = way_out(base.grid, s, safety)
             p = safe if safe is not None else s
         if p not in start_leaves:
             start_leaves.append(p)
@@ -928,7 +928,8 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
     along their tangents, and each kind's trees are searched again only below the edges that
     changed (:func:`planners.tree_repair.repair`; the paths that stand keep their costs)."""
     if not cuts:  # no cell turns into an obstacle (an area on obstacles alone): nothing moves
-        return replace(base, grid=labelled)
+        # (``labelled``'s own field may not know the areas: a map update's is its own map's)
+        return replace(base, grid=replace(labelled, distance=base.grid.distance))
     old = base.grid
     s = base.safety_distance
     rm = base.roadmap

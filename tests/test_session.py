@@ -227,6 +227,48 @@ def test_a_map_that_only_adds_obstacles_is_applied_to_the_kept_roadmap() -> None
     assert (session.builds, session.updates) == (2, 1), "a freed cell needs a full build"
 
 
+def test_a_map_update_inside_a_blocked_area_keeps_the_area_blocked() -> None:
+    """A survey update whose new obstacles all lie in an area already blocked changes no cell
+    the planner may use: the kept roadmap stands, and the area stays out of every path after
+    the next block too."""
+    grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
+    target = next(t for t in TARGETS if t.kind is TargetKind.TASK and 8 < t.inspect_xy[0] < 28)  # type: ignore[index]
+    p = target.inspect_xy
+    assert p is not None
+    area = BlockedArea(centre=p, radius=1.5)
+    second = {1: area, 2: BlockedArea(centre=(p[0] + 2.2, p[1]), radius=0.6)}
+    session = PlanningSession()
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
+    session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks={1: area})
+    obstacle = next(i for i, c in enumerate(grid.classes) if c.kind.value == "obstacle")
+    labels = grid.labels.copy()
+    ix, iy, _ = grid.cells_of(np.asarray([p]))
+    labels[int(iy[0]) - 3 : int(iy[0]) + 3, int(ix[0]) - 3 : int(ix[0]) + 3] = obstacle
+    found = make_grid(labels, grid.classes, resolution=grid.resolution, origin=grid.origin, depot=grid.depot)
+    session.cost_model(found, team, TARGETS, safety_distance=safety, starts=STARTS, blocks={1: area})
+    assert session.builds == 1, "the update was taken on the kept roadmap"
+    kept = list(session._bases.values())[-1].grid  # what the kept roadmap is checked against
+    exact = block_grid(found, [area])
+    assert not ((exact.distance < safety) & (kept.distance >= safety)).any(), (
+        "no cell of the area counts as safe"
+    )
+    model = session.cost_model(found, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=second)
+    fresh = PlanningSession().cost_model(
+        found, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=second
+    )
+    assert np.array_equal(np.isfinite(model.cost), np.isfinite(fresh.cost))
+    inside = area.cells(found)
+    n = model.cost.shape[1]
+    for k in range(len(team.robots)):
+        for i, j in itertools.combinations(range(n), 2):
+            if np.isfinite(model.cost[k, i, j]):
+                line = model.paths[k].polyline(i, j)
+                t = np.linspace(0.0, 1.0, 20)[:, None]
+                pts = np.concatenate([a + t * (b - a) for a, b in itertools.pairwise(line)])
+                cx, cy, ok = found.cells_of(pts)
+                assert not inside[cy[ok], cx[ok]].any(), f"robot {k}'s path {i}-{j} crosses the blocked area"
+
+
 def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadmap() -> None:
     """After areas are blocked one after the other, each kind's kept paths are paths of the
     updated roadmap (their edges add up to their weight, so never cheaper than its best) and
