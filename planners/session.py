@@ -926,7 +926,8 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
     change are weighed again, the nodes a fresh roadmap would have near them (the corners
     they give the safe outline and the clearance rings, the gaps they narrow) join the roadmap
     along their tangents, and each kind's trees are searched again only below the edges that
-    changed (:func:`planners.tree_repair.repair`; the paths that stand keep their costs)."""
+    changed, and wherever the new nodes and edges make a path cheaper
+    (:func:`planners.tree_repair.repair`)."""
     if not cuts:  # no cell turns into an obstacle (an area on obstacles alone): nothing moves
         # (``labelled``'s own field may not know the areas: a map update's is its own map's)
         return replace(base, grid=replace(labelled, distance=base.grid.distance))
@@ -1064,7 +1065,7 @@ def _with_obstacles(base: _Base, labelled: SemanticGrid, cuts: Cuts, team: Team,
         # Full rows: a start joins the targets' trees at whichever node it sees.
         trees, searched = repair(
             kind.trees, len(nodes), edges2, weight, length2, edges, new_index, changed,
-            standing=True, watch=rm.terminal_nodes,
+            watch=rm.terminal_nodes,
         )  # fmt: skip
         alpha = None if method is Method.HOMOGENEOUS else base.alpha
         kinds[key] = _kind_repaired(kind, rm2, weight, lam, trees, alpha, searched)

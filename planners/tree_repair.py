@@ -173,7 +173,6 @@ def _search_row(
     new_w: FloatArray,
     cut_pairs: IntArray,
     offered: IntArray,
-    standing: bool,
     s: int,
     old: Trees3,
     cost: FloatArray,
@@ -233,8 +232,7 @@ def _search_row(
         if watch_of[v] >= 0:
             searched[r, watch_of[v]] = True
     size = 0  # (the source is never cut: it has no parent)
-    # A changed edge between two kept nodes offers the farther one a cheaper path: taken where
-    # no path reached it before, and without ``standing`` wherever it is cheaper (then the
+    # A changed edge between two kept nodes offers the farther one a cheaper path (then the
     # search goes on through kept nodes).
     for k in range(offered.size):
         e = offered[k]
@@ -244,8 +242,6 @@ def _search_row(
             if state[a_] == 0 and state[b_] == 0 and cost[r, a_] + w < cost[r, b_]:
                 if cost[r, b_] == np.inf:
                     state[b_] = 1
-                elif standing:
-                    continue
                 cost[r, b_] = cost[r, a_] + w
                 parent[r, b_] = a_
                 length[r, b_] = length[r, a_] + edge_len[e]
@@ -278,11 +274,8 @@ def _search_row(
             u = head[a]
             nc = c + arc_w[a]
             if nc < cost[r, u]:
-                if state[u] == 0:
-                    if standing and cost[r, u] < np.inf:
-                        continue  # a path that stands is kept
-                    if cost[r, u] == np.inf:
-                        state[u] = 1  # unreached before: searched like a cut node
+                if state[u] == 0 and cost[r, u] == np.inf:
+                    state[u] = 1  # unreached before: searched like a cut node
                 cost[r, u] = nc
                 parent[r, u] = v
                 length[r, u] = length[r, v] + edge_len[arc_e[a]]
@@ -302,7 +295,6 @@ def _search(
     new_w: FloatArray,
     cut_pairs: IntArray,
     offered: IntArray,
-    standing: bool,
     sources: IntArray,
     old: Trees3,
     cost: FloatArray,
@@ -319,7 +311,7 @@ def _search(
     vals = np.empty(cap, dtype=np.int64)
     for r in range(sources.size):
         _search_row(
-            r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, cut_pairs, offered, standing, sources[r],
+            r, indptr, head, arc_w, arc_e, edge_len, ends, new_w, cut_pairs, offered, sources[r],
             old, cost, parent, length, state, cut, keys, vals, watch_of, searched,
         )  # fmt: skip
 
@@ -333,7 +325,6 @@ def _run(
     old: Trees3,
     cut_pairs: IntArray,
     offered: IntArray,
-    standing: bool,
     watch: IntArray,
 ) -> tuple[Trees, npt.NDArray[np.bool_]]:
     """Searches from ``sources``, each row starting from its ``old`` row (costs, parents,
@@ -360,7 +351,7 @@ def _run(
 
     def rows(lo: int, hi: int) -> None:
         _search(
-            indptr, head, arc_w, arc_e, lens, ends, new_w, pairs, offer, standing, src[lo:hi],
+            indptr, head, arc_w, arc_e, lens, ends, new_w, pairs, offer, src[lo:hi],
             _rows(old, lo, hi), out.cost[lo:hi], out.parent[lo:hi], out.length[lo:hi],
             watch_of, searched[lo:hi],
         )  # fmt: skip
@@ -471,7 +462,6 @@ def repair(
     new_index: IntArray,
     changed: npt.NDArray[np.bool_],
     *,
-    standing: bool = False,
     watch: IntArray | None = None,
 ) -> tuple[Trees, npt.NDArray[np.bool_]]:
     """The trees on a changed graph: ``edges``/``weight``/``edge_len`` describe the new graph,
@@ -485,13 +475,8 @@ def repair(
     the rest of the row is copied as it was. Also returned: ``searched[r, j]``, whether row
     ``r`` searched again for node ``watch[j]`` (new nodes are; where not, its cost, parent
     and length are the old ones), so that what is gathered from the trees can be updated
-    where they changed.
-
-    ``standing``: a node whose path uses no changed edge keeps it, even where new or cheaper
-    edges would now offer a cheaper one (when the change only removes edges, makes them
-    dearer and adds edges around what it removed, a path that stands is rarely beaten, and
-    the searches stay within what the change cut off). Without ``standing`` a search goes on
-    wherever a new node or a cheaper edge makes a kept node cheaper."""
+    where they changed. A search goes on wherever a new node or a cheaper edge makes a kept
+    node cheaper."""
     _check(n_nodes, edges, weight, edge_len)
     n_old = trees.cost.shape[1]
     if n_old > n_nodes:
@@ -509,4 +494,4 @@ def repair(
     old = (trees.cost, trees.parent, trees.length)
     offered = np.nonzero(changed & np.isfinite(weight))[0]
     cut_pairs = old_edges[gone]
-    return _run(n_nodes, edges, weight, edge_len, trees.sources, old, cut_pairs, offered, standing, watched)
+    return _run(n_nodes, edges, weight, edge_len, trees.sources, old, cut_pairs, offered, watched)

@@ -269,11 +269,10 @@ def test_a_map_update_inside_a_blocked_area_keeps_the_area_blocked() -> None:
                 assert not inside[cy[ok], cx[ok]].any(), f"robot {k}'s path {i}-{j} crosses the blocked area"
 
 
-def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadmap() -> None:
+def test_paths_kept_after_blocks_are_real_and_the_best_on_the_updated_roadmap() -> None:
     """After areas are blocked one after the other, each kind's kept paths are paths of the
-    updated roadmap (their edges add up to their weight, so never cheaper than its best) and
-    within 1% of what a full search of it finds (bend points around an area can shorten a path
-    that kept its tree)."""
+    updated roadmap (their edges add up to their weight) and what a full search of it finds
+    (also where the bend points around an area shorten a path the areas did not cut)."""
     from scipy import sparse
     from scipy.sparse import csgraph
 
@@ -306,8 +305,7 @@ def test_paths_kept_after_blocks_are_real_and_near_the_best_on_the_updated_roadm
         full = csgraph.dijkstra(graph, directed=True, indices=rm.terminal_nodes)[:, rm.terminal_nodes]
         assert np.array_equal(np.isfinite(pairs.weight), np.isfinite(full))
         ok = np.isfinite(full)
-        assert (pairs.weight[ok] >= full[ok] * (1 - 1e-9) - 1e-9).all()
-        assert (pairs.weight[ok] <= full[ok] * 1.01 + 1e-9).all()
+        assert np.allclose(pairs.weight[ok], full[ok], rtol=1e-9, atol=1e-9)
         edge_of = {(int(a), int(b)): k for k, (a, b) in enumerate(rm.edges)}
         rng = np.random.default_rng(0)
         for i, j in rng.integers(0, len(rm.terminal_nodes), size=(40, 2)):

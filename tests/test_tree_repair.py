@@ -142,14 +142,11 @@ def test_repairs_after_repairs_that_add_nodes_stay_the_best(seed: int, kernels: 
     n = 80
     edges, weight, length = _graph(rng, n, 300)
     sources = rng.choice(n, size=12, replace=False)
-    standing = bool(seed % 2)  # standing paths may miss a new edge's shortcut: never cheaper then
     t = grow(n, edges, weight, length, sources)
     for _ in range(5):
         ref = _reference(n, edges, weight, sources)
         assert np.array_equal(np.isfinite(t.cost), np.isfinite(ref))
-        if not standing:
-            assert np.allclose(t.cost, ref, rtol=1e-12, atol=1e-9)
-        assert (t.cost >= ref - 1e-9).all()
+        assert np.allclose(t.cost, ref, rtol=1e-12, atol=1e-9)
         _check_trees(t, edges, weight, length)
         w2 = weight.copy()
         up = rng.random(len(edges)) < 0.1
@@ -164,18 +161,16 @@ def test_repairs_after_repairs_that_add_nodes_stay_the_best(seed: int, kernels: 
         changed = np.r_[w2 != weight, np.ones(len(extra), dtype=bool)]
         same = np.arange(len(w2))
         watch = np.arange(grown)
-        fixed, searched = repair(
-            t, grown, edges, weight2, length, old_edges, same, changed, standing=standing, watch=watch
-        )
+        fixed, searched = repair(t, grown, edges, weight2, length, old_edges, same, changed, watch=watch)
         _check_searched(t, fixed, searched, watch, kernels)
         t = fixed
         weight, n = weight2, grown
 
 
 @pytest.mark.parametrize("seed", range(8))
-def test_standing_paths_are_kept_and_cut_ones_found_again(seed: int, kernels: str) -> None:
-    """``standing``: after edges are removed or made dearer, the trees are the best ones; with
-    new edges as well, every path is real and no dearer than the old one where it stood."""
+def test_cut_paths_are_found_again_and_new_edges_taken(seed: int, kernels: str) -> None:
+    """After edges are removed or made dearer, the trees are the best ones; with new edges as
+    well (shortcuts for paths no change cut), they still are."""
     rng = np.random.default_rng(500 + seed)
     n = 70
     edges, weight, length = _graph(rng, n, 260)
@@ -186,18 +181,16 @@ def test_standing_paths_are_kept_and_cut_ones_found_again(seed: int, kernels: st
     dearer[hit] *= rng.uniform(1.0, 3.0, size=int(hit.sum()))
     dearer[rng.random(len(edges)) < 0.05] = np.inf
     same = np.arange(len(edges))
-    fixed, _ = repair(t, n, edges, dearer, length, edges, same, dearer != weight, standing=True)
+    fixed, _ = repair(t, n, edges, dearer, length, edges, same, dearer != weight)
     assert np.allclose(fixed.cost, _reference(n, edges, dearer, sources), rtol=1e-12, atol=1e-9)
     _check_trees(fixed, edges, dearer, length)
     extra, extra_w, extra_len = _graph(rng, n, 20)
     edges2 = np.concatenate([edges, extra])
     weight2, length2 = np.concatenate([dearer, extra_w]), np.concatenate([length, extra_len])
     changed = np.r_[dearer != weight, np.ones(len(extra), dtype=bool)]
-    fixed, _ = repair(t, n, edges2, weight2, length2, edges, same, changed, standing=True)
+    fixed, _ = repair(t, n, edges2, weight2, length2, edges, same, changed)
     _check_trees(fixed, edges2, weight2, length2)
-    best = _reference(n, edges2, weight2, sources)
-    assert (fixed.cost >= best - 1e-9).all()
-    assert np.array_equal(np.isfinite(fixed.cost), np.isfinite(best)), "a new edge reaches what it joins"
+    assert np.allclose(fixed.cost, _reference(n, edges2, weight2, sources), rtol=1e-12, atol=1e-9)
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -235,16 +228,15 @@ def test_bad_graphs_are_named() -> None:
 
 def test_a_new_edge_reaches_a_node_no_path_reached(kernels: str) -> None:
     """Node 3 was cut off; an edge to it from a node whose path stands reaches it, and the
-    node beyond it, with or without ``standing``."""
+    node beyond it."""
     edges = np.array([[0, 1], [1, 2], [3, 4]])
     t = grow(5, edges, np.ones(3), np.ones(3), np.array([0]))
     assert np.isinf(t.cost[0, 3:]).all()
     joined = np.array([[0, 1], [1, 2], [3, 4], [2, 3]])
-    for standing in (True, False):
-        fixed, searched = repair(
-            t, 5, joined, np.ones(4), np.ones(4), edges, np.arange(3), np.array([False, False, False, True]),
-            standing=standing, watch=np.arange(5),
-        )  # fmt: skip
-        assert fixed.cost[0].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0] and fixed.parent[0, 4] == 3
-        assert searched[0, 3:].all()
-        _check_trees(fixed, joined, np.ones(4), np.ones(4))
+    fixed, searched = repair(
+        t, 5, joined, np.ones(4), np.ones(4), edges, np.arange(3), np.array([False, False, False, True]),
+        watch=np.arange(5),
+    )  # fmt: skip
+    assert fixed.cost[0].tolist() == [0.0, 1.0, 2.0, 3.0, 4.0] and fixed.parent[0, 4] == 3
+    assert searched[0, 3:].all()
+    _check_trees(fixed, joined, np.ones(4), np.ones(4))
