@@ -3,9 +3,11 @@
 A mission plans many times on the same map and targets; from plan to plan mostly the robots'
 positions change. :class:`PlanningSession` builds, once per map, set of targets, set of
 blocked areas and kinds of robot, the roadmap among the targets' inspection points with every
-robot kind's edge weights and its best paths from every target to every node (a *base*). A
-plan then joins each robot's start to that roadmap — straight edges to the nodes it sees
-within the roadmap's reach, checked against the safety distance like every other edge.
+robot kind's edge weights and its best paths from every target to every node (a *base*);
+areas blocked later, and a survey update that only adds obstacles, are applied to it where
+they touch it, and a target added or removed builds a new one. A plan then joins each
+robot's start to that roadmap — straight edges to the nodes it sees within the roadmap's
+reach, checked against the safety distance like every other edge.
 
 A start is a leaf of the graph: no best path between two targets runs through it (a best path
 in a graph of obstacle corners bends only at corners), so the targets' paths stay as they are,
@@ -69,9 +71,6 @@ Point = tuple[float, float]
 
 #: Bases kept per session (one per map, blocked areas and team kinds seen lately).
 KEEP_BASES = 4
-#: Targets added since a base was built that join it as leaves (beyond 10% of its targets,
-#: whichever is more, the base is built again with them).
-MAX_LEAF_TARGETS = 16
 
 
 class StartNotJoined(Exception):
@@ -304,16 +303,16 @@ class PlanningSession:
         method: Method,
         safety_distance: float,
     ) -> _Base:
-        """The base for these robots on this map: the last one built, if the targets it was
-        built with are still there unchanged and few have been added since (they join it as
-        leaves); otherwise a new one with every target."""
+        """The base for these robots on this map: the last one built, if it was built with these
+        targets; otherwise a new one. (A target added is a terminal of the roadmap it is built
+        with: joined to a roadmap built without it, as a start is, its paths can miss the
+        corners a roadmap traces near its terminals, up to many times dearer.)"""
         kinds = tuple(sorted({_path_key(r) for r in team.robots}, key=repr))
         key = _Key(digest, areas, kinds, (method, safety_distance, team.safety_weight, team.safety_scale))
         now = {t.id: (t.inspect_xy, t.kind.value) for t in targets}
 
         def usable(b: _Base) -> bool:
-            kept = all(now.get(i) == v for i, v in b.targets.items())
-            return kept and len(now) - len(b.targets) <= max(MAX_LEAF_TARGETS, len(b.targets) // 10)
+            return b.targets == now
 
         serving = [k for k, b in self._bases.items() if k.digest == digest and k.areas == areas
                    and _serves(k, key) and usable(b)]  # fmt: skip
@@ -387,30 +386,14 @@ def _with_leaves(
     method: Method,
     starts: tuple[Point, ...],
 ) -> CostModel:
-    """The cost model over the base's targets, the targets added since (leaves) and the
-    robots' starts (leaves)."""
+    """The cost model over the base's targets and the robots' starts (leaves)."""
     rm = base.roadmap
     n_base = rm.n_terminals
     safety = base.safety_distance
-    terminal_of_target = dict(base.terminal_of_target)
-    unserved = list(base.unserved)
-    leaves: list[Point] = []
-    added: list[int] = []
-    for t in targets:
-        if t.id in base.targets:
-            continue
-        if t.inspect_xy is None:
-            if t.kind is TargetKind.TASK:
-                unserved.append(UnservedTarget(t.id, _no_point(t, safety)))
-            continue
-        terminal_of_target[t.id] = n_base + len(leaves)
-        leaves.append(t.inspect_xy)
-        added.append(t.id)
-    n_targets = n_base + len(leaves)
     # The terminal each robot starts from: the depot's own, or a leaf of its own.
     depot = next((t for t in targets if t.kind is TargetKind.DEPOT and t.id in base.terminal_of_target), None)
     start_terminals: list[int] = []
-    start_leaves: list[Point] = []
+    leaves: list[Point] = []
     for s in starts:
         if depot is not None and s == depot.xy:
             start_terminals.append(base.terminal_of_target[depot.id])
@@ -419,22 +402,11 @@ def _with_leaves(
         if bool(base.grid.cells_of(s)[2]) and float(base.grid.distance_at(s)) < safety:
             safe = way_out(base.grid, s, safety)
             p = safe if safe is not None else s
-        if p not in start_leaves:
-            start_leaves.append(p)
-        start_terminals.append(n_targets + start_leaves.index(p))
-    # A target added since the base was built may lie where the base's map is now blocked, or
-    # see none of its nodes: it stays a terminal (the layout is shared between robot groups)
-    # that no path reaches, and is unserved here; a start that cannot join raises.
+        if p not in leaves:
+            leaves.append(p)
+        start_terminals.append(n_base + leaves.index(p))
     reach = _join_reach(base)
-    joins = []
-    for t_id, p in zip(added, leaves, strict=True):
-        try:
-            joins.append(_join(base, p, reach))
-        except StartNotJoined as err:
-            unserved.append(UnservedTarget(t_id, f"its inspection point {err}"))
-            joins.append(_Join(p, np.zeros(0, dtype=np.intp), np.zeros(0, dtype=np.float64)))
-    leaves += start_leaves
-    joins += [_join(base, p, reach) for p in start_leaves]
+    joins = [_join(base, p, reach) for p in leaves]  # (a start that cannot join raises)
     n = n_base + len(leaves)
     distance = np.full((len(team.robots), n, n), np.inf)
     cost = np.full((len(team.robots), n, n), np.inf)
@@ -448,29 +420,13 @@ def _with_leaves(
             c = np.full((n, n), np.inf)
             d[:n_base, :n_base] = kind.distance
             c[:n_base, :n_base] = kind.cost
-            n_added = n_targets - n_base
-            trees = None
-            if n_added:
-                rows_d, rows_c, trees = _search_from_leaves(base, kind, joins[:n_added], method)
-                d[n_base:n_targets, :n_targets] = rows_d
-                c[n_base:n_targets, :n_targets] = rows_c
-                # Best paths are undirected: a target joined as a leaf is reached from the others
-                # by its own paths backwards.
-                d[:n_targets, n_base:n_targets] = rows_d.T
-                c[:n_targets, n_base:n_targets] = rows_c.T
             via = None
-            if start_leaves:  # starts are never reached, from targets or from each other
-                rows_d, rows_c, via = _rows_from_starts(base, kind, joins[n_added:], trees, method)
-                d[n_targets:, :n_targets] = rows_d
-                c[n_targets:, :n_targets] = rows_c
+            if leaves:  # starts are never reached, from targets or from each other
+                d[n_base:, :n_base], c[n_base:, :n_base], via = _rows_from_starts(base, kind, joins, method)
             np.fill_diagonal(d, 0.0)
             np.fill_diagonal(c, 0.0)
-            starts_xy = np.asarray(start_leaves, dtype=np.float64).reshape(-1, 2)
-            by_kind[kkey] = (
-                d,
-                c,
-                _SessionPaths(kind.pairs, n_base, n_targets, trees, starts_xy, via),
-            )
+            starts_xy = np.asarray(leaves, dtype=np.float64).reshape(-1, 2)
+            by_kind[kkey] = (d, c, _SessionPaths(kind.pairs, n_base, starts_xy, via))
         d, c, sp = by_kind[kkey]
         distance[k], cost[k] = d, c
         paths.append(sp)
@@ -484,13 +440,13 @@ def _with_leaves(
         method=method,
         targets=tuple(targets),
         starts=starts,
-        terminal_of_target=terminal_of_target,
+        terminal_of_target=dict(base.terminal_of_target),
         start_terminals=tuple(start_terminals),
         roadmap=replace(rm, nodes=nodes, terminal_nodes=terminal_nodes),
         paths=tuple(paths),  # type: ignore[arg-type]
         distance=distance,
         cost=cost,
-        unserved=tuple(unserved),
+        unserved=tuple(base.unserved),
         timings_ms={},
     )
 
@@ -544,18 +500,6 @@ def _join(base: _Base, p: Point, reach: FloatArray) -> _Join:
     return _Join(p, seen.astype(np.intp), near[candidates][ok] * grid.resolution)
 
 
-@dataclass(frozen=True, slots=True, eq=False)
-class _Trees:
-    """Best paths from every target joined as a leaf over one kind's graph (the roadmap's nodes,
-    then those leaves): costs, lengths and predecessors over that graph."""
-
-    nodes: FloatArray  # (N + L, 2)
-    cost: FloatArray  # (L, N + L)
-    length: FloatArray  # (L, N + L)
-    predecessors: npt.NDArray[np.int32]  # (L, N + L)
-    n_nodes: int
-
-
 def _join_weights(base: _Base, kind: _Kind, joins: Sequence[_Join], method: Method) -> FloatArray:
     """The kind's search weights of the leaves' edges to the roadmap, leaf after leaf."""
     rm = base.roadmap
@@ -582,105 +526,56 @@ def _arc_costs(kind: _Kind, base: _Base, w: FloatArray, d: FloatArray, method: M
     return search_arc_cost(w, d, speed=kind.robot.speed, safety_weight=base.alpha)
 
 
-def _search_from_leaves(
-    base: _Base, kind: _Kind, joins: Sequence[_Join], method: Method
-) -> tuple[FloatArray, FloatArray, _Trees]:
-    """Distances and arc costs from each target joined as a leaf to every target (the base's,
-    then those leaves), and the leaves' search trees over the roadmap and those leaves."""
-    rm = base.roadmap
-    n = rm.nodes.shape[0]
-    n_leaves = len(joins)
-    ends = np.concatenate([j.nodes for j in joins])
-    leaf = n + np.repeat(np.arange(n_leaves, dtype=np.intp), [len(j.nodes) for j in joins])
-    size = n + n_leaves
-    edges = np.concatenate([rm.edges, np.stack([ends, leaf], axis=1)]).astype(np.intp)
-    weight = np.concatenate([kind.weight, _join_weights(base, kind, joins, method)])
-    length = np.concatenate([rm.edge_length, *(j.length for j in joins)])
-    terminals = np.concatenate([rm.terminal_nodes, np.arange(n, size)])
-    trees = grow(size, edges, weight, length, np.arange(n, size))
-    d = trees.length[:, terminals]
-    c = _arc_costs(kind, base, trees.cost[:, terminals], d, method)
-    xy = np.concatenate([rm.nodes, np.asarray([j.point for j in joins], dtype=np.float64)])
-    return d, c, _Trees(xy, trees.cost, trees.length, trees.parent, n)
-
-
 def _rows_from_starts(
-    base: _Base, kind: _Kind, joins: Sequence[_Join], leaf_trees: _Trees | None, method: Method
+    base: _Base, kind: _Kind, joins: Sequence[_Join], method: Method
 ) -> tuple[FloatArray, FloatArray, npt.NDArray[np.int32]]:
     """Distances and arc costs from each start to every target, with no search: a start is a
     leaf, so its best path to a target is one of its edges to a node ``j`` the start sees and
     then the target's own best path to ``j`` (in the kind's trees, every target's best paths to
     every node), backwards. Also the node ``j`` each path joins the roadmap at (-1: none)."""
     n_base = base.roadmap.n_terminals
-    n_added = 0 if leaf_trees is None else leaf_trees.cost.shape[0]
     weight = _join_weights(base, kind, joins, method)
-    rows_d = np.full((len(joins), n_base + n_added), np.inf)
+    rows_d = np.full((len(joins), n_base), np.inf)
     rows_w = np.full_like(rows_d, np.inf)
     via = np.full(rows_d.shape, -1, dtype=np.int32)
-    # The targets' trees with the first column of their targets: the base's, then those added.
-    trees = [(0, kind.trees.cost, kind.trees.length)]
-    if leaf_trees is not None:
-        trees.append((n_base, leaf_trees.cost, leaf_trees.length))
+    cost, length = kind.trees.cost, kind.trees.length
+    rows = np.arange(n_base)
     at = 0
     for s, join in enumerate(joins):
         w = weight[at : at + len(join.nodes)]
         at += len(join.nodes)
-        for lo, cost, length in trees:
-            total = cost[:, join.nodes] + w[None, :]
-            best = np.argmin(total, axis=1)
-            rows = np.arange(total.shape[0])
-            hi = lo + total.shape[0]
-            rows_w[s, lo:hi] = total[rows, best]
-            reached = np.isfinite(rows_w[s, lo:hi])
-            rows_d[s, lo:hi] = np.where(reached, length[rows, join.nodes[best]] + join.length[best], np.inf)
-            via[s, lo:hi] = np.where(reached, join.nodes[best], -1)
+        total = cost[:, join.nodes] + w[None, :]
+        best = np.argmin(total, axis=1)
+        rows_w[s] = total[rows, best]
+        reached = np.isfinite(rows_w[s])
+        rows_d[s] = np.where(reached, length[rows, join.nodes[best]] + join.length[best], np.inf)
+        via[s] = np.where(reached, join.nodes[best], -1)
     return rows_d, _arc_costs(kind, base, rows_w, rows_d, method), via
 
 
 @dataclass(frozen=True, slots=True, eq=False)
 class _SessionPaths:
-    """Polylines between terminals: the base targets' pairs from the base's trees, a target
-    added since from its own search tree, and a start's by its edge to the roadmap node ``via``
-    names and the target's path to that node, backwards."""
+    """Polylines between terminals: the targets' pairs from the base's trees, and a start's by
+    its edge to the roadmap node ``via`` names and the target's path to that node, backwards."""
 
-    pairs: PairPaths  # its predecessors: the kind's trees, (base targets, roadmap nodes)
+    pairs: PairPaths  # its predecessors: the kind's trees, (targets, roadmap nodes)
     n_base: int
-    n_targets: int
-    trees: _Trees | None  # of the targets added since the base
     starts: FloatArray  # (S, 2): the starts joined as leaves
     via: npt.NDArray[np.int32] | None  # (S, targets)
 
     def polyline(self, i: int, j: int) -> FloatArray:
-        if i < self.n_base and j < self.n_base:  # the base holds each pair's path from its first
-            return self.pairs.polyline(i, j) if i < j else self.pairs.polyline(j, i)[::-1]
-        if j >= self.n_targets:
+        if j >= self.n_base:
             raise ValueError(f"terminal {j} is a start: no path leads to one")
-        if i < self.n_targets:
-            if i < self.n_base:  # to a target joined as a leaf: its own path backwards
-                return self.polyline(j, i)[::-1]
-            assert self.trees is not None
-            trees = self.trees
-            return _follow(trees.predecessors[i - self.n_base], trees.n_nodes + i - self.n_base,
-                           self._node(j), trees.nodes, i, j)[::-1]  # fmt: skip
+        if i < self.n_base:  # the base holds each pair's path from its first
+            return self.pairs.polyline(i, j) if i < j else self.pairs.polyline(j, i)[::-1]
         assert self.via is not None
-        node = int(self.via[i - self.n_targets, j])
+        node = int(self.via[i - self.n_base, j])
         if node < 0:
             raise ValueError(f"terminal {j} is not reached from terminal {i}")
-        if j < self.n_base:
-            rm = self.pairs.roadmap
-            back = _follow(self.pairs.predecessors[j], int(rm.terminal_nodes[j]), node, rm.nodes, j, i)
-        else:
-            assert self.trees is not None
-            trees = self.trees
-            back = _follow(trees.predecessors[j - self.n_base], self._node(j), node, trees.nodes, j, i)
-        out: FloatArray = np.concatenate([self.starts[i - self.n_targets][None, :], back])
+        rm = self.pairs.roadmap
+        back = _follow(self.pairs.predecessors[j], int(rm.terminal_nodes[j]), node, rm.nodes, j, i)
+        out: FloatArray = np.concatenate([self.starts[i - self.n_base][None, :], back])
         return out
-
-    def _node(self, terminal: int) -> int:
-        if terminal < self.n_base:
-            return int(self.pairs.roadmap.terminal_nodes[terminal])
-        assert self.trees is not None
-        return self.trees.n_nodes + terminal - self.n_base
 
 
 def _follow(

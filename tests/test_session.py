@@ -58,25 +58,15 @@ def test_only_what_changed_is_built_again() -> None:
     added = Target(len(TARGETS), (12.0, 6.0), (12.0, 5.6), TargetKind.TASK)
     one_more = (*TARGETS, added)
     model = session.cost_model(grid, team, one_more, safety_distance=safety, starts=moved)
-    assert session.builds == 1, "a target added joins the roadmap as a leaf"
-    full = build_cost_model(grid, team, one_more, safety_distance=safety, starts=moved)
-    new, old = model.terminal_of_target[added.id], full.terminal_of_target[added.id]
-    ids = [t.id for t in TARGETS if t.id in full.terminal_of_target]
-    for k in range(len(team.robots)):
-        to = model.cost[k, [model.terminal_of_target[t] for t in ids], new]
-        back = model.cost[k, new, [model.terminal_of_target[t] for t in ids]]
-        assert np.allclose(to, back), "paths are undirected"
-        ref = full.cost[k, [full.terminal_of_target[t] for t in ids], old]
-        ok = np.isfinite(to) & (ref > 0)
-        assert (
-            np.array_equal(np.isfinite(to), np.isfinite(ref)) and abs(np.median(to[ok] / ref[ok]) - 1) < 0.02
-        )
+    assert session.builds == 2, "a target added is a terminal of a roadmap built with it"
+    fresh = PlanningSession().cost_model(grid, team, one_more, safety_distance=safety, starts=moved)
+    assert np.array_equal(model.cost, fresh.cost)
     plan = solve_plan(model, time_limit_s=0.5)
     check_plan(plan_document(plan, grid), grid)
     assert any(added.id in r.targets for r in plan.robots), "the new target is served"
     wall = BlockedArea(centre=(10.0, 10.0), radius=1.0, platform=Platform.GROUND)
     model = session.cost_model(grid, team, one_more, safety_distance=safety, starts=moved, blocks={1: wall})
-    assert (session.builds, session.updates) == (1, 1), (
+    assert (session.builds, session.updates) == (2, 1), (
         "the drone keeps its base; the ground robots block on theirs"
     )
     plan = solve_plan(model, time_limit_s=0.5)
@@ -119,7 +109,7 @@ def test_a_start_the_roadmap_does_not_reach_asks_for_a_full_build() -> None:
     assert np.isinf(full.cost[0, full.start_terminals[0], full.terminal_of_target[0]])
 
 
-def test_a_target_added_and_then_blocked_over_keeps_the_roadmap_and_only_the_drone_visits_it() -> None:
+def test_a_target_added_and_then_blocked_over_for_ground_robots_is_left_to_the_drone() -> None:
     grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
     session = PlanningSession()
     session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS)
@@ -128,11 +118,11 @@ def test_a_target_added_and_then_blocked_over_keeps_the_roadmap_and_only_the_dro
     session.cost_model(grid, team, one_more, safety_distance=safety, starts=STARTS)
     over = BlockedArea(centre=(12.0, 5.6), radius=1.0, platform=Platform.GROUND)
     model = session.cost_model(grid, team, one_more, safety_distance=safety, starts=STARTS, blocks={1: over})
-    assert session.builds == 1, "a block over an added target is applied to the kept roadmap"
-    leaf = model.terminal_of_target[added.id]
+    assert (session.builds, session.updates) == (2, 1), "the block is applied to the roadmap built with it"
+    term = model.terminal_of_target[added.id]
     kinds = [r.platform for r in team.robots]
     for k, platform in enumerate(kinds):
-        reach = np.isfinite(model.cost[k, model.start_terminals[k], leaf])
+        reach = np.isfinite(model.cost[k, model.start_terminals[k], term])
         assert reach == (platform is Platform.AERIAL), f"{team.robots[k].name} reaches the blocked target"
     assert added.id not in {u.id for u in model.unserved}, "the drone can still inspect it"
     plan = solve_plan(model, time_limit_s=0.5, seed=0)
@@ -143,10 +133,9 @@ def test_a_target_added_and_then_blocked_over_keeps_the_roadmap_and_only_the_dro
     model = session.cost_model(
         grid, team, one_more, safety_distance=safety, starts=STARTS, blocks={2: everywhere}
     )
-    assert session.builds == 1
-    reasons = {u.id: u.reason for u in model.unserved}
-    assert "keeps no safety distance" in reasons[added.id]
+    assert session.builds == 2, "the block is applied to the roadmap built with the target"
     plan = solve_plan(model, time_limit_s=0.5, seed=0)
+    assert added.id in {u.id for u in plan.unserved}
     assert all(added.id not in r.targets for r in plan.robots)
 
 
@@ -324,16 +313,17 @@ def test_paths_kept_after_blocks_are_real_and_the_best_on_the_updated_roadmap() 
 
 def test_a_start_joins_the_targets_best_paths_where_it_sees_the_roadmap() -> None:
     """A start's costs to the targets, taken from the targets' trees at the nodes it sees, are
-    what a search from the start over the roadmap finds (exactly on a fresh roadmap; within the
-    kept paths' 1% after a block, never below); its polylines run from the start to the target
-    and add up to its distances."""
+    what a search from the start over the roadmap finds (on a fresh roadmap and on one a block
+    was applied to); its polylines run from the start to the target and add up to its
+    distances."""
     from planners.planning import _path_key
-    from planners.session import _join, _search_from_leaves
+    from planners.session import _arc_costs, _join, _join_weights
+    from planners.tree_repair import grow
 
     grid, team, safety = ORCHARD.grid, ORCHARD.team, ORCHARD.safety_distance
     session = PlanningSession()
     area = BlockedArea(centre=(14.0, 6.0), radius=1.0)
-    for blocks, slack in (({}, 1e-9), ({1: area}, 0.01)):
+    for blocks in ({}, {1: area}):
         model = session.cost_model(grid, team, TARGETS, safety_distance=safety, starts=STARTS, blocks=blocks)
         base = next(reversed(session._bases.values()))
         n_base = base.roadmap.n_terminals
@@ -343,15 +333,21 @@ def test_a_start_joins_the_targets_best_paths_where_it_sees_the_roadmap() -> Non
             robot, start = team.robots[k], model.start_terminals[k]
             # The search from the start as a leaf of the roadmap, as a reference.
             join = _join(base, STARTS[k], _join_reach(base))
-            d, c, _ = _search_from_leaves(base, base.kinds[_path_key(robot)], [join], Method.HETEROGENEOUS)
+            kind = base.kinds[_path_key(robot)]
+            rm, leaf = base.roadmap, base.roadmap.nodes.shape[0]
+            edges = np.concatenate([rm.edges, np.stack([join.nodes, np.full_like(join.nodes, leaf)], 1)])
+            weight = np.concatenate([kind.weight, _join_weights(base, kind, [join], Method.HETEROGENEOUS)])
+            trees = grow(
+                leaf + 1, edges, weight, np.concatenate([rm.edge_length, join.length]), np.array([leaf])
+            )
+            d = trees.length[:, rm.terminal_nodes]
+            c = _arc_costs(kind, base, trees.cost[:, rm.terminal_nodes], d, Method.HETEROGENEOUS)
             mine, theirs = model.cost[k, start, :n_base], c[0, :n_base]
             ok = np.isfinite(theirs)
             assert np.array_equal(np.isfinite(mine), ok), f"{robot.name} reaches other targets"
             assert ok.sum() > n_base // 2
-            assert (mine[ok] >= theirs[ok] * (1 - 1e-9) - 1e-9).all(), "never cheaper than the best path"
-            assert (mine[ok] <= theirs[ok] * (1 + slack) + 1e-9).all(), f"{robot.name}: beyond {slack:.0%}"
-            if not blocks:
-                assert np.allclose(model.distance[k, start, :n_base][ok], d[0, :n_base][ok], rtol=1e-9)
+            assert np.allclose(mine[ok], theirs[ok], rtol=1e-9, atol=1e-9), f"{robot.name}: not the best path"
+            assert np.allclose(model.distance[k, start, :n_base][ok], d[0, :n_base][ok], rtol=1e-9)
             for col in np.nonzero(ok)[0][::7]:
                 line = model.paths[k].polyline(start, int(col))
                 end = model.roadmap.nodes[model.roadmap.terminal_nodes[col]]
