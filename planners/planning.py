@@ -397,14 +397,17 @@ def solve_plan(
     for k, robot in enumerate(team.robots):
         route = solution.routes[k]
         start = model.start_terminals[k]
-        start_point = model.roadmap.nodes[model.roadmap.terminal_nodes[start]]
+        legs = [model.paths[k].polyline(a, b) for a, b in itertools.pairwise((start, *route))]
+        # Where the robot's own paths leave from (robots that different areas apply to may step
+        # out of the safety margin to different points).
+        start_point = legs[0][0] if legs else model.roadmap.nodes[model.roadmap.terminal_nodes[start]]
         polyline: list[FloatArray] = [np.array([model.starts[k]])]
         if not np.allclose(start_point, model.starts[k]):
             polyline.append(start_point[None, :])
         reached: list[int] = []  # the path vertex at which each target is reached
         vertices = sum(len(p) for p in polyline)
-        for a, b in itertools.pairwise((start, *route)):
-            leg = model.paths[k].polyline(a, b)[1:]
+        for whole in legs:
+            leg = whole[1:]
             polyline.append(leg)
             vertices += len(leg)
             reached.append(vertices - 1)

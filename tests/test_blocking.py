@@ -169,6 +169,33 @@ def test_a_robot_deep_inside_an_area_blocked_around_it_is_led_out_by_the_nearest
 
 
 @pytest.mark.parametrize("build", ["session", "fresh"])
+def test_a_robot_an_area_does_not_apply_to_leaves_from_where_it_is(build: str) -> None:
+    """A ground robot standing in an area blocked for drones only: the drone's map has it step
+    out first, its own does not; its path leaves from where it stands, every metre costed."""
+    grid = two_rooms()
+    targets = find_targets(grid, TargetParams(safety_distance=SAFETY))
+    here = (4.0, 5.0)
+    drone = RobotSpec("uav1", Platform.AERIAL, 1.0, start=(1.5, 1.5))
+    ground = RobotSpec("ugv1", Platform.GROUND, 0.5, start=here)
+    team = Team((drone, ground))
+    blocks = {1: BlockedArea(centre=here, radius=1.0, platform=Platform.AERIAL)}
+    starts = [drone.start, here]
+    if build == "session":
+        model = PlanningSession().cost_model(
+            grid, team, targets, safety_distance=SAFETY, starts=starts, blocks=blocks
+        )
+    else:
+        model = blocked_cost_model(grid, team, targets, blocks, safety_distance=SAFETY, starts=starts)
+    plan = solve_plan(model, time_limit_s=0.5)
+    (ugv,) = [r for r in plan.robots if r.robot.name == "ugv1"]
+    assert ugv.targets and ugv.path[0] == here
+    legs = itertools.pairwise((model.start_terminals[1], *(model.terminal_of_target[t] for t in ugv.targets)))
+    planned = sum(float(model.distance[1, a, b]) for a, b in legs)
+    walked = float(np.hypot(*np.diff(np.asarray(ugv.path), axis=0).T).sum())
+    assert walked == pytest.approx(planned, rel=1e-9), "no step the plan did not count"
+
+
+@pytest.mark.parametrize("build", ["session", "fresh"])
 def test_a_plan_names_the_area_that_cuts_a_target_off_once(
     build: str, monkeypatch: pytest.MonkeyPatch
 ) -> None:
