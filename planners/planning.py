@@ -97,6 +97,8 @@ class Plan:
     objective: float
     safety_distance: float
     timings_ms: Mapping[str, float] = field(default_factory=dict)
+    #: Robots that can reach none of the targets to visit from where they start, and why.
+    stranded: Mapping[str, str] = field(default_factory=dict)
 
 
 @dataclass(frozen=True, slots=True, eq=False)
@@ -425,6 +427,12 @@ def solve_plan(
         )
     unserved = list(model.unserved)
     unserved += [UnservedTarget(target_of[u.node], u.reason) for u in solution.unserved]
+    asked = [model.terminal_of_target[t] for t in wanted if t in model.terminal_of_target]
+    stranded = {
+        r.name: f"no target to visit is reached from ({x:.2f}, {y:.2f}) keeping the safety distance"
+        for k, (r, (x, y)) in enumerate(zip(team.robots, model.starts, strict=True))
+        if asked and not np.isfinite(model.cost[k, model.start_terminals[k], asked]).any()
+    }
     return Plan(
         method=model.method,
         targets=model.targets,
@@ -434,6 +442,7 @@ def solve_plan(
         objective=float(solution.objective),
         safety_distance=model.roadmap.params.safety_distance,
         timings_ms=timings,
+        stranded=stranded,
     )
 
 

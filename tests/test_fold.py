@@ -465,6 +465,28 @@ def test_a_target_behind_an_area_that_lifts_is_inspected_once_it_has(lifts: bool
     check_end(sim)
 
 
+def test_a_robot_the_plan_strands_says_why_until_a_plan_gives_it_work() -> None:
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    inputs = plan_inputs(sim.state)
+    why = "no target to visit is reached from (0.00, 0.00) keeping the safety distance"
+    routes = {
+        "ugv1": ev.PlannedRoute("1.1.ugv1", ((0.5, 0.0), (1.0, 2.5)), (1,), (1,), (2.5,)),
+    }
+    fact = ev.Planned(sim.now(), 1, sim.t, ("mapped",), inputs.starts, routes, {}, stranded={"uav1": why})
+    result = sim.step(fact)
+    assert [n.data for n in result.notices if n.kind == "robot_stranded"] == [
+        {"robot": "uav1", "reason": why}
+    ]
+    assert sim.state.robots["uav1"].describe() == f"idle: {why}"
+    assert sim.state.robots["ugv2"].describe() == "idle"
+    sim.answer_all()
+    sim.step(ev.ReplanRequested(sim.now()))
+    sim.plan()  # round robin: every robot gets work
+    assert sim.state.robots["uav1"].stranded is None and sim.state.robots["uav1"].route is not None
+
+
 def test_a_robot_that_never_reports_is_lost_and_planned_without() -> None:
     sim = Sim()
     sim.start()

@@ -107,6 +107,12 @@ def test_a_start_the_roadmap_does_not_reach_asks_for_a_full_build() -> None:
         session.cost_model(grid, team, targets, safety_distance=0.4, starts=[inside])
     full = build_cost_model(grid, team, targets, safety_distance=0.4, starts=[inside])
     assert np.isinf(full.cost[0, full.start_terminals[0], full.terminal_of_target[0]])
+    plan = solve_plan(full, time_limit_s=0.5)
+    assert not plan.robots[0].targets
+    assert plan.stranded == {
+        "ugv1": "no target to visit is reached from (8.75, 4.00) keeping the safety distance"
+    }
+    assert not solve_plan(model, time_limit_s=0.5).stranded
 
 
 def test_a_target_added_and_then_blocked_over_for_ground_robots_is_left_to_the_drone() -> None:

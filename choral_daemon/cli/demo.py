@@ -116,6 +116,8 @@ class Progress:
             line = f"target {d['target']:>3} inspected by {d['robot']}  [{self.done}/{self.total}]"
         elif e.type == "target_unserved":
             line = f"target {d['target']:>3} unserved: {d['reason']}"
+        elif e.type == "robot_stranded":
+            line = f"{d['robot']} gets no route: {d['reason']}"
         elif e.type == "waiting":
             line = f"waiting for {', '.join(d['waiting_for'])}"
         elif e.type == "phase":

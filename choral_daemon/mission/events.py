@@ -304,7 +304,8 @@ class Planned:
     """Plan number ``seq``, computed from the state at ``requested_at_s``.
 
     ``starts`` is where each robot was planned from: its last report before the request.
-    Robots of the team without a route get no work.
+    Robots of the team without a route get no work; ``stranded`` names those that could reach
+    none of the targets, and why.
     """
 
     kind: ClassVar[str] = "plan"
@@ -318,6 +319,7 @@ class Planned:
     solve_ms: float = 0.0
     plan_ms: float = 0.0
     warm_start: bool = False
+    stranded: Mapping[str, str] = field(default_factory=dict)  # robot -> why it reaches no target
 
 
 @dataclass(frozen=True, slots=True)
@@ -497,6 +499,7 @@ NOTICES = frozenset(
         "plan_superseded",
         "plan_failed",
         "waiting",
+        "robot_stranded",
         "note",
     }
 )

@@ -525,7 +525,10 @@ def _planned(c: _Change, f: ev.Planned) -> None:
         if pr is None or not todo:
             if r.route is not None:
                 c.command(Hold(name))
-            c.robot(name, route=None, paused=False)
+            why = f.stranded.get(name)
+            if why is not None and why != r.stranded:
+                c.notice("robot_stranded", robot=name, reason=why)
+            c.robot(name, route=None, paused=False, stranded=why)
             continue
         eta = {t: e for t, e in zip(pr.targets, pr.eta_s, strict=True) if t in open_now}
         c.robot(
@@ -534,6 +537,7 @@ def _planned(c: _Change, f: ev.Planned) -> None:
             routes=r.routes | {pr.route_id},
             paused=False,
             pause_refused=None,
+            stranded=None,
         )
         c.command(Follow(name, planned_route(pr, open_now)))
         for t in todo:

@@ -89,6 +89,7 @@ class RobotState:
     fault: str | None = None
     paused: bool = False
     pause_refused: str | None = None
+    stranded: str | None = None  # why the last plan could give it no target
     route: RouteState | None = None
     routes: frozenset[str] = frozenset()  # every route id the mission ever gave it
     still_since: float = 0.0  # when it last moved further than STILL_RADIUS_M
@@ -123,7 +124,7 @@ class RobotState:
         elif self.link is Link.UNKNOWN:
             what = "not heard yet"
         elif self.route is None:
-            what = "idle"
+            what = "idle" if self.stranded is None else f"idle: {self.stranded}"
         elif not self.route.accepted:
             what = f"sending route {self.route.route_id}"
         elif self.paused:

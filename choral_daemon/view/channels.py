@@ -680,6 +680,7 @@ DECISION_TYPES = frozenset(
         "way_blocked",
         "target_unserved",
         "waiting",
+        "robot_stranded",
         "failed",
         "restarted",
         "phase",
@@ -694,6 +695,7 @@ _WARNINGS = frozenset(
         "stalled",
         "target_unserved",
         "waiting",
+        "robot_stranded",
         "note",
         "way_blocked",
     }
@@ -736,6 +738,8 @@ def describe(kind: str, at_s: float, data: Mapping[str, Any]) -> str:
             return f"target {d.get('target')} inspected by {robot}"
         case "target_unserved":
             return f"target {d.get('target')} cannot be served: {d.get('reason')}"
+        case "robot_stranded":
+            return f"{robot} gets no route: {d.get('reason')}"
         case "waiting":
             awaited = ", ".join(d.get("waiting_for", []))
             return f"targets are left that no robot can serve now; waiting for {awaited}"
