@@ -446,7 +446,7 @@ def _with_leaves(
         paths=tuple(paths),  # type: ignore[arg-type]
         distance=distance,
         cost=cost,
-        unserved=tuple(base.unserved),
+        unserved=base.unserved,
         timings_ms={},
     )
 

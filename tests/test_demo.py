@@ -1,11 +1,14 @@
 from __future__ import annotations
 
+import asyncio
+import io
 import json
 from pathlib import Path
 
 import pytest
 
 from choral_daemon.cli import main
+from choral_daemon.cli.demo import until_finished
 
 
 def test_demo_inspects_every_target_and_writes_report(
@@ -56,3 +59,43 @@ def test_demo_rejects_bad_injections(
 ) -> None:
     assert main(["demo", "--out", str(tmp_path), "--inject", inject]) == 2
     assert message in capsys.readouterr().err
+
+
+class _Runner:
+    """What :func:`until_finished` watches of a mission runner: its state's wait, its clock."""
+
+    def __init__(self, waiting: tuple[str, ...]) -> None:
+        self.finished = asyncio.Event()
+        self.waiting, self.t, self.aborted = waiting, 0.0, False
+        self.state = self
+
+    def waiting_for(self) -> tuple[str, ...]:
+        return self.waiting
+
+    def now(self) -> float:
+        self.t += 10.0  # ten mission seconds a look
+        return self.t
+
+    def ended(self) -> bool:
+        return self.finished.is_set()
+
+    async def wait_crashed(self) -> None:
+        await asyncio.Event().wait()
+
+    async def abort(self) -> None:
+        self.aborted = True
+        self.finished.set()
+
+
+@pytest.mark.parametrize("waiting", [(), ("uav1 (lost: no telemetry for 10 s)",)])
+async def test_the_demo_aborts_a_mission_that_waits_too_long_and_no_other(waiting: tuple[str, ...]) -> None:
+    runner = _Runner(waiting)
+    out = io.StringIO()
+    task = asyncio.create_task(until_finished(runner, out, wait_s=60.0))  # type: ignore[arg-type]
+    await asyncio.sleep(1.5)  # about seven looks, 70 mission seconds
+    if not waiting:
+        assert not task.done() and not runner.aborted
+        runner.finished.set()
+    await asyncio.wait_for(task, 5)
+    assert runner.aborted == bool(waiting)
+    assert ("the demo aborts it" in out.getvalue()) == bool(waiting)

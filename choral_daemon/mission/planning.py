@@ -178,7 +178,7 @@ def plan_fact(plan: Plan, request: PlanRequest, *, mission_id: int, seq: int, no
         solve_ms=round(plan.timings_ms.get("solve", 0.0), 1),
         plan_ms=round(sum(plan.timings_ms.values()), 1),
         warm_start=request.warm_start is not None,
-        stranded={n: why for n, why in plan.stranded.items() if n not in routes},
+        stranded=dict(plan.stranded),  # (a robot that reaches no target gets no route)
     )
 
 

@@ -678,11 +678,10 @@ class MissionRunner(Service):
     async def block(self, area: BlockedArea, *, for_s: float | None = None) -> int:
         """Keep robots out of ``area`` (for ``for_s`` mission seconds, or until unblocked)."""
         if self.world is not None and not area.cells_in_box(self.world.grid)[1].any():
-            g = self.world.grid
-            (x0, y0), (ny, nx) = g.origin, g.labels.shape
+            (x0, y0), (w, h) = self.world.grid.origin, self.world.grid.size_m
             raise CommandError(
                 f"block: the area {area.describe()} covers no cell of the map "
-                f"(x in {x0:g}..{x0 + nx * g.resolution:g}, y in {y0:g}..{y0 + ny * g.resolution:g} m)"
+                f"(x in {x0:g}..{x0 + w:g}, y in {y0:g}..{y0 + h:g} m)"
             )
         area_id = self._next_area()
         until = None if for_s is None else self.now() + for_s
