@@ -333,11 +333,13 @@ async def _submit(d: Daemon, a: dict[str, Any]) -> Reply:
 class RobotsRefused(Exception):
     """A command the mission took but some robots refused; the reply names them."""
 
-    def __init__(self, command: str, outcome: Outcome) -> None:
+    def __init__(self, command: str, outcome: Outcome, done: str = "") -> None:
         refused = "; ".join(f"{robot} refused: {error}" for robot, error in sorted(outcome.refused.items()))
-        tail = " and is still moving" if command == "pause" and len(outcome.refused) == 1 else ""
-        tail = " and are still moving" if command == "pause" and len(outcome.refused) > 1 else tail
-        super().__init__(f"{command}: {refused}{tail} (mission phase {outcome.phase})")
+        stops = command in ("pause", "block")
+        tail = " and is still moving" if stops and len(outcome.refused) == 1 else ""
+        tail = " and are still moving" if stops and len(outcome.refused) > 1 else tail
+        head = f"{command}: {done}, but" if done else f"{command}:"
+        super().__init__(f"{head} {refused}{tail} (mission phase {outcome.phase})")
         self.outcome = outcome
 
 
@@ -435,8 +437,10 @@ async def _block(d: Daemon, a: dict[str, Any]) -> Reply:
         )
     except AreaError as e:
         raise RequestError(f"block: {e}") from None
-    area_id = await d.running("block").block(area, for_s=a.get("for_s"))
-    return {"area": area_id}
+    area_id, outcome = await d.running("block").block(area, for_s=a.get("for_s"))
+    if outcome.refused:
+        raise RobotsRefused("block", outcome, f"blocked area {area_id}")
+    return {"area": area_id, "held": list(outcome.robots)}
 
 
 async def _prepare_map(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:

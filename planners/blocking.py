@@ -76,6 +76,16 @@ class BlockedArea:
             return f"within {self.radius:g} m of ({x:g}, {y:g}){who}"
         return f"the polygon of {len(self.polygon)} vertices{who}"
 
+    def within(
+        self, x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], margin: float = 0.0
+    ) -> npt.NDArray[np.bool_]:
+        """Which points ``(x, y)`` lie in the area or within ``margin`` metres of it."""
+        if self.centre is not None:
+            near = np.hypot(x - self.centre[0], y - self.centre[1])
+            out: npt.NDArray[np.bool_] = near <= self.radius + margin
+            return out
+        return _inside_polygon(x, y, self.polygon) | (_outline_distance(x, y, self.polygon) <= margin)
+
     def cells(self, grid: SemanticGrid) -> npt.NDArray[np.bool_]:
         """The cells the area touches: every cell whose square meets the circle or the polygon
         (for a polygon, also those whose centre is within half a diagonal of its outline)."""
@@ -140,6 +150,62 @@ def _near_outline(
         t = np.clip(((px - x0) * dx + (py - y0) * dy) / length2, 0.0, 1.0)
         near |= np.hypot(px - (x0 + t * dx), py - (y0 + t * dy)) <= reach
     return near
+
+
+def _outline_distance(
+    px: npt.NDArray[np.float64], py: npt.NDArray[np.float64], poly: Sequence[Point]
+) -> npt.NDArray[np.float64]:
+    """Each point's distance to the polygon's outline."""
+    out = np.full(px.shape, np.inf)
+    n = len(poly)
+    for k in range(n):
+        (x0, y0), (x1, y1) = poly[k], poly[(k + 1) % n]
+        dx, dy = x1 - x0, y1 - y0
+        t = np.clip(((px - x0) * dx + (py - y0) * dy) / (dx * dx + dy * dy or 1.0), 0.0, 1.0)
+        out = np.minimum(out, np.hypot(px - (x0 + t * dx), py - (y0 + t * dy)))
+    return out
+
+
+#: Stretches of a path within this many metres of the nearest one to a robot are each taken
+#: as where the robot may be on it (a path that comes back the way it went passes twice).
+ON_PATH_M = 0.5
+#: The spacing of the points :func:`entry_ahead` tests along a path, in metres.
+ENTRY_STEP_M = 0.05
+
+
+def entry_ahead(
+    area: BlockedArea, path: Sequence[Point], at: Point, reach_m: float, *, margin: float = 0.0
+) -> float | None:
+    """How far a robot at ``at`` following ``path`` (a polyline) goes before it comes within
+    ``margin`` metres of ``area``, looking ``reach_m`` metres ahead: 0.0 when it is there
+    already, None when it keeps out that far.
+
+    Where the robot is on the path is known only from ``at``: each stretch of the path within
+    :data:`ON_PATH_M` of the nearest approach to it is taken as a place it may be, the robot
+    goes there straight, and the nearest entry ahead of any of them counts."""
+    here = np.asarray([at], dtype=np.float64)
+    if area.within(here[:, 0], here[:, 1], margin)[0]:
+        return 0.0
+    pts = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+    if len(pts) == 0:
+        return None
+    if len(pts) == 1:
+        pts = np.concatenate([pts, pts])
+    a, d = pts[:-1], pts[1:] - pts[:-1]
+    t = np.clip(((here - a) * d).sum(axis=1) / np.maximum((d * d).sum(axis=1), 1e-18), 0.0, 1.0)
+    foot = a + t[:, None] * d
+    off = np.hypot(*(foot - here).T)
+    best: float | None = None
+    for k in np.nonzero(off <= off.min() + ON_PATH_M)[0]:
+        ahead = np.concatenate([here, foot[k : k + 1], pts[k + 1 :]])
+        run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ahead, axis=0).T))])
+        s = np.arange(0.0, min(reach_m, float(run[-1])) + ENTRY_STEP_M, ENTRY_STEP_M)
+        s = np.minimum(s, min(reach_m, float(run[-1])))
+        inside = area.within(np.interp(s, run, ahead[:, 0]), np.interp(s, run, ahead[:, 1]), margin)
+        if inside.any():
+            first = float(s[int(np.argmax(inside))])
+            best = first if best is None else min(best, first)
+    return best
 
 
 def block_grid(grid: SemanticGrid, areas: Sequence[BlockedArea]) -> SemanticGrid:

@@ -137,6 +137,8 @@ class Sim:
         r = self.state.robots[name]
         if r.route is None or not r.route.accepted or r.route.stopping or r.link is not Link.UP:
             return False
+        if r.route.held:  # told to hold: it stands until a plan gives it another route
+            return False
         if r.route.targets:
             self.step(ev.Reached(self.now(), name, r.route.route_id, r.route.targets[0]))
         else:
@@ -462,6 +464,70 @@ def test_a_target_behind_an_area_that_lifts_is_inspected_once_it_has(lifts: bool
     assert 0 in sim.state.assigned()
     sim.finish()
     assert sim.state.targets[0].status is TargetStatus.INSPECTED
+    check_end(sim)
+
+
+def test_robots_heading_into_a_new_block_hold_until_the_replan_gives_them_a_way() -> None:
+    """The block names the robots that would be in it before the replan reached them: they
+    are told to hold at once (paused ones stay paused), keep their targets, are not watched for
+    progress meanwhile, and take the next plan's routes; one that refuses to hold is said so."""
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    sim.plan()
+    sim.answer_all()
+    routes = {n: sim.state.robots[n].route for n in ROBOTS}
+    area = BlockedArea(centre=(1.0, 2.5), radius=0.3)
+    result = sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1", "ugv2")))
+    assert [c for c in result.commands] == [Hold("ugv1"), Hold("ugv2")]
+    why = "its way ahead comes into blocked area 1"
+    assert [n.data for n in result.notices if n.kind == "robot_held"] == [
+        {"robot": r, "area": 1, "reason": why} for r in ("ugv1", "ugv2")
+    ]
+    for name in ("ugv1", "ugv2"):
+        r = sim.state.robots[name]
+        assert r.route is not None and r.route.held == why and r.route.targets == routes[name].targets  # type: ignore[union-attr]
+        assert not r.following and r.available
+        assert r.describe() == f"holding on route {r.route.route_id}: {why}"
+    assert sim.state.robots["uav1"].following, "a robot not named goes on"
+    # Held for longer than a stall or a lateness allows: the monitor leaves it be.
+    policy = ReplanPolicy(stall_after_s=1.0, behind_schedule_s=1.0, behind_schedule_ratio=0.0)
+    later = sim.t + 100.0
+    facts = watch(sim.state, later, policy, dict.fromkeys(ROBOTS, later))
+    assert {getattr(f, "robot", None) for f in facts} <= {"uav1"}
+    sim.answer()  # ugv1 holds
+    sim.answer(ok=False)  # ugv2 does not: it goes on, and the operator hears it
+    assert sim.state.robots["ugv1"].route.held == why  # type: ignore[union-attr]
+    assert sim.state.robots["ugv2"].route.held == "" and sim.state.robots["ugv2"].following  # type: ignore[union-attr]
+    assert "ugv2 did not confirm it stopped" in sim.notices[-1].data["text"]
+    sim.report_all()
+    sim.plan()
+    assert all(not sim.state.robots[n].route.held for n in ROBOTS if sim.state.robots[n].route)  # type: ignore[union-attr]
+    assert any(isinstance(c, Follow) and c.robot == "ugv1" for c in sim.inflight)
+    sim.finish()
+    check_end(sim)
+
+
+def test_a_paused_robot_heading_into_a_new_block_is_not_resumed_into_it() -> None:
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    sim.plan()
+    sim.answer_all()
+    sim.step(ev.PauseRequested(sim.now()))
+    sim.answer_all()
+    assert sim.state.robots["ugv1"].paused
+    area = BlockedArea(centre=(1.0, 2.5), radius=0.3)
+    result = sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1",)))
+    assert result.commands == (), "paused already: it stands"
+    result = sim.step(ev.ResumeRequested(sim.now()))
+    resumed = {c.robot for c in result.commands if c.name == "resume"}
+    assert resumed == {"uav1", "ugv2"}, "the held robot waits for its new route"
+    sim.answer_all()
+    sim.report_all()
+    sim.plan()
+    assert any(isinstance(c, Follow) and c.robot == "ugv1" for c in sim.inflight)
+    sim.finish()
     check_end(sim)
 
 

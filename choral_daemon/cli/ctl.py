@@ -240,7 +240,9 @@ def _say(reply: Mapping[str, Any], command: str) -> str:
         case "return-home":
             return "returning home: " + ", ".join(reply.get("robots") or [])
         case "block":
-            return f"blocked area {reply.get('area')}" + phase
+            held = ", ".join(reply.get("held") or [])
+            stopped = f"; holding {held} until the replan: the way ahead comes into it" if held else ""
+            return f"blocked area {reply.get('area')}{stopped}" + phase
         case "unblock":
             return f"unblocked area {reply.get('area')}" + phase
         case "map":
@@ -293,7 +295,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("name", metavar="NAME|all")
     p = sub.add_parser(
         "block",
-        help="keep robots out of the circle of RADIUS metres around X Y (map frame) and replan",
+        help="keep robots out of the circle of RADIUS metres around X Y (map frame) and replan; "
+        "robots about to enter it hold until the replan",
     )
     p.add_argument("x", type=number)
     p.add_argument("y", type=number)

@@ -233,7 +233,8 @@ class Stalled:
 @dataclass(frozen=True, slots=True)
 class AreaBlocked:
     """Robots (those the area applies to) keep out of ``area`` from now, until ``until_s``
-    (None: until unblocked)."""
+    (None: until unblocked). ``held`` are the robots whose way ahead came into it so soon that
+    they would be in it before a replan could reach them: they hold until it does."""
 
     kind: ClassVar[str] = "area_blocked"
     at_s: float
@@ -241,6 +242,7 @@ class AreaBlocked:
     area: BlockedArea
     reason: str
     until_s: float | None = None
+    held: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -500,6 +502,7 @@ NOTICES = frozenset(
         "plan_failed",
         "waiting",
         "robot_stranded",
+        "robot_held",
         "note",
     }
 )

@@ -473,6 +473,16 @@ def _area_blocked(c: _Change, f: ev.AreaBlocked) -> None:
         blocks={**c.s.blocks, f.area_id: BlockState(f.area, f.reason, f.at_s, f.until_s)},
         last_area_id=f.area_id,
     )
+    why = f"its way ahead comes into blocked area {f.area_id}"
+    for name in f.held:  # stopped now: the replan would reach them in the area
+        r = c.s.robots.get(name)
+        route = None if r is None else r.route
+        if r is None or route is None or route.survey or route.stopping or route.held:
+            continue
+        if not (c.s.phase is P.PAUSED and r.paused):
+            c.command(Hold(name))
+        c.robot(name, route=replace(route, held=why))
+        c.notice("robot_held", robot=name, area=f.area_id, reason=why)
     c.trigger("area_blocked", detail=str(f.area_id))
 
 
@@ -604,8 +614,11 @@ def _refused(c: _Change, f: ev.Refused) -> None:
                 c.robot(f.robot, fault=f"refused its route: {f.error}")
             c.stop(f.robot, "leg_failed")
         case "hold" | "return_home":
-            if r.route is not None and r.route.stopping:
+            route = r.route
+            if route is not None and (route.stopping or route.held):
                 c.notice("note", robot=f.robot, text=f"{f.robot} did not confirm it stopped: {f.error}")
+            if route is not None and route.held:  # it goes on, as far as the mission knows
+                c.robot(f.robot, route=replace(route, held=""))
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, pause_refused=f.error)
@@ -635,7 +648,7 @@ def _resume(c: _Change, f: ev.ResumeRequested) -> None:
                 accepted_at=route.accepted_at + paused_for,
                 due={t: d + paused_for for t, d in route.due.items()},
             )
-        if r.paused:
+        if r.paused and not (route is not None and route.held):  # a held robot waits for its plan
             c.command(Resume(name))
         c.robot(name, route=route, still_since=f.at_s, pause_refused=None)
     c.set(paused_at=None)

@@ -15,7 +15,7 @@ import asyncio
 import contextlib
 import math
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -32,7 +32,7 @@ from adapters.types import (
     TargetReached,
     Telemetry,
 )
-from planners.blocking import BlockedArea, block_grid, reached_from
+from planners.blocking import BlockedArea, block_grid, entry_ahead, reached_from
 from planners.errors import MapError
 from planners.grid import SemanticGrid
 from planners.maps import load_map, save_map, updated_map
@@ -77,6 +77,10 @@ CAMERA_WATCH_S = 0.25
 PLAN_ATTEMPTS = 3
 #: Mission seconds before a failed plan is tried again.
 PLAN_RETRY_S = 2.0
+#: A robot whose way ahead comes into a newly blocked area holds at once when it would get
+#: there, at its planned speed, within the replan's time limit and this many wall seconds more
+#: (building the plan, sending the routes): the replan would reach it too late.
+HOLD_AHEAD_S = 5.0
 
 
 class CommandError(Exception):
@@ -675,8 +679,10 @@ class MissionRunner(Service):
         self.world = world_of(grid, self.state.targets)
         return tid
 
-    async def block(self, area: BlockedArea, *, for_s: float | None = None) -> int:
-        """Keep robots out of ``area`` (for ``for_s`` mission seconds, or until unblocked)."""
+    async def block(self, area: BlockedArea, *, for_s: float | None = None) -> tuple[int, Outcome]:
+        """Keep robots out of ``area`` (for ``for_s`` mission seconds, or until unblocked); the
+        robots whose way ahead comes into it soon hold until the replan reaches them (the
+        outcome's ``robots``). Returns the area's id."""
         if self.world is not None and not area.cells_in_box(self.world.grid)[1].any():
             (x0, y0), (w, h) = self.world.grid.origin, self.world.grid.size_m
             raise CommandError(
@@ -685,8 +691,26 @@ class MissionRunner(Service):
             )
         area_id = self._next_area()
         until = None if for_s is None else self.now() + for_s
-        await self.operate(ev.AreaBlocked(self.now(), area_id, area, "the operator blocked it", until))
-        return area_id
+        held = self._heading_into(area)
+        fact = ev.AreaBlocked(self.now(), area_id, area, "the operator blocked it", until, held)
+        outcome = await self.operate(fact)
+        return area_id, replace(outcome, robots=held)
+
+    def _heading_into(self, area: BlockedArea) -> tuple[str, ...]:
+        """The robots following a route that comes within the safety distance of ``area``
+        before a replan could reach them (:data:`HOLD_AHEAD_S`)."""
+        out = []
+        for name, r in self.state.robots.items():
+            spec = self._specs.get(name)
+            route = r.route
+            if spec is None or route is None or route.survey or route.stopping or r.position is None:
+                continue
+            if not area.applies_to(spec.platform):
+                continue
+            reach = spec.speed * (self.policy.replan_time_limit_s + HOLD_AHEAD_S) * self.clock.scale
+            if entry_ahead(area, route.path, r.position, reach, margin=self.spec.safety_distance) is not None:
+                out.append(name)
+        return tuple(out)
 
     async def update_map(self, grid: SemanticGrid, source: str) -> tuple[int, int]:
         """Plan from now on the mission's map with the cells ``grid`` covers replaced (a survey

@@ -57,7 +57,8 @@ class RouteState:
     expected (mission seconds), set once the robot accepts the route. A route that is
     ``stopping`` belongs to a robot the mission is taking out of work: its targets stay
     reserved for it until the robot has answered the hold (or return-home) command, then
-    they are released with ``release`` as the replan trigger.
+    they are released with ``release`` as the replan trigger. A route ``held`` (why) is one the
+    robot was told to stop on, keeping its targets, until the next plan gives it another.
     """
 
     route_id: str
@@ -70,6 +71,7 @@ class RouteState:
     survey: bool = False
     stopping: bool = False
     release: str = ""
+    held: str = ""  # why the robot was told to hold on it until the next plan (it is not followed)
 
 
 @dataclass(frozen=True, slots=True)
@@ -109,7 +111,8 @@ class RobotState:
 
     @property
     def following(self) -> bool:
-        return self.route is not None and self.route.accepted and not self.route.stopping
+        route = self.route
+        return route is not None and route.accepted and not route.stopping and not route.held
 
     def describe(self) -> str:
         """The robot's state in a few words, as status shows it."""
@@ -127,6 +130,8 @@ class RobotState:
             what = "idle" if self.stranded is None else f"idle: {self.stranded}"
         elif not self.route.accepted:
             what = f"sending route {self.route.route_id}"
+        elif self.route.held:
+            what = f"holding on route {self.route.route_id}: {self.route.held}"
         elif self.paused:
             what = f"paused on route {self.route.route_id}"
         else:

@@ -681,6 +681,7 @@ DECISION_TYPES = frozenset(
         "target_unserved",
         "waiting",
         "robot_stranded",
+        "robot_held",
         "failed",
         "restarted",
         "phase",
@@ -696,6 +697,7 @@ _WARNINGS = frozenset(
         "target_unserved",
         "waiting",
         "robot_stranded",
+        "robot_held",
         "note",
         "way_blocked",
     }
@@ -740,6 +742,8 @@ def describe(kind: str, at_s: float, data: Mapping[str, Any]) -> str:
             return f"target {d.get('target')} cannot be served: {d.get('reason')}"
         case "robot_stranded":
             return f"{robot} gets no route: {d.get('reason')}"
+        case "robot_held":
+            return f"{robot} holds until the replan: {d.get('reason')}"
         case "waiting":
             awaited = ", ".join(d.get("waiting_for", []))
             return f"targets are left that no robot can serve now; waiting for {awaited}"
