@@ -335,7 +335,7 @@ class RobotsRefused(Exception):
 
     def __init__(self, command: str, outcome: Outcome, done: str = "") -> None:
         refused = "; ".join(f"{robot} refused: {error}" for robot, error in sorted(outcome.refused.items()))
-        stops = command in ("pause", "block")
+        stops = command in ("pause", "block", "map")
         tail = " and is still moving" if stops and len(outcome.refused) == 1 else ""
         tail = " and are still moving" if stops and len(outcome.refused) > 1 else tail
         head = f"{command}: {done}, but" if done else f"{command}:"
@@ -461,8 +461,10 @@ async def _prepare_map(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:
 
 async def _map(d: Daemon, a: dict[str, Any]) -> Reply:
     runner = d.running("map")
-    number, changed = await runner.update_map(a["grid"], a["source"])
-    return {"update": number, "changed": changed, "phase": runner.phase.value}
+    number, changed, outcome = await runner.update_map(a["grid"], a["source"])
+    if outcome.refused:
+        raise RobotsRefused("map", outcome, f"map update {number}")
+    return {"update": number, "changed": changed, "held": list(outcome.robots), "phase": runner.phase.value}
 
 
 async def _unblock(d: Daemon, a: dict[str, Any]) -> Reply:

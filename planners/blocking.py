@@ -14,7 +14,7 @@ the robots can reach any more is named unserved with the areas that cut it off.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -30,6 +30,8 @@ from .targets import Target
 from .team import Platform, Team
 
 Point = tuple[float, float]
+#: Which of some points (an ``(N, 2)`` array) are where a robot is not to come.
+Near = Callable[[npt.NDArray[np.float64]], npt.NDArray[np.bool_]]
 
 
 @dataclass(frozen=True, slots=True)
@@ -76,10 +78,9 @@ class BlockedArea:
             return f"within {self.radius:g} m of ({x:g}, {y:g}){who}"
         return f"the polygon of {len(self.polygon)} vertices{who}"
 
-    def within(
-        self, x: npt.NDArray[np.float64], y: npt.NDArray[np.float64], margin: float = 0.0
-    ) -> npt.NDArray[np.bool_]:
-        """Which points ``(x, y)`` lie in the area or within ``margin`` metres of it."""
+    def within(self, points: npt.NDArray[np.float64], margin: float = 0.0) -> npt.NDArray[np.bool_]:
+        """Which ``points`` (an ``(N, 2)`` array) lie in the area or within ``margin`` metres of it."""
+        x, y = points[:, 0], points[:, 1]
         if self.centre is not None:
             near = np.hypot(x - self.centre[0], y - self.centre[1])
             out: npt.NDArray[np.bool_] = near <= self.radius + margin
@@ -174,17 +175,20 @@ ENTRY_STEP_M = 0.05
 
 
 def entry_ahead(
-    area: BlockedArea, path: Sequence[Point], at: Point, reach_m: float, *, margin: float = 0.0
+    path: Sequence[Point],
+    at: Point,
+    reach_m: float,
+    comes_into: Near,
 ) -> float | None:
-    """How far a robot at ``at`` following ``path`` (a polyline) goes before it comes within
-    ``margin`` metres of ``area``, looking ``reach_m`` metres ahead: 0.0 when it is there
-    already, None when it keeps out that far.
+    """How far a robot at ``at`` following ``path`` (a polyline) goes before it comes to a
+    point where ``comes_into`` (of an ``(N, 2)`` array of points) is true, looking ``reach_m``
+    metres ahead: 0.0 when it is at one already, None when it comes to none that far.
 
     Where the robot is on the path is known only from ``at``: each stretch of the path within
     :data:`ON_PATH_M` of the nearest approach to it is taken as a place it may be, the robot
     goes there straight, and the nearest entry ahead of any of them counts."""
     here = np.asarray([at], dtype=np.float64)
-    if area.within(here[:, 0], here[:, 1], margin)[0]:
+    if comes_into(here)[0]:
         return 0.0
     pts = np.asarray(path, dtype=np.float64).reshape(-1, 2)
     if len(pts) == 0:
@@ -201,7 +205,7 @@ def entry_ahead(
         run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(ahead, axis=0).T))])
         s = np.arange(0.0, min(reach_m, float(run[-1])) + ENTRY_STEP_M, ENTRY_STEP_M)
         s = np.minimum(s, min(reach_m, float(run[-1])))
-        inside = area.within(np.interp(s, run, ahead[:, 0]), np.interp(s, run, ahead[:, 1]), margin)
+        inside = comes_into(np.stack([np.interp(s, run, ahead[:, 0]), np.interp(s, run, ahead[:, 1])], 1))
         if inside.any():
             first = float(s[int(np.argmax(inside))])
             best = first if best is None else min(best, first)

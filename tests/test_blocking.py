@@ -5,7 +5,9 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
+from collections.abc import Awaitable, Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -18,8 +20,9 @@ from choral_daemon.journal import EventRecord
 from choral_daemon.mission import MissionPhase, MissionSpec, ReplanPolicy
 from choral_daemon.mission import events as ev
 from choral_daemon.mission import planning as mission_planning
+from choral_daemon.mission.runner import MissionRunner, Outcome
 from choral_daemon.mission.world import World
-from planners.blocking import ENTRY_STEP_M, BlockedArea, block_grid, blocked_cost_model, entry_ahead
+from planners.blocking import ENTRY_STEP_M, BlockedArea, Near, block_grid, blocked_cost_model, entry_ahead
 from planners.costs import Method
 from planners.errors import AreaError
 from planners.grid import make_grid
@@ -106,32 +109,37 @@ def test_areas_touch_the_cells_they_cover_and_refuse_nonsense() -> None:
             BlockedArea(**bad)  # type: ignore[arg-type]
 
 
+def near(area: BlockedArea, margin: float = 0.0):  # type: ignore[no-untyped-def]
+    return lambda points: area.within(points, margin)
+
+
 def test_the_entry_ahead_is_where_a_path_followed_from_a_point_first_comes_near_an_area() -> None:
     circle = BlockedArea(centre=(5.0, 0.0), radius=1.0)
     line = [(0.0, 0.0), (10.0, 0.0)]
     step = ENTRY_STEP_M
-    assert entry_ahead(circle, line, (1.0, 0.0), 10.0) == pytest.approx(3.0, abs=step)
-    assert entry_ahead(circle, line, (1.0, 0.0), 2.9) is None, "not within reach"
-    assert entry_ahead(circle, line, (7.0, 0.0), 10.0) is None, "behind the robot"
-    assert entry_ahead(circle, line, (5.5, 0.2), 10.0) == 0.0, "in it already"
+    assert entry_ahead(line, (1.0, 0.0), 10.0, near(circle)) == pytest.approx(3.0, abs=step)
+    assert entry_ahead(line, (1.0, 0.0), 2.9, near(circle)) is None, "not within reach"
+    assert entry_ahead(line, (7.0, 0.0), 10.0, near(circle)) is None, "behind the robot"
+    assert entry_ahead(line, (5.5, 0.2), 10.0, near(circle)) == 0.0, "in it already"
     # Beside the path: the robot goes to it first (0.3 m), then along it.
-    assert entry_ahead(circle, line, (2.0, 0.3), 10.0) == pytest.approx(0.3 + 2.0, abs=step)
+    assert entry_ahead(line, (2.0, 0.3), 10.0, near(circle)) == pytest.approx(0.3 + 2.0, abs=step)
     # A margin grows the area: a path 2 m from the centre passes 1 m from the circle.
     side = [(0.0, 2.0), (10.0, 2.0)]
-    assert entry_ahead(circle, side, (1.0, 2.0), 10.0) is None
-    assert entry_ahead(circle, side, (1.0, 2.0), 10.0, margin=1.2) == pytest.approx(
+    assert entry_ahead(side, (1.0, 2.0), 10.0, near(circle)) is None
+    assert entry_ahead(side, (1.0, 2.0), 10.0, near(circle, 1.2)) == pytest.approx(
         4.0 - math.sqrt(2.2**2 - 4.0), abs=step
     )
     # Out and back along the same line: on the way back it has the circle ahead at once.
     back = [(0.0, 0.0), (10.0, 0.0), (0.0, 0.1)]
-    assert entry_ahead(circle, back, (6.5, 0.07), 20.0) == pytest.approx(0.5, abs=2 * step)
+    assert entry_ahead(back, (6.5, 0.07), 20.0, near(circle)) == pytest.approx(0.5, abs=2 * step)
     square = BlockedArea(polygon=((4.0, -1.0), (6.0, -1.0), (6.0, 1.0), (4.0, 1.0)))
-    assert entry_ahead(square, line, (1.0, 0.0), 10.0) == pytest.approx(3.0, abs=step)
-    assert entry_ahead(square, [(0.0, 1.3), (10.0, 1.3)], (0.0, 1.3), 10.0) is None
-    assert entry_ahead(square, [(0.0, 1.3), (10.0, 1.3)], (0.0, 1.3), 10.0, margin=0.4) == pytest.approx(
+    above = [(0.0, 1.3), (10.0, 1.3)]
+    assert entry_ahead(line, (1.0, 0.0), 10.0, near(square)) == pytest.approx(3.0, abs=step)
+    assert entry_ahead(above, (0.0, 1.3), 10.0, near(square)) is None
+    assert entry_ahead(above, (0.0, 1.3), 10.0, near(square, 0.4)) == pytest.approx(
         4.0 - math.sqrt(0.4**2 - 0.3**2), abs=step
     )
-    assert entry_ahead(circle, [(2.0, 0.0)], (1.0, 0.0), 10.0) is None, "a one-point path stays there"
+    assert entry_ahead([(2.0, 0.0)], (1.0, 0.0), 10.0, near(circle)) is None, "a one-point path stays there"
 
 
 def test_a_blocked_corridor_cuts_off_the_room_behind_it_for_the_robots_it_applies_to() -> None:
@@ -348,23 +356,23 @@ async def test_a_robot_stopped_by_a_hidden_obstacle_blocks_the_corridor_and_the_
     assert later and after[0].data["routes"], "and went on with the targets it can still reach"
 
 
-async def test_a_robot_heading_into_an_area_the_operator_blocks_holds_and_never_enters_it(
-    tmp_path: Path,
-) -> None:
-    """The replan after a block takes long here (its plan waits 10 mission seconds, in which a
-    robot goes 5 m): the robot whose way ahead runs into the new area holds at once, keeps out
-    of it, and takes the new plan's routes; the room the area cuts off is unserved."""
+async def run_into_a_change(
+    tmp_path: Path, trigger: str, comes_into: Near, change: Callable[[MissionRunner], Awaitable[Outcome]]
+) -> tuple[str, Outcome, list[EventRecord], dict[str, Any]]:
+    """A two-room mission whose replans for ``trigger`` take long (10 mission seconds, in which
+    a robot goes 5 m): once a robot's way ahead comes where ``comes_into`` says 1 to 3 m on,
+    ``change`` is made. Returns that robot, the change's outcome, those of its reports that came
+    after the change, and the mission's final report."""
     map_file = save_map(two_rooms(), tmp_path / "map")
     daemon = two_rooms_daemon(tmp_path, scale=10.0)
     compute = daemon.planner.compute
 
-    async def slow_after_a_block(request: mission_planning.PlanRequest) -> Plan:
-        if "area_blocked" in request.triggers:
+    async def slow(request: mission_planning.PlanRequest) -> Plan:
+        if trigger in request.triggers:
             await asyncio.sleep(1.0)
         return await compute(request)
 
-    daemon.planner.compute = slow_after_a_block  # type: ignore[method-assign]
-    area = BlockedArea(centre=(10.5, 4.7), radius=0.7)  # across the corridor: it closes it
+    daemon.planner.compute = slow  # type: ignore[method-assign]
     events: list[EventRecord] = []
     async with daemon:
         daemon.subscribe(events.append)
@@ -375,27 +383,46 @@ async def test_a_robot_heading_into_an_area_the_operator_blocks_holds_and_never_
         def heading_in() -> str | None:
             for name, r in runner.state.robots.items():
                 if r.following and r.position is not None and r.route is not None:
-                    ahead = entry_ahead(area, r.route.path, r.position, 50.0, margin=SAFETY)
+                    ahead = entry_ahead(r.route.path, r.position, 50.0, comes_into)
                     if ahead is not None and 1.0 < ahead < 3.0:
                         return name
             return None
 
         await until(lambda: heading_in() is not None, 60, "a robot makes for the corridor")
         name = heading_in()
-        area_id, outcome = await runner.block(area)
-        blocked_at = events[-1].id
-        assert name in outcome.robots and not outcome.refused
+        assert name is not None
+        outcome = await change(runner)
+        changed_at = max(e.id for e in events if e.type == trigger)
         await asyncio.wait_for(runner.finished.wait(), 90)
         report = daemon.status()
-    held = [e for e in events if e.type == "robot_held"]
-    assert [e.data["robot"] for e in held if e.data["robot"] == name] == [name]
-    after = [e for e in events if e.id > blocked_at and e.type == "report" and e.data["robot"] == name]
+    after = [e for e in events if e.id > changed_at and e.type == "report" and e.data["robot"] == name]
     assert after, "it went on reporting"
+    (held,) = [e for e in events if e.type == "robot_held" and e.data["robot"] == name]
+    plans = [e for e in events if e.type == "plan" and e.id > changed_at]
+    assert plans and plans[0].id > held.id and trigger in plans[0].data["triggers"], "held before the replan"
+    return name, outcome, after, report
+
+
+async def test_a_robot_heading_into_an_area_the_operator_blocks_holds_and_never_enters_it(
+    tmp_path: Path,
+) -> None:
+    """The robot whose way ahead runs into the new area holds at once, keeps out of it, and
+    takes the new plan's routes; the room the area cuts off is unserved."""
+    area = BlockedArea(centre=(10.5, 4.7), radius=0.7)  # across the corridor: it closes it
+    ids: list[int] = []
+
+    async def block(runner: MissionRunner) -> Outcome:
+        area_id, outcome = await runner.block(area)
+        ids.append(area_id)
+        return outcome
+
+    name, outcome, after, report = await run_into_a_change(
+        tmp_path, "area_blocked", near(area, SAFETY), block
+    )
+    assert name in outcome.robots and not outcome.refused
     closest = min(math.dist((e.data["x"], e.data["y"]), area.centre) for e in after)  # type: ignore[arg-type]
     assert closest > area.radius, f"{name} came {closest:.2f} m from the centre, into the area"
-    plans = [e for e in events if e.type == "plan" and e.id > blocked_at]
-    assert plans and "area_blocked" in plans[0].data["triggers"]
     assert report["outcome"] == "done"
     east = [t for t in report["targets"] if t["xy"][0] > 13]
     assert east and all(t["status"] == "unserved" for t in east)
-    assert all(f"cut off by blocked area {area_id}" in t["reason"] for t in east)
+    assert all(f"cut off by blocked area {ids[0]}" in t["reason"] for t in east)

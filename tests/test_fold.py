@@ -482,7 +482,7 @@ def test_robots_heading_into_a_new_block_hold_until_the_replan_gives_them_a_way(
     assert [c for c in result.commands] == [Hold("ugv1"), Hold("ugv2")]
     why = "its way ahead comes into blocked area 1"
     assert [n.data for n in result.notices if n.kind == "robot_held"] == [
-        {"robot": r, "area": 1, "reason": why} for r in ("ugv1", "ugv2")
+        {"robot": r, "reason": why} for r in ("ugv1", "ugv2")
     ]
     for name in ("ugv1", "ugv2"):
         r = sim.state.robots[name]
@@ -504,6 +504,32 @@ def test_robots_heading_into_a_new_block_hold_until_the_replan_gives_them_a_way(
     sim.plan()
     assert all(not sim.state.robots[n].route.held for n in ROBOTS if sim.state.robots[n].route)  # type: ignore[union-attr]
     assert any(isinstance(c, Follow) and c.robot == "ugv1" for c in sim.inflight)
+    sim.finish()
+    check_end(sim)
+
+
+def test_a_map_update_and_a_way_a_robot_found_blocked_hold_the_robots_they_name() -> None:
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    sim.plan()
+    sim.answer_all()
+    result = sim.step(ev.MapUpdated(sim.now(), 1, "update.yaml", 12, "survey", (), (), ("uav1",)))
+    assert result.commands == (Hold("uav1"),)
+    assert sim.state.robots["uav1"].route.held == (  # type: ignore[union-attr]
+        "its way ahead comes near an obstacle map update 1 (survey) found"
+    )
+    sim.answer_all()
+    failed = sim.state.robots["ugv1"].route
+    assert failed is not None
+    area = BlockedArea(centre=(3.0, 2.5), radius=0.5)
+    way = ev.WayBlocked(
+        sim.now(), "ugv1", failed.route_id, "no path", "NO_VALID_PATH", 1, area, None, ("ugv1", "ugv2")
+    )
+    result = sim.step(way)
+    assert result.commands == (Hold("ugv2"),), "the robot that found it has given its route up already"
+    assert sim.state.robots["ugv1"].route is None
+    assert sim.state.robots["ugv2"].route.held == "its way ahead comes into blocked area 1"  # type: ignore[union-attr]
     sim.finish()
     check_end(sim)
 
@@ -725,14 +751,16 @@ def act(sim: Sim, data: st.DataObject, action: str) -> None:
             return
         case "block":
             area = BlockedArea(centre=(float(tid), 2.5), radius=0.5)
-            fact = ev.AreaBlocked(now, sim.state.last_area_id + 1, area, "test", now + 20.0)
+            held = tuple(data.draw(st.sets(st.sampled_from(ROBOTS), max_size=2)))  # heading into it
+            fact = ev.AreaBlocked(now, sim.state.last_area_id + 1, area, "test", now + 20.0, held)
         case "unblock":
             fact = ev.AreaUnblocked(now, data.draw(st.integers(0, sim.state.last_area_id + 1)))
         case "way":
             area = BlockedArea(centre=(float(tid), 2.5), radius=0.5)
             route_id = _route_id(data, sim, robot)
+            held = tuple(data.draw(st.sets(st.sampled_from(ROBOTS), max_size=2)))
             fact = ev.WayBlocked(
-                now, robot, route_id, "no path", "NO_VALID_PATH", sim.state.last_area_id + 1, area
+                now, robot, route_id, "no path", "NO_VALID_PATH", sim.state.last_area_id + 1, area, None, held
             )
         case "monitor":
             for f in watch(sim.state, now, ReplanPolicy(), {}):

@@ -17,6 +17,7 @@ from choral_daemon.journal import EventRecord
 from choral_daemon.mission import CommandError, MissionPhase, MissionSpec
 from choral_daemon.mission import events as ev
 from choral_daemon.mission.planning import PlanRequest
+from choral_daemon.mission.runner import MissionRunner, Outcome
 from choral_daemon.view import MissionFeed, Recorder
 from choral_daemon.view import channels as ch
 from planners.errors import MapError
@@ -24,7 +25,7 @@ from planners.grid import make_grid
 from planners.maps import grid_from_payload, load_map, map_payload, save_map, updated_map
 from planners.planning import Plan
 from tests.conftest import CLASSES, OBSTACLE
-from tests.test_blocking import HIDDEN, RES, SAFETY, two_rooms, two_rooms_daemon
+from tests.test_blocking import HIDDEN, RES, SAFETY, run_into_a_change, two_rooms, two_rooms_daemon
 from tests.test_daemon_supervision import until
 from tests.test_fold import Sim
 from tests.test_view import decode_all
@@ -145,7 +146,7 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
         await first.submit(spec)
         runner = first.running("t")
         await until(lambda: runner.phase is MissionPhase.MONITOR, 30, "the first plan is dispatched")
-        number, changed = await runner.update_map(closed, "rubble survey")
+        number, changed, _ = await runner.update_map(closed, "rubble survey")
         assert number == 1 and changed == int((closed.labels != grid.labels).sum()) > 0
         assert runner.world is not None and np.array_equal(runner.world.grid.labels, closed.labels)
         file = runner.state.map_file
@@ -209,12 +210,19 @@ async def test_a_survey_update_closing_the_corridor_is_planned_around_and_kept_o
                 assert not (x > 13.0).any(), "through the rubble"
 
 
-async def test_a_robot_that_meets_the_rubble_before_the_updates_replan_is_planned_on(tmp_path: Path) -> None:
+async def test_a_robot_that_meets_the_rubble_before_the_updates_replan_is_planned_on(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
     """The other order: the update's replan goes out after a robot has reached the rubble
     (held back here, as a loaded machine can). Its failed goal blocks an area of cells the
     update made obstacles already; the mission plans on, and the east room is unserved."""
+    from choral_daemon.mission import runner as mission_runner
+
     map_file = save_map(two_rooms(), tmp_path / "map")
     daemon = two_rooms_daemon(tmp_path, hidden=(HIDDEN,), scale=10.0)
+    # No robot is held on its way there (none would be that was farther from the rubble than
+    # the update's replan was expected to take it): the hold looks no way ahead.
+    monkeypatch.setattr(mission_runner, "HOLD_AHEAD_S", -daemon.config.policy.replan_time_limit_s)
     events: list[EventRecord] = []
     daemon.subscribe(events.append)
     compute = daemon.planner.compute
@@ -253,3 +261,28 @@ def test_ctl_refuses_a_map_too_large_for_one_request(tmp_path: Path, monkeypatch
         read_map_file(path, None)
     with pytest.raises(CtlError, match="needs its resolution"):
         read_map_file(tmp_path / "survey.pgm", None)
+
+
+async def test_a_robot_heading_into_what_a_survey_update_closes_holds_and_keeps_out(tmp_path: Path) -> None:
+    """As for a block: the update's replan takes long, and the robot whose way ahead comes
+    near the rubble holds at once instead of driving in."""
+    closed = closed_corridor()
+    before = two_rooms()
+
+    def rubble(points: np.ndarray) -> np.ndarray:
+        return (closed.distance_at(points) < SAFETY) & (before.distance_at(points) >= SAFETY)  # type: ignore[no-any-return]
+
+    async def update(runner: MissionRunner) -> Outcome:
+        number, _, outcome = await runner.update_map(closed, "rubble survey")
+        assert number == 1
+        return outcome
+
+    name, outcome, after, report = await run_into_a_change(tmp_path, "map_updated", rubble, update)
+    assert name in outcome.robots and not outcome.refused
+    inside = [
+        (e.data["x"], e.data["y"]) for e in after if closed.labels_at((e.data["x"], e.data["y"])) == OBSTACLE
+    ]
+    assert not inside, f"{name} drove into the rubble at {inside[:3]}"
+    assert report["outcome"] == "done"
+    east = [t for t in report["targets"] if t["xy"][0] > 13]
+    assert east and all(t["status"] == "unserved" for t in east)

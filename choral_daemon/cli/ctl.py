@@ -215,6 +215,11 @@ def format_status(report: Mapping[str, Any]) -> str:
     return "\n".join([*lines, *_table(rows)])
 
 
+def _holding(reply: Mapping[str, Any], why: str) -> str:
+    held = ", ".join(reply.get("held") or [])
+    return f"; holding {held} until the replan: {why}" if held else ""
+
+
 def _say(reply: Mapping[str, Any], command: str) -> str:
     phase = f" (phase {reply['phase']})" if "phase" in reply else ""
     match command:
@@ -240,13 +245,13 @@ def _say(reply: Mapping[str, Any], command: str) -> str:
         case "return-home":
             return "returning home: " + ", ".join(reply.get("robots") or [])
         case "block":
-            held = ", ".join(reply.get("held") or [])
-            stopped = f"; holding {held} until the replan: the way ahead comes into it" if held else ""
-            return f"blocked area {reply.get('area')}{stopped}" + phase
+            held = _holding(reply, "the way ahead comes into it")
+            return f"blocked area {reply.get('area')}{held}" + phase
         case "unblock":
             return f"unblocked area {reply.get('area')}" + phase
         case "map":
-            return f"map update {reply.get('update')}: {reply.get('changed')} cells changed" + phase
+            held = _holding(reply, "the way ahead comes near an obstacle it adds")
+            return f"map update {reply.get('update')}: {reply.get('changed')} cells changed{held}" + phase
     return "ok"
 
 

@@ -267,6 +267,7 @@ class WayBlocked:
     area_id: int
     area: BlockedArea
     until_s: float | None = None
+    held: tuple[str, ...] = ()  # other robots of its kind on their way there, as for AreaBlocked
 
 
 @dataclass(frozen=True, slots=True)
@@ -274,7 +275,9 @@ class MapUpdated:
     """The mission plans on a new map from now (a survey update): update ``number``, kept in
     ``file`` (relative to the state directory), ``changed`` cells differing from the map before.
     Targets stay as they are: ``cut_off`` are those the robots could reach before and cannot
-    now, ``reopened`` those an earlier update cut off that they can reach again."""
+    now, ``reopened`` those an earlier update cut off that they can reach again. ``held`` are
+    the robots whose way ahead comes within the safety distance of an obstacle it adds sooner
+    than a replan could reach them: they hold until it does."""
 
     kind: ClassVar[str] = "map_updated"
     at_s: float
@@ -284,6 +287,7 @@ class MapUpdated:
     source: str
     cut_off: tuple[int, ...] = ()
     reopened: tuple[int, ...] = ()
+    held: tuple[str, ...] = ()
 
 
 # -- plans and commands ----------------------------------------------------------------------

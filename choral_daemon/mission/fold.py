@@ -473,8 +473,15 @@ def _area_blocked(c: _Change, f: ev.AreaBlocked) -> None:
         blocks={**c.s.blocks, f.area_id: BlockState(f.area, f.reason, f.at_s, f.until_s)},
         last_area_id=f.area_id,
     )
-    why = f"its way ahead comes into blocked area {f.area_id}"
-    for name in f.held:  # stopped now: the replan would reach them in the area
+    _hold(c, f.held, f"its way ahead comes into blocked area {f.area_id}")
+    c.trigger("area_blocked", detail=str(f.area_id))
+
+
+def _hold(c: _Change, names: Iterable[str], why: str) -> None:
+    """Stop robots now that the replan a change asks for would reach too late (their way runs
+    into what changed): each holds on its route, keeping its targets, until a plan gives it
+    another. A paused robot stands already."""
+    for name in names:
         r = c.s.robots.get(name)
         route = None if r is None else r.route
         if r is None or route is None or route.survey or route.stopping or route.held:
@@ -482,8 +489,7 @@ def _area_blocked(c: _Change, f: ev.AreaBlocked) -> None:
         if not (c.s.phase is P.PAUSED and r.paused):
             c.command(Hold(name))
         c.robot(name, route=replace(route, held=why))
-        c.notice("robot_held", robot=name, area=f.area_id, reason=why)
-    c.trigger("area_blocked", detail=str(f.area_id))
+        c.notice("robot_held", robot=name, reason=why)
 
 
 def _area_unblocked(c: _Change, f: ev.AreaUnblocked) -> None:
@@ -500,12 +506,12 @@ def _way_blocked(c: _Change, f: ev.WayBlocked) -> None:
             blocks={**c.s.blocks, f.area_id: BlockState(f.area, f.reason, f.at_s, f.until_s, f.robot)},
             last_area_id=f.area_id,
         )
-    if route is None:
-        c.trigger("area_blocked", detail=str(f.area_id))
-        return
-    if route.survey:
-        c._survey_failed(f"the survey flight failed: {f.reason} ({f.code})")
-    c.drop_route(f.robot, "way_blocked", f"{f.reason} ({f.code})")
+    if route is not None:
+        if route.survey:
+            c._survey_failed(f"the survey flight failed: {f.reason} ({f.code})")
+        c.drop_route(f.robot, "way_blocked", f"{f.reason} ({f.code})")
+    others = (n for n in f.held if n != f.robot)  # of its kind, on their way there too
+    _hold(c, others, f"its way ahead comes into blocked area {f.area_id}")
     c.trigger("area_blocked", detail=str(f.area_id))
 
 
@@ -516,6 +522,7 @@ def _map_updated(c: _Change, f: ev.MapUpdated) -> None:
     kept = {t: u for t, u in c.s.cut_off.items() if t not in f.reopened}
     cut = {t: update for t in f.cut_off if t in c.s.targets}
     c.set(map_update=f.number, map_file=f.file, cut_off=kept | cut)
+    _hold(c, f.held, f"its way ahead comes near an obstacle {update} found")
     c.trigger("map_updated", detail=f"update {f.number}: {f.changed} cells")
 
 

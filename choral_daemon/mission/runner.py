@@ -19,6 +19,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import numpy.typing as npt
 import structlog
 
 from adapters.clock import Clock
@@ -32,7 +34,7 @@ from adapters.types import (
     TargetReached,
     Telemetry,
 )
-from planners.blocking import BlockedArea, block_grid, entry_ahead, reached_from
+from planners.blocking import BlockedArea, Near, block_grid, entry_ahead, reached_from
 from planners.errors import MapError
 from planners.grid import SemanticGrid
 from planners.maps import load_map, save_map, updated_map
@@ -283,16 +285,9 @@ class MissionRunner(Service):
         # Centred far enough ahead that the robot itself stays outside the area and its margin.
         centre = way_ahead(route.path, robot.position, r + self.spec.safety_distance + 0.2)
         area = BlockedArea(centre=centre, radius=r, platform=self._specs[u.robot].platform)
-        return ev.WayBlocked(
-            now,
-            u.robot,
-            u.route_id,
-            u.reason,
-            u.code,
-            self._next_area(),
-            area,
-            now + self.policy.block_ttl_s,
-        )
+        held = self._heading_into(self._near_area(area), but=u.robot)
+        until = now + self.policy.block_ttl_s
+        return ev.WayBlocked(now, u.robot, u.route_id, u.reason, u.code, self._next_area(), area, until, held)
 
     def _next_area(self) -> int:
         return self.state.last_area_id + 1  # never reused, so `unblock N` means one area
@@ -636,14 +631,17 @@ class MissionRunner(Service):
 
     # -- operator commands (checked first; a refused command changes nothing) -----------------
 
-    async def operate(self, fact: ev.Fact) -> Outcome:
+    async def operate(self, fact: ev.Fact, *, then: Callable[[], None] | None = None) -> Outcome:
         """Take an operator's request: refused with :class:`CommandError` when it does not fit
-        the mission now; otherwise journaled, folded, and answered once every robot it
-        commands has answered."""
+        the mission now; otherwise journaled, folded (and ``then`` run, before any other task:
+        what the runner keeps beside the state, such as the map a plan is made on), and
+        answered once every robot it commands has answered."""
         why = refusal(self.state, fact)
         if why is not None:
             raise CommandError(why)
         futures = self.step(fact)
+        if then is not None:
+            then()
         answers = await asyncio.gather(*futures)
         refused = {a.robot: a.error for a in answers if isinstance(a, ev.Refused)}
         return Outcome(self.state.phase, refused)
@@ -675,8 +673,11 @@ class MissionRunner(Service):
         if target.inspect_xy is None:
             safety = self.spec.safety_distance
             raise CommandError(f"add-target: no point near ({x}, {y}) keeps the safety distance {safety} m")
-        await self.operate(ev.TargetAdded(self.now(), tid, (x, y), target.inspect_xy))
-        self.world = world_of(grid, self.state.targets)
+
+        def adopt() -> None:  # before the replan is asked for: it is made with the target
+            self.world = world_of(grid, self.state.targets)
+
+        await self.operate(ev.TargetAdded(self.now(), tid, (x, y), target.inspect_xy), then=adopt)
         return tid
 
     async def block(self, area: BlockedArea, *, for_s: float | None = None) -> tuple[int, Outcome]:
@@ -691,32 +692,46 @@ class MissionRunner(Service):
             )
         area_id = self._next_area()
         until = None if for_s is None else self.now() + for_s
-        held = self._heading_into(area)
+        held = self._heading_into(self._near_area(area))
         fact = ev.AreaBlocked(self.now(), area_id, area, "the operator blocked it", until, held)
         outcome = await self.operate(fact)
         return area_id, replace(outcome, robots=held)
 
-    def _heading_into(self, area: BlockedArea) -> tuple[str, ...]:
-        """The robots following a route that comes within the safety distance of ``area``
-        before a replan could reach them (:data:`HOLD_AHEAD_S`)."""
+    def _near_area(self, area: BlockedArea) -> Callable[[Platform], Near | None]:
+        """For robots of a platform, where they come within the safety distance of ``area``
+        (None: the area does not apply to them)."""
+        margin = self.spec.safety_distance
+
+        def near(points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+            return area.within(points, margin)
+
+        return lambda platform: near if area.applies_to(platform) else None
+
+    def _heading_into(self, near: Callable[[Platform], Near | None], *, but: str = "") -> tuple[str, ...]:
+        """The robots (but ``but``) whose route comes where ``near`` says for their platform
+        sooner than a replan could reach them (:data:`HOLD_AHEAD_S`)."""
         out = []
         for name, r in self.state.robots.items():
             spec = self._specs.get(name)
             route = r.route
-            if spec is None or route is None or route.survey or route.stopping or r.position is None:
+            if name == but or spec is None or route is None or route.survey or route.stopping:
                 continue
-            if not area.applies_to(spec.platform):
+            latest = self._latest.get(name)
+            here = r.position if latest is None else (latest.x, latest.y)  # the freshest
+            comes_into = near(spec.platform)
+            if comes_into is None or here is None:
                 continue
             reach = spec.speed * (self.policy.replan_time_limit_s + HOLD_AHEAD_S) * self.clock.scale
-            if entry_ahead(area, route.path, r.position, reach, margin=self.spec.safety_distance) is not None:
+            if entry_ahead(route.path, here, reach, comes_into) is not None:
                 out.append(name)
         return tuple(out)
 
-    async def update_map(self, grid: SemanticGrid, source: str) -> tuple[int, int]:
+    async def update_map(self, grid: SemanticGrid, source: str) -> tuple[int, int, Outcome]:
         """Plan from now on the mission's map with the cells ``grid`` covers replaced (a survey
         update of all or part of it, :func:`planners.maps.updated_map`): kept in the state
-        directory, journaled, and replanned on. Returns the update's number and how many cells
-        it changed."""
+        directory, journaled, and replanned on; the robots whose way ahead comes near an
+        obstacle it adds hold until the replan reaches them (the outcome's ``robots``).
+        Returns the update's number and how many cells it changed."""
         number = self.state.map_update + 1
         why = refusal(self.state, ev.MapUpdated(self.now(), number, "", 0, source))
         if why is not None or self.world is None:
@@ -737,10 +752,22 @@ class MissionRunner(Service):
         was = await asyncio.to_thread(reached_from, before, points, starts, safety)
         now = await asyncio.to_thread(reached_from, grid, points, starts, safety)
         cut, reopened = tuple(sorted(was - now)), tuple(sorted(set(self.state.cut_off) & now))
-        await self.operate(ev.MapUpdated(self.now(), number, file, changed, source, cut, reopened))
-        self.world = world_of(grid, self.state.targets)
-        self._blocked_grids = {}
-        return number, changed
+
+        def new_obstacle(points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+            out: npt.NDArray[np.bool_] = (grid.distance_at(points) < safety) & (
+                before.distance_at(points) >= safety
+            )
+            return out
+
+        held = self._heading_into(lambda platform: new_obstacle)
+
+        def adopt() -> None:  # before the replan is asked for: it is made on this map
+            self.world = world_of(grid, self.state.targets)
+            self._blocked_grids = {}
+
+        fact = ev.MapUpdated(self.now(), number, file, changed, source, cut, reopened, held)
+        outcome = await self.operate(fact, then=adopt)
+        return number, changed, replace(outcome, robots=held)
 
     async def unblock(self, area_id: int) -> Outcome:
         return await self.operate(ev.AreaUnblocked(self.now(), area_id, "the operator unblocked it"))
