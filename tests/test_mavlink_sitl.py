@@ -314,6 +314,31 @@ async def test_pause_holds_position_and_resume_finishes_the_route(sitl: Sitl) ->
 
 
 @pytest.mark.sitl
+async def test_a_cancel_holds_where_the_drone_is_and_a_new_route_goes_on_from_there(sitl: Sitl) -> None:
+    """What the mission does when a new block lies ahead: hold at once (the route forgotten,
+    nothing more reported for it), then fly the replan's route from where the drone holds."""
+    route = Route("into", (Waypoint(40.0, 0.0, target=1), Waypoint(40.0, 30.0, target=2)), speed=3.0)
+    drone, updates = await sitl.flying(route=route)
+    await updates.telemetry(lambda t: t.x > 5.0)
+    await drone.cancel()
+    await asyncio.sleep(0.25)  # the hold settles
+    mark = len(updates.seen)
+    await asyncio.sleep(0.75)  # 15 mission seconds: 45 m if it kept flying
+    held = [u for u in updates.of(Telemetry, since=mark) if isinstance(u, Telemetry)]
+    assert len(held) >= 2 and held[-1].mode == "hold"
+    assert max(math.hypot(u.x - held[0].x, u.y - held[0].y) for u in held) < 0.5
+    assert held[0].x < 40.0 - 5.0, "it stopped short of the first target"
+    around = Route("around", (Waypoint(held[-1].x, 15.0), Waypoint(40.0, 15.0, target=5)), speed=3.0)
+    mark = len(updates.seen)
+    await drone.follow(around)
+    done = await updates.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed)), since=mark)
+    assert done == RouteCompleted("d1", "around", done.at_s)
+    assert targets(updates.seen) == [5], "nothing of the held route is reported, the new one's target is"
+    t = await updates.telemetry(since=updates.seen.index(done))
+    assert near(t, 40.0, 15.0)
+
+
+@pytest.mark.sitl
 async def test_return_home_lands_at_home(sitl: Sitl) -> None:
     route = Route("out", (Waypoint(40.0, 30.0, target=7),))
     drone, updates = await sitl.flying(route=route)
