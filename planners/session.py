@@ -19,8 +19,8 @@ session says so and the caller builds the cost model in full instead.
 On the team's ``normalised`` safety scale, a base with areas blocked on it (or a survey
 update's new obstacles) keeps the safety weight (alpha) of the base it came from, so that a
 block does not rescale every cost of the mission; a base built afresh (a target added or
-removed, a map update that frees cells) normalises again on its own roadmap. (The daemon's default scale is ``absolute``: alpha is
-the team's weight, whatever the base.)
+removed, a map update that frees cells) normalises again on its own roadmap. (The daemon's
+default scale is ``absolute``: alpha is the team's weight, whatever the base.)
 """
 
 from __future__ import annotations
