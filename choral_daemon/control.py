@@ -333,13 +333,11 @@ async def _submit(d: Daemon, a: dict[str, Any]) -> Reply:
 class RobotsRefused(Exception):
     """A command the mission took but some robots refused; the reply names them."""
 
-    def __init__(self, command: str, outcome: Outcome, done: str = "") -> None:
+    def __init__(self, command: str, outcome: Outcome) -> None:
         refused = "; ".join(f"{robot} refused: {error}" for robot, error in sorted(outcome.refused.items()))
-        stops = command in ("pause", "block", "map")
-        tail = " and is still moving" if stops and len(outcome.refused) == 1 else ""
-        tail = " and are still moving" if stops and len(outcome.refused) > 1 else tail
-        head = f"{command}: {done}, but" if done else f"{command}:"
-        super().__init__(f"{head} {refused}{tail} (mission phase {outcome.phase})")
+        tail = " and is still moving" if command == "pause" and len(outcome.refused) == 1 else ""
+        tail = " and are still moving" if command == "pause" and len(outcome.refused) > 1 else tail
+        super().__init__(f"{command}: {refused}{tail} (mission phase {outcome.phase})")
         self.outcome = outcome
 
 
@@ -437,10 +435,8 @@ async def _block(d: Daemon, a: dict[str, Any]) -> Reply:
         )
     except AreaError as e:
         raise RequestError(f"block: {e}") from None
-    area_id, outcome = await d.running("block").block(area, for_s=a.get("for_s"))
-    if outcome.refused:
-        raise RobotsRefused("block", outcome, f"blocked area {area_id}")
-    return {"area": area_id, "held": list(outcome.robots)}
+    area_id, held = await d.running("block").block(area, for_s=a.get("for_s"))
+    return {"area": area_id, "held": list(held)}
 
 
 async def _prepare_map(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:
@@ -461,10 +457,8 @@ async def _prepare_map(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:
 
 async def _map(d: Daemon, a: dict[str, Any]) -> Reply:
     runner = d.running("map")
-    number, changed, outcome = await runner.update_map(a["grid"], a["source"])
-    if outcome.refused:
-        raise RobotsRefused("map", outcome, f"map update {number}")
-    return {"update": number, "changed": changed, "held": list(outcome.robots), "phase": runner.phase.value}
+    number, changed, held = await runner.update_map(a["grid"], a["source"])
+    return {"update": number, "changed": changed, "held": list(held), "phase": runner.phase.value}
 
 
 async def _unblock(d: Daemon, a: dict[str, Any]) -> Reply:

@@ -20,7 +20,7 @@ from choral_daemon.journal import EventRecord
 from choral_daemon.mission import MissionPhase, MissionSpec, ReplanPolicy
 from choral_daemon.mission import events as ev
 from choral_daemon.mission import planning as mission_planning
-from choral_daemon.mission.runner import MissionRunner, Outcome
+from choral_daemon.mission.runner import MissionRunner
 from choral_daemon.mission.world import World
 from planners.blocking import ENTRY_STEP_M, BlockedArea, Near, block_grid, blocked_cost_model, entry_ahead
 from planners.costs import Method
@@ -357,19 +357,23 @@ async def test_a_robot_stopped_by_a_hidden_obstacle_blocks_the_corridor_and_the_
 
 
 async def run_into_a_change(
-    tmp_path: Path, trigger: str, comes_into: Near, change: Callable[[MissionRunner], Awaitable[Outcome]]
-) -> tuple[str, Outcome, list[EventRecord], dict[str, Any]]:
-    """A two-room mission whose replans for ``trigger`` take long (10 mission seconds, in which
-    a robot goes 5 m): once a robot's way ahead comes where ``comes_into`` says 1 to 3 m on,
-    ``change`` is made. Returns that robot, the change's outcome, those of its reports that came
-    after the change, and the mission's final report."""
+    tmp_path: Path,
+    trigger: str,
+    comes_into: Near,
+    change: Callable[[MissionRunner], Awaitable[tuple[str, ...]]],
+) -> tuple[str, tuple[str, ...], list[EventRecord], dict[str, Any]]:
+    """A two-room mission whose replans for ``trigger`` take long (20 mission seconds, in which
+    a robot goes 10 m): once a robot's way ahead comes where ``comes_into`` says 1 to 6 m on,
+    ``change`` is made (it returns the robots it holds). Returns that robot, the robots held,
+    those of its reports that came after the change, and the mission's final report; checks
+    that the robot was held and stood until the replan."""
     map_file = save_map(two_rooms(), tmp_path / "map")
     daemon = two_rooms_daemon(tmp_path, scale=10.0)
     compute = daemon.planner.compute
 
     async def slow(request: mission_planning.PlanRequest) -> Plan:
         if trigger in request.triggers:
-            await asyncio.sleep(1.0)
+            await asyncio.sleep(2.0)
         return await compute(request)
 
     daemon.planner.compute = slow  # type: ignore[method-assign]
@@ -384,23 +388,26 @@ async def run_into_a_change(
             for name, r in runner.state.robots.items():
                 if r.following and r.position is not None and r.route is not None:
                     ahead = entry_ahead(r.route.path, r.position, 50.0, comes_into)
-                    if ahead is not None and 1.0 < ahead < 3.0:
+                    if ahead is not None and 1.0 < ahead < 6.0:
                         return name
             return None
 
         await until(lambda: heading_in() is not None, 60, "a robot makes for the corridor")
         name = heading_in()
         assert name is not None
-        outcome = await change(runner)
+        held = await change(runner)
         changed_at = max(e.id for e in events if e.type == trigger)
         await asyncio.wait_for(runner.finished.wait(), 90)
         report = daemon.status()
     after = [e for e in events if e.id > changed_at and e.type == "report" and e.data["robot"] == name]
-    assert after, "it went on reporting"
-    (held,) = [e for e in events if e.type == "robot_held" and e.data["robot"] == name]
-    plans = [e for e in events if e.type == "plan" and e.id > changed_at]
-    assert plans and plans[0].id > held.id and trigger in plans[0].data["triggers"], "held before the replan"
-    return name, outcome, after, report
+    assert [e.data["robot"] for e in events if e.type == "robot_held"].count(name) == 1
+    plan = next(e for e in events if e.type == "plan" and e.id > changed_at)
+    assert trigger in plan.data["triggers"]
+    standing = [(e.data["x"], e.data["y"]) for e in after if e.id < plan.id]
+    assert len(standing) >= 2, "it reported while it waited for the replan"
+    moved = max(math.dist(p, standing[0]) for p in standing)
+    assert moved < 0.3, f"{name} went {moved:.2f} m while it was to hold"
+    return name, held, after, report
 
 
 async def test_a_robot_heading_into_an_area_the_operator_blocks_holds_and_never_enters_it(
@@ -411,15 +418,13 @@ async def test_a_robot_heading_into_an_area_the_operator_blocks_holds_and_never_
     area = BlockedArea(centre=(10.5, 4.7), radius=0.7)  # across the corridor: it closes it
     ids: list[int] = []
 
-    async def block(runner: MissionRunner) -> Outcome:
-        area_id, outcome = await runner.block(area)
+    async def block(runner: MissionRunner) -> tuple[str, ...]:
+        area_id, held = await runner.block(area)
         ids.append(area_id)
-        return outcome
+        return held
 
-    name, outcome, after, report = await run_into_a_change(
-        tmp_path, "area_blocked", near(area, SAFETY), block
-    )
-    assert name in outcome.robots and not outcome.refused
+    name, held, after, report = await run_into_a_change(tmp_path, "area_blocked", near(area, SAFETY), block)
+    assert name in held
     closest = min(math.dist((e.data["x"], e.data["y"]), area.centre) for e in after)  # type: ignore[arg-type]
     assert closest > area.radius, f"{name} came {closest:.2f} m from the centre, into the area"
     assert report["outcome"] == "done"

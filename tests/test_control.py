@@ -733,19 +733,15 @@ def test_status_lists_what_is_left_and_what_a_waiting_mission_waits_for() -> Non
     assert lines[1] == "targets 0/1 inspected (1 unserved, 1 removed)" and not lines[2].startswith("waiting")
 
 
-def test_block_names_the_robots_it_holds_and_those_that_did_not_stop() -> None:
+def test_block_and_map_name_the_robots_they_hold() -> None:
     from choral_daemon.cli.ctl import _say
-    from choral_daemon.control import RobotsRefused
-    from choral_daemon.mission import MissionPhase
-    from choral_daemon.mission.runner import Outcome
 
     reply = {"area": 3, "held": ["ugv1", "ugv2"], "phase": "REPLAN"}
     assert _say(reply, "block") == (
         "blocked area 3; holding ugv1, ugv2 until the replan: the way ahead comes into it (phase REPLAN)"
     )
     assert _say({"area": 4, "held": []}, "block") == "blocked area 4"
-    outcome = Outcome(MissionPhase.REPLAN, {"ugv1": "no answer in 30 s"}, ("ugv1",))
-    assert str(RobotsRefused("block", outcome, "blocked area 3")) == (
-        "block: blocked area 3, but ugv1 refused: no answer in 30 s and is still moving"
-        " (mission phase REPLAN)"
+    assert _say({"update": 1, "changed": 700, "held": ["uav1"]}, "map") == (
+        "map update 1: 700 cells changed; holding uav1 until the replan: the way ahead comes near an"
+        " obstacle it adds"
     )

@@ -496,9 +496,9 @@ def test_robots_heading_into_a_new_block_hold_until_the_replan_gives_them_a_way(
     facts = watch(sim.state, later, policy, dict.fromkeys(ROBOTS, later))
     assert {getattr(f, "robot", None) for f in facts} <= {"uav1"}
     sim.answer()  # ugv1 holds
-    sim.answer(ok=False)  # ugv2 does not: it goes on, and the operator hears it
+    sim.answer(ok=False)  # ugv2 does not confirm: the operator hears it; it waits for the plan
     assert sim.state.robots["ugv1"].route.held == why  # type: ignore[union-attr]
-    assert sim.state.robots["ugv2"].route.held == "" and sim.state.robots["ugv2"].following  # type: ignore[union-attr]
+    assert sim.state.robots["ugv2"].route.held == why  # type: ignore[union-attr]
     assert "ugv2 did not confirm it stopped" in sim.notices[-1].data["text"]
     sim.report_all()
     sim.plan()
@@ -517,7 +517,7 @@ def test_a_map_update_and_a_way_a_robot_found_blocked_hold_the_robots_they_name(
     result = sim.step(ev.MapUpdated(sim.now(), 1, "update.yaml", 12, "survey", (), (), ("uav1",)))
     assert result.commands == (Hold("uav1"),)
     assert sim.state.robots["uav1"].route.held == (  # type: ignore[union-attr]
-        "its way ahead comes near an obstacle map update 1 (survey) found"
+        "its way ahead comes near an obstacle found by map update 1 (survey)"
     )
     sim.answer_all()
     failed = sim.state.robots["ugv1"].route
@@ -530,6 +530,20 @@ def test_a_map_update_and_a_way_a_robot_found_blocked_hold_the_robots_they_name(
     assert result.commands == (Hold("ugv2"),), "the robot that found it has given its route up already"
     assert sim.state.robots["ugv1"].route is None
     assert sim.state.robots["ugv2"].route.held == "its way ahead comes into blocked area 1"  # type: ignore[union-attr]
+    sim.finish()
+    check_end(sim)
+
+
+def test_a_hold_not_confirmed_before_a_restart_is_asked_again() -> None:
+    sim = Sim()
+    sim.start()
+    sim.report_all()
+    sim.plan()
+    sim.answer_all()
+    area = BlockedArea(centre=(1.0, 2.5), radius=0.3)
+    sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1",)))
+    sim.crash()  # before ugv1 answered
+    assert Hold("ugv1") in sim.inflight and sim.state.robots["ugv1"].route is None
     sim.finish()
     check_end(sim)
 

@@ -17,7 +17,7 @@ from choral_daemon.journal import EventRecord
 from choral_daemon.mission import CommandError, MissionPhase, MissionSpec
 from choral_daemon.mission import events as ev
 from choral_daemon.mission.planning import PlanRequest
-from choral_daemon.mission.runner import MissionRunner, Outcome
+from choral_daemon.mission.runner import MissionRunner
 from choral_daemon.view import MissionFeed, Recorder
 from choral_daemon.view import channels as ch
 from planners.errors import MapError
@@ -216,13 +216,10 @@ async def test_a_robot_that_meets_the_rubble_before_the_updates_replan_is_planne
     """The other order: the update's replan goes out after a robot has reached the rubble
     (held back here, as a loaded machine can). Its failed goal blocks an area of cells the
     update made obstacles already; the mission plans on, and the east room is unserved."""
-    from choral_daemon.mission import runner as mission_runner
-
+    # No robot is held on its way there (as when none confirms the hold and drives on).
+    monkeypatch.setattr(MissionRunner, "_heading_into", lambda self, near, but="": ())
     map_file = save_map(two_rooms(), tmp_path / "map")
     daemon = two_rooms_daemon(tmp_path, hidden=(HIDDEN,), scale=10.0)
-    # No robot is held on its way there (none would be that was farther from the rubble than
-    # the update's replan was expected to take it): the hold looks no way ahead.
-    monkeypatch.setattr(mission_runner, "HOLD_AHEAD_S", -daemon.config.policy.replan_time_limit_s)
     events: list[EventRecord] = []
     daemon.subscribe(events.append)
     compute = daemon.planner.compute
@@ -272,13 +269,13 @@ async def test_a_robot_heading_into_what_a_survey_update_closes_holds_and_keeps_
     def rubble(points: np.ndarray) -> np.ndarray:
         return (closed.distance_at(points) < SAFETY) & (before.distance_at(points) >= SAFETY)  # type: ignore[no-any-return]
 
-    async def update(runner: MissionRunner) -> Outcome:
-        number, _, outcome = await runner.update_map(closed, "rubble survey")
+    async def update(runner: MissionRunner) -> tuple[str, ...]:
+        number, _, held = await runner.update_map(closed, "rubble survey")
         assert number == 1
-        return outcome
+        return held
 
-    name, outcome, after, report = await run_into_a_change(tmp_path, "map_updated", rubble, update)
-    assert name in outcome.robots and not outcome.refused
+    name, held, after, report = await run_into_a_change(tmp_path, "map_updated", rubble, update)
+    assert name in held
     inside = [
         (e.data["x"], e.data["y"]) for e in after if closed.labels_at((e.data["x"], e.data["y"])) == OBSTACLE
     ]

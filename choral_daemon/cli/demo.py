@@ -118,6 +118,8 @@ class Progress:
             line = f"target {d['target']:>3} unserved: {d['reason']}"
         elif e.type == "robot_stranded":
             line = f"{d['robot']} gets no route: {d['reason']}"
+        elif e.type == "robot_held":
+            line = f"{d['robot']} holds until the replan: {d['reason']}"
         elif e.type == "waiting":
             line = f"waiting for {', '.join(d['waiting_for'])}"
         elif e.type == "phase":

@@ -298,6 +298,8 @@ def _restarted(c: _Change, f: ev.Restarted) -> None:
         if route is not None and route.stopping:  # not known to have stopped: ask again
             c.command(ReturnHome(name) if r.sent_home else Hold(name))
         else:
+            if route is not None and route.held:  # nor this one: it stands until the replan
+                c.command(Hold(name))
             route = None
         c.robot(name, link=Link.UNKNOWN, fresh=False, paused=False, pause_refused=None, route=route)
     if c.s.survey is not None and c.s.survey.status == "flying":
@@ -522,7 +524,7 @@ def _map_updated(c: _Change, f: ev.MapUpdated) -> None:
     kept = {t: u for t, u in c.s.cut_off.items() if t not in f.reopened}
     cut = {t: update for t in f.cut_off if t in c.s.targets}
     c.set(map_update=f.number, map_file=f.file, cut_off=kept | cut)
-    _hold(c, f.held, f"its way ahead comes near an obstacle {update} found")
+    _hold(c, f.held, f"its way ahead comes near an obstacle found by {update}")
     c.trigger("map_updated", detail=f"update {f.number}: {f.changed} cells")
 
 
@@ -622,10 +624,9 @@ def _refused(c: _Change, f: ev.Refused) -> None:
             c.stop(f.robot, "leg_failed")
         case "hold" | "return_home":
             route = r.route
-            if route is not None and (route.stopping or route.held):
+            if route is not None and (route.stopping or route.held):  # (a held one stays so:
+                # the replan it waits for replaces its route, and the monitor leaves it be)
                 c.notice("note", robot=f.robot, text=f"{f.robot} did not confirm it stopped: {f.error}")
-            if route is not None and route.held:  # it goes on, as far as the mission knows
-                c.robot(f.robot, route=replace(route, held=""))
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, pause_refused=f.error)

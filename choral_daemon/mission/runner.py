@@ -15,7 +15,7 @@ import asyncio
 import contextlib
 import math
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -79,10 +79,6 @@ CAMERA_WATCH_S = 0.25
 PLAN_ATTEMPTS = 3
 #: Mission seconds before a failed plan is tried again.
 PLAN_RETRY_S = 2.0
-#: A robot whose way ahead comes into a newly blocked area holds at once when it would get
-#: there, at its planned speed, within the replan's time limit and this many wall seconds more
-#: (building the plan, sending the routes): the replan would reach it too late.
-HOLD_AHEAD_S = 5.0
 
 
 class CommandError(Exception):
@@ -326,6 +322,7 @@ class MissionRunner(Service):
                 or robot.route is None
                 or robot.route.route_id != route_id
                 or robot.route.stopping
+                or bool(robot.route.held)  # the robot is to stand until the next plan
             ):
                 future.set_result(None)  # replaced or withdrawn before it could be sent
                 continue
@@ -631,17 +628,22 @@ class MissionRunner(Service):
 
     # -- operator commands (checked first; a refused command changes nothing) -----------------
 
-    async def operate(self, fact: ev.Fact, *, then: Callable[[], None] | None = None) -> Outcome:
+    async def operate(
+        self, fact: ev.Fact, *, then: Callable[[], None] | None = None, answered: bool = True
+    ) -> Outcome:
         """Take an operator's request: refused with :class:`CommandError` when it does not fit
         the mission now; otherwise journaled, folded (and ``then`` run, before any other task:
         what the runner keeps beside the state, such as the map a plan is made on), and
-        answered once every robot it commands has answered."""
+        answered once every robot it commands has answered (unless not ``answered``: then at
+        once, a robot's refusal told by the events alone)."""
         why = refusal(self.state, fact)
         if why is not None:
             raise CommandError(why)
         futures = self.step(fact)
         if then is not None:
             then()
+        if not answered:
+            return Outcome(self.state.phase, {})
         answers = await asyncio.gather(*futures)
         refused = {a.robot: a.error for a in answers if isinstance(a, ev.Refused)}
         return Outcome(self.state.phase, refused)
@@ -680,10 +682,11 @@ class MissionRunner(Service):
         await self.operate(ev.TargetAdded(self.now(), tid, (x, y), target.inspect_xy), then=adopt)
         return tid
 
-    async def block(self, area: BlockedArea, *, for_s: float | None = None) -> tuple[int, Outcome]:
+    async def block(self, area: BlockedArea, *, for_s: float | None = None) -> tuple[int, tuple[str, ...]]:
         """Keep robots out of ``area`` (for ``for_s`` mission seconds, or until unblocked); the
-        robots whose way ahead comes into it soon hold until the replan reaches them (the
-        outcome's ``robots``). Returns the area's id."""
+        robots whose way ahead comes into it hold until the replan gives them a way around
+        (without waiting for their answers: one that does not confirm is told by a ``note``
+        event). Returns the area's id and the robots held."""
         if self.world is not None and not area.cells_in_box(self.world.grid)[1].any():
             (x0, y0), (w, h) = self.world.grid.origin, self.world.grid.size_m
             raise CommandError(
@@ -694,8 +697,8 @@ class MissionRunner(Service):
         until = None if for_s is None else self.now() + for_s
         held = self._heading_into(self._near_area(area))
         fact = ev.AreaBlocked(self.now(), area_id, area, "the operator blocked it", until, held)
-        outcome = await self.operate(fact)
-        return area_id, replace(outcome, robots=held)
+        await self.operate(fact, answered=False)
+        return area_id, held
 
     def _near_area(self, area: BlockedArea) -> Callable[[Platform], Near | None]:
         """For robots of a platform, where they come within the safety distance of ``area``
@@ -708,8 +711,10 @@ class MissionRunner(Service):
         return lambda platform: near if area.applies_to(platform) else None
 
     def _heading_into(self, near: Callable[[Platform], Near | None], *, but: str = "") -> tuple[str, ...]:
-        """The robots (but ``but``) whose route comes where ``near`` says for their platform
-        sooner than a replan could reach them (:data:`HOLD_AHEAD_S`)."""
+        """The robots (but ``but``) whose route ahead comes where ``near`` says for their
+        platform. They are held however far it is: the replan that gives them a way around
+        may be late (a plan in flight to finish first, a new trigger, a failed plan tried
+        again), and it replaces their routes anyway."""
         out = []
         for name, r in self.state.robots.items():
             spec = self._specs.get(name)
@@ -721,17 +726,16 @@ class MissionRunner(Service):
             comes_into = near(spec.platform)
             if comes_into is None or here is None:
                 continue
-            reach = spec.speed * (self.policy.replan_time_limit_s + HOLD_AHEAD_S) * self.clock.scale
-            if entry_ahead(route.path, here, reach, comes_into) is not None:
+            if entry_ahead(route.path, here, math.inf, comes_into) is not None:
                 out.append(name)
         return tuple(out)
 
-    async def update_map(self, grid: SemanticGrid, source: str) -> tuple[int, int, Outcome]:
+    async def update_map(self, grid: SemanticGrid, source: str) -> tuple[int, int, tuple[str, ...]]:
         """Plan from now on the mission's map with the cells ``grid`` covers replaced (a survey
         update of all or part of it, :func:`planners.maps.updated_map`): kept in the state
         directory, journaled, and replanned on; the robots whose way ahead comes near an
-        obstacle it adds hold until the replan reaches them (the outcome's ``robots``).
-        Returns the update's number and how many cells it changed."""
+        obstacle it adds hold until the replan reaches them, as for :meth:`block`. Returns the
+        update's number, how many cells it changed and the robots held."""
         number = self.state.map_update + 1
         why = refusal(self.state, ev.MapUpdated(self.now(), number, "", 0, source))
         if why is not None or self.world is None:
@@ -766,8 +770,8 @@ class MissionRunner(Service):
             self._blocked_grids = {}
 
         fact = ev.MapUpdated(self.now(), number, file, changed, source, cut, reopened, held)
-        outcome = await self.operate(fact, then=adopt)
-        return number, changed, replace(outcome, robots=held)
+        await self.operate(fact, then=adopt, answered=False)
+        return number, changed, held
 
     async def unblock(self, area_id: int) -> Outcome:
         return await self.operate(ev.AreaUnblocked(self.now(), area_id, "the operator unblocked it"))

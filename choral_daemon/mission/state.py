@@ -128,10 +128,10 @@ class RobotState:
             what = "not heard yet"
         elif self.route is None:
             what = "idle" if self.stranded is None else f"idle: {self.stranded}"
-        elif not self.route.accepted:
-            what = f"sending route {self.route.route_id}"
         elif self.route.held:
             what = f"holding on route {self.route.route_id}: {self.route.held}"
+        elif not self.route.accepted:
+            what = f"sending route {self.route.route_id}"
         elif self.paused:
             what = f"paused on route {self.route.route_id}"
         else:
