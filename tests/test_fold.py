@@ -77,6 +77,16 @@ class Sim:
         self.state = replay(self.journal)
         self.step(ev.Restarted(self.now()))
 
+    @classmethod
+    def dispatched(cls) -> Sim:
+        """A mission whose first plan every robot has accepted."""
+        sim = cls()
+        sim.start()
+        sim.report_all()
+        sim.plan()
+        sim.answer_all()
+        return sim
+
     def start(self, n: int = TASKS) -> None:
         self.step(ev.Started(self.now(), ROBOTS))
         self.step(ev.Mapped(self.now(), targets(n)))
@@ -471,11 +481,7 @@ def test_robots_heading_into_a_new_block_hold_until_the_replan_gives_them_a_way(
     """The block names the robots that would be in it before the replan reached them: they
     are told to hold at once (paused ones stay paused), keep their targets, are not watched for
     progress meanwhile, and take the next plan's routes; one that refuses to hold is said so."""
-    sim = Sim()
-    sim.start()
-    sim.report_all()
-    sim.plan()
-    sim.answer_all()
+    sim = Sim.dispatched()
     routes = {n: sim.state.robots[n].route for n in ROBOTS}
     area = BlockedArea(centre=(1.0, 2.5), radius=0.3)
     result = sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1", "ugv2")))
@@ -509,11 +515,7 @@ def test_robots_heading_into_a_new_block_hold_until_the_replan_gives_them_a_way(
 
 
 def test_a_map_update_and_a_way_a_robot_found_blocked_hold_the_robots_they_name() -> None:
-    sim = Sim()
-    sim.start()
-    sim.report_all()
-    sim.plan()
-    sim.answer_all()
+    sim = Sim.dispatched()
     result = sim.step(ev.MapUpdated(sim.now(), 1, "update.yaml", 12, "survey", (), (), ("uav1",)))
     assert result.commands == (Hold("uav1"),)
     assert sim.state.robots["uav1"].route.held == (  # type: ignore[union-attr]
@@ -535,11 +537,7 @@ def test_a_map_update_and_a_way_a_robot_found_blocked_hold_the_robots_they_name(
 
 
 def test_a_hold_not_confirmed_before_a_restart_is_asked_again() -> None:
-    sim = Sim()
-    sim.start()
-    sim.report_all()
-    sim.plan()
-    sim.answer_all()
+    sim = Sim.dispatched()
     area = BlockedArea(centre=(1.0, 2.5), radius=0.3)
     sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1",)))
     sim.crash()  # before ugv1 answered
@@ -549,11 +547,7 @@ def test_a_hold_not_confirmed_before_a_restart_is_asked_again() -> None:
 
 
 def test_a_paused_robot_heading_into_a_new_block_is_not_resumed_into_it() -> None:
-    sim = Sim()
-    sim.start()
-    sim.report_all()
-    sim.plan()
-    sim.answer_all()
+    sim = Sim.dispatched()
     sim.step(ev.PauseRequested(sim.now()))
     sim.answer_all()
     assert sim.state.robots["ugv1"].paused

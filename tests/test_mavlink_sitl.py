@@ -293,19 +293,26 @@ async def test_a_route_reports_each_target_once_in_order_then_completes(sitl: Si
     assert targets(updates.seen[mark:]) == [9, 8]
 
 
+async def held_still(updates: Updates) -> tuple[int, list[Telemetry]]:
+    """After a pause or a cancel: the drone's telemetry once the hold has settled, for 15
+    mission seconds (45 m at the route's speed), checked to be in hold mode and still; and
+    where in ``updates`` it starts."""
+    await asyncio.sleep(0.25)  # the hold settles
+    mark = len(updates.seen)
+    await asyncio.sleep(0.75)
+    held = [u for u in updates.of(Telemetry, since=mark) if isinstance(u, Telemetry)]
+    assert len(held) >= 2 and held[-1].mode == "hold"
+    assert max(math.hypot(u.x - held[0].x, u.y - held[0].y) for u in held) < 0.5
+    return mark, held
+
+
 @pytest.mark.sitl
 async def test_pause_holds_position_and_resume_finishes_the_route(sitl: Sitl) -> None:
     route = Route("long", (Waypoint(40.0, 0.0, target=1), Waypoint(40.0, 30.0, target=2)), speed=3.0)
     drone, updates = await sitl.flying(route=route)
     await updates.telemetry(lambda t: t.x > 5.0)
     await drone.pause()
-    await asyncio.sleep(0.25)  # the hold settles
-    mark = len(updates.seen)
-    await asyncio.sleep(0.75)  # 15 mission seconds: 45 m if it kept flying
-    held = [u for u in updates.of(Telemetry, since=mark) if isinstance(u, Telemetry)]
-    assert len(held) >= 2
-    assert max(math.hypot(u.x - held[0].x, u.y - held[0].y) for u in held) < 0.5
-    assert held[-1].mode == "hold"
+    mark, _ = await held_still(updates)
     assert not updates.of(RouteCompleted) and not updates.of(RouteFailed)
     await drone.resume()
     done = await updates.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed)), since=mark)
@@ -321,12 +328,7 @@ async def test_a_cancel_holds_where_the_drone_is_and_a_new_route_goes_on_from_th
     drone, updates = await sitl.flying(route=route)
     await updates.telemetry(lambda t: t.x > 5.0)
     await drone.cancel()
-    await asyncio.sleep(0.25)  # the hold settles
-    mark = len(updates.seen)
-    await asyncio.sleep(0.75)  # 15 mission seconds: 45 m if it kept flying
-    held = [u for u in updates.of(Telemetry, since=mark) if isinstance(u, Telemetry)]
-    assert len(held) >= 2 and held[-1].mode == "hold"
-    assert max(math.hypot(u.x - held[0].x, u.y - held[0].y) for u in held) < 0.5
+    _, held = await held_still(updates)
     assert held[0].x < 40.0 - 5.0, "it stopped short of the first target"
     around = Route("around", (Waypoint(held[-1].x, 15.0), Waypoint(40.0, 15.0, target=5)), speed=3.0)
     mark = len(updates.seen)
