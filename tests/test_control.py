@@ -412,6 +412,16 @@ async def test_mission_commands_over_the_socket(live: Live, short_dir: Path, qui
         await c.error({"cmd": "submit", "path": str(mission_file)}, "still running")
         assert state_of((await c.ok({"cmd": "status"}))["report"]) == before
 
+        # A block on a robot's way ahead names it held (paused, it stands already), and lifts.
+        plan = [e for e in (await c.ok({"cmd": "events"}))["events"] if e["type"] == "plan"][-1]
+        robot, route = next(iter(sorted(plan["routes"].items())))
+        x, y = route["path"][-1]
+        reply = await c.ok({"cmd": "block", "x": x, "y": y, "radius": 0.3})
+        assert robot in reply["held"], reply
+        robots = {r["name"]: r for r in (await c.ok({"cmd": "status"}))["report"]["robots"]}
+        assert robots[robot]["final_state"].startswith(f"holding on route {route['route_id']}")
+        await c.ok({"cmd": "unblock", "id": reply["area"]})
+
         added = (await c.ok({"cmd": "add-target", "x": NEW_TARGET[0], "y": NEW_TARGET[1]}))["target"]
         dropped = [t for t, s in before[1].items() if s == "pending"][-1]
         assert (await c.ok({"cmd": "remove-target", "id": dropped}))["target"] == dropped
