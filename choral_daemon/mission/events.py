@@ -233,8 +233,8 @@ class Stalled:
 @dataclass(frozen=True, slots=True)
 class AreaBlocked:
     """Robots (those the area applies to) keep out of ``area`` from now, until ``until_s``
-    (None: until unblocked). ``held`` are the robots whose way ahead came into it so soon that
-    they would be in it before a replan could reach them: they hold until it does."""
+    (None: until unblocked). ``held`` are the robots whose route ahead came into it (they do
+    not know the area): they hold until a replan gives them a way around."""
 
     kind: ClassVar[str] = "area_blocked"
     at_s: float
@@ -276,8 +276,8 @@ class MapUpdated:
     ``file`` (relative to the state directory), ``changed`` cells differing from the map before.
     Targets stay as they are: ``cut_off`` are those the robots could reach before and cannot
     now, ``reopened`` those an earlier update cut off that they can reach again. ``held`` are
-    the robots whose way ahead comes within the safety distance of an obstacle it adds sooner
-    than a replan could reach them: they hold until it does."""
+    the robots whose route ahead came within the safety distance of an obstacle it adds: they
+    hold until a replan gives them a way around."""
 
     kind: ClassVar[str] = "map_updated"
     at_s: float

@@ -480,8 +480,8 @@ def _area_blocked(c: _Change, f: ev.AreaBlocked) -> None:
 
 
 def _hold(c: _Change, names: Iterable[str], why: str) -> None:
-    """Stop robots now that the replan a change asks for would reach too late (their way runs
-    into what changed): each holds on its route, keeping its targets, until a plan gives it
+    """Stop robots whose way runs into what changed, now rather than when the replan the
+    change asks for comes: each holds on its route, keeping its targets, until a plan gives it
     another. A paused robot stands already."""
     for name in names:
         r = c.s.robots.get(name)
