@@ -121,7 +121,7 @@ class BlockedArea:
         inside = _inside_polygon(px, py, self.polygon)
         # Cells the outline comes within half a cell's diagonal of count too (a little more
         # than the squares the outline crosses: a blocked area errs on the safe side).
-        return (y0, x0), inside | _near_outline(px, py, self.polygon, half)
+        return (y0, x0), inside | (_outline_distance(px, py, self.polygon) <= half * math.sqrt(2.0))
 
 
 def _inside_polygon(
@@ -136,21 +136,6 @@ def _inside_polygon(
             x_at = x0 + (py - y0) * (x1 - x0) / (y1 - y0)
         inside ^= crosses & (px < x_at)
     return inside
-
-
-def _near_outline(
-    px: npt.NDArray[np.float64], py: npt.NDArray[np.float64], poly: Sequence[Point], half: float
-) -> npt.NDArray[np.bool_]:
-    near = np.zeros(px.shape, dtype=bool)
-    n = len(poly)
-    reach = half * math.sqrt(2.0)
-    for k in range(n):
-        (x0, y0), (x1, y1) = poly[k], poly[(k + 1) % n]
-        dx, dy = x1 - x0, y1 - y0
-        length2 = dx * dx + dy * dy or 1.0
-        t = np.clip(((px - x0) * dx + (py - y0) * dy) / length2, 0.0, 1.0)
-        near |= np.hypot(px - (x0 + t * dx), py - (y0 + t * dy)) <= reach
-    return near
 
 
 def _outline_distance(

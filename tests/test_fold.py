@@ -485,7 +485,7 @@ def test_robots_heading_into_a_new_block_hold_until_the_replan_gives_them_a_way(
     routes = {n: sim.state.robots[n].route for n in ROBOTS}
     area = BlockedArea(centre=(1.0, 2.5), radius=0.3)
     result = sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1", "ugv2")))
-    assert [c for c in result.commands] == [Hold("ugv1"), Hold("ugv2")]
+    assert result.commands == (Hold("ugv1"), Hold("ugv2"))
     why = "its way ahead comes into blocked area 1"
     assert [n.data for n in result.notices if n.kind == "robot_held"] == [
         {"robot": r, "reason": why} for r in ("ugv1", "ugv2")

@@ -217,7 +217,7 @@ async def test_a_robot_that_meets_the_rubble_before_the_updates_replan_is_planne
     (held back here, as a loaded machine can). Its failed goal blocks an area of cells the
     update made obstacles already; the mission plans on, and the east room is unserved."""
     # No robot is held on its way there (as when none confirms the hold and drives on).
-    monkeypatch.setattr(MissionRunner, "_heading_into", lambda self, near, but="": ())
+    monkeypatch.setattr(MissionRunner, "_heading_into", lambda self, *a, **k: ())
     map_file = save_map(two_rooms(), tmp_path / "map")
     daemon = two_rooms_daemon(tmp_path, hidden=(HIDDEN,), scale=10.0)
     events: list[EventRecord] = []

@@ -30,7 +30,7 @@ from ..journal import EventRecord
 from ..mission import MissionPhase, MissionRunner, MissionSpec, ReplanPolicy
 from ..mission.spec import CameraSettings
 from ..sitl_fleet import DEMO_ORIGIN, SitlCamera, sitl_fleet
-from ..view.channels import STATUS_COLOURS, lighter
+from ..view.channels import STATUS_COLOURS, describe, lighter
 from .daemon import configure_logging
 
 #: m/s: the demo's survey flight is faster than its inspection flights.
@@ -116,10 +116,8 @@ class Progress:
             line = f"target {d['target']:>3} inspected by {d['robot']}  [{self.done}/{self.total}]"
         elif e.type == "target_unserved":
             line = f"target {d['target']:>3} unserved: {d['reason']}"
-        elif e.type == "robot_stranded":
-            line = f"{d['robot']} gets no route: {d['reason']}"
-        elif e.type == "robot_held":
-            line = f"{d['robot']} holds until the replan: {d['reason']}"
+        elif e.type in ("robot_stranded", "robot_held"):
+            line = describe(e.type, e.at_s, d)
         elif e.type == "waiting":
             line = f"waiting for {', '.join(d['waiting_for'])}"
         elif e.type == "phase":

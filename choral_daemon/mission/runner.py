@@ -281,7 +281,7 @@ class MissionRunner(Service):
         # Centred far enough ahead that the robot itself stays outside the area and its margin.
         centre = way_ahead(route.path, robot.position, r + self.spec.safety_distance + 0.2)
         area = BlockedArea(centre=centre, radius=r, platform=self._specs[u.robot].platform)
-        held = self._heading_into(self._near_area(area), but=u.robot)
+        held = self._heading_into_area(area, but=u.robot)
         until = now + self.policy.block_ttl_s
         return ev.WayBlocked(now, u.robot, u.route_id, u.reason, u.code, self._next_area(), area, until, held)
 
@@ -695,26 +695,28 @@ class MissionRunner(Service):
             )
         area_id = self._next_area()
         until = None if for_s is None else self.now() + for_s
-        held = self._heading_into(self._near_area(area))
+        held = self._heading_into_area(area)
         fact = ev.AreaBlocked(self.now(), area_id, area, "the operator blocked it", until, held)
         await self.operate(fact, answered=False)
         return area_id, held
 
-    def _near_area(self, area: BlockedArea) -> Callable[[Platform], Near | None]:
-        """For robots of a platform, where they come within the safety distance of ``area``
-        (None: the area does not apply to them)."""
+    def _heading_into_area(self, area: BlockedArea, *, but: str = "") -> tuple[str, ...]:
+        """The robots (but ``but``) of the platforms ``area`` applies to whose route ahead comes
+        within the safety distance of it."""
         margin = self.spec.safety_distance
+        return self._heading_into(lambda points: area.within(points, margin), area.applies_to, but=but)
 
-        def near(points: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
-            return area.within(points, margin)
-
-        return lambda platform: near if area.applies_to(platform) else None
-
-    def _heading_into(self, near: Callable[[Platform], Near | None], *, but: str = "") -> tuple[str, ...]:
-        """The robots (but ``but``) whose route ahead comes where ``near`` says for their
-        platform. They are held however far it is: the replan that gives them a way around
-        may be late (a plan in flight to finish first, a new trigger, a failed plan tried
-        again), and it replaces their routes anyway."""
+    def _heading_into(
+        self,
+        comes_into: Near,
+        applies_to: Callable[[Platform], bool] = lambda platform: True,
+        *,
+        but: str = "",
+    ) -> tuple[str, ...]:
+        """The robots (but ``but``) of the platforms ``applies_to`` whose route ahead comes where
+        ``comes_into`` says. They are held however far it is: the replan that gives them a way
+        around may be late (a plan in flight to finish first, a new trigger, a failed plan
+        tried again), and it replaces their routes anyway."""
         out = []
         for name, r in self.state.robots.items():
             spec = self._specs.get(name)
@@ -723,8 +725,7 @@ class MissionRunner(Service):
                 continue
             latest = self._latest.get(name)
             here = r.position if latest is None else (latest.x, latest.y)  # the freshest
-            comes_into = near(spec.platform)
-            if comes_into is None or here is None:
+            if not applies_to(spec.platform) or here is None:
                 continue
             if entry_ahead(route.path, here, math.inf, comes_into) is not None:
                 out.append(name)
@@ -763,7 +764,7 @@ class MissionRunner(Service):
             )
             return out
 
-        held = self._heading_into(lambda platform: new_obstacle)
+        held = self._heading_into(new_obstacle)
 
         def adopt() -> None:  # before the replan is asked for: it is made on this map
             self.world = world_of(grid, self.state.targets)
