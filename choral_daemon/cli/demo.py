@@ -116,17 +116,12 @@ class Progress:
             line = f"target {d['target']:>3} inspected by {d['robot']}  [{self.done}/{self.total}]"
         elif e.type == "target_unserved":
             line = f"target {d['target']:>3} unserved: {d['reason']}"
-        elif e.type in ("robot_stranded", "robot_held"):
+        elif e.type in ("robot_stranded", "robot_held", "survey_started"):
             line = describe(e.type, e.at_s, d)
         elif e.type == "waiting":
             line = f"waiting for {', '.join(d['waiting_for'])}"
         elif e.type == "phase":
             line = f"phase {d['phase']}"
-        elif e.type == "survey_started":
-            line = (
-                f"survey: {d['robot']} flies {d['length_m']:.0f} m at {d['altitude_m']:.1f} m, "
-                f"a frame every {d['frame_spacing_m']:.1f} m"
-            )
         elif e.type == "survey":
             iou = ", ".join(f"{k} {v:.3f}" for k, v in d["iou"].items())
             via = ""

@@ -55,7 +55,9 @@ class Restarted:
 
 @dataclass(frozen=True, slots=True)
 class SurveyStarted:
-    """The surveyor was given the coverage pattern to fly as route ``route_id``."""
+    """The surveyor was given the coverage pattern to fly as route ``route_id``, bent around
+    the blocked areas ``around`` that apply to it (their ids); ``unreached``: the stretches of
+    the pattern those areas close in, left out."""
 
     kind: ClassVar[str] = "survey_started"
     at_s: float
@@ -67,6 +69,8 @@ class SurveyStarted:
     altitude_m: float
     frame_spacing_m: float
     source: str = "simulated"  # "simulated": the daemon's own camera; "zenoh": a camera's topics
+    around: tuple[int, ...] = ()
+    unreached: int = 0
 
 
 @dataclass(frozen=True, slots=True)

@@ -37,6 +37,8 @@ from adapters.types import (
 from planners.blocking import BlockedArea, Near, block_grid, entry_ahead, reached_from
 from planners.errors import MapError
 from planners.grid import SemanticGrid
+from planners.mapping.errors import MappingError
+from planners.mapping.keep_out import route_around
 from planners.maps import load_map, save_map, updated_map
 from planners.planning import Plan
 from planners.team import Platform, RobotSpec
@@ -532,9 +534,21 @@ class MissionRunner(Service):
         assert home is not None
         camera = await asyncio.to_thread(survey_camera, truth, self.spec, name)
         # The pattern reaches beyond the map's edges; the drone comes back to where it took
-        # off, on the map, for the inspection plan to start from.
-        waypoints = (*camera.plan.waypoints, home)
-        await camera.start(home)
+        # off, on the map, for the inspection plan to start from. It keeps out of the areas
+        # blocked for it (no-fly zones), as far as any robot keeps from an obstacle.
+        platform = self._specs[name].platform
+        keep_out = sorted((i, b.area) for i, b in self.state.blocks.items() if b.area.applies_to(platform))
+        try:
+            flight = await asyncio.to_thread(
+                route_around,
+                (home, *camera.plan.waypoints, home),
+                [a for _, a in keep_out],
+                self.spec.safety_distance,
+            )
+        except MappingError as e:
+            raise SurveyError(f"survey: {e}") from None
+        route = flight.waypoints
+        await camera.start(route)
 
         def on_update(u: RobotUpdate) -> None:
             if u.robot == name and isinstance(u, Telemetry):
@@ -549,12 +563,14 @@ class MissionRunner(Service):
                     self.now(),
                     name,
                     f"{self.mission_id}.survey.r{self.state.restarts}.{name}",
-                    tuple((float(x), float(y)) for x, y in waypoints),
+                    route[1:],
                     self.spec.survey_speed,
-                    round(camera.plan.length, 1),
+                    round(flight.length, 1),
                     round(camera.plan.altitude, 2),
                     round(camera.plan.frame_spacing, 2),
                     camera.source,
+                    tuple(keep_out[k][0] for k in flight.around),
+                    flight.unreached,
                 )
             )
             await self._fly_survey(camera, name)

@@ -113,9 +113,8 @@ def survey_session(truth: SemanticGrid, spec: MissionSpec) -> SurveySession:
 class FrameFuser:
     """Fuses the frames shot along the track, one at a time, off the event loop."""
 
-    def __init__(self, session: SurveySession, home: tuple[float, float]) -> None:
+    def __init__(self, session: SurveySession, route: Sequence[tuple[float, float]]) -> None:
         self.session = session
-        route = (home, *session.plan.waypoints, home)
         self.trigger = CameraTrigger(route, session.plan.frame_spacing)
         self.busy_s = 0.0
         self._shots: asyncio.Queue[tuple[float, float] | None] = asyncio.Queue()
@@ -166,7 +165,8 @@ class SurveyCamera(Protocol):
     source: str
     plan: CoveragePlan
 
-    async def start(self, home: tuple[float, float]) -> None: ...
+    async def start(self, route: Sequence[tuple[float, float]]) -> None:
+        """The flight begins along ``route`` (from the surveyor's home, back to it)."""
 
     def on_telemetry(self, t: Telemetry) -> None: ...
 
@@ -199,8 +199,8 @@ class SimulatedSurvey:
             raise RuntimeError("the simulated survey is not started: call start() first")
         return self._fuser
 
-    async def start(self, home: tuple[float, float]) -> None:
-        self._fuser = FrameFuser(self.session, home)
+    async def start(self, route: Sequence[tuple[float, float]]) -> None:
+        self._fuser = FrameFuser(self.session, route)
 
     def on_telemetry(self, t: Telemetry) -> None:
         self.fuser.moved_to(t.x, t.y)
@@ -374,7 +374,7 @@ class CameraSurvey:
         # Wall clock, as the camera's stamps; offered on a thread of its own (it may block).
         self._poses.submit(self.mapper.offer_pose, time.time_ns(), pose)
 
-    async def start(self, home: tuple[float, float]) -> None:
+    async def start(self, route: Sequence[tuple[float, float]]) -> None:
         """Subscribe to the camera's topics; :class:`SurveyError` when the session cannot open."""
         if self.settings.pose_source == "telemetry":
             self._poses = ThreadPoolExecutor(max_workers=1, thread_name_prefix="survey-pose")

@@ -766,11 +766,17 @@ def describe(kind: str, at_s: float, data: Mapping[str, Any]) -> str:
         case "leg_failed":
             return f"{robot} gave up route {d.get('route_id')}: {d.get('reason')} ({d.get('code')})"
         case "survey_started":
+            around = d.get("around") or []
+            unreached = int(d.get("unreached", 0))
             return (
                 f"survey: {robot} flies {float(d.get('length_m', 0)):.0f} m "
                 f"at {float(d.get('altitude_m', 0)):.1f} m, "
                 f"a frame every {float(d.get('frame_spacing_m', 0)):.1f} m"
-            )
+                + (f", around blocked area{'s' if len(around) > 1 else ''} "
+                   f"{', '.join(str(i) for i in around)}" if around else "")
+                + (f" ({unreached} stretch{'es' if unreached > 1 else ''} of the pattern "
+                   "they close in left out)" if unreached else "")
+            )  # fmt: skip
         case "mapped":
             return f"mapped: {len(d.get('targets', []))} targets"
         case "plan_superseded":

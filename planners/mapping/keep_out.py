@@ -53,6 +53,12 @@ class AroundRoute:
     around: tuple[int, ...]
     unreached: int = 0
 
+    @property
+    def length(self) -> float:
+        """Metres flown along the waypoints."""
+        w = np.asarray(self.waypoints, dtype=np.float64).reshape(-1, 2)
+        return float(np.hypot(*np.diff(w, axis=0).T).sum())
+
 
 def _grown(area: BlockedArea, clearance: float) -> BaseGeometry:
     """The area grown by a little more than ``clearance`` (:data:`_TOUCH`), as a polygon that

@@ -1,0 +1,77 @@
+"""The survey flight keeps out of the areas blocked for drones (no-fly zones), and flies over
+those blocked for ground robots only."""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from pathlib import Path
+
+import numpy as np
+import shapely
+
+from adapters.types import RobotUpdate, Telemetry
+from choral_daemon.journal import EventRecord
+from choral_daemon.mission import MissionSpec
+from choral_daemon.mission.survey import survey_session
+from choral_daemon.mission.world import load_grid
+from choral_daemon.view.channels import describe
+from planners.blocking import BlockedArea
+from planners.team import Platform
+from tests.test_mission import DEPOT, P, make_daemon
+
+NO_FLY = BlockedArea(centre=(18.0, 12.0), radius=2.5)
+GROUND_ONLY = BlockedArea(centre=(8.0, 18.0), radius=1.5, platform=Platform.GROUND)
+
+
+def nearest(route: list[tuple[float, float]], area: BlockedArea) -> float:
+    """How close the route's legs come to the area's edge."""
+    assert area.centre is not None
+    legs = shapely.linestrings(np.stack([np.asarray(route[:-1]), np.asarray(route[1:])], axis=1))
+    return float(np.min(shapely.distance(legs, shapely.Point(area.centre)))) - area.radius
+
+
+def closest(track: list[tuple[float, float]], area: BlockedArea) -> float:
+    """How close the reported positions came to the area's edge."""
+    assert area.centre is not None
+    return float(np.min(np.hypot(*(np.asarray(track) - area.centre).T))) - area.radius
+
+
+async def test_the_surveyor_flies_around_a_no_fly_area_and_over_a_ground_only_one(tmp_path: Path) -> None:
+    spec = MissionSpec(
+        name="nf", scenario="orchard", time_limit_s=0.5, survey="simulated", survey_speed=4.0,
+        blocked=(GROUND_ONLY, NO_FLY),
+    )  # fmt: skip
+    pattern = (DEPOT, *survey_session(load_grid(spec), spec).plan.waypoints, DEPOT)
+    assert nearest(list(pattern), NO_FLY) < 0  # the pattern alone flies right over it
+    daemon = make_daemon(tmp_path, scale=40.0)
+    events: list[EventRecord] = []
+    track: list[tuple[float, float]] = []
+    async with daemon:
+        daemon.subscribe(events.append)
+        await daemon.submit(spec)
+        runner = daemon.running("nf")
+
+        def on_update(u: RobotUpdate) -> None:
+            if isinstance(u, Telemetry) and u.robot == "uav1" and runner.phase is P.SURVEY:
+                track.append((u.x, u.y))
+
+        daemon.fleet.subscribe(on_update)
+        await asyncio.wait_for(runner.finished.wait(), 90.0)
+        report = daemon.status()
+    assert report["outcome"] == "done"
+    (started,) = [e for e in events if e.type == "survey_started"]
+    (survey,) = [e for e in events if e.type == "survey"]
+    assert started.data["around"] == [2] and started.data["unreached"] == 0
+    assert describe(started.type, started.at_s, started.data).endswith(", around blocked area 2")
+    route = [DEPOT, *(tuple(p) for p in started.data["waypoints"])]
+    assert route[-1] == DEPOT
+    # The drone went round: never within the safety distance of the no-fly area, and it flew
+    # the route to its end (the track covers it), over the ground robots' area.
+    assert len(track) > 20
+    assert closest(track, NO_FLY) >= spec.safety_distance - 1e-6
+    assert nearest(route, NO_FLY) >= spec.safety_distance - 1e-9
+    assert closest(track, GROUND_ONLY) < 0
+    assert math.dist(track[-1], DEPOT) < 0.5
+    assert started.data["length_m"] > shapely.LineString(pattern).length
+    assert survey.data["frames"] > 0
