@@ -435,8 +435,8 @@ async def _block(d: Daemon, a: dict[str, Any]) -> Reply:
         )
     except AreaError as e:
         raise RequestError(f"block: {e}") from None
-    area_id, held = await d.running("block").block(area, for_s=a.get("for_s"))
-    return {"area": area_id, "held": list(held)}
+    area_id, held, rerouted = await d.running("block").block(area, for_s=a.get("for_s"))
+    return {"area": area_id, "held": list(held), "rerouted": list(rerouted)}
 
 
 async def _prepare_map(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:

@@ -419,7 +419,7 @@ async def test_a_robot_heading_into_an_area_the_operator_blocks_holds_and_never_
     ids: list[int] = []
 
     async def block(runner: MissionRunner) -> tuple[str, ...]:
-        area_id, held = await runner.block(area)
+        area_id, held, _ = await runner.block(area)
         ids.append(area_id)
         return held
 

@@ -18,6 +18,7 @@ from choral_daemon.mission.world import load_grid
 from choral_daemon.view.channels import describe
 from planners.blocking import BlockedArea
 from planners.team import Platform
+from tests.test_daemon_supervision import until
 from tests.test_mission import DEPOT, P, make_daemon
 
 NO_FLY = BlockedArea(centre=(18.0, 12.0), radius=2.5)
@@ -74,4 +75,58 @@ async def test_the_surveyor_flies_around_a_no_fly_area_and_over_a_ground_only_on
     assert closest(track, GROUND_ONLY) < 0
     assert math.dist(track[-1], DEPOT) < 0.5
     assert started.data["length_m"] > shapely.LineString(pattern).length
+    assert survey.data["frames"] > 0
+
+
+def point_ahead(route: tuple[tuple[float, float], ...], metres: float) -> tuple[float, float]:
+    """The point ``metres`` along ``route``."""
+    pts = np.asarray(route, dtype=np.float64)
+    run = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(pts, axis=0).T))])
+    return float(np.interp(metres, run, pts[:, 0])), float(np.interp(metres, run, pts[:, 1]))
+
+
+async def test_an_area_blocked_for_drones_in_the_surveyors_way_reroutes_the_rest_of_its_flight(
+    tmp_path: Path,
+) -> None:
+    spec = MissionSpec(name="rr", scenario="orchard", time_limit_s=0.5, survey="simulated", survey_speed=4.0)
+    daemon = make_daemon(tmp_path, scale=10.0)
+    events: list[EventRecord] = []
+    track: list[tuple[float, float]] = []
+    async with daemon:
+        daemon.subscribe(events.append)
+        await daemon.submit(spec)
+        runner = daemon.running("rr")
+        blocked_at = [math.inf]
+
+        def on_update(u: RobotUpdate) -> None:
+            if isinstance(u, Telemetry) and u.robot == "uav1" and runner.phase is P.SURVEY:
+                track.append((u.x, u.y))
+
+        daemon.fleet.subscribe(on_update)
+        await until(lambda: len(track) > 30, 30.0, "the surveyor flies its pattern")
+        flight = runner._flight
+        assert flight is not None
+        area = BlockedArea(
+            centre=point_ahead(flight.progress.ahead(), 15.0), radius=1.0, platform=Platform.AERIAL
+        )
+        blocked_at[0] = len(track)
+        area_id, held, rerouted = await runner.block(area)
+        assert held == () and rerouted == ("uav1",)
+        # A block for ground robots only, in its way too, changes nothing for it.
+        ahead = runner._flight.progress.ahead() if runner._flight is not None else ()
+        ground = BlockedArea(centre=point_ahead(ahead, 30.0), radius=1.0, platform=Platform.GROUND)
+        assert (await runner.block(ground))[2] == ()
+        await asyncio.wait_for(runner.finished.wait(), 90.0)
+        report = daemon.status()
+    # From the block on, the drone kept the safety distance from the area, and it came home.
+    after = track[blocked_at[0] :]
+    assert len(after) > 20 and closest(after, area) >= spec.safety_distance - 1e-6
+    assert math.dist(track[-1], DEPOT) < 0.5
+    assert report["outcome"] == "done"
+    (reroute,) = [e for e in events if e.type == "survey_rerouted"]
+    assert reroute.data["area_id"] == area_id and reroute.data["around"] == [area_id]
+    assert describe(reroute.type, reroute.at_s, reroute.data).startswith(
+        f"survey: blocked area {area_id} comes in uav1's way"
+    )
+    (survey,) = [e for e in events if e.type == "survey"]
     assert survey.data["frames"] > 0

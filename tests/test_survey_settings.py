@@ -130,6 +130,43 @@ def test_a_camera_found_stopped_after_the_flight_cuts_the_survey_without_a_comma
     assert step.commands == () and step.state.survey is not None and step.state.survey.status == "cut"
 
 
+def rerouted(route_id: str = "1.survey.r0.uav1.1") -> ev.SurveyRerouted:
+    return ev.SurveyRerouted(20.0, "uav1", route_id, ((5.0, 2.0), (10.0, 0.0)), 4.0, 6.65, 3, 7.4, (3,))
+
+
+def test_a_rerouted_survey_flies_the_new_route_and_ends_with_it() -> None:
+    state = apply(flying(), surveying()).state  # type: ignore[arg-type]
+    step = apply(state, rerouted())
+    (follow,) = step.commands
+    assert isinstance(follow, Follow) and follow.robot == "uav1"
+    assert follow.route.id == "1.survey.r0.uav1.1" and follow.route.altitude_m == 6.65
+    assert [(w.x, w.y) for w in follow.route.waypoints] == [(5.0, 2.0), (10.0, 0.0)]
+    s = step.state
+    assert s.survey is not None and s.survey.route_id == "1.survey.r0.uav1.1" and s.survey.status == "flying"
+    route = s.robots["uav1"].route
+    assert route is not None and route.survey and route.route_id == "1.survey.r0.uav1.1"
+    # The old route's answers are for a route the surveyor no longer flies: done or failed,
+    # the survey goes on.
+    for old in (
+        ev.RouteDone(21.0, "uav1", "1.survey.r0.uav1"),
+        ev.LegFailed(21.0, "uav1", "1.survey.r0.uav1", "replaced", "cancelled"),
+    ):
+        after = apply(s, old).state
+        assert after.survey == s.survey and after.robots["uav1"].route == route
+    done = apply(s, ev.RouteDone(40.0, "uav1", "1.survey.r0.uav1.1")).state
+    assert done.survey is not None and done.survey.status == "flown"
+
+
+def test_a_reroute_of_a_survey_not_flying_changes_nothing() -> None:
+    state = apply(flying(), surveying()).state  # type: ignore[arg-type]
+    lost = apply(state, ev.CameraLost(10.0, "uav1", "the camera stopped", True)).state
+    flown = apply(state, ev.RouteDone(10.0, "uav1", "1.survey.r0.uav1")).state
+    for s in (flying(), lost, flown):
+        step = apply(s, rerouted())  # type: ignore[arg-type]
+        assert step.commands == () and step.state.survey == s.survey  # type: ignore[attr-defined]
+        assert step.state.robots == s.robots  # type: ignore[attr-defined]
+
+
 def test_older_survey_rows_decode_with_the_new_fields_defaulted() -> None:
     old = {
         "robot": "uav1",

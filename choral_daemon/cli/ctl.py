@@ -246,7 +246,9 @@ def _say(reply: Mapping[str, Any], command: str) -> str:
             return "returning home: " + ", ".join(reply.get("robots") or [])
         case "block":
             held = _holding(reply, "the way ahead comes into it")
-            return f"blocked area {reply.get('area')}{held}" + phase
+            rerouted = ", ".join(reply.get("rerouted") or [])
+            around = f"; the survey flight of {rerouted} goes around it" if rerouted else ""
+            return f"blocked area {reply.get('area')}{held}{around}" + phase
         case "unblock":
             return f"unblocked area {reply.get('area')}" + phase
         case "map":

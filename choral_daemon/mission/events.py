@@ -74,6 +74,25 @@ class SurveyStarted:
 
 
 @dataclass(frozen=True, slots=True)
+class SurveyRerouted:
+    """An area blocked for the surveyor while it flies its pattern (``area_id``) comes in its
+    way ahead: the rest of the survey flight is route ``route_id`` from where it is, around
+    the blocked areas ``around`` (their ids), as :class:`SurveyStarted` says."""
+
+    kind: ClassVar[str] = "survey_rerouted"
+    at_s: float
+    robot: str
+    route_id: str
+    waypoints: tuple[Point, ...]
+    speed: float | None
+    altitude_m: float
+    area_id: int
+    length_m: float
+    around: tuple[int, ...] = ()
+    unreached: int = 0
+
+
+@dataclass(frozen=True, slots=True)
 class CameraLost:
     """The survey's camera stopped, or never started: the survey ends short of its pattern. The
     shell decided, by the mission's ``on_camera_loss``, whether the mission then plans on what
@@ -423,6 +442,7 @@ Fact = (
     Started
     | Restarted
     | SurveyStarted
+    | SurveyRerouted
     | CameraLost
     | Surveyed
     | Mapped
@@ -459,6 +479,7 @@ FACTS: dict[str, type[Fact]] = {
         Started,
         Restarted,
         SurveyStarted,
+        SurveyRerouted,
         CameraLost,
         Surveyed,
         Mapped,

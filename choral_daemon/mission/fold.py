@@ -320,6 +320,29 @@ def _survey_started(c: _Change, f: ev.SurveyStarted) -> None:
     c.command(Follow(f.robot, Route(f.route_id, waypoints, speed=f.speed, altitude_m=f.altitude_m)))
 
 
+def _survey_rerouted(c: _Change, f: ev.SurveyRerouted) -> None:
+    """The surveyor flies the rest of its survey along the new route (the old one's answers
+    from now on are for a route it no longer has)."""
+    survey = c.s.survey
+    r = c.s.robots.get(f.robot)
+    if (
+        c.s.phase is not P.SURVEY
+        or survey is None
+        or survey.status != "flying"
+        or survey.robot != f.robot
+        or r is None
+        or r.route is None
+        or not r.route.survey
+    ):
+        return
+    c.robot(
+        f.robot, route=RouteState(f.route_id, f.waypoints, (), survey=True), routes=r.routes | {f.route_id}
+    )
+    c.set(survey=replace(survey, route_id=f.route_id))
+    waypoints = tuple(Waypoint(x, y) for x, y in f.waypoints)
+    c.command(Follow(f.robot, Route(f.route_id, waypoints, speed=f.speed, altitude_m=f.altitude_m)))
+
+
 def _camera_lost(c: _Change, f: ev.CameraLost) -> None:
     """The camera is gone (while flying, or found to have stopped before the flight's end): the
     surveyor stops flying the pattern; the survey is cut short (the mission plans on what was
@@ -719,6 +742,7 @@ _HANDLERS: dict[type, Any] = {
     ev.Started: _started,
     ev.Restarted: _restarted,
     ev.SurveyStarted: _survey_started,
+    ev.SurveyRerouted: _survey_rerouted,
     ev.CameraLost: _camera_lost,
     ev.Surveyed: _surveyed,
     ev.Mapped: _mapped,

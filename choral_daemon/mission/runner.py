@@ -38,7 +38,7 @@ from planners.blocking import BlockedArea, Near, block_grid, entry_ahead, reache
 from planners.errors import MapError
 from planners.grid import SemanticGrid
 from planners.mapping.errors import MappingError
-from planners.mapping.keep_out import route_around
+from planners.mapping.keep_out import AroundRoute, route_around
 from planners.maps import load_map, save_map, updated_map
 from planners.planning import Plan
 from planners.team import Platform, RobotSpec
@@ -64,7 +64,7 @@ from .policy import ReplanPolicy
 from .report import mission_report
 from .spec import MissionSpec
 from .state import Link, MissionState
-from .survey import SurveyCamera, SurveyError, survey_camera
+from .survey import RouteProgress, SurveyCamera, SurveyError, survey_camera
 from .world import World, load_grid, new_target, target_specs, world_of, world_on
 
 log = structlog.get_logger("choral.mission")
@@ -85,6 +85,20 @@ PLAN_RETRY_S = 2.0
 
 class CommandError(Exception):
     """An operator command that cannot be carried out; nothing was changed."""
+
+
+@dataclass(slots=True)
+class _SurveyFlight:
+    """The survey flight in the air: its camera, how far along it the surveyor is, and what a
+    route of the rest of it is sent with."""
+
+    robot: str
+    route_id: str
+    camera: SurveyCamera
+    progress: RouteProgress
+    speed: float | None
+    altitude_m: float
+    reroutes: int = 0
 
 
 @dataclass(frozen=True, slots=True)
@@ -138,6 +152,7 @@ class MissionRunner(Service):
         self._plan_failures = 0  # plans failed in a row
         self._changed = asyncio.Event()
         self._unsubscribe: Callable[[], None] | None = None
+        self._flight: _SurveyFlight | None = None
 
     # -- lifecycle -------------------------------------------------------------------------
 
@@ -549,10 +564,18 @@ class MissionRunner(Service):
             raise SurveyError(f"survey: {e}") from None
         route = flight.waypoints
         await camera.start(route)
+        route_id = f"{self.mission_id}.survey.r{self.state.restarts}.{name}"
+        altitude = round(camera.plan.altitude, 2)
+        spacing = camera.plan.frame_spacing
+        self._flight = _SurveyFlight(
+            name, route_id, camera, RouteProgress.shooting(route, spacing), self.spec.survey_speed, altitude
+        )
 
         def on_update(u: RobotUpdate) -> None:
             if u.robot == name and isinstance(u, Telemetry):
                 camera.on_telemetry(u)
+                if self._flight is not None:
+                    self._flight.progress.advance(u.x, u.y)
 
         unsubscribe = self.fleet.subscribe(on_update)
         fusing = self.spawn(camera.run(), "survey-fusion")
@@ -562,12 +585,12 @@ class MissionRunner(Service):
                 ev.SurveyStarted(
                     self.now(),
                     name,
-                    f"{self.mission_id}.survey.r{self.state.restarts}.{name}",
+                    route_id,
                     route[1:],
                     self.spec.survey_speed,
                     round(flight.length, 1),
-                    round(camera.plan.altitude, 2),
-                    round(camera.plan.frame_spacing, 2),
+                    altitude,
+                    round(spacing, 2),
                     camera.source,
                     tuple(keep_out[k][0] for k in flight.around),
                     flight.unreached,
@@ -582,6 +605,7 @@ class MissionRunner(Service):
                 if why is not None:  # it stopped before the end, unnoticed in flight
                     self.step(ev.CameraLost(self.now(), name, why, self.spec.on_camera_loss == "plan"))
         finally:
+            self._flight = None
             unsubscribe()
             await camera.close(abandon=abandon)
         await fusing
@@ -698,23 +722,81 @@ class MissionRunner(Service):
         await self.operate(ev.TargetAdded(self.now(), tid, (x, y), target.inspect_xy), then=adopt)
         return tid
 
-    async def block(self, area: BlockedArea, *, for_s: float | None = None) -> tuple[int, tuple[str, ...]]:
+    async def block(
+        self, area: BlockedArea, *, for_s: float | None = None
+    ) -> tuple[int, tuple[str, ...], tuple[str, ...]]:
         """Keep robots out of ``area`` (for ``for_s`` mission seconds, or until unblocked); the
         robots whose way ahead comes into it hold until the replan gives them a way around
         (without waiting for their answers: one that does not confirm is told by a ``note``
-        event). Returns the area's id and the robots held."""
+        event), and a surveyor flying its pattern goes on around it. Returns the area's id, the
+        robots held and the surveyor rerouted (if any)."""
         if self.world is not None and not area.cells_in_box(self.world.grid)[1].any():
             (x0, y0), (w, h) = self.world.grid.origin, self.world.grid.size_m
             raise CommandError(
                 f"block: the area {area.describe()} covers no cell of the map "
                 f"(x in {x0:g}..{x0 + w:g}, y in {y0:g}..{y0 + h:g} m)"
             )
+        around = await self._survey_around(area)
         area_id = self._next_area()
         until = None if for_s is None else self.now() + for_s
         held = self._heading_into_area(area)
         fact = ev.AreaBlocked(self.now(), area_id, area, "the operator blocked it", until, held)
         await self.operate(fact, answered=False)
-        return area_id, held
+        rerouted = () if around is None else self._reroute_survey(area_id, *around)
+        return area_id, held, rerouted
+
+    async def _survey_around(self, area: BlockedArea) -> tuple[AroundRoute, tuple[int | None, ...]] | None:
+        """The rest of the survey flight around ``area`` and the areas in force (the ids of
+        those it goes around; None: ``area``), when its way ahead comes into it; None when no
+        survey is flying or its way keeps out. :class:`CommandError` when no way around the
+        areas leads the surveyor back home."""
+        flight = self._flight
+        survey = self.state.survey
+        if (
+            flight is None
+            or survey is None
+            or survey.status != "flying"
+            or survey.route_id != flight.route_id
+        ):
+            return None
+        platform = self._specs[flight.robot].platform
+        margin = self.spec.safety_distance
+        ahead = flight.progress.ahead()
+        if not area.applies_to(platform):
+            return None
+        if entry_ahead(ahead, ahead[0], math.inf, lambda points: area.within(points, margin)) is None:
+            return None
+        areas = [(i, b.area) for i, b in sorted(self.state.blocks.items()) if b.area.applies_to(platform)]
+        ids: list[int | None] = [i for i, _ in areas]
+        try:
+            route = await asyncio.to_thread(route_around, ahead, [a for _, a in areas] + [area], margin)
+        except MappingError as e:
+            raise CommandError(f"block: the surveyor {flight.robot} could not keep out of it: {e}") from None
+        return route, tuple([*ids, None][k] for k in route.around)
+
+    def _reroute_survey(
+        self, area_id: int, route: AroundRoute, around: tuple[int | None, ...]
+    ) -> tuple[str, ...]:
+        """Send the surveyor the rest of its flight as ``route``; the surveyor's name, or
+        nothing when the survey ended meanwhile."""
+        flight = self._flight
+        if flight is None:
+            return ()
+        flight.reroutes += 1
+        route_id = f"{flight.route_id}.{flight.reroutes}"
+        ids = tuple(area_id if i is None else i for i in around)
+        fact = ev.SurveyRerouted(
+            self.now(), flight.robot, route_id, route.waypoints[1:], flight.speed, flight.altitude_m,
+            area_id, round(route.length, 1), ids, route.unreached,
+        )  # fmt: skip
+        self.step(fact)
+        survey = self.state.survey
+        if survey is None or survey.route_id != route_id:
+            return ()
+        flight.route_id = route_id
+        flight.camera.reroute(route.waypoints)
+        flight.progress = RouteProgress.shooting(route.waypoints, flight.camera.plan.frame_spacing)
+        return (flight.robot,)
 
     def _heading_into_area(self, area: BlockedArea, *, but: str = "") -> tuple[str, ...]:
         """The robots (but ``but``) of the platforms ``area`` applies to whose route ahead comes

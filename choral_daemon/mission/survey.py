@@ -51,44 +51,69 @@ class SurveyError(Exception):
     """The survey could not be flown or was cut short; the mission fails with this reason."""
 
 
-class CameraTrigger:
-    """A camera that shoots every ``spacing`` metres along the planned route (each leg split
-    evenly, as :func:`planners.mapping.coverage.frame_positions` does), a shot once the
-    surveyor's reported track has passed it.
+class RouteProgress:
+    """How far along a route a robot is, from its reported positions in turn.
 
     The track's progress is its nearest point on the route's legs from the current leg on (the
-    earliest leg within a quarter of the shortest leg or spacing of the nearest, so that a track
-    at a corner or at home, where legs meet, stays on the leg it is flying). The shots are fixed
-    points, so a thinner stream of reports (a loaded ground station) takes the same frames, not
-    chords across the pattern's corners.
-    """
+    earliest leg within ``tolerance`` metres of the nearest, so that a track at a corner or at
+    home, where legs meet, stays on the leg it is flying)."""
 
-    def __init__(self, route: Sequence[tuple[float, float]], spacing: float) -> None:
+    def __init__(self, route: Sequence[tuple[float, float]], tolerance: float) -> None:
         w = np.asarray(route, dtype=np.float64).reshape(-1, 2)
+        self._points = w
         self._from = w[:-1]
         self._step = w[1:] - w[:-1]
         self._len = np.hypot(self._step[:, 0], self._step[:, 1])
         self._at = np.concatenate([[0.0], np.cumsum(self._len)])  # arc length at each leg start
+        self._tolerance = tolerance
+        self.leg = 0
+        self.here: tuple[float, float] = (float(w[0, 0]), float(w[0, 1]))
+
+    @classmethod
+    def shooting(cls, route: Sequence[tuple[float, float]], spacing: float) -> RouteProgress:
+        """The progress a camera shooting every ``spacing`` metres follows: within a quarter of
+        the shortest leg or the spacing."""
+        legs = np.hypot(*np.diff(np.asarray(route, dtype=np.float64).reshape(-1, 2), axis=0).T)
+        moves = legs[legs > 0]
+        return cls(route, 0.25 * min(spacing, float(moves.min()) if moves.size else spacing))
+
+    def advance(self, x: float, y: float) -> float:
+        """The metres flown along the route, the robot now at ``(x, y)``."""
+        self.here = (x, y)
+        if self.leg >= self._len.size:  # a one-point route
+            return 0.0
+        a, d, length = self._from[self.leg :], self._step[self.leg :], self._len[self.leg :]
+        along = ((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) / np.maximum(length, 1e-12) ** 2
+        t = np.clip(along, 0.0, 1.0)
+        miss = np.hypot(a[:, 0] + t * d[:, 0] - x, a[:, 1] + t * d[:, 1] - y)
+        j = int(np.argmax(miss <= miss.min() + self._tolerance))
+        self.leg += j
+        return float(self._at[self.leg] + t[j] * length[j])
+
+    def ahead(self) -> tuple[tuple[float, float], ...]:
+        """The route still to fly: from the last reported position, the current leg's end on."""
+        rest = self._points[self.leg + 1 :]
+        return (self.here, *((float(x), float(y)) for x, y in rest))
+
+
+class CameraTrigger:
+    """A camera that shoots every ``spacing`` metres along the planned route (each leg split
+    evenly, as :func:`planners.mapping.coverage.frame_positions` does), a shot once the
+    surveyor's reported track has passed it (its :class:`RouteProgress`, within a quarter of
+    the shortest leg or spacing). The shots are fixed points, so a thinner stream of reports (a
+    loaded ground station) takes the same frames, not chords across the pattern's corners.
+    """
+
+    def __init__(self, route: Sequence[tuple[float, float]], spacing: float) -> None:
         self.shots = frame_positions(route, spacing)  # every waypoint among them
         gaps = np.diff(self.shots, axis=0)
         self._shot_at = np.concatenate([[0.0], np.cumsum(np.hypot(gaps[:, 0], gaps[:, 1]))])
-        moves = self._len[self._len > 0]
-        self._tolerance = 0.25 * min(spacing, float(moves.min()) if moves.size else spacing)
-        self.leg = 0
+        self.progress = RouteProgress.shooting(route, spacing)
         self.taken = 0  # shots taken so far
 
     def advance(self, x: float, y: float) -> list[tuple[float, float]]:
         """The shots passed flying from the last reported position to ``(x, y)``."""
-        if self.leg >= self._len.size:  # a one-point route
-            progress = 0.0
-        else:
-            a, d, length = self._from[self.leg :], self._step[self.leg :], self._len[self.leg :]
-            along = ((x - a[:, 0]) * d[:, 0] + (y - a[:, 1]) * d[:, 1]) / np.maximum(length, 1e-12) ** 2
-            t = np.clip(along, 0.0, 1.0)
-            miss = np.hypot(a[:, 0] + t * d[:, 0] - x, a[:, 1] + t * d[:, 1] - y)
-            j = int(np.argmax(miss <= miss.min() + self._tolerance))
-            self.leg += j
-            progress = float(self._at[self.leg] + t[j] * length[j])
+        progress = self.progress.advance(x, y)
         end = int(np.searchsorted(self._shot_at, progress + 1e-6, side="right"))
         out = [(float(px), float(py)) for px, py in self.shots[self.taken : end]]
         self.taken = max(self.taken, end)
@@ -122,6 +147,10 @@ class FrameFuser:
     def moved_to(self, x: float, y: float) -> None:
         for xy in self.trigger.advance(x, y):
             self._shots.put_nowait(xy)
+
+    def reroute(self, route: Sequence[tuple[float, float]]) -> None:
+        """The rest of the flight goes along ``route`` (from where the surveyor is) instead."""
+        self.trigger = CameraTrigger(route, self.session.plan.frame_spacing)
 
     def finish(self) -> None:
         """The route is flown: the shots not yet taken are taken."""
@@ -168,6 +197,9 @@ class SurveyCamera(Protocol):
     async def start(self, route: Sequence[tuple[float, float]]) -> None:
         """The flight begins along ``route`` (from the surveyor's home, back to it)."""
 
+    def reroute(self, route: Sequence[tuple[float, float]]) -> None:
+        """The rest of the flight goes along ``route`` (from where the surveyor is) instead."""
+
     def on_telemetry(self, t: Telemetry) -> None: ...
 
     def lost(self, *, final: bool = False) -> str | None: ...
@@ -201,6 +233,9 @@ class SimulatedSurvey:
 
     async def start(self, route: Sequence[tuple[float, float]]) -> None:
         self._fuser = FrameFuser(self.session, route)
+
+    def reroute(self, route: Sequence[tuple[float, float]]) -> None:
+        self.fuser.reroute(route)
 
     def on_telemetry(self, t: Telemetry) -> None:
         self.fuser.moved_to(t.x, t.y)
@@ -383,6 +418,9 @@ class CameraSurvey:
         except CameraStreamError as e:
             raise SurveyError(f"survey: the camera ({self.where}): {e}") from None
         self._clock.started = time.monotonic()
+
+    def reroute(self, route: Sequence[tuple[float, float]]) -> None:
+        pass  # the camera streams on its own, wherever the surveyor flies
 
     def lost(self, *, final: bool = False) -> str | None:
         """Why the camera counts as lost now, or None; ``final``: once the flight is over and

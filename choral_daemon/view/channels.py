@@ -777,6 +777,15 @@ def describe(kind: str, at_s: float, data: Mapping[str, Any]) -> str:
                 + (f" ({unreached} stretch{'es' if unreached > 1 else ''} of the pattern "
                    "they close in left out)" if unreached else "")
             )  # fmt: skip
+        case "survey_rerouted":
+            around = ", ".join(str(i) for i in d.get("around") or [])
+            unreached = int(d.get("unreached", 0))
+            return (
+                f"survey: blocked area {d.get('area_id')} comes in {robot}'s way: the rest of the flight, "
+                f"{float(d.get('length_m', 0)):.0f} m, goes around blocked areas {around}"
+                + (f" ({unreached} stretch{'es' if unreached > 1 else ''} they close in left out)"
+                   if unreached else "")
+            )  # fmt: skip
         case "mapped":
             return f"mapped: {len(d.get('targets', []))} targets"
         case "plan_superseded":

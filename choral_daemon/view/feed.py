@@ -196,6 +196,8 @@ class Translator:
                 self._plan = record.data
             elif record.type == "survey_started":
                 self._survey = _Survey.of(record.data, None)
+            elif record.type == "survey_rerouted" and self._survey is not None:
+                self._survey.reroute(record.data)
             elif record.type == "report":
                 r = self.robots.get(str(record.data.get("robot")))
                 if r is not None:
@@ -226,6 +228,9 @@ class Translator:
             self._survey = _Survey.of(r.data, robot.position if robot is not None else None)
             self._emit(out, ch.SURVEY_PATH, ch.survey_path_scene(self._survey.waypoints, ns), ns)
             self._dirty.add(ch.SURVEY_COVERAGE)
+        elif r.type == "survey_rerouted" and self._survey is not None:
+            self._survey.reroute(r.data)
+            self._emit(out, ch.SURVEY_PATH, ch.survey_path_scene(self._survey.waypoints, ns), ns)
 
     def _telemetry(self, t: Telemetry, ns: int, out: Output, state: MissionState | None) -> None:
         robot = self.robots.get(t.robot)
@@ -433,6 +438,12 @@ class _Survey:
         coverage = ch.Coverage.around(waypoints, max(fw, fh) / 2) if waypoints else None
         trigger = CameraTrigger((home, *waypoints), spacing) if home is not None else None
         return cls(str(data.get("robot")), waypoints, (fw / 2, fh / 2), spacing, coverage, trigger)
+
+    def reroute(self, data: Mapping[str, Any]) -> None:
+        """The rest of the flight goes along new waypoints, from the drone's next report (the
+        frames taken so far stay)."""
+        self.waypoints = tuple((float(p[0]), float(p[1])) for p in data.get("waypoints", ()))
+        self.trigger = None
 
     def frame(self, x: float, y: float) -> bool:
         """The drone reports (x, y): mark the frames its camera took on the way; True if any."""
