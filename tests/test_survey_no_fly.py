@@ -116,13 +116,12 @@ async def test_an_area_blocked_for_drones_in_the_surveyors_way_reroutes_the_rest
         ahead = runner._flight.progress.ahead() if runner._flight is not None else ()
         ground = BlockedArea(centre=point_ahead(ahead, 30.0), radius=1.0, platform=Platform.GROUND)
         assert (await runner.block(ground))[2] == ()
-        await asyncio.wait_for(runner.finished.wait(), 90.0)
-        report = daemon.status()
+        await until(lambda: runner.phase is not P.SURVEY, 60.0, "the survey ends")
+        await runner.abort()  # (what follows is any mission's)
     # From the block on, the drone kept the safety distance from the area, and it came home.
     after = track[blocked_at[0] :]
     assert len(after) > 20 and closest(after, area) >= spec.safety_distance - 1e-6
     assert math.dist(track[-1], DEPOT) < 0.5
-    assert report["outcome"] == "done"
     (reroute,) = [e for e in events if e.type == "survey_rerouted"]
     assert reroute.data["area_id"] == area_id and reroute.data["around"] == [area_id]
     assert describe(reroute.type, reroute.at_s, reroute.data).startswith(

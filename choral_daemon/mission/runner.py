@@ -760,10 +760,10 @@ class MissionRunner(Service):
         ):
             return None
         platform = self._specs[flight.robot].platform
-        margin = self.spec.safety_distance
-        ahead = flight.progress.ahead()
         if not area.applies_to(platform):
             return None
+        margin = self.spec.safety_distance
+        ahead = flight.progress.ahead()
         if entry_ahead(ahead, ahead[0], math.inf, lambda points: area.within(points, margin)) is None:
             return None
         areas = [(i, b.area) for i, b in sorted(self.state.blocks.items()) if b.area.applies_to(platform)]
