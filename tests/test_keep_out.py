@@ -80,16 +80,17 @@ def test_the_route_keeps_clear_and_flies_every_clear_stretch(seed: int) -> None:
     assert out.waypoints[0] == HOME and out.waypoints[-1] == HOME
     assert clearance_of(out.waypoints, areas) >= clearance - 1e-9
     assert set(out.around) <= set(range(len(areas))) and out.around
-    # Every point of the pattern clear of the areas is on the route flown (unless a pocket the
-    # areas close in holds it); clear: 5 cm more than the clearance (circles are drawn as
-    # polygons around them).
+    # Every point of the pattern clear of the areas is on the route flown, or within 5 cm of it
+    # where a waypoint that close to the one before was left out (unless a pocket the areas
+    # close in holds it); clear: 5 cm more than the clearance (circles are drawn as polygons
+    # around them).
     flown = shapely.LineString(out.waypoints)
     keep_out = shapely.union_all([area_shape(a).buffer(clearance + 0.05) for a in areas])
     for a, b in itertools.pairwise(route):
         for t in np.linspace(0.0, 1.0, 25):
             p = shapely.Point(a[0] + t * (b[0] - a[0]), a[1] + t * (b[1] - a[1]))
             if not keep_out.covers(p) and out.unreached == 0:
-                assert flown.distance(p) < 1e-6
+                assert flown.distance(p) < 0.05
 
 
 def test_the_way_around_is_the_short_side() -> None:
@@ -130,3 +131,29 @@ def test_stretches_the_areas_close_in_are_left_out_and_counted() -> None:
 def test_a_negative_clearance_is_refused() -> None:
     with pytest.raises(MappingError, match="clearance"):
         route_around(pattern(), [BlockedArea(centre=(5.0, 5.0), radius=1.0)], -1.0)
+
+
+def test_a_start_in_a_ring_of_areas_leaves_to_the_outside_not_into_the_pocket() -> None:
+    """Nearer the ring's inner edge, the nearest way out is into the pocket it closes in, from
+    where nothing else can be reached: the way out goes to the outside."""
+    centre = (15.0, 10.0)
+    ring = [
+        BlockedArea(centre=(centre[0] + 5.0 * math.cos(t), centre[1] + 5.0 * math.sin(t)), radius=1.5)
+        for t in np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ]
+    start = (centre[0] + 3.4, centre[1])  # in the band, 0.3 m from the pocket, 3.5 m from outside
+    out = route_around([start, (28.0, 10.0), (28.0, 18.0), start], ring, 0.4)
+    first = out.waypoints[1]
+    assert math.dist(first, centre) > 6.0
+    assert clearance_of(out.waypoints[1:-1], ring) >= 0.4 - 1e-9
+    assert out.waypoints[-1] == start and out.unreached == 0
+
+
+def test_an_end_the_areas_close_in_is_an_error() -> None:
+    centre = (15.0, 10.0)
+    ring = [
+        BlockedArea(centre=(centre[0] + 5.0 * math.cos(t), centre[1] + 5.0 * math.sin(t)), radius=1.5)
+        for t in np.linspace(0, 2 * np.pi, 16, endpoint=False)
+    ]
+    with pytest.raises(MappingError, match=r"no way around the no-fly areas leads back to \(15.00, 10.00\)"):
+        route_around([(1.0, 1.0), (28.0, 1.0), centre], ring, 0.4)

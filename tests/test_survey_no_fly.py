@@ -13,10 +13,11 @@ import shapely
 from adapters.types import RobotUpdate, Telemetry
 from choral_daemon.journal import EventRecord
 from choral_daemon.mission import MissionSpec
-from choral_daemon.mission.survey import survey_session
+from choral_daemon.mission.survey import RouteProgress, survey_session
 from choral_daemon.mission.world import load_grid
 from choral_daemon.view.channels import describe
 from planners.blocking import BlockedArea
+from planners.mapping.keep_out import route_around
 from planners.team import Platform
 from tests.test_daemon_supervision import until
 from tests.test_mission import DEPOT, P, make_daemon
@@ -36,6 +37,25 @@ def closest(track: list[tuple[float, float]], area: BlockedArea) -> float:
     """How close the reported positions came to the area's edge."""
     assert area.centre is not None
     return float(np.min(np.hypot(*(np.asarray(track) - area.centre).T))) - area.radius
+
+
+def test_progress_along_a_bent_route_does_not_jump_to_a_later_pass() -> None:
+    """A route bent around an area has legs of millimetres where it meets the outline; a
+    surveyor's reports a few centimetres off its route still follow it leg by leg."""
+    spec = MissionSpec(name="p", scenario="orchard", survey="simulated")
+    plan = survey_session(load_grid(spec), spec).plan
+    route = route_around([DEPOT, *plan.waypoints, DEPOT], [NO_FLY], spec.safety_distance)
+    pts = np.asarray(route.waypoints)
+    legs = np.hypot(*np.diff(pts, axis=0).T)
+    assert legs.min() < 0.05  # (what this is about)
+    run = np.concatenate([[0.0], np.cumsum(legs)])
+    rng = np.random.default_rng(4)
+    progress = RouteProgress.shooting(route.waypoints, plan.frame_spacing)
+    for s in np.arange(0.0, run[-1], 0.25):
+        x, y = np.interp(s, run, pts[:, 0]), np.interp(s, run, pts[:, 1])
+        noise = rng.normal(0.0, 0.05, 2)
+        got = progress.advance(float(x + noise[0]), float(y + noise[1]))
+        assert -2.5 < got - s < 1.0, (s, got)  # (at a turn it keeps to the leg before a little)
 
 
 async def test_the_surveyor_flies_around_a_no_fly_area_and_over_a_ground_only_one(tmp_path: Path) -> None:
@@ -110,6 +130,7 @@ async def test_an_area_blocked_for_drones_in_the_surveyors_way_reroutes_the_rest
             centre=point_ahead(flight.progress.ahead(), 15.0), radius=1.0, platform=Platform.AERIAL
         )
         blocked_at[0] = len(track)
+        before = flight.progress.ahead()
         area_id, held, rerouted = await runner.block(area)
         assert held == () and rerouted == ("uav1",)
         # A block for ground robots only, in its way too, changes nothing for it.
@@ -124,6 +145,12 @@ async def test_an_area_blocked_for_drones_in_the_surveyors_way_reroutes_the_rest
     assert math.dist(track[-1], DEPOT) < 0.5
     (reroute,) = [e for e in events if e.type == "survey_rerouted"]
     assert reroute.data["area_id"] == area_id and reroute.data["around"] == [area_id]
+    # The rest of the pattern is all there, but where it came into the area.
+    rest = shapely.LineString([before[0], *(tuple(p) for p in reroute.data["waypoints"])])
+    assert area.centre is not None
+    for p in before[1:]:
+        if math.dist(p, area.centre) > area.radius + spec.safety_distance + 0.05:
+            assert rest.distance(shapely.Point(p)) < 0.05, p
     assert describe(reroute.type, reroute.at_s, reroute.data).startswith(
         f"survey: blocked area {area_id} comes in uav1's way"
     )

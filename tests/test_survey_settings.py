@@ -157,6 +157,18 @@ def test_a_rerouted_survey_flies_the_new_route_and_ends_with_it() -> None:
     assert done.survey is not None and done.survey.status == "flown"
 
 
+def test_a_surveyor_refusing_its_reroute_holds_and_the_survey_fails() -> None:
+    """A drone whose new mission upload fails flies on with the old one, into the new area."""
+    state = apply(flying(), surveying()).state  # type: ignore[arg-type]
+    state = apply(state, ev.Acked(3.0, "uav1", "follow", "1.survey.r0.uav1")).state
+    state = apply(state, rerouted()).state
+    step = apply(state, ev.Refused(20.5, "uav1", "follow", "upload failed", "1.survey.r0.uav1.1"))
+    assert step.commands == (Hold("uav1"),)
+    s = step.state
+    assert s.survey is not None and s.survey.status == "failed" and "upload failed" in s.survey.reason
+    assert s.robots["uav1"].route is None
+
+
 def test_a_reroute_of_a_survey_not_flying_changes_nothing() -> None:
     state = apply(flying(), surveying()).state  # type: ignore[arg-type]
     lost = apply(state, ev.CameraLost(10.0, "uav1", "the camera stopped", True)).state

@@ -638,8 +638,9 @@ def _refused(c: _Change, f: ev.Refused) -> None:
             route = _current(c, f.robot, f.route_id)
             if route is None or route.accepted:
                 return
-            if route.survey:
+            if route.survey:  # (refusing a reroute, it may still fly the route before: it holds)
                 c._survey_failed(f"the surveyor refused the survey flight: {f.error}")
+                c.command(Hold(f.robot))
                 c.robot(f.robot, route=None)
                 return
             if r.fault is None:

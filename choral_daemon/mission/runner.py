@@ -93,7 +93,8 @@ class _SurveyFlight:
     route of the rest of it is sent with."""
 
     robot: str
-    route_id: str
+    route_id: str  # the survey's first route; its reroutes are numbered after it
+    flying: str  # the route it flies now
     camera: SurveyCamera
     progress: RouteProgress
     speed: float | None
@@ -567,9 +568,9 @@ class MissionRunner(Service):
         route_id = f"{self.mission_id}.survey.r{self.state.restarts}.{name}"
         altitude = round(camera.plan.altitude, 2)
         spacing = camera.plan.frame_spacing
-        self._flight = _SurveyFlight(
-            name, route_id, camera, RouteProgress.shooting(route, spacing), self.spec.survey_speed, altitude
-        )
+        progress = RouteProgress.shooting(route, spacing)
+        speed = self.spec.survey_speed
+        self._flight = _SurveyFlight(name, route_id, route_id, camera, progress, speed, altitude)
 
         def on_update(u: RobotUpdate) -> None:
             if u.robot == name and isinstance(u, Telemetry):
@@ -587,7 +588,7 @@ class MissionRunner(Service):
                     name,
                     route_id,
                     route[1:],
-                    self.spec.survey_speed,
+                    speed,
                     round(flight.length, 1),
                     altitude,
                     round(spacing, 2),
@@ -750,14 +751,8 @@ class MissionRunner(Service):
         those it goes around; None: ``area``), when its way ahead comes into it; None when no
         survey is flying or its way keeps out. :class:`CommandError` when no way around the
         areas leads the surveyor back home."""
-        flight = self._flight
-        survey = self.state.survey
-        if (
-            flight is None
-            or survey is None
-            or survey.status != "flying"
-            or survey.route_id != flight.route_id
-        ):
+        flight = self._flying()
+        if flight is None:
             return None
         platform = self._specs[flight.robot].platform
         if not area.applies_to(platform):
@@ -774,14 +769,22 @@ class MissionRunner(Service):
             raise CommandError(f"block: the surveyor {flight.robot} could not keep out of it: {e}") from None
         return route, tuple([*ids, None][k] for k in route.around)
 
+    def _flying(self) -> _SurveyFlight | None:
+        """The survey flight, while the surveyor flies the route the runner last gave it."""
+        flight = self._flight
+        survey = self.state.survey
+        if flight is None or survey is None or survey.status != "flying" or survey.route_id != flight.flying:
+            return None
+        return flight
+
     def _reroute_survey(
         self, area_id: int, route: AroundRoute, around: tuple[int | None, ...]
     ) -> tuple[str, ...]:
         """Send the surveyor the rest of its flight as ``route``; the surveyor's name, or
         nothing when the survey ended meanwhile."""
-        flight = self._flight
+        flight = self._flying()
         if flight is None:
-            return ()
+            return ()  # (the survey ended, or was cut, while the way around was found)
         flight.reroutes += 1
         route_id = f"{flight.route_id}.{flight.reroutes}"
         ids = tuple(area_id if i is None else i for i in around)
@@ -790,10 +793,7 @@ class MissionRunner(Service):
             area_id, round(route.length, 1), ids, route.unreached,
         )  # fmt: skip
         self.step(fact)
-        survey = self.state.survey
-        if survey is None or survey.route_id != route_id:
-            return ()
-        flight.route_id = route_id
+        flight.flying = route_id
         flight.camera.reroute(route.waypoints)
         flight.progress = RouteProgress.shooting(route.waypoints, flight.camera.plan.frame_spacing)
         return (flight.robot,)

@@ -72,9 +72,11 @@ class RouteProgress:
     @classmethod
     def shooting(cls, route: Sequence[tuple[float, float]], spacing: float) -> RouteProgress:
         """The progress a camera shooting every ``spacing`` metres follows: within a quarter of
-        the shortest leg or the spacing."""
+        the shortest leg or the spacing. (Legs under a quarter of the spacing do not count: a
+        route bent around an area has some of millimetres where it meets the outline, and a
+        tolerance that small lets a report's noise jump the progress to a later pass.)"""
         legs = np.hypot(*np.diff(np.asarray(route, dtype=np.float64).reshape(-1, 2), axis=0).T)
-        moves = legs[legs > 0]
+        moves = legs[legs >= 0.25 * spacing]
         return cls(route, 0.25 * min(spacing, float(moves.min()) if moves.size else spacing))
 
     def advance(self, x: float, y: float) -> float:

@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 import numpy.typing as npt
 import shapely
+from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from shapely.geometry.base import BaseGeometry
 
@@ -39,15 +40,18 @@ _QUAD_SEGS = 8
 #: much more, so that a way kept out of what is left keeps the clearance.
 _TOUCH = 1e-4
 
+#: Waypoints closer than this (metres) to the one before are left out where the way keeps out
+#: without them (they come where a leg meets the outline near a corner).
+_SHORTEST_LEG = 0.05
+
 __all__ = ["AroundRoute", "route_around"]
 
 
 @dataclass(frozen=True, slots=True)
 class AroundRoute:
     """The route as flown: its waypoints (the original route's first and last among them), the
-    indices of the areas it was bent for, and how many stretches of the original route were
-    left out because no way around the areas reaches them (an area's inside, a pocket the
-    areas close in)."""
+    indices of the areas it was bent for, and how many stretches of the original route outside
+    the areas were left out because no way around them reaches there (a pocket they close in)."""
 
     waypoints: tuple[Point, ...]
     around: tuple[int, ...]
@@ -79,28 +83,41 @@ def _grown(area: BlockedArea, clearance: float) -> BaseGeometry:
     raise AssertionError(f"growing {area.describe()} by {clearance} m fell short")  # pragma: no cover
 
 
-def _corners(region: BaseGeometry) -> npt.NDArray[np.float64]:
-    """The outline's vertices, every ring's, without repeats."""
-    rings = shapely.get_rings(shapely.get_parts(region))
-    pts = [np.asarray(r.coords, dtype=np.float64)[:-1] for r in rings]
-    return np.unique(np.concatenate(pts), axis=0) if pts else np.zeros((0, 2))
-
-
 class _Ways:
-    """Shortest ways between points outside a region, around it."""
+    """Shortest ways between points outside a region, around it: along its outline's corners,
+    joined by the segments that touch the outline at a corner without entering it (a shortest
+    way bends only there, and only along a tangent)."""
 
     def __init__(self, region: BaseGeometry) -> None:
         self.region = region
         self.solid = region.buffer(-_TOUCH)  # what a way may not cross
         shapely.prepare(self.solid)
-        self.corners = _corners(region)
+        rings = [
+            np.asarray(r.coords, dtype=np.float64)[:-1] for r in shapely.get_rings(shapely.get_parts(region))
+        ]
+        rings = [r for r in rings if len(r) >= 3]
+        self.corners = np.concatenate(rings) if rings else np.zeros((0, 2))
+        self._prev = np.concatenate([np.roll(r, 1, axis=0) for r in rings]) if rings else self.corners
+        self._next = np.concatenate([np.roll(r, -1, axis=0) for r in rings]) if rings else self.corners
         n = len(self.corners)
         i, j = np.triu_indices(n, k=1)
-        ok = self._clear(self.corners[i], self.corners[j])
-        d = np.hypot(*(self.corners[i] - self.corners[j]).T)
-        self.graph = np.zeros((n + 2, n + 2))
-        self.graph[i[ok], j[ok]] = d[ok]
-        self.graph[j[ok], i[ok]] = d[ok]
+        c = self.corners
+        keep = self._tangent(i, c[j]) & self._tangent(j, c[i])
+        i, j = i[keep], j[keep]
+        ok = self._clear(c[i], c[j])
+        self._edges = (i[ok], j[ok], np.maximum(np.hypot(*(c[i[ok]] - c[j[ok]]).T), 1e-12))
+
+    def _tangent(self, k: npt.NDArray[np.intp], towards: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
+        """Whether the lines from corners ``k`` towards the points ``towards`` leave both of
+        each corner's neighbours on one side (or on the line)."""
+        u = self.corners[k]
+        d = towards - u
+        a, b = self._prev[k] - u, self._next[k] - u
+        side_a = d[:, 0] * a[:, 1] - d[:, 1] * a[:, 0]
+        side_b = d[:, 0] * b[:, 1] - d[:, 1] * b[:, 0]
+        scale = np.hypot(*d.T) * np.maximum(np.hypot(*a.T), np.hypot(*b.T))
+        out: npt.NDArray[np.bool_] = side_a * side_b >= -1e-12 * scale**2
+        return out
 
     def _clear(self, a: npt.NDArray[np.float64], b: npt.NDArray[np.float64]) -> npt.NDArray[np.bool_]:
         if len(a) == 0:
@@ -118,13 +135,17 @@ class _Ways:
         n = len(self.corners)
         if n == 0:
             return None
-        g = self.graph.copy()
-        for k, end in ((n, a), (n + 1, b)):
-            ok = self._clear(np.repeat(end, n, axis=0), self.corners)
-            d = np.hypot(*(self.corners - end).T)
-            g[k, :n] = np.where(ok, d, 0.0)
-            g[:n, k] = g[k, :n]
-        dist, pred = dijkstra(g, directed=False, indices=n, return_predecessors=True)
+        rows, cols, weights = [self._edges[0]], [self._edges[1]], [self._edges[2]]
+        for node, end in ((n, a), (n + 1, b)):
+            seen = np.nonzero(self._tangent(np.arange(n), np.repeat(end, n, axis=0)))[0]
+            seen = seen[self._clear(np.repeat(end, len(seen), axis=0), self.corners[seen])]
+            rows.append(np.full(len(seen), node))
+            cols.append(seen)
+            weights.append(np.maximum(np.hypot(*(self.corners[seen] - end).T), 1e-12))
+        graph = coo_matrix(
+            (np.concatenate(weights), (np.concatenate(rows), np.concatenate(cols))), shape=(n + 2, n + 2)
+        ).tocsr()
+        dist, pred = dijkstra(graph, directed=False, indices=n, return_predecessors=True)
         if not math.isfinite(dist[n + 1]):
             return None
         way: list[Point] = []
@@ -135,9 +156,27 @@ class _Ways:
         return way[::-1]
 
     def out_of(self, p: Point) -> Point:
-        """The nearest point of the outline to ``p`` (a point inside the region)."""
-        near = shapely.get_coordinates(shapely.shortest_line(self.region.boundary, shapely.Point(p)))[0]
+        """The nearest point of the outside of the region to ``p`` (a point inside it): on the
+        outer outline of the part it is in, not on a pocket's."""
+        here = shapely.Point(p)
+        part = next((g for g in shapely.get_parts(self.region) if g.covers(here)), self.region)
+        edge = part.exterior if isinstance(part, shapely.Polygon) else part.boundary
+        near = shapely.get_coordinates(shapely.shortest_line(edge, here))[0]
         return float(near[0]), float(near[1])
+
+    def shortened(self, route: list[Point], shortest: float) -> list[Point]:
+        """``route`` without the waypoints less than ``shortest`` metres after the one before,
+        where the way from that one to the next keeps out (the first and last stay)."""
+        out = [route[0]]
+        for k in range(1, len(route) - 1):
+            p = route[k]
+            if math.dist(out[-1], p) < shortest:
+                a = np.asarray([out[-1]], dtype=np.float64)
+                if self._clear(a, np.asarray([route[k + 1]], dtype=np.float64))[0]:
+                    continue
+            out.append(p)
+        out.append(route[-1])
+        return out
 
 
 def _stretches(route: Sequence[Point], region: BaseGeometry) -> list[list[Point]]:
@@ -196,4 +235,4 @@ def route_around(route: Sequence[Point], areas: Sequence[BlockedArea], clearance
         if way is None:  # (the end is reached: it is the start's own side, or left by its way out)
             raise MappingError(f"no way around the no-fly areas leads back to ({end[0]:.2f}, {end[1]:.2f})")
         out += [*way, end]
-    return AroundRoute(tuple(out), hit, unreached)
+    return AroundRoute(tuple(ways.shortened(out, _SHORTEST_LEG)), hit, unreached)
