@@ -11,8 +11,9 @@ import numpy as np
 import shapely
 
 from adapters.types import RobotUpdate, Telemetry
+from choral_daemon.daemon import Daemon
 from choral_daemon.journal import EventRecord
-from choral_daemon.mission import MissionSpec
+from choral_daemon.mission import MissionRunner, MissionSpec
 from choral_daemon.mission.survey import RouteProgress, survey_session
 from choral_daemon.mission.world import load_grid
 from choral_daemon.view.channels import describe
@@ -58,6 +59,25 @@ def test_progress_along_a_bent_route_does_not_jump_to_a_later_pass() -> None:
         assert -2.5 < got - s < 1.0, (s, got)  # (at a turn it keeps to the leg before a little)
 
 
+async def surveying(
+    daemon: Daemon, spec: MissionSpec
+) -> tuple[MissionRunner, list[EventRecord], list[tuple[float, float]]]:
+    """``spec`` submitted: its runner, the events from now on, and the surveyor's reported track
+    while it surveys."""
+    events: list[EventRecord] = []
+    track: list[tuple[float, float]] = []
+    daemon.subscribe(events.append)
+    await daemon.submit(spec)
+    runner = daemon.running(spec.name)
+
+    def on_update(u: RobotUpdate) -> None:
+        if isinstance(u, Telemetry) and u.robot == "uav1" and runner.phase is P.SURVEY:
+            track.append((u.x, u.y))
+
+    daemon.fleet.subscribe(on_update)
+    return runner, events, track
+
+
 async def test_the_surveyor_flies_around_a_no_fly_area_and_over_a_ground_only_one(tmp_path: Path) -> None:
     spec = MissionSpec(
         name="nf", scenario="orchard", time_limit_s=0.5, survey="simulated", survey_speed=4.0,
@@ -66,18 +86,8 @@ async def test_the_surveyor_flies_around_a_no_fly_area_and_over_a_ground_only_on
     pattern = (DEPOT, *survey_session(load_grid(spec), spec).plan.waypoints, DEPOT)
     assert nearest(list(pattern), NO_FLY) < 0  # the pattern alone flies right over it
     daemon = make_daemon(tmp_path, scale=40.0)
-    events: list[EventRecord] = []
-    track: list[tuple[float, float]] = []
     async with daemon:
-        daemon.subscribe(events.append)
-        await daemon.submit(spec)
-        runner = daemon.running("nf")
-
-        def on_update(u: RobotUpdate) -> None:
-            if isinstance(u, Telemetry) and u.robot == "uav1" and runner.phase is P.SURVEY:
-                track.append((u.x, u.y))
-
-        daemon.fleet.subscribe(on_update)
+        runner, events, track = await surveying(daemon, spec)
         await asyncio.wait_for(runner.finished.wait(), 90.0)
         report = daemon.status()
     assert report["outcome"] == "done"
@@ -110,26 +120,15 @@ async def test_an_area_blocked_for_drones_in_the_surveyors_way_reroutes_the_rest
 ) -> None:
     spec = MissionSpec(name="rr", scenario="orchard", time_limit_s=0.5, survey="simulated", survey_speed=4.0)
     daemon = make_daemon(tmp_path, scale=10.0)
-    events: list[EventRecord] = []
-    track: list[tuple[float, float]] = []
     async with daemon:
-        daemon.subscribe(events.append)
-        await daemon.submit(spec)
-        runner = daemon.running("rr")
-        blocked_at = [math.inf]
-
-        def on_update(u: RobotUpdate) -> None:
-            if isinstance(u, Telemetry) and u.robot == "uav1" and runner.phase is P.SURVEY:
-                track.append((u.x, u.y))
-
-        daemon.fleet.subscribe(on_update)
+        runner, events, track = await surveying(daemon, spec)
         await until(lambda: len(track) > 30, 30.0, "the surveyor flies its pattern")
         flight = runner._flight
         assert flight is not None
         area = BlockedArea(
             centre=point_ahead(flight.progress.ahead(), 15.0), radius=1.0, platform=Platform.AERIAL
         )
-        blocked_at[0] = len(track)
+        blocked_at = len(track)
         before = flight.progress.ahead()
         area_id, held, rerouted = await runner.block(area)
         assert held == () and rerouted == ("uav1",)
@@ -140,7 +139,7 @@ async def test_an_area_blocked_for_drones_in_the_surveyors_way_reroutes_the_rest
         await until(lambda: runner.phase is not P.SURVEY, 60.0, "the survey ends")
         await runner.abort()  # (what follows is any mission's)
     # From the block on, the drone kept the safety distance from the area, and it came home.
-    after = track[blocked_at[0] :]
+    after = track[blocked_at:]
     assert len(after) > 20 and closest(after, area) >= spec.safety_distance - 1e-6
     assert math.dist(track[-1], DEPOT) < 0.5
     (reroute,) = [e for e in events if e.type == "survey_rerouted"]
