@@ -312,10 +312,16 @@ def _restarted(c: _Change, f: ev.Restarted) -> None:
 def _survey_started(c: _Change, f: ev.SurveyStarted) -> None:
     if c.s.phase is not P.SURVEY or f.robot not in c.s.robots or c.s.survey is not None:
         return
-    r = c.s.robots[f.robot]
-    route = RouteState(f.route_id, f.waypoints, (), survey=True)
-    c.robot(f.robot, route=route, routes=r.routes | {f.route_id})
     c.set(survey=SurveyState(f.robot, f.route_id))
+    _fly_survey(c, f)
+
+
+def _fly_survey(c: _Change, f: ev.SurveyStarted | ev.SurveyRerouted) -> None:
+    """The surveyor is sent the survey route ``f`` gives."""
+    r = c.s.robots[f.robot]
+    c.robot(
+        f.robot, route=RouteState(f.route_id, f.waypoints, (), survey=True), routes=r.routes | {f.route_id}
+    )
     waypoints = tuple(Waypoint(x, y) for x, y in f.waypoints)
     c.command(Follow(f.robot, Route(f.route_id, waypoints, speed=f.speed, altitude_m=f.altitude_m)))
 
@@ -335,12 +341,8 @@ def _survey_rerouted(c: _Change, f: ev.SurveyRerouted) -> None:
         or not r.route.survey
     ):
         return
-    c.robot(
-        f.robot, route=RouteState(f.route_id, f.waypoints, (), survey=True), routes=r.routes | {f.route_id}
-    )
     c.set(survey=replace(survey, route_id=f.route_id))
-    waypoints = tuple(Waypoint(x, y) for x, y in f.waypoints)
-    c.command(Follow(f.robot, Route(f.route_id, waypoints, speed=f.speed, altitude_m=f.altitude_m)))
+    _fly_survey(c, f)
 
 
 def _camera_lost(c: _Change, f: ev.CameraLost) -> None:
@@ -640,8 +642,7 @@ def _refused(c: _Change, f: ev.Refused) -> None:
                 return
             if route.survey:  # (refusing a reroute, it may still fly the route before: it holds)
                 c._survey_failed(f"the surveyor refused the survey flight: {f.error}")
-                c.command(Hold(f.robot))
-                c.robot(f.robot, route=None)
+                c.stop(f.robot, "leg_failed")
                 return
             if r.fault is None:
                 c.robot(f.robot, fault=f"refused its route: {f.error}")

@@ -383,10 +383,7 @@ class MissionRunner(Service):
     def _grid_for(self, name: str) -> SemanticGrid:
         """The mission's map with the areas blocked for ``name``'s kind of robot."""
         assert self.world is not None
-        platform = self._specs[name].platform
-        areas = tuple(
-            sorted((i, b.area) for i, b in self.state.blocks.items() if b.area.applies_to(platform))
-        )
+        areas = self._areas_for(self._specs[name].platform)
         if not areas:
             return self.world.grid
         cached = self._blocked_grids.get(areas)
@@ -394,6 +391,11 @@ class MissionRunner(Service):
             cached = block_grid(self.world.grid, [a for _, a in areas])
             self._blocked_grids = {areas: cached}  # the blocks in force only
         return cached
+
+    def _areas_for(self, platform: Platform) -> tuple[tuple[int, BlockedArea], ...]:
+        """The blocked areas in force that apply to robots of ``platform``, with their ids, in
+        id order."""
+        return tuple((i, b.area) for i, b in sorted(self.state.blocks.items()) if b.area.applies_to(platform))
 
     # -- the mission's course --------------------------------------------------------------
 
@@ -552,8 +554,7 @@ class MissionRunner(Service):
         # The pattern reaches beyond the map's edges; the drone comes back to where it took
         # off, on the map, for the inspection plan to start from. It keeps out of the areas
         # blocked for it (no-fly zones), as far as any robot keeps from an obstacle.
-        platform = self._specs[name].platform
-        keep_out = sorted((i, b.area) for i, b in self.state.blocks.items() if b.area.applies_to(platform))
+        keep_out = self._areas_for(self._specs[name].platform)
         try:
             flight = await asyncio.to_thread(
                 route_around,
@@ -761,7 +762,7 @@ class MissionRunner(Service):
         ahead = flight.progress.ahead()
         if entry_ahead(ahead, ahead[0], math.inf, lambda points: area.within(points, margin)) is None:
             return None
-        areas = [(i, b.area) for i, b in sorted(self.state.blocks.items()) if b.area.applies_to(platform)]
+        areas = self._areas_for(platform)
         ids: list[int | None] = [i for i, _ in areas]
         try:
             route = await asyncio.to_thread(route_around, ahead, [a for _, a in areas] + [area], margin)

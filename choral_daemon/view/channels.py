@@ -715,6 +715,12 @@ def _level(kind: str) -> LogLevel:
     return LogLevel.Info
 
 
+def _left_out(d: Mapping[str, Any]) -> str:
+    """A survey route's stretches of the pattern the blocked areas close in, if any."""
+    n = int(d.get("unreached", 0))
+    return f" ({n} stretch{'es' if n > 1 else ''} of the pattern they close in left out)" if n else ""
+
+
 def describe(kind: str, at_s: float, data: Mapping[str, Any]) -> str:
     """A journal record in one line, as an operator reads it."""
     d = data
@@ -767,25 +773,20 @@ def describe(kind: str, at_s: float, data: Mapping[str, Any]) -> str:
             return f"{robot} gave up route {d.get('route_id')}: {d.get('reason')} ({d.get('code')})"
         case "survey_started":
             around = d.get("around") or []
-            unreached = int(d.get("unreached", 0))
             return (
                 f"survey: {robot} flies {float(d.get('length_m', 0)):.0f} m "
                 f"at {float(d.get('altitude_m', 0)):.1f} m, "
                 f"a frame every {float(d.get('frame_spacing_m', 0)):.1f} m"
                 + (f", around blocked area{'s' if len(around) > 1 else ''} "
                    f"{', '.join(str(i) for i in around)}" if around else "")
-                + (f" ({unreached} stretch{'es' if unreached > 1 else ''} of the pattern "
-                   "they close in left out)" if unreached else "")
+                + _left_out(d)
             )  # fmt: skip
         case "survey_rerouted":
             around = ", ".join(str(i) for i in d.get("around") or [])
-            unreached = int(d.get("unreached", 0))
             return (
                 f"survey: blocked area {d.get('area_id')} comes in {robot}'s way: the rest of the flight, "
-                f"{float(d.get('length_m', 0)):.0f} m, goes around blocked areas {around}"
-                + (f" ({unreached} stretch{'es' if unreached > 1 else ''} they close in left out)"
-                   if unreached else "")
-            )  # fmt: skip
+                f"{float(d.get('length_m', 0)):.0f} m, goes around blocked areas {around}" + _left_out(d)
+            )
         case "mapped":
             return f"mapped: {len(d.get('targets', []))} targets"
         case "plan_superseded":

@@ -33,8 +33,13 @@ class CoveragePlan:
 
     @property
     def length(self) -> float:
-        w = np.asarray(self.waypoints, dtype=np.float64)
-        return float(np.linalg.norm(np.diff(w, axis=0), axis=1).sum()) if len(w) > 1 else 0.0
+        return path_length(self.waypoints)
+
+
+def path_length(waypoints: Sequence[Point]) -> float:
+    """Metres along the polyline through ``waypoints``."""
+    w = np.asarray(waypoints, dtype=np.float64).reshape(-1, 2)
+    return float(np.hypot(*np.diff(w, axis=0).T).sum())
 
 
 def _check_polygon(polygon: Sequence[Point]) -> npt.NDArray[np.float64]:

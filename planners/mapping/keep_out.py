@@ -26,6 +26,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import dijkstra
 from shapely.geometry.base import BaseGeometry
 
+from .coverage import path_length
 from .errors import MappingError
 
 if TYPE_CHECKING:
@@ -60,8 +61,7 @@ class AroundRoute:
     @property
     def length(self) -> float:
         """Metres flown along the waypoints."""
-        w = np.asarray(self.waypoints, dtype=np.float64).reshape(-1, 2)
-        return float(np.hypot(*np.diff(w, axis=0).T).sum())
+        return path_length(self.waypoints)
 
 
 def _grown(area: BlockedArea, clearance: float) -> BaseGeometry:
