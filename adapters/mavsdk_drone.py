@@ -34,7 +34,7 @@ import json
 import logging
 import math
 import time
-from collections.abc import AsyncIterator, Awaitable, Callable, Mapping
+from collections.abc import AsyncIterator, Awaitable, Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -51,6 +51,7 @@ from .types import (
     RouteFailed,
     TargetReached,
     Telemetry,
+    Waypoint,
 )
 
 log = logging.getLogger(__name__)
@@ -263,7 +264,7 @@ class MavsdkDrone:
         self._armed = False
         self._mode = ""
         self._sensors_ok: bool | None = None  # None until the first SYS_STATUS
-        self._home_known = False
+        self._home: tuple[float, float] | None = None  # planning frame, from HOME_POSITION
         self._health_settles_at = self._last_heard + _HEALTH_SETTLE_S
         self._in_air = False
         self._speed = 0.0
@@ -396,11 +397,23 @@ class MavsdkDrone:
         self._flight = None
         await self._call("cancel", self._action.hold)
 
-    async def return_home(self) -> None:
-        """Return to launch (and land there), forgetting the route."""
+    @property
+    def home(self) -> tuple[float, float] | None:
+        """The vehicle's home position (where it returns to launch), once it has sent one."""
+        return self._home
+
+    async def return_home(self, way: Sequence[Waypoint] = ()) -> None:
+        """Return to launch (and land there), forgetting the route. In the air with ``way``
+        given: a mission through its points that ends in a return to launch."""
         self._command("return_home")
         self._flight = None
-        await self._call("return_home", self._action.return_to_launch)
+        if not way or not self._in_air:
+            await self._call("return_home", self._action.return_to_launch)
+            return
+        items, _ = self._mission_items(Route(f"{self.name}:home", tuple(way)), end="rtl")
+        await self._call("return_home", lambda: self._mission.upload_mission(items))
+        await self._call("return_home", self._mission.start_mission)
+        log.info("%s: returning home by %d waypoints", self.name, len(way))
 
     # -- commands --------------------------------------------------------------------------------
 
@@ -422,8 +435,9 @@ class MavsdkDrone:
         except (ActionError, MissionRawError) as e:
             raise CommandRejectedError(self.name, command, e.result.name, _origin_of(e)) from e
 
-    def _mission_items(self, route: Route) -> tuple[list[Any], tuple[int, ...]]:
-        """The raw mission for ``route`` and the mission seq of each of its waypoints."""
+    def _mission_items(self, route: Route, end: str | None = None) -> tuple[list[Any], tuple[int, ...]]:
+        """The raw mission for ``route`` and the mission seq of each of its waypoints; ``end``
+        ("hold" or "rtl", None: the configured one) is what the vehicle does after it."""
         from mavsdk.plugins.mission_raw import MissionItem
 
         cfg = self._config
@@ -465,7 +479,7 @@ class MavsdkDrone:
             seqs.append(
                 add(_CMD_NAV_WAYPOINT, _FRAME_GLOBAL_RELATIVE_ALT_INT, params, p.lat, p.lon, altitude)
             )
-        if cfg.end == "rtl":
+        if (end or cfg.end) == "rtl":
             add(_CMD_NAV_RETURN_TO_LAUNCH, _FRAME_MISSION, (0.0, 0.0, 0.0, 0.0), nan, nan, 0.0)
         return items, tuple(seqs)
 
@@ -570,7 +584,7 @@ class MavsdkDrone:
 
     @property
     def _healthy(self) -> bool:
-        return bool(self._sensors_ok) and self._home_known
+        return bool(self._sensors_ok) and self._home is not None
 
     def _telemetry_update(self) -> Telemetry:
         x, y, _ = to_planning(self._config.origin, self._lat, self._lon)
@@ -610,7 +624,9 @@ class MavsdkDrone:
         )
 
     def _on_home_position(self, f: Mapping[str, Any]) -> None:
-        self._home_known = True
+        lat, lon = float(f.get("latitude", 0)) * 1e-7, float(f.get("longitude", 0)) * 1e-7
+        if math.isfinite(lat) and math.isfinite(lon):
+            self._home = to_planning(self._config.origin, lat, lon)[:2]
 
     def _on_extended_sys_state(self, f: Mapping[str, Any]) -> None:
         landed = int(f.get("landed_state", 0))

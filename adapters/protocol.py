@@ -2,10 +2,10 @@
 
 from __future__ import annotations
 
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 from typing import Protocol, runtime_checkable
 
-from .types import RobotUpdate, Route
+from .types import RobotUpdate, Route, Waypoint
 
 
 @runtime_checkable
@@ -16,10 +16,17 @@ class Robot(Protocol):
     telemetry, per-target progress, route outcomes and link changes until ``close()``.
     Commands return once the robot has accepted them and raise
     :class:`~adapters.errors.CommandRejectedError` when it refuses.
+
+    ``home`` is where ``return_home`` takes the robot, in the planning frame (None until the
+    robot has told it); ``return_home(way)`` goes there by way of ``way``'s points first (the
+    daemon's way around the areas blocked for it), then as the robot's own return home does.
     """
 
     @property
     def name(self) -> str: ...
+
+    @property
+    def home(self) -> tuple[float, float] | None: ...
 
     async def connect(self) -> None: ...
 
@@ -35,4 +42,4 @@ class Robot(Protocol):
 
     async def cancel(self) -> None: ...
 
-    async def return_home(self) -> None: ...
+    async def return_home(self, way: Sequence[Waypoint] = ()) -> None: ...

@@ -119,6 +119,10 @@ class SimulatedRobot:
     def position(self) -> tuple[float, float]:
         return self._x, self._y
 
+    @property
+    def home(self) -> tuple[float, float]:
+        return self._spec.start
+
     async def connect(self) -> None:
         if self._task is None:
             self._t0 = self._clock.now()
@@ -154,10 +158,10 @@ class SimulatedRobot:
         self._command("cancel")
         self._route = None
 
-    async def return_home(self) -> None:
+    async def return_home(self, way: Sequence[Waypoint] = ()) -> None:
         self._command("return_home")
-        x, y = self._spec.start
-        self._route, self._next, self._paused = Route(f"{self.name}:home", (Waypoint(x, y),)), 0, False
+        home = Route(f"{self.name}:home", (*way, Waypoint(*self._spec.start)))
+        self._route, self._next, self._paused = home, 0, False
 
     # -- internals -----------------------------------------------------------------------
 

@@ -422,12 +422,17 @@ class ZenohGroundRobot:
             if self._run is run:
                 self._run = None
 
-    async def return_home(self) -> None:
+    @property
+    def home(self) -> tuple[float, float] | None:
+        """The configured home, or the first position the robot reported."""
+        return self._home
+
+    async def return_home(self, way: Sequence[Waypoint] = ()) -> None:
         self._command("return_home")
         home = self._home
         if home is None:
             raise CommandRejectedError(self.name, "return_home", "no_home", "no position reported yet")
-        await self.follow(Route(f"{self.name}:home", (Waypoint(*home),)))
+        await self.follow(Route(f"{self.name}:home", (*way, Waypoint(*home))))
 
     # -- commands ------------------------------------------------------------------------
 

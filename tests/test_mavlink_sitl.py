@@ -353,6 +353,23 @@ async def test_return_home_lands_at_home(sitl: Sitl) -> None:
 
 
 @pytest.mark.sitl
+async def test_return_home_by_a_way_flies_through_it_then_lands_at_home(sitl: Sitl) -> None:
+    """The daemon's way around a no-fly area: a mission through its points, ending in a return
+    to launch (PX4 would fly straight home)."""
+    route = Route("out", (Waypoint(40.0, 30.0, target=7),))
+    drone, updates = await sitl.flying(route=route)
+    await updates.until(lambda u: isinstance(u, RouteCompleted))
+    assert drone.home is not None and math.hypot(*drone.home) < 0.5
+    mark = len(updates.seen)
+    await drone.return_home((Waypoint(40.0, 0.0),))
+    await updates.telemetry(lambda t: near(t, 0.0, 0.0, tol=0.5) and not t.armed, since=mark)
+    track = [u for u in updates.of(Telemetry, since=mark) if isinstance(u, Telemetry)]
+    assert min(math.hypot(u.x - 40.0, u.y) for u in track) < 2.0, "it flew by the way"
+    assert min(math.hypot(u.x - 20.0, u.y - 15.0) for u in track) > 5.0, "not straight home"
+    assert not updates.of(RouteFailed)
+
+
+@pytest.mark.sitl
 async def test_rtl_at_the_end_of_the_route(sitl: Sitl) -> None:
     route = Route("there-and-back", (Waypoint(30.0, 0.0, target=4),))
     _, updates = await sitl.flying(route=route, end="rtl")

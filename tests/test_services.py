@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import asyncio
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Sequence
 
 import pytest
 
-from adapters.types import RobotUpdate, Route, Telemetry
+from adapters.types import RobotUpdate, Route, Telemetry, Waypoint
 from choral_daemon.fleet import Fleet, FleetMember, RestartPolicy
 from choral_daemon.service import Service, Supervisor
 from planners.team import Platform, RobotSpec
@@ -81,7 +81,11 @@ class FlakyRobot:
     async def pause(self) -> None: ...
     async def resume(self) -> None: ...
     async def cancel(self) -> None: ...
-    async def return_home(self) -> None: ...
+    async def return_home(self, way: Sequence[Waypoint] = ()) -> None: ...
+
+    @property
+    def home(self) -> tuple[float, float] | None:
+        return None
 
 
 SPEC = RobotSpec("flaky", Platform.GROUND, 0.5)

@@ -224,6 +224,19 @@ async def test_route_reports_each_target_once_in_order_then_returns_home() -> No
 
 
 @sitl
+async def test_return_home_by_a_way_drives_through_it_to_the_first_position_reported() -> None:
+    async with fake_robot("ugv1", start="1,1") as where, ground_robot("ugv1", [where]) as robot:
+        await collect(robot, lambda u: isinstance(u, Telemetry))
+        assert robot.home == (1.0, 1.0)
+        await robot.return_home((Waypoint(3.0, 1.0), Waypoint(3.0, 3.0)))
+        back = await collect(robot, ended)
+        assert isinstance(back[-1], RouteCompleted) and back[-1].route_id == "ugv1:home"
+        tel = telemetry(back) + telemetry(await collect(robot, lambda u: isinstance(u, Telemetry)))
+        assert min(math.hypot(t.x - 3.0, t.y - 3.0) for t in tel) < 0.3, "it went by the way"
+        assert math.hypot(tel[-1].x - 1.0, tel[-1].y - 1.0) < 0.05
+
+
+@sitl
 async def test_a_rejected_goal_raises_with_its_code() -> None:
     async with fake_robot("ugv1", "--reject-goals") as where, ground_robot("ugv1", [where]) as robot:
         with pytest.raises(CommandRejectedError) as info:

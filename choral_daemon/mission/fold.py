@@ -651,7 +651,8 @@ def _refused(c: _Change, f: ev.Refused) -> None:
             route = r.route
             if route is not None and (route.stopping or route.held):  # (a held one stays so:
                 # the replan it waits for replaces its route, and the monitor leaves it be)
-                c.notice("note", robot=f.robot, text=f"{f.robot} did not confirm it stopped: {f.error}")
+                what = "did not go home" if f.command == "return_home" else "did not confirm it stopped"
+                c.notice("note", robot=f.robot, text=f"{f.robot} {what}: {f.error}")
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, pause_refused=f.error)

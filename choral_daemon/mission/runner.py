@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import functools
 import math
 from collections.abc import Awaitable, Callable
 from dataclasses import dataclass
@@ -33,15 +34,17 @@ from adapters.types import (
     RouteFailed,
     TargetReached,
     Telemetry,
+    Waypoint,
 )
 from planners.blocking import BlockedArea, Near, block_grid, entry_ahead, reached_from
-from planners.errors import MapError
+from planners.errors import MapError, PlanningError
 from planners.grid import SemanticGrid
 from planners.mapping.errors import MappingError
 from planners.mapping.keep_out import AroundRoute, route_around
 from planners.maps import load_map, save_map, updated_map
 from planners.planning import Plan
 from planners.team import Platform, RobotSpec
+from planners.way_home import air_way, ground_way
 
 from ..fleet import Fleet
 from ..journal import EventRecord, Journal
@@ -357,13 +360,13 @@ class MissionRunner(Service):
                         case Resume():
                             await adapter.resume()
                         case ReturnHome():
-                            await adapter.return_home()
+                            await self._send_home(name)
                 fact = ev.Acked(self.now(), name, command.name, route_id)
             except TimeoutError:
                 fact = ev.Refused(
                     self.now(), name, command.name, f"no answer in {COMMAND_TIMEOUT_S:g} s", route_id
                 )
-            except AdapterError as e:
+            except (AdapterError, _NoWayHome) as e:
                 fact = ev.Refused(self.now(), name, command.name, str(e), route_id)
             except Exception as e:  # an adapter bug must not stop the mission
                 log.exception("command_failed", robot=name, command=command.name)
@@ -379,6 +382,40 @@ class MissionRunner(Service):
         latest = self._latest.get(name)
         here = None if latest is None else (latest.x, latest.y)
         return route_from_here(route, here, self._grid_for(name), self.spec.safety_distance)
+
+    async def _send_home(self, name: str) -> None:
+        """Send ``name`` home by the way around the areas blocked for its kind (its own way
+        home where none are); with no such way, it holds where it is, and the command fails."""
+        adapter = self.fleet.adapter(name)
+        try:
+            search = self._way_home(name, adapter.home)
+            way = () if search is None else await asyncio.to_thread(search)
+        except PlanningError as e:
+            try:
+                await adapter.cancel()
+            except AdapterError as held:
+                raise _NoWayHome(f"{name}: no way home: {e}; nor did it hold: {held}") from None
+            raise _NoWayHome(f"{name}: no way home: {e}; it holds where it is") from None
+        await adapter.return_home(tuple(Waypoint(x, y) for x, y in way))
+
+    def _way_home(
+        self, name: str, home: tuple[float, float] | None
+    ) -> Callable[[], tuple[tuple[float, float], ...]] | None:
+        """The search for the way by which ``name`` keeps out of the areas blocked for its kind
+        on its way ``home`` (pure: for a worker thread); None where no area applies (or no home
+        is known)."""
+        platform = self._specs[name].platform
+        areas = self._areas_for(platform)
+        if not areas or home is None or self.world is None:
+            return None
+        latest = self._latest.get(name)
+        here = (latest.x, latest.y) if latest is not None else self.state.robots[name].position
+        if here is None:
+            raise PlanningError("its position is not known yet")
+        safety = self.spec.safety_distance
+        if platform is Platform.AERIAL:
+            return functools.partial(air_way, here, home, [a for _, a in areas], safety)
+        return functools.partial(ground_way, self._grid_for(name), here, home, safety)
 
     def _grid_for(self, name: str) -> SemanticGrid:
         """The mission's map with the areas blocked for ``name``'s kind of robot."""
@@ -894,6 +931,10 @@ class MissionRunner(Service):
         """The live mission in ``report.json``'s schema (``choral.report/1``)."""
         at_s = self.state.at_s if self.ended() else self.now()
         return mission_report(self.state, self.spec.name, self._specs, self._latest, at_s)
+
+
+class _NoWayHome(Exception):
+    """A robot sent home could be given no way home that keeps out of the blocked areas."""
 
 
 #: Facts too frequent to log one line each.

@@ -1,0 +1,153 @@
+"""A robot sent home while areas are blocked keeps out of them on its way home."""
+
+from __future__ import annotations
+
+import asyncio
+import itertools
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from adapters.sim import SimulatedRobot
+from choral_daemon.mission import MissionSpec
+from choral_daemon.mission.runner import MissionRunner
+from planners.blocking import BlockedArea, block_grid
+from planners.errors import MappingError, RoadmapError
+from planners.grid_paths import grid_shortest_lengths
+from planners.maps import save_map
+from planners.roadmap import segments_clear
+from planners.way_home import air_way, ground_way
+from tests.test_blocking import SAFETY, two_rooms, two_rooms_daemon
+from tests.test_daemon_supervision import until
+
+EAST = (16.0, 5.0)  # in the east room, behind the corridor
+HOME = (1.5, 1.5)
+ON_THE_WAY = BlockedArea(centre=(4.8, 3.1), radius=1.0)  # between the corridor and the depot
+ACROSS_THE_CORRIDOR = BlockedArea(centre=(10.5, 4.7), radius=0.7)
+
+
+def polyline(
+    here: tuple[float, float], way: tuple[tuple[float, float], ...], home: tuple[float, float]
+) -> np.ndarray:
+    return np.asarray([here, *way, home], dtype=float)
+
+
+def length(points: np.ndarray) -> float:
+    return float(np.hypot(*np.diff(points, axis=0).T).sum())
+
+
+def samples(points: np.ndarray, step: float = 0.02) -> np.ndarray:
+    out = [points[:1]]
+    for a, b in itertools.pairwise(points):
+        n = max(2, math.ceil(math.dist(a, b) / step) + 1)
+        out.append(a + np.linspace(0.0, 1.0, n)[1:, None] * (b - a))
+    return np.vstack(out)
+
+
+def test_a_ground_robot_goes_home_by_the_corridor_and_around_the_area() -> None:
+    grid = two_rooms()
+    blocked = block_grid(grid, [ON_THE_WAY])
+    assert not segments_clear(blocked, [EAST], [HOME], SAFETY)[0], "the straight way is not safe"
+    way = ground_way(blocked, EAST, HOME, SAFETY)
+    path = polyline(EAST, way, HOME)
+    assert segments_clear(blocked, path[:-1], path[1:], SAFETY).all()
+    clearance = np.hypot(*(samples(path) - ON_THE_WAY.centre).T).min() - ON_THE_WAY.radius
+    assert clearance >= SAFETY - blocked.resolution
+    grid_length = float(grid_shortest_lengths(blocked, SAFETY, [EAST], [HOME])[0, 0])
+    assert length(path) <= grid_length + 1e-6, "no longer than the grid's own shortest path"
+    assert len(way) <= 8
+
+
+def test_a_ground_robot_the_area_was_laid_on_leaves_it_by_the_nearest_way() -> None:
+    grid = two_rooms()
+    here = (4.6, 3.0)  # inside the area
+    blocked = block_grid(grid, [ON_THE_WAY])
+    path = polyline(here, ground_way(blocked, here, HOME, SAFETY), HOME)
+    assert math.dist(path[1], here) < ON_THE_WAY.radius + SAFETY + 2 * grid.resolution
+    assert segments_clear(blocked, path[1:-1], path[2:], SAFETY).all()
+
+
+def test_no_ground_way_home_through_a_closed_corridor() -> None:
+    blocked = block_grid(two_rooms(), [ACROSS_THE_CORRIDOR])
+    with pytest.raises(RoadmapError, match="no way"):
+        ground_way(blocked, EAST, HOME, SAFETY)
+
+
+def test_a_drone_flies_straight_home_unless_an_area_is_in_the_way() -> None:
+    off_the_line = BlockedArea(centre=(10.0, 8.0), radius=1.0)
+    assert air_way(EAST, HOME, [off_the_line], SAFETY) == ()
+    circle = BlockedArea(centre=(8.75, 3.25), radius=1.5)  # on the straight line
+    way = air_way(EAST, HOME, [off_the_line, circle], SAFETY)
+    assert way
+    path = samples(polyline(EAST, way, HOME))
+    for area in (circle, off_the_line):
+        assert np.hypot(*(path - area.centre).T).min() >= area.radius + SAFETY - 1e-6
+
+
+def test_a_drone_whose_home_a_ring_of_areas_closes_in_has_no_way_home() -> None:
+    ring = [
+        BlockedArea(polygon=((-1.0, -1.0), (4.0, -1.0), (4.0, 0.0), (-1.0, 0.0))),
+        BlockedArea(polygon=((-1.0, 3.0), (4.0, 3.0), (4.0, 4.0), (-1.0, 4.0))),
+        BlockedArea(polygon=((-1.0, -1.0), (0.0, -1.0), (0.0, 4.0), (-1.0, 4.0))),
+        BlockedArea(polygon=((3.0, -1.0), (4.0, -1.0), (4.0, 4.0), (3.0, 4.0))),
+    ]
+    with pytest.raises(MappingError):
+        air_way(EAST, HOME, ring, SAFETY)
+
+
+# -- the daemon ----------------------------------------------------------------------------
+
+
+async def send_home_from_the_east_room(
+    tmp_path: Path, area: BlockedArea
+) -> tuple[MissionRunner, str, SimulatedRobot, dict[str, str], list[tuple[float, float]]]:
+    """A two-room mission: once a robot is in the east room, ``area`` is blocked and the robot
+    sent home. Returns the runner, the robot, its adapter, the robots that refused, and the
+    robot's positions (every 20 ms of wall time) for 40 mission seconds after."""
+    map_file = save_map(two_rooms(), tmp_path / "map")
+    daemon = two_rooms_daemon(tmp_path, scale=10.0)
+    async with daemon:
+        spec = MissionSpec(name="home", map=str(map_file), safety_distance=SAFETY, time_limit_s=1.0)
+        await daemon.submit(spec)
+        runner = daemon.running("t")
+        robots = {n: m.adapter for n, m in daemon.fleet.members.items()}
+        assert all(isinstance(r, SimulatedRobot) for r in robots.values())
+
+        def in_the_east() -> str | None:
+            return next((n for n, r in robots.items() if r.position[0] > 14.5), None)  # type: ignore[attr-defined]
+
+        await until(lambda: in_the_east() is not None, 60, "a robot reaches the east room")
+        name = in_the_east()
+        assert name is not None
+        robot = robots[name]
+        assert isinstance(robot, SimulatedRobot)
+        await runner.block(area)
+        outcome = await runner.return_home(name)
+        track = []
+        for _ in range(200):
+            track.append(robot.position)
+            await asyncio.sleep(0.02)
+        return runner, name, robot, outcome.refused, track
+
+
+async def test_a_robot_sent_home_keeps_out_of_the_blocked_area_and_reaches_home(tmp_path: Path) -> None:
+    runner, name, robot, refused, track = await send_home_from_the_east_room(tmp_path, ON_THE_WAY)
+    assert refused == {}
+    grid = two_rooms()
+    points = samples(np.asarray(track))
+    clear_of_walls = grid.distance_at(points)
+    assert clear_of_walls.min() >= SAFETY - 2 * grid.resolution, "it went by the corridor"
+    clearance = np.hypot(*(points - ON_THE_WAY.centre).T).min() - ON_THE_WAY.radius
+    assert clearance >= SAFETY - 2 * grid.resolution, f"it came {clearance:.2f} m from the area"
+    assert math.dist(track[-1], robot.home) < 0.05, "it reached home"
+    assert runner.state.robots[name].sent_home
+
+
+async def test_a_robot_with_no_way_home_holds_and_the_operator_hears_why(tmp_path: Path) -> None:
+    runner, name, _, refused, track = await send_home_from_the_east_room(tmp_path, ACROSS_THE_CORRIDOR)
+    assert "no way home" in refused[name] and "it holds where it is" in refused[name]
+    assert max(math.dist(p, track[0]) for p in track) < 0.3, "it held"
+    assert track[0][0] > 13.0, "in the east room still"
+    assert runner.state.robots[name].sent_home and runner.state.robots[name].route is None
