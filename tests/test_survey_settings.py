@@ -137,7 +137,8 @@ def rerouted(route_id: str = "1.survey.r0.uav1.1") -> ev.SurveyRerouted:
 def test_a_rerouted_survey_flies_the_new_route_and_ends_with_it() -> None:
     state = apply(flying(), surveying()).state  # type: ignore[arg-type]
     step = apply(state, rerouted())
-    (follow,) = step.commands
+    hold, follow = step.commands
+    assert hold == Hold("uav1"), "it holds while it takes the new route"
     assert isinstance(follow, Follow) and follow.robot == "uav1"
     assert follow.route.id == "1.survey.r0.uav1.1" and follow.route.altitude_m == 6.65
     assert [(w.x, w.y) for w in follow.route.waypoints] == [(5.0, 2.0), (10.0, 0.0)]

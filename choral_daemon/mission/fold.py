@@ -327,8 +327,10 @@ def _fly_survey(c: _Change, f: ev.SurveyStarted | ev.SurveyRerouted) -> None:
 
 
 def _survey_rerouted(c: _Change, f: ev.SurveyRerouted) -> None:
-    """The surveyor flies the rest of its survey along the new route (the old one's answers
-    from now on are for a route it no longer has)."""
+    """The surveyor holds, then flies the rest of its survey along the new route (the old
+    one's answers from now on are for a route it no longer has). It holds first: a drone
+    flies on with its old mission while it takes the new one, waypoint by waypoint over its
+    link (hundreds of them for a route around many areas)."""
     survey = c.s.survey
     r = c.s.robots.get(f.robot)
     if (
@@ -342,6 +344,7 @@ def _survey_rerouted(c: _Change, f: ev.SurveyRerouted) -> None:
     ):
         return
     c.set(survey=replace(survey, route_id=f.route_id))
+    c.command(Hold(f.robot))
     _fly_survey(c, f)
 
 
