@@ -364,7 +364,8 @@ async def test_return_home_by_a_way_flies_through_it_then_lands_at_home(sitl: Si
     await drone.return_home((Waypoint(40.0, 0.0),))
     await updates.telemetry(lambda t: near(t, 0.0, 0.0, tol=0.5) and not t.armed, since=mark)
     track = [u for u in updates.of(Telemetry, since=mark) if isinstance(u, Telemetry)]
-    assert min(math.hypot(u.x - 40.0, u.y) for u in track) < 2.0, "it flew by the way"
+    # on the legs (40, 30) -> (40, 0) -> (0, 0), wherever telemetry caught it
+    assert all(min(abs(u.x - 40.0), abs(u.y)) < 2.0 for u in track), "it flew by the way"
     assert min(math.hypot(u.x - 20.0, u.y - 15.0) for u in track) > 5.0, "not straight home"
     assert not updates.of(RouteFailed)
 
