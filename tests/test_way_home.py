@@ -50,7 +50,7 @@ def test_a_ground_robot_goes_home_by_the_corridor_and_around_the_area() -> None:
     grid = two_rooms()
     blocked = block_grid(grid, [ON_THE_WAY])
     assert not segments_clear(blocked, [EAST], [HOME], SAFETY)[0], "the straight way is not safe"
-    way = ground_way(blocked, EAST, HOME, SAFETY)
+    way = ground_way(grid, blocked, EAST, HOME, SAFETY)
     path = polyline(EAST, way, HOME)
     assert segments_clear(blocked, path[:-1], path[1:], SAFETY).all()
     clearance = np.hypot(*(samples(path) - ON_THE_WAY.centre).T).min() - ON_THE_WAY.radius
@@ -64,15 +64,16 @@ def test_a_ground_robot_the_area_was_laid_on_leaves_it_by_the_nearest_way() -> N
     grid = two_rooms()
     here = (4.6, 3.0)  # inside the area
     blocked = block_grid(grid, [ON_THE_WAY])
-    path = polyline(here, ground_way(blocked, here, HOME, SAFETY), HOME)
+    path = polyline(here, ground_way(grid, blocked, here, HOME, SAFETY), HOME)
     assert math.dist(path[1], here) < ON_THE_WAY.radius + SAFETY + 2 * grid.resolution
     assert segments_clear(blocked, path[1:-1], path[2:], SAFETY).all()
 
 
 def test_no_ground_way_home_through_a_closed_corridor() -> None:
-    blocked = block_grid(two_rooms(), [ACROSS_THE_CORRIDOR])
+    grid = two_rooms()
+    blocked = block_grid(grid, [ACROSS_THE_CORRIDOR])
     with pytest.raises(RoadmapError, match="no way"):
-        ground_way(blocked, EAST, HOME, SAFETY)
+        ground_way(grid, blocked, EAST, HOME, SAFETY)
 
 
 def test_a_drone_flies_straight_home_unless_an_area_is_in_the_way() -> None:
@@ -151,3 +152,32 @@ async def test_a_robot_with_no_way_home_holds_and_the_operator_hears_why(tmp_pat
     assert max(math.dist(p, track[0]) for p in track) < 0.3, "it held"
     assert track[0][0] > 13.0, "in the east room still"
     assert runner.state.robots[name].sent_home and runner.state.robots[name].route is None
+
+
+async def test_an_area_blocked_while_a_robot_goes_home_sends_it_home_again_around_it(tmp_path: Path) -> None:
+    map_file = save_map(two_rooms(), tmp_path / "map")
+    daemon = two_rooms_daemon(tmp_path, scale=10.0)
+    async with daemon:
+        spec = MissionSpec(name="home", map=str(map_file), safety_distance=SAFETY, time_limit_s=1.0)
+        await daemon.submit(spec)
+        runner = daemon.running("t")
+        robots = {n: m.adapter for n, m in daemon.fleet.members.items()}
+        await until(
+            lambda: any(r.position[0] > 14.5 for r in robots.values()), 60, "a robot in the east room"
+        )  # type: ignore[attr-defined]
+        name = next(n for n, r in robots.items() if r.position[0] > 14.5)  # type: ignore[attr-defined]
+        robot = robots[name]
+        assert isinstance(robot, SimulatedRobot)
+        assert (await runner.return_home(name)).refused == {}  # no area yet: its own way home
+        await until(lambda: robot.position[0] < 14.0, 30, "on its way home")
+        (x, y), (hx, hy) = robot.position, robot.home
+        area = BlockedArea(centre=(0.5 * (x + hx), 0.5 * (y + hy)), radius=1.0)  # on its line home
+        _, held, _ = await runner.block(area)
+        assert name in held
+        track = []
+        for _ in range(300):
+            track.append(robot.position)
+            await asyncio.sleep(0.02)
+    clearance = float(np.hypot(*(samples(np.asarray(track)) - area.centre).T).min()) - area.radius
+    assert clearance >= SAFETY - 2 * 0.1, f"{name} came {clearance:.2f} m from the area"
+    assert math.dist(track[-1], robot.home) < 0.05, "it reached home"

@@ -514,6 +514,10 @@ def _hold(c: _Change, names: Iterable[str], why: str) -> None:
     for name in names:
         r = c.s.robots.get(name)
         route = None if r is None else r.route
+        if r is not None and route is None and r.sent_home:  # on its way home: by a new way
+            c.command(ReturnHome(name))
+            c.notice("note", robot=name, text=f"{name} is sent home again, as {why}")
+            continue
         if r is None or route is None or route.survey or route.stopping or route.held:
             continue
         if not (c.s.phase is P.PAUSED and r.paused):

@@ -406,16 +406,18 @@ class MissionRunner(Service):
         is known)."""
         platform = self._specs[name].platform
         areas = self._areas_for(platform)
-        if not areas or home is None or self.world is None:
+        if not areas or home is None:
             return None
         latest = self._latest.get(name)
         here = (latest.x, latest.y) if latest is not None else self.state.robots[name].position
         if here is None:
             raise PlanningError("its position is not known yet")
         safety = self.spec.safety_distance
-        if platform is Platform.AERIAL:
+        if platform is Platform.AERIAL:  # (during the survey too: no map needed)
             return functools.partial(air_way, here, home, [a for _, a in areas], safety)
-        return functools.partial(ground_way, self._grid_for(name), here, home, safety)
+        if self.world is None:
+            raise PlanningError("the map is not made yet")
+        return functools.partial(ground_way, self.world.grid, self._grid_for(name), here, home, safety)
 
     def _grid_for(self, name: str) -> SemanticGrid:
         """The mission's map with the areas blocked for ``name``'s kind of robot."""
@@ -852,16 +854,22 @@ class MissionRunner(Service):
         """The robots (but ``but``) of the platforms ``applies_to`` whose route ahead comes where
         ``comes_into`` says. They are held however far it is: the replan that gives them a way
         around may be late (a plan in flight to finish first, a new trigger, a failed plan
-        tried again), and it replaces their routes anyway."""
+        tried again), and it replaces their routes anyway. Robots sent home and not there yet
+        are named too: they are sent home again, by a way that knows the change."""
         out = []
         for name, r in self.state.robots.items():
             spec = self._specs.get(name)
-            route = r.route
-            if name == but or spec is None or route is None or route.survey or route.stopping:
+            if name == but or spec is None or not applies_to(spec.platform):
                 continue
             latest = self._latest.get(name)
             here = r.position if latest is None else (latest.x, latest.y)  # the freshest
-            if not applies_to(spec.platform) or here is None:
+            route = r.route
+            if route is None and r.sent_home:
+                home = self.fleet.adapter(name).home
+                if here is not None and (home is None or math.dist(here, home) > _AT_HOME_M):
+                    out.append(name)
+                continue
+            if route is None or route.survey or route.stopping or here is None:
                 continue
             if entry_ahead(route.path, here, math.inf, comes_into) is not None:
                 out.append(name)
@@ -931,6 +939,9 @@ class MissionRunner(Service):
         """The live mission in ``report.json``'s schema (``choral.report/1``)."""
         at_s = self.state.at_s if self.ended() else self.now()
         return mission_report(self.state, self.spec.name, self._specs, self._latest, at_s)
+
+
+_AT_HOME_M = 1.0  # a robot sent home this near its home is not sent again when the map changes
 
 
 class _NoWayHome(Exception):
