@@ -63,6 +63,7 @@ _FRAME_MISSION = 2
 _FRAME_GLOBAL_RELATIVE_ALT_INT = 6
 _CMD_NAV_WAYPOINT = 16
 _CMD_NAV_RETURN_TO_LAUNCH = 20
+_CMD_NAV_LAND = 21
 _CMD_NAV_TAKEOFF = 22
 _CMD_DO_CHANGE_SPEED = 178
 _SPEED_TYPE_GROUND = 1
@@ -404,13 +405,15 @@ class MavsdkDrone:
 
     async def return_home(self, way: Sequence[Waypoint] = ()) -> None:
         """Return to launch (and land there), forgetting the route. In the air with ``way``
-        given: a mission through its points that ends in a return to launch."""
+        given: a mission through its points to home, landing there (PX4's return mode would
+        take its own way from the last point: ``RTL_TYPE``, rally points)."""
         self._command("return_home")
         self._flight = None
-        if not way or not self._in_air:
+        home = self._home
+        if not way or not self._in_air or home is None:
             await self._call("return_home", self._action.return_to_launch)
             return
-        items, _ = self._mission_items(Route(f"{self.name}:home", tuple(way)), end="rtl")
+        items, _ = self._mission_items(Route(f"{self.name}:home", (*way, Waypoint(*home))), end="land")
         await self._call("return_home", lambda: self._mission.upload_mission(items))
         await self._call("return_home", self._mission.start_mission)
         log.info("%s: returning home by %d waypoints", self.name, len(way))
@@ -437,7 +440,8 @@ class MavsdkDrone:
 
     def _mission_items(self, route: Route, end: str | None = None) -> tuple[list[Any], tuple[int, ...]]:
         """The raw mission for ``route`` and the mission seq of each of its waypoints; ``end``
-        ("hold" or "rtl", None: the configured one) is what the vehicle does after it."""
+        ("hold", "rtl" or "land" at its last waypoint; None: the configured one) is what the
+        vehicle does after it."""
         from mavsdk.plugins.mission_raw import MissionItem
 
         cfg = self._config
@@ -479,8 +483,13 @@ class MavsdkDrone:
             seqs.append(
                 add(_CMD_NAV_WAYPOINT, _FRAME_GLOBAL_RELATIVE_ALT_INT, params, p.lat, p.lon, altitude)
             )
-        if (end or cfg.end) == "rtl":
+        end = end or cfg.end
+        if end == "rtl":
             add(_CMD_NAV_RETURN_TO_LAUNCH, _FRAME_MISSION, (0.0, 0.0, 0.0, 0.0), nan, nan, 0.0)
+        elif end == "land" and route.waypoints:
+            last = route.waypoints[-1]
+            p = to_geodetic(cfg.origin, last.x, last.y)
+            add(_CMD_NAV_LAND, _FRAME_GLOBAL_RELATIVE_ALT_INT, (0.0, 0.0, 0.0, nan), p.lat, p.lon, 0.0)
         return items, tuple(seqs)
 
     # -- streams ---------------------------------------------------------------------------------
@@ -624,7 +633,9 @@ class MavsdkDrone:
         )
 
     def _on_home_position(self, f: Mapping[str, Any]) -> None:
-        lat, lon = float(f.get("latitude", 0)) * 1e-7, float(f.get("longitude", 0)) * 1e-7
+        if "latitude" not in f or "longitude" not in f:
+            return
+        lat, lon = float(f["latitude"]) * 1e-7, float(f["longitude"]) * 1e-7
         if math.isfinite(lat) and math.isfinite(lon):
             self._home = to_planning(self._config.origin, lat, lon)[:2]
 

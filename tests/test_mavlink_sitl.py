@@ -354,8 +354,8 @@ async def test_return_home_lands_at_home(sitl: Sitl) -> None:
 
 @pytest.mark.sitl
 async def test_return_home_by_a_way_flies_through_it_then_lands_at_home(sitl: Sitl) -> None:
-    """The daemon's way around a no-fly area: a mission through its points, ending in a return
-    to launch (PX4 would fly straight home)."""
+    """The daemon's way around a no-fly area: a mission through its points to home, landing
+    there (PX4's return to launch would fly straight home)."""
     route = Route("out", (Waypoint(40.0, 30.0, target=7),))
     drone, updates = await sitl.flying(route=route)
     await updates.until(lambda u: isinstance(u, RouteCompleted))
