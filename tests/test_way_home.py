@@ -5,7 +5,9 @@ from __future__ import annotations
 import asyncio
 import itertools
 import math
+from collections.abc import Awaitable, Callable
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 import pytest
@@ -26,6 +28,7 @@ EAST = (16.0, 5.0)  # in the east room, behind the corridor
 HOME = (1.5, 1.5)
 ON_THE_WAY = BlockedArea(centre=(4.8, 3.1), radius=1.0)  # between the corridor and the depot
 ACROSS_THE_CORRIDOR = BlockedArea(centre=(10.5, 4.7), radius=0.7)
+T = TypeVar("T")
 
 
 def polyline(
@@ -101,12 +104,12 @@ def test_a_drone_whose_home_a_ring_of_areas_closes_in_has_no_way_home() -> None:
 # -- the daemon ----------------------------------------------------------------------------
 
 
-async def send_home_from_the_east_room(
-    tmp_path: Path, area: BlockedArea
-) -> tuple[MissionRunner, str, SimulatedRobot, dict[str, str], list[tuple[float, float]]]:
-    """A two-room mission: once a robot is in the east room, ``area`` is blocked and the robot
-    sent home. Returns the runner, the robot, its adapter, the robots that refused, and the
-    robot's positions (every 20 ms of wall time) for 40 mission seconds after."""
+async def from_the_east_room(
+    tmp_path: Path, send: Callable[[MissionRunner, str, SimulatedRobot], Awaitable[T]], count: int = 200
+) -> tuple[MissionRunner, str, SimulatedRobot, T, list[tuple[float, float]]]:
+    """A two-room mission: once a robot is in the east room, ``send`` is done. Returns the
+    runner, the robot, its adapter, what ``send`` returned, and the robot's positions after it
+    (every 20 ms of wall time, ``count`` of them)."""
     map_file = save_map(two_rooms(), tmp_path / "map")
     daemon = two_rooms_daemon(tmp_path, scale=10.0)
     async with daemon:
@@ -124,13 +127,25 @@ async def send_home_from_the_east_room(
         assert name is not None
         robot = robots[name]
         assert isinstance(robot, SimulatedRobot)
-        await runner.block(area)
-        outcome = await runner.return_home(name)
+        sent = await send(runner, name, robot)
         track = []
-        for _ in range(200):
+        for _ in range(count):
             track.append(robot.position)
             await asyncio.sleep(0.02)
-        return runner, name, robot, outcome.refused, track
+        return runner, name, robot, sent, track
+
+
+async def send_home_from_the_east_room(
+    tmp_path: Path, area: BlockedArea
+) -> tuple[MissionRunner, str, SimulatedRobot, dict[str, str], list[tuple[float, float]]]:
+    """:func:`from_the_east_room`: ``area`` blocked, then the robot sent home (what it returns
+    is the robots that refused)."""
+
+    async def send(runner: MissionRunner, name: str, robot: SimulatedRobot) -> dict[str, str]:
+        await runner.block(area)
+        return (await runner.return_home(name)).refused
+
+    return await from_the_east_room(tmp_path, send)
 
 
 async def test_a_robot_sent_home_keeps_out_of_the_blocked_area_and_reaches_home(tmp_path: Path) -> None:
@@ -155,29 +170,18 @@ async def test_a_robot_with_no_way_home_holds_and_the_operator_hears_why(tmp_pat
 
 
 async def test_an_area_blocked_while_a_robot_goes_home_sends_it_home_again_around_it(tmp_path: Path) -> None:
-    map_file = save_map(two_rooms(), tmp_path / "map")
-    daemon = two_rooms_daemon(tmp_path, scale=10.0)
-    async with daemon:
-        spec = MissionSpec(name="home", map=str(map_file), safety_distance=SAFETY, time_limit_s=1.0)
-        await daemon.submit(spec)
-        runner = daemon.running("t")
-        robots = {n: m.adapter for n, m in daemon.fleet.members.items()}
-        await until(
-            lambda: any(r.position[0] > 14.5 for r in robots.values()), 60, "a robot in the east room"
-        )  # type: ignore[attr-defined]
-        name = next(n for n, r in robots.items() if r.position[0] > 14.5)  # type: ignore[attr-defined]
-        robot = robots[name]
-        assert isinstance(robot, SimulatedRobot)
+    async def send(
+        runner: MissionRunner, name: str, robot: SimulatedRobot
+    ) -> tuple[BlockedArea, tuple[str, ...]]:
         assert (await runner.return_home(name)).refused == {}  # no area yet: its own way home
         await until(lambda: robot.position[0] < 14.0, 30, "on its way home")
         (x, y), (hx, hy) = robot.position, robot.home
         area = BlockedArea(centre=(0.5 * (x + hx), 0.5 * (y + hy)), radius=1.0)  # on its line home
         _, held, _ = await runner.block(area)
-        assert name in held
-        track = []
-        for _ in range(300):
-            track.append(robot.position)
-            await asyncio.sleep(0.02)
+        return area, held
+
+    _, name, robot, (area, held), track = await from_the_east_room(tmp_path, send, count=300)
+    assert name in held
     clearance = float(np.hypot(*(samples(np.asarray(track)) - area.centre).T).min()) - area.radius
     assert clearance >= SAFETY - 2 * 0.1, f"{name} came {clearance:.2f} m from the area"
     assert math.dist(track[-1], robot.home) < 0.05, "it reached home"
