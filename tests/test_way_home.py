@@ -29,6 +29,7 @@ HOME = (1.5, 1.5)
 ON_THE_WAY = BlockedArea(centre=(4.8, 3.1), radius=1.0)  # between the corridor and the depot
 ACROSS_THE_CORRIDOR = BlockedArea(centre=(10.5, 4.7), radius=0.7)
 T = TypeVar("T")
+Point = tuple[float, float]
 
 
 def polyline(
@@ -161,12 +162,28 @@ async def test_a_robot_sent_home_keeps_out_of_the_blocked_area_and_reaches_home(
     assert runner.state.robots[name].sent_home
 
 
-async def test_a_robot_with_no_way_home_holds_and_the_operator_hears_why(tmp_path: Path) -> None:
-    runner, name, _, refused, track = await send_home_from_the_east_room(tmp_path, ACROSS_THE_CORRIDOR)
-    assert "no way home" in refused[name] and "it holds where it is" in refused[name]
-    assert max(math.dist(p, track[0]) for p in track) < 0.3, "it held"
-    assert track[0][0] > 13.0, "in the east room still"
-    assert runner.state.robots[name].sent_home and runner.state.robots[name].route is None
+async def test_a_robot_with_no_way_home_holds_the_operator_hears_why_and_it_goes_once_the_area_lifts(
+    tmp_path: Path,
+) -> None:
+    async def send(runner: MissionRunner, name: str, robot: SimulatedRobot) -> tuple[str, list[Point], str]:
+        area_id, _, _ = await runner.block(ACROSS_THE_CORRIDOR)
+        refused = (await runner.return_home(name)).refused[name]
+        held = []
+        for _ in range(50):
+            held.append(robot.position)
+            await asyncio.sleep(0.02)
+        status = runner.state.robots[name].describe()
+        await runner.unblock(area_id)
+        return refused, held, status
+
+    runner, name, robot, (refused, held, status), track = await from_the_east_room(tmp_path, send, count=400)
+    assert "no way home" in refused and "it holds where it is" in refused
+    assert max(math.dist(p, held[0]) for p in held) < 0.3, "it held"
+    assert held[0][0] > 13.0, "in the east room still"
+    assert status.startswith("sent home, not going: ") and "no way home" in status
+    assert math.dist(track[-1], robot.home) < 0.05, "sent again once the area lifted, it reached home"
+    r = runner.state.robots[name]
+    assert r.sent_home and r.home_refused is None and r.describe() == "sent home"
 
 
 async def test_an_area_blocked_while_a_robot_goes_home_sends_it_home_again_around_it(tmp_path: Path) -> None:

@@ -530,6 +530,12 @@ def _area_unblocked(c: _Change, f: ev.AreaUnblocked) -> None:
     if f.area_id not in c.s.blocks:
         return
     c.set(blocks={i: b for i, b in c.s.blocks.items() if i != f.area_id})
+    for name, r in c.s.robots.items():
+        if r.sent_home and r.home_refused is not None:  # (it may have no way home without it)
+            c.command(ReturnHome(name))
+            c.notice(
+                "note", robot=name, text=f"{name} is sent home again, as blocked area {f.area_id} lifted"
+            )
     c.trigger("area_unblocked", detail=str(f.area_id))
 
 
@@ -631,6 +637,8 @@ def _acked(c: _Change, f: ev.Acked) -> None:
             if c.s.phase is P.PAUSED and not route.survey:
                 c.command(Pause(f.robot))
         case "hold" | "return_home":
+            if f.command == "return_home":
+                c.robot(f.robot, home_refused=None)
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, paused=True, pause_refused=None)
@@ -660,6 +668,8 @@ def _refused(c: _Change, f: ev.Refused) -> None:
                 # the replan it waits for replaces its route, and the monitor leaves it be)
                 what = "did not go home" if f.command == "return_home" else "did not confirm it stopped"
                 c.notice("note", robot=f.robot, text=f"{f.robot} {what}: {f.error}")
+            if f.command == "return_home" and r.sent_home:
+                c.robot(f.robot, home_refused=f.error)
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, pause_refused=f.error)
@@ -737,7 +747,7 @@ def _disabled(c: _Change, f: ev.RobotDisabled) -> None:
 def _enabled(c: _Change, f: ev.RobotEnabled) -> None:
     if f.robot not in c.s.robots:
         return
-    c.robot(f.robot, disabled=False, sent_home=False, fault=None, pause_refused=None)
+    c.robot(f.robot, disabled=False, sent_home=False, home_refused=None, fault=None, pause_refused=None)
     c.trigger("robot_enabled", f.robot)
 
 

@@ -88,6 +88,7 @@ class RobotState:
     fresh: bool = False  # reported since the mission started or the daemon last restarted
     disabled: bool = False
     sent_home: bool = False
+    home_refused: str | None = None  # why its last return home failed (sent again as an area lifts)
     fault: str | None = None
     paused: bool = False
     pause_refused: str | None = None
@@ -119,7 +120,7 @@ class RobotState:
         if self.link is Link.LOST:
             what = f"lost: {self.lost_reason}"
         elif self.sent_home:
-            what = "sent home"
+            what = "sent home" if self.home_refused is None else f"sent home, not going: {self.home_refused}"
         elif self.disabled:
             what = "disabled"
         elif self.fault is not None:
