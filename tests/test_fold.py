@@ -807,3 +807,25 @@ def test_generated_missions_with_crashes_keep_every_invariant(data: st.DataObjec
         act(sim, data, data.draw(st.sampled_from(ACTIONS)))
     sim.finish()
     check_end(sim)
+
+
+def test_a_robot_sent_home_is_sent_again_when_an_area_is_blocked_on_its_way_or_one_lifts() -> None:
+    sim = Sim.dispatched()
+    sim.step(ev.SentHome(sim.now(), ("ugv1",)))
+    assert sim.inflight[-1] == ReturnHome("ugv1")
+    sim.answer(len(sim.inflight) - 1, ok=False)  # "no way home" (the runner's refusal)
+    r = sim.state.robots["ugv1"]
+    assert r.home_refused == "refused (test)" and r.describe() == "sent home, not going: refused (test)"
+    area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
+    sim.inflight.clear()
+    step = sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1",)))
+    assert ReturnHome("ugv1") in step.commands, "the runner named it: on its way home, sent again"
+    assert any("ugv1 is sent home again" in n.data.get("text", "") for n in step.notices)
+    sim.answer(sim.inflight.index(ReturnHome("ugv1")), ok=False)
+    step = sim.step(ev.AreaUnblocked(sim.now(), 1, "the operator unblocked it"))
+    assert ReturnHome("ugv1") in step.commands, "its refusal may have been for want of a way"
+    sim.answer(sim.inflight.index(ReturnHome("ugv1")))
+    r = sim.state.robots["ugv1"]
+    assert r.sent_home and r.home_refused is None and r.describe() == "sent home"
+    assert replay(sim.journal) == sim.state
+    assert ReturnHome("ugv1") not in sim.step(ev.AreaUnblocked(sim.now(), 1, "again")).commands
