@@ -12,17 +12,23 @@ from typing import TypeVar
 import numpy as np
 import pytest
 
+from adapters.clock import ScaledClock
 from adapters.sim import SimulatedRobot
+from adapters.types import Telemetry
+from choral_daemon.daemon import Daemon
 from choral_daemon.mission import MissionSpec
 from choral_daemon.mission.runner import MissionRunner
+from choral_daemon.sitl_fleet import sitl_fleet
 from planners.blocking import BlockedArea, block_grid
 from planners.errors import MappingError, RoadmapError
 from planners.grid_paths import grid_shortest_lengths
 from planners.maps import save_map
 from planners.roadmap import segments_clear
+from planners.scenarios import orchard_team
+from planners.team import Platform
 from planners.way_home import air_way, ground_way
 from tests.test_blocking import SAFETY, two_rooms, two_rooms_daemon
-from tests.test_daemon_supervision import until
+from tests.test_daemon_supervision import DEPOT, config, until
 
 EAST = (16.0, 5.0)  # in the east room, behind the corridor
 HOME = (1.5, 1.5)
@@ -202,3 +208,46 @@ async def test_an_area_blocked_while_a_robot_goes_home_sends_it_home_again_aroun
     clearance = float(np.hypot(*(samples(np.asarray(track)) - area.centre).T).min()) - area.radius
     assert clearance >= SAFETY - 2 * 0.1, f"{name} came {clearance:.2f} m from the area"
     assert math.dist(track[-1], robot.home) < 0.05, "it reached home"
+
+
+@pytest.mark.sitl
+async def test_a_px4_style_drone_sent_home_across_a_no_fly_area_flies_around_it_and_lands(
+    tmp_path: Path,
+) -> None:
+    """The whole chain on the real protocol: the daemon's way, the MAVSDK adapter's mission (the
+    way, home, land) and a fake PX4 autopilot on loopback UDP."""
+    scale = 10.0
+    team = orchard_team()
+    async with sitl_fleet(team.robots, {}, default_start=DEPOT, time_scale=scale, drones="mavlink") as robots:
+        state = tmp_path / "state"
+        daemon = Daemon(
+            config(state, robots, scale, behind_schedule_s=1e6), clock=ScaledClock(scale), default_start=DEPOT
+        )
+        seen: list[Telemetry] = []
+        async with daemon:
+            daemon.fleet.subscribe(
+                lambda u: seen.append(u) if isinstance(u, Telemetry) and u.robot == "uav1" else None
+            )
+            await daemon.submit(MissionSpec(name="home", scenario="orchard", time_limit_s=0.5))
+            runner = daemon.running("t")
+            drone = daemon.fleet.adapter("uav1")
+
+            def away() -> bool:
+                return bool(seen) and math.dist((seen[-1].x, seen[-1].y), DEPOT) > 8.0
+
+            await until(away, 90, "the drone flies out")
+            assert drone.home is not None and math.dist(drone.home, DEPOT) < 0.5
+            here = (seen[-1].x, seen[-1].y)
+            mid = ((here[0] + DEPOT[0]) / 2, (here[1] + DEPOT[1]) / 2)
+            area = BlockedArea(centre=mid, radius=1.5, platform=Platform.AERIAL)
+            await runner.block(area)
+            mark = len(seen)
+            assert (await runner.return_home("uav1")).refused == {}
+            await until(
+                lambda: any(not t.armed and math.dist((t.x, t.y), DEPOT) < 0.5 for t in seen[mark:]),
+                60,
+                "landed at home",
+            )
+        safety = runner.spec.safety_distance
+    closest = min(math.dist((t.x, t.y), area.centre) for t in seen[mark:]) - area.radius
+    assert closest >= safety - 0.1, f"the drone came {closest:.2f} m from the no-fly area"
