@@ -267,7 +267,7 @@ class MavsdkDrone:
         self._sensors_ok: bool | None = None  # None until the first SYS_STATUS
         self._home: tuple[float, float] | None = None  # planning frame, from HOME_POSITION
         self._health_settles_at = self._last_heard + _HEALTH_SETTLE_S
-        self._in_air = False
+        self._in_air: bool | None = None  # None until the first EXTENDED_SYS_STATE
         self._speed = 0.0
         self._flight: _Flight | None = None
         self._last_text = ""
@@ -410,7 +410,7 @@ class MavsdkDrone:
         self._command("return_home")
         self._flight = None
         home = self._home
-        if not way or not self._in_air or home is None:
+        if not way or not self._airborne or home is None:
             await self._call("return_home", self._action.return_to_launch)
             return
         items, _ = self._mission_items(Route(f"{self.name}:home", (*way, Waypoint(*home))), end="land")
@@ -462,7 +462,7 @@ class MavsdkDrone:
             items.append(MissionItem(seq, frame, command, int(seq == 0), 1, *params, x, y, z, 0))
             return seq
 
-        if not self._in_air:
+        if not self._airborne:
             add(
                 _CMD_NAV_TAKEOFF,
                 _FRAME_GLOBAL_RELATIVE_ALT_INT,
@@ -590,6 +590,11 @@ class MavsdkDrone:
     def _battery(self) -> float:
         """The lowest charge among the batteries the autopilot reports (SYS_STATUS's if none)."""
         return min(self._batteries.values()) if self._batteries else self._sys_battery
+
+    @property
+    def _airborne(self) -> bool:
+        """In the air, as EXTENDED_SYS_STATE says; armed, before it has said (after a reconnect)."""
+        return self._armed if self._in_air is None else self._in_air
 
     @property
     def _healthy(self) -> bool:
