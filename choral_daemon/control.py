@@ -41,6 +41,7 @@ from .daemon import Daemon
 from .journal import EventRecord, JournalError
 from .locks import LockError, PidLock
 from .mission import CommandError, MissionSpec, Outcome
+from .mission.runner import MissionRunner
 from .mission_check import in_thread
 from .service import Service
 
@@ -435,8 +436,9 @@ async def _block(d: Daemon, a: dict[str, Any]) -> Reply:
         )
     except AreaError as e:
         raise RequestError(f"block: {e}") from None
-    area_id, held, rerouted = await d.running("block").block(area, for_s=a.get("for_s"))
-    return {"area": area_id, "held": list(held), "rerouted": list(rerouted)}
+    runner = d.running("block")
+    area_id, held, rerouted = await runner.block(area, for_s=a.get("for_s"))
+    return {"area": area_id, **_held_or_home(runner, held), "rerouted": list(rerouted)}
 
 
 async def _prepare_map(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:
@@ -458,7 +460,14 @@ async def _prepare_map(d: Daemon, a: dict[str, Any]) -> dict[str, Any]:
 async def _map(d: Daemon, a: dict[str, Any]) -> Reply:
     runner = d.running("map")
     number, changed, held = await runner.update_map(a["grid"], a["source"])
-    return {"update": number, "changed": changed, "held": list(held), "phase": runner.phase.value}
+    return {"update": number, "changed": changed, **_held_or_home(runner, held), "phase": runner.phase.value}
+
+
+def _held_or_home(runner: MissionRunner, names: tuple[str, ...]) -> dict[str, list[str]]:
+    """The robots a map change holds until the replan, and those it sends home again instead
+    (they were on their way home)."""
+    home = [n for n in names if n in runner.state.robots and runner.state.robots[n].sent_home]
+    return {"held": [n for n in names if n not in home], "home": home}
 
 
 async def _unblock(d: Daemon, a: dict[str, Any]) -> Reply:

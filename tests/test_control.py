@@ -751,6 +751,10 @@ def test_block_and_map_name_the_robots_they_hold() -> None:
         "blocked area 3; holding ugv1, ugv2 until the replan: the way ahead comes into it (phase REPLAN)"
     )
     assert _say({"area": 4, "held": []}, "block") == "blocked area 4"
+    assert _say({"area": 6, "held": ["ugv1"], "home": ["ugv2"]}, "block") == (
+        "blocked area 6; holding ugv1 until the replan: the way ahead comes into it; sending ugv2 home"
+        " again by a way that knows it"
+    )
     assert _say({"area": 5, "held": [], "rerouted": ["uav1"], "phase": "SURVEY"}, "block") == (
         "blocked area 5; the survey flight of uav1 goes around it (phase SURVEY)"
     )

@@ -217,7 +217,10 @@ def format_status(report: Mapping[str, Any]) -> str:
 
 def _holding(reply: Mapping[str, Any], why: str) -> str:
     held = ", ".join(reply.get("held") or [])
-    return f"; holding {held} until the replan: {why}" if held else ""
+    home = ", ".join(reply.get("home") or [])
+    return (f"; holding {held} until the replan: {why}" if held else "") + (
+        f"; sending {home} home again by a way that knows it" if home else ""
+    )
 
 
 def _say(reply: Mapping[str, Any], command: str) -> str:
