@@ -97,6 +97,7 @@ _PX4_AUTO_MODES = {
 }
 
 _ACCEPTANCE_M = 0.5
+_AIRBORNE_M = 1.0  # above home: in the air, before the vehicle says whether it has landed
 _TELEMETRY_PERIOD_S = 0.2  # wall seconds between Telemetry updates at most
 _MOVING_M_S = 0.2
 _HEALTH_SETTLE_S = 2.5  # wall seconds after connect before a vehicle reported not healthy is believed
@@ -268,6 +269,7 @@ class MavsdkDrone:
         self._home: tuple[float, float] | None = None  # planning frame, from HOME_POSITION
         self._health_settles_at = self._last_heard + _HEALTH_SETTLE_S
         self._in_air: bool | None = None  # None until the first EXTENDED_SYS_STATE
+        self._relative_alt_m = 0.0  # above home, from GLOBAL_POSITION_INT
         self._speed = 0.0
         self._flight: _Flight | None = None
         self._last_text = ""
@@ -574,6 +576,7 @@ class MavsdkDrone:
         if not (math.isfinite(lat) and math.isfinite(lon)):
             return
         self._lat, self._lon = lat, lon
+        self._relative_alt_m = float(f.get("relative_alt", 0)) / 1000.0
         self._speed = math.hypot(float(f.get("vx", 0)), float(f.get("vy", 0)), float(f.get("vz", 0))) / 100.0
         self._position_known.set()
         now = time.monotonic()
@@ -593,8 +596,9 @@ class MavsdkDrone:
 
     @property
     def _airborne(self) -> bool:
-        """In the air, as EXTENDED_SYS_STATE says; armed, before it has said (after a reconnect)."""
-        return self._armed if self._in_air is None else self._in_air
+        """In the air, as EXTENDED_SYS_STATE says; before it has said (just after a reconnect),
+        higher above home than a vehicle on the ground would read."""
+        return self._relative_alt_m > _AIRBORNE_M if self._in_air is None else self._in_air
 
     @property
     def _healthy(self) -> bool:

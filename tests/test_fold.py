@@ -21,7 +21,7 @@ from hypothesis import HealthCheck, given, settings
 
 from choral_daemon.mission import MissionPhase, ReplanPolicy
 from choral_daemon.mission import events as ev
-from choral_daemon.mission.commands import Command, Follow, Hold, Pause, ReturnHome
+from choral_daemon.mission.commands import NO_WAY_HOME, Command, Follow, Hold, Pause, ReturnHome
 from choral_daemon.mission.fold import Step, apply, plan_inputs, refusal, replay, wants_plan
 from choral_daemon.mission.monitor import watch
 from choral_daemon.mission.state import Link, MissionState, TargetStatus
@@ -812,20 +812,52 @@ def test_generated_missions_with_crashes_keep_every_invariant(data: st.DataObjec
 def test_a_robot_sent_home_is_sent_again_when_an_area_is_blocked_on_its_way_or_one_lifts() -> None:
     sim = Sim.dispatched()
     sim.step(ev.SentHome(sim.now(), ("ugv1",)))
-    assert sim.inflight[-1] == ReturnHome("ugv1")
-    sim.answer(len(sim.inflight) - 1, ok=False)  # "no way home" (the runner's refusal)
-    r = sim.state.robots["ugv1"]
-    assert r.home_refused == "refused (test)" and r.describe() == "sent home, not going: refused (test)"
-    area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
     sim.inflight.clear()
-    step = sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1",)))
-    assert ReturnHome("ugv1") in step.commands, "the runner named it: on its way home, sent again"
-    assert any("ugv1 is sent home again" in n.data.get("text", "") for n in step.notices)
-    sim.answer(sim.inflight.index(ReturnHome("ugv1")), ok=False)
-    step = sim.step(ev.AreaUnblocked(sim.now(), 1, "the operator unblocked it"))
-    assert ReturnHome("ugv1") in step.commands, "its refusal may have been for want of a way"
-    sim.answer(sim.inflight.index(ReturnHome("ugv1")))
+    no_way = f"ugv1: {NO_WAY_HOME}: closed in; it holds where it is"
+    sim.step(ev.Refused(sim.now(), "ugv1", "return_home", no_way))
     r = sim.state.robots["ugv1"]
-    assert r.sent_home and r.home_refused is None and r.describe() == "sent home"
+    assert r.home_refused == no_way and r.describe() == f"sent home, not going: {no_way}"
+    assert r.home_pending == 0
+    area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
+    step = sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1",)))
+    assert step.commands == (ReturnHome("ugv1"),), "the runner named it: on its way home, sent again"
+    assert any("ugv1 is sent home again" in n.data.get("text", "") for n in step.notices)
+    assert sim.state.robots["ugv1"].home_pending == 1
+    sim.inflight.clear()
+    sim.crash()  # the answer is lost with the daemon: it is asked again
+    assert ReturnHome("ugv1") in sim.inflight and sim.state.robots["ugv1"].home_pending == 1
+    sim.inflight.clear()
+    sim.step(ev.Refused(sim.now(), "ugv1", "return_home", no_way))
+    step = sim.step(ev.AreaUnblocked(sim.now(), 1, "the operator unblocked it"))
+    assert ReturnHome("ugv1") in step.commands, "it may have a way home now"
+    sim.inflight.clear()
+    sim.step(ev.Acked(sim.now(), "ugv1", "return_home"))
+    r = sim.state.robots["ugv1"]
+    assert r.sent_home and r.home_refused is None and r.home_pending == 0 and r.describe() == "sent home"
     assert replay(sim.journal) == sim.state
-    assert ReturnHome("ugv1") not in sim.step(ev.AreaUnblocked(sim.now(), 1, "again")).commands
+    sim.crash()  # answered: not asked again
+    assert ReturnHome("ugv1") not in sim.inflight
+    # Going home, another area comes and goes: it is not sent again (it had a way).
+    sim.step(ev.AreaBlocked(sim.now(), 2, area, "the operator blocked it", None, ()))
+    assert ReturnHome("ugv1") not in sim.step(ev.AreaUnblocked(sim.now(), 2, "lifted")).commands
+
+
+def test_a_return_home_refused_for_a_lost_link_is_not_taken_for_no_way_home() -> None:
+    sim = Sim.dispatched()
+    sim.step(ev.SentHome(sim.now(), ("ugv1",)))
+    sim.inflight.clear()
+    sim.step(ev.Refused(sim.now(), "ugv1", "return_home", "ugv1: return_home rejected (no_link)"))
+    r = sim.state.robots["ugv1"]
+    assert r.home_refused is None and r.home_pending == 0 and r.describe() == "sent home"
+
+
+def test_a_block_while_a_return_home_is_in_flight_sends_it_again_after_it() -> None:
+    sim = Sim.dispatched()
+    sim.step(ev.SentHome(sim.now(), ("ugv1",)))  # not answered yet: its route is stopping
+    area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
+    step = sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1",)))
+    assert step.commands == (ReturnHome("ugv1"),) and sim.state.robots["ugv1"].home_pending == 2
+    sim.step(ev.Acked(sim.now(), "ugv1", "return_home"))
+    assert sim.state.robots["ugv1"].home_pending == 1
+    sim.crash()
+    assert ReturnHome("ugv1") in sim.inflight, "the second is asked again"

@@ -142,21 +142,17 @@ async def from_the_east_room(
         return runner, name, robot, sent, track
 
 
-async def send_home_from_the_east_room(
-    tmp_path: Path, area: BlockedArea
-) -> tuple[MissionRunner, str, SimulatedRobot, dict[str, str], list[tuple[float, float]]]:
-    """:func:`from_the_east_room`: ``area`` blocked, then the robot sent home (what it returns
-    is the robots that refused)."""
-
-    async def send(runner: MissionRunner, name: str, robot: SimulatedRobot) -> dict[str, str]:
-        await runner.block(area)
-        return (await runner.return_home(name)).refused
-
-    return await from_the_east_room(tmp_path, send)
-
-
 async def test_a_robot_sent_home_keeps_out_of_the_blocked_area_and_reaches_home(tmp_path: Path) -> None:
-    runner, name, robot, refused, track = await send_home_from_the_east_room(tmp_path, ON_THE_WAY)
+    far = BlockedArea(centre=(1.0, 9.0), radius=0.3)  # in the west room's far corner
+
+    async def send(runner: MissionRunner, name: str, robot: SimulatedRobot) -> tuple[dict[str, str], bool]:
+        await runner.block(ON_THE_WAY)
+        refused = (await runner.return_home(name)).refused
+        _, held, _ = await runner.block(far)
+        return refused, name in held
+
+    runner, name, robot, (refused, sent_again), track = await from_the_east_room(tmp_path, send)
+    assert not sent_again, "an area far from the way it was given does not send it again"
     assert refused == {}
     grid = two_rooms()
     points = samples(np.asarray(track))

@@ -44,3 +44,7 @@ class ReturnHome:
 
 
 Command = Follow | Hold | Pause | Resume | ReturnHome
+
+#: In a refused return home's error: the runner found no way home that keeps out of the
+#: blocked areas, and the robot holds (it is sent again when an area lifts).
+NO_WAY_HOME = "no way home"

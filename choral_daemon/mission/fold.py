@@ -14,7 +14,7 @@ from typing import Any
 from adapters.types import Route, Waypoint
 
 from . import events as ev
-from .commands import Command, Follow, Hold, Pause, Resume, ReturnHome
+from .commands import NO_WAY_HOME, Command, Follow, Hold, Pause, Resume, ReturnHome
 from .events import Fact, Notice, Point
 from .phases import MissionPhase, check_transition
 from .state import (
@@ -210,6 +210,11 @@ class _Change:
     def command(self, command: Command) -> None:
         self.commands.append(command)
 
+    def send_home(self, name: str) -> None:
+        """Command ``name`` home, counting the answer it owes (asked again after a restart)."""
+        self.command(ReturnHome(name))
+        self.robot(name, home_pending=self.s.robots[name].home_pending + 1)
+
     def trigger(self, kind: str, robot: str | None = None, detail: str = "") -> None:
         if not self.s.mapped or not (self.s.phase.active):
             return
@@ -243,7 +248,10 @@ class _Change:
         """Take ``name`` out of work: command it to hold (or go home), keeping its targets
         reserved until it answers. A survey route ends the survey."""
         r = self.s.robots[name]
-        self.command(ReturnHome(name) if home else Hold(name))
+        if home:
+            self.send_home(name)
+        else:
+            self.command(Hold(name))
         route = r.route
         if route is None:
             return
@@ -295,8 +303,11 @@ def _restarted(c: _Change, f: ev.Restarted) -> None:
     c.set(restarts=c.s.restarts + 1, waiting_since=f.at_s)
     for name, r in c.s.robots.items():
         route = r.route
-        if route is not None and route.stopping:  # not known to have stopped: ask again
-            c.command(ReturnHome(name) if r.sent_home else Hold(name))
+        if r.sent_home and (r.home_pending or (route is not None and route.stopping)):
+            c.command(ReturnHome(name))  # not known to have gone home (by its latest way): again
+            c.robot(name, home_pending=1)
+        elif route is not None and route.stopping:  # not known to have stopped: ask again
+            c.command(Hold(name))
         else:
             if route is not None and route.held:  # nor this one: it stands until the replan
                 c.command(Hold(name))
@@ -514,8 +525,8 @@ def _hold(c: _Change, names: Iterable[str], why: str) -> None:
     for name in names:
         r = c.s.robots.get(name)
         route = None if r is None else r.route
-        if r is not None and route is None and r.sent_home:  # on its way home: by a new way
-            c.command(ReturnHome(name))
+        if r is not None and r.sent_home and (route is None or route.stopping):  # on its way home
+            c.send_home(name)  # (after the return in flight, if any: commands run in order)
             c.notice("note", robot=name, text=f"{name} is sent home again, as {why}")
             continue
         if r is None or route is None or route.survey or route.stopping or route.held:
@@ -532,7 +543,7 @@ def _area_unblocked(c: _Change, f: ev.AreaUnblocked) -> None:
     c.set(blocks={i: b for i, b in c.s.blocks.items() if i != f.area_id})
     for name, r in c.s.robots.items():
         if r.sent_home and r.home_refused is not None:  # (it may have no way home without it)
-            c.command(ReturnHome(name))
+            c.send_home(name)
             c.notice(
                 "note", robot=name, text=f"{name} is sent home again, as blocked area {f.area_id} lifted"
             )
@@ -638,7 +649,7 @@ def _acked(c: _Change, f: ev.Acked) -> None:
                 c.command(Pause(f.robot))
         case "hold" | "return_home":
             if f.command == "return_home":
-                c.robot(f.robot, home_refused=None)
+                c.robot(f.robot, home_refused=None, home_pending=max(0, r.home_pending - 1))
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, paused=True, pause_refused=None)
@@ -668,8 +679,10 @@ def _refused(c: _Change, f: ev.Refused) -> None:
                 # the replan it waits for replaces its route, and the monitor leaves it be)
                 what = "did not go home" if f.command == "return_home" else "did not confirm it stopped"
                 c.notice("note", robot=f.robot, text=f"{f.robot} {what}: {f.error}")
-            if f.command == "return_home" and r.sent_home:
-                c.robot(f.robot, home_refused=f.error)
+            if f.command == "return_home":
+                c.robot(f.robot, home_pending=max(0, r.home_pending - 1))
+                if r.sent_home and NO_WAY_HOME in f.error:  # (not for a lost link: it may be going)
+                    c.robot(f.robot, home_refused=f.error)
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, pause_refused=f.error)

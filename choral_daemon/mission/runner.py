@@ -50,7 +50,7 @@ from ..fleet import Fleet
 from ..journal import EventRecord, Journal
 from ..service import Service
 from . import events as ev
-from .commands import Command, Follow, Hold, Pause, Resume, ReturnHome
+from .commands import NO_WAY_HOME, Command, Follow, Hold, Pause, Resume, ReturnHome
 from .fold import apply, refusal, replay, wants_plan
 from .monitor import watch, worth_journaling
 from .phases import MissionPhase
@@ -149,6 +149,8 @@ class MissionRunner(Service):
         self._t0 = 0.0
         self._specs: dict[str, RobotSpec] = {}
         self._latest: dict[str, Telemetry] = {}
+        #: Each robot sent home: the way it was last given (None: its own, not known).
+        self._home_paths: dict[str, tuple[tuple[float, float], ...] | None] = {}
         self._heard: dict[str, float] = {}  # mission time of each robot's last telemetry
         self._blocked_grids: dict[tuple[tuple[int, BlockedArea], ...], SemanticGrid] = {}
         self._queues: dict[str, asyncio.Queue[tuple[Command, asyncio.Future[ev.Fact | None]]]] = {}
@@ -387,16 +389,27 @@ class MissionRunner(Service):
         """Send ``name`` home by the way around the areas blocked for its kind (its own way
         home where none are); with no such way, it holds where it is, and the command fails."""
         adapter = self.fleet.adapter(name)
+        here, home = self._position(name), adapter.home
         try:
-            search = self._way_home(name, adapter.home)
+            search = self._way_home(name, home)
             way = () if search is None else await asyncio.to_thread(search)
         except PlanningError as e:
             try:
                 await adapter.cancel()
             except AdapterError as held:
-                raise _NoWayHome(f"{name}: no way home: {e}; nor did it hold: {held}") from None
-            raise _NoWayHome(f"{name}: no way home: {e}; it holds where it is") from None
+                raise _NoWayHome(f"{name}: {NO_WAY_HOME}: {e}; nor did it hold: {held}") from None
+            raise _NoWayHome(f"{name}: {NO_WAY_HOME}: {e}; it holds where it is") from None
         await adapter.return_home(tuple(Waypoint(x, y) for x, y in way))
+        straight = self._specs[name].platform is Platform.AERIAL  # (PX4's return: the straight line)
+        if here is None or home is None or not (way or straight):
+            self._home_paths[name] = None
+        else:
+            self._home_paths[name] = (here, *way, home)
+
+    def _position(self, name: str) -> tuple[float, float] | None:
+        """Where ``name`` is: its latest telemetry, else the journal's last report."""
+        latest = self._latest.get(name)
+        return (latest.x, latest.y) if latest is not None else self.state.robots[name].position
 
     def _way_home(
         self, name: str, home: tuple[float, float] | None
@@ -408,8 +421,7 @@ class MissionRunner(Service):
         areas = self._areas_for(platform)
         if not areas or home is None:
             return None
-        latest = self._latest.get(name)
-        here = (latest.x, latest.y) if latest is not None else self.state.robots[name].position
+        here = self._position(name)
         if here is None:
             raise PlanningError("its position is not known yet")
         safety = self.spec.safety_distance
@@ -418,6 +430,15 @@ class MissionRunner(Service):
         if self.world is None:
             raise PlanningError("the map is not made yet")
         return functools.partial(ground_way, self.world.grid, self._grid_for(name), here, home, safety)
+
+    def _going_home_into(self, name: str, here: tuple[float, float], comes_into: Near) -> bool:
+        """Whether ``name``, sent home and not there yet, may come where ``comes_into`` says on
+        the way it was last given (any way, where the robot takes its own)."""
+        home = self.fleet.adapter(name).home
+        if home is not None and math.dist(here, home) <= _AT_HOME_M:
+            return False
+        path = self._home_paths.get(name)
+        return path is None or entry_ahead(path, here, math.inf, comes_into) is not None
 
     def _grid_for(self, name: str) -> SemanticGrid:
         """The mission's map with the areas blocked for ``name``'s kind of robot."""
@@ -864,9 +885,8 @@ class MissionRunner(Service):
             latest = self._latest.get(name)
             here = r.position if latest is None else (latest.x, latest.y)  # the freshest
             route = r.route
-            if route is None and r.sent_home:
-                home = self.fleet.adapter(name).home
-                if here is not None and (home is None or math.dist(here, home) > _AT_HOME_M):
+            if r.sent_home and (route is None or route.stopping):
+                if r.link is Link.UP and here is not None and self._going_home_into(name, here, comes_into):
                     out.append(name)
                 continue
             if route is None or route.survey or route.stopping or here is None:

@@ -88,7 +88,8 @@ class RobotState:
     fresh: bool = False  # reported since the mission started or the daemon last restarted
     disabled: bool = False
     sent_home: bool = False
-    home_refused: str | None = None  # why its last return home failed (sent again as an area lifts)
+    home_refused: str | None = None  # why it found no way home (sent again as an area lifts)
+    home_pending: int = 0  # return-home commands it has not answered (asked again on a restart)
     fault: str | None = None
     paused: bool = False
     pause_refused: str | None = None
