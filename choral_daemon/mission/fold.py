@@ -760,7 +760,15 @@ def _disabled(c: _Change, f: ev.RobotDisabled) -> None:
 def _enabled(c: _Change, f: ev.RobotEnabled) -> None:
     if f.robot not in c.s.robots:
         return
-    c.robot(f.robot, disabled=False, sent_home=False, home_refused=None, fault=None, pause_refused=None)
+    c.robot(
+        f.robot,
+        disabled=False,
+        sent_home=False,
+        home_refused=None,
+        home_pending=0,
+        fault=None,
+        pause_refused=None,
+    )
     c.trigger("robot_enabled", f.robot)
 
 
