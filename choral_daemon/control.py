@@ -466,7 +466,7 @@ async def _map(d: Daemon, a: dict[str, Any]) -> Reply:
 def _held_or_home(runner: MissionRunner, names: tuple[str, ...]) -> dict[str, list[str]]:
     """The robots a map change holds until the replan, and those it sends home again instead
     (they were on their way home)."""
-    home = [n for n in names if n in runner.state.robots and runner.state.robots[n].sent_home]
+    home = [n for n in names if n in runner.state.robots and runner.state.robots[n].home_bound]
     return {"held": [n for n in names if n not in home], "home": home}
 
 

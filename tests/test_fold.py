@@ -861,3 +861,19 @@ def test_a_block_while_a_return_home_is_in_flight_sends_it_again_after_it() -> N
     assert sim.state.robots["ugv1"].home_pending == 1
     sim.crash()
     assert ReturnHome("ugv1") in sim.inflight, "the second is asked again"
+
+
+def test_a_robot_going_home_on_a_low_battery_is_asked_again_after_a_restart_and_when_an_area_lifts() -> None:
+    sim = Sim.dispatched()
+    assert sim.step(ev.BatteryLow(sim.now(), "ugv1", 0.1, 0.2)).commands == (ReturnHome("ugv1"),)
+    sim.inflight.clear()
+    sim.crash()  # before it answered: it is told to go home again, not to hold
+    assert ReturnHome("ugv1") in sim.inflight and Hold("ugv1") not in sim.inflight
+    sim.inflight.clear()
+    sim.report_all(battery=0.1)
+    no_way = f"ugv1: {NO_WAY_HOME}: closed in; it holds where it is"
+    sim.step(ev.Refused(sim.now(), "ugv1", "return_home", no_way))
+    assert sim.state.robots["ugv1"].describe() == f"faulted: battery 10% under 20%; not going home: {no_way}"
+    area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
+    sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ()))
+    assert ReturnHome("ugv1") in sim.step(ev.AreaUnblocked(sim.now(), 1, "lifted")).commands

@@ -213,7 +213,7 @@ class _Change:
     def send_home(self, name: str) -> None:
         """Command ``name`` home, counting the answer it owes (asked again after a restart)."""
         self.command(ReturnHome(name))
-        self.robot(name, home_pending=self.s.robots[name].home_pending + 1)
+        self.robot(name, home_bound=True, home_pending=self.s.robots[name].home_pending + 1)
 
     def trigger(self, kind: str, robot: str | None = None, detail: str = "") -> None:
         if not self.s.mapped or not (self.s.phase.active):
@@ -303,7 +303,7 @@ def _restarted(c: _Change, f: ev.Restarted) -> None:
     c.set(restarts=c.s.restarts + 1, waiting_since=f.at_s)
     for name, r in c.s.robots.items():
         route = r.route
-        if r.sent_home and (r.home_pending or (route is not None and route.stopping)):
+        if r.home_bound and (r.home_pending or (route is not None and route.stopping)):
             c.command(ReturnHome(name))  # not known to have gone home (by its latest way): again
             c.robot(name, home_pending=1)
         elif route is not None and route.stopping:  # not known to have stopped: ask again
@@ -525,7 +525,7 @@ def _hold(c: _Change, names: Iterable[str], why: str) -> None:
     for name in names:
         r = c.s.robots.get(name)
         route = None if r is None else r.route
-        if r is not None and r.sent_home and (route is None or route.stopping):  # on its way home
+        if r is not None and r.home_bound and (route is None or route.stopping):  # on its way home
             c.send_home(name)  # (after the return in flight, if any: commands run in order)
             c.notice("note", robot=name, text=f"{name} is sent home again, as {why}")
             continue
@@ -542,7 +542,7 @@ def _area_unblocked(c: _Change, f: ev.AreaUnblocked) -> None:
         return
     c.set(blocks={i: b for i, b in c.s.blocks.items() if i != f.area_id})
     for name, r in c.s.robots.items():
-        if r.sent_home and r.home_refused is not None:  # (it may have no way home without it)
+        if r.home_bound and r.home_refused is not None:  # (it may have no way home without it)
             c.send_home(name)
             c.notice(
                 "note", robot=name, text=f"{name} is sent home again, as blocked area {f.area_id} lifted"
@@ -681,7 +681,7 @@ def _refused(c: _Change, f: ev.Refused) -> None:
                 c.notice("note", robot=f.robot, text=f"{f.robot} {what}: {f.error}")
             if f.command == "return_home":
                 c.robot(f.robot, home_pending=max(0, r.home_pending - 1))
-                if r.sent_home and NO_WAY_HOME in f.error:  # (not for a lost link: it may be going)
+                if r.home_bound and NO_WAY_HOME in f.error:  # (not for a lost link: it may be going)
                     c.robot(f.robot, home_refused=f.error)
             c.release(f.robot)
         case "pause":
@@ -764,6 +764,7 @@ def _enabled(c: _Change, f: ev.RobotEnabled) -> None:
         f.robot,
         disabled=False,
         sent_home=False,
+        home_bound=False,
         home_refused=None,
         home_pending=0,
         fault=None,

@@ -885,7 +885,7 @@ class MissionRunner(Service):
             latest = self._latest.get(name)
             here = r.position if latest is None else (latest.x, latest.y)  # the freshest
             route = r.route
-            if r.sent_home and (route is None or route.stopping):
+            if r.home_bound and (route is None or route.stopping):
                 if r.link is Link.UP and here is not None and self._going_home_into(name, here, comes_into):
                     out.append(name)
                 continue

@@ -88,6 +88,7 @@ class RobotState:
     fresh: bool = False  # reported since the mission started or the daemon last restarted
     disabled: bool = False
     sent_home: bool = False
+    home_bound: bool = False  # sent home (by the operator, or for a low battery) and not enabled since
     home_refused: str | None = None  # why it found no way home (sent again as an area lifts)
     home_pending: int = 0  # return-home commands it has not answered (asked again on a restart)
     fault: str | None = None
@@ -125,7 +126,8 @@ class RobotState:
         elif self.disabled:
             what = "disabled"
         elif self.fault is not None:
-            what = f"faulted: {self.fault}"
+            refused = "" if self.home_refused is None else f"; not going home: {self.home_refused}"
+            what = f"faulted: {self.fault}{refused}"
         elif self.link is Link.UNKNOWN:
             what = "not heard yet"
         elif self.route is None:
