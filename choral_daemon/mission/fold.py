@@ -210,10 +210,13 @@ class _Change:
     def command(self, command: Command) -> None:
         self.commands.append(command)
 
-    def send_home(self, name: str) -> None:
-        """Command ``name`` home, counting the answer it owes (asked again after a restart)."""
+    def send_home(self, name: str, *, again: str = "") -> None:
+        """Command ``name`` home, counting the answer it owes (asked again after a restart);
+        ``again``: why it is sent once more, told by a note."""
         self.command(ReturnHome(name))
         self.robot(name, home_bound=True, home_pending=self.s.robots[name].home_pending + 1)
+        if again:
+            self.notice("note", robot=name, text=f"{name} is sent home again, as {again}")
 
     def trigger(self, kind: str, robot: str | None = None, detail: str = "") -> None:
         if not self.s.mapped or not (self.s.phase.active):
@@ -526,8 +529,7 @@ def _hold(c: _Change, names: Iterable[str], why: str) -> None:
         r = c.s.robots.get(name)
         route = None if r is None else r.route
         if r is not None and r.home_bound and (route is None or route.stopping):  # on its way home
-            c.send_home(name)  # (after the return in flight, if any: commands run in order)
-            c.notice("note", robot=name, text=f"{name} is sent home again, as {why}")
+            c.send_home(name, again=why)  # (after the return in flight, if any: commands run in order)
             continue
         if r is None or route is None or route.survey or route.stopping or route.held:
             continue
@@ -543,10 +545,7 @@ def _area_unblocked(c: _Change, f: ev.AreaUnblocked) -> None:
     c.set(blocks={i: b for i, b in c.s.blocks.items() if i != f.area_id})
     for name, r in c.s.robots.items():
         if r.home_bound and r.home_refused is not None:  # (it may have no way home without it)
-            c.send_home(name)
-            c.notice(
-                "note", robot=name, text=f"{name} is sent home again, as blocked area {f.area_id} lifted"
-            )
+            c.send_home(name, again=f"blocked area {f.area_id} lifted")
     c.trigger("area_unblocked", detail=str(f.area_id))
 
 

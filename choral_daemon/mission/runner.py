@@ -391,7 +391,7 @@ class MissionRunner(Service):
         adapter = self.fleet.adapter(name)
         here, home = self._position(name), adapter.home
         try:
-            search = self._way_home(name, home)
+            search = self._way_home(name, here, home)
             way = () if search is None else await asyncio.to_thread(search)
         except PlanningError as e:
             try:
@@ -412,16 +412,15 @@ class MissionRunner(Service):
         return (latest.x, latest.y) if latest is not None else self.state.robots[name].position
 
     def _way_home(
-        self, name: str, home: tuple[float, float] | None
+        self, name: str, here: tuple[float, float] | None, home: tuple[float, float] | None
     ) -> Callable[[], tuple[tuple[float, float], ...]] | None:
         """The search for the way by which ``name`` keeps out of the areas blocked for its kind
-        on its way ``home`` (pure: for a worker thread); None where no area applies (or no home
-        is known)."""
+        from ``here`` to ``home`` (pure: for a worker thread); None where no area applies (or
+        no home is known)."""
         platform = self._specs[name].platform
         areas = self._areas_for(platform)
         if not areas or home is None:
             return None
-        here = self._position(name)
         if here is None:
             raise PlanningError("its position is not known yet")
         safety = self.spec.safety_distance
@@ -882,8 +881,7 @@ class MissionRunner(Service):
             spec = self._specs.get(name)
             if name == but or spec is None or not applies_to(spec.platform):
                 continue
-            latest = self._latest.get(name)
-            here = r.position if latest is None else (latest.x, latest.y)  # the freshest
+            here = self._position(name)
             route = r.route
             if r.home_bound and (route is None or route.stopping):
                 if r.link is Link.UP and here is not None and self._going_home_into(name, here, comes_into):
