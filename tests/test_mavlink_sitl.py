@@ -371,6 +371,23 @@ async def test_return_home_by_a_way_flies_through_it_then_lands_at_home(sitl: Si
 
 
 @pytest.mark.sitl
+async def test_a_way_home_the_vehicle_denies_is_a_typed_rejection_and_it_stays(sitl: Sitl) -> None:
+    """PX4 denies a mission with an item too far from home (MAV_MISSION_DENIED): the return
+    home is refused, not reported as begun, and the drone goes on holding where it is."""
+    route = Route("out", (Waypoint(40.0, 30.0, target=7),))
+    drone, updates = await sitl.flying("--max-distance", "100", route=route)
+    await updates.until(lambda u: isinstance(u, RouteCompleted))
+    with pytest.raises(CommandRejectedError) as err:
+        await drone.return_home((Waypoint(500.0, 0.0),))
+    assert (err.value.command, err.value.code) == ("return_home", "DENIED")
+    mark = len(updates.seen)
+    await asyncio.sleep(0.75)
+    after = [u for u in updates.of(Telemetry, since=mark) if isinstance(u, Telemetry)]
+    assert len(after) >= 2 and all(near(u, 40.0, 30.0, tol=1.0) and u.armed for u in after)
+    assert all(u.mode != "return_to_launch" for u in after)
+
+
+@pytest.mark.sitl
 async def test_rtl_at_the_end_of_the_route(sitl: Sitl) -> None:
     route = Route("there-and-back", (Waypoint(30.0, 0.0, target=4),))
     _, updates = await sitl.flying(route=route, end="rtl")
