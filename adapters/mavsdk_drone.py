@@ -405,6 +405,9 @@ class MavsdkDrone:
         """The vehicle's home position (where it returns to launch), once it has sent one."""
         return self._home
 
+    def restore_home(self, home: tuple[float, float]) -> None:
+        """Ignored: the autopilot keeps its own home (HOME_POSITION says where)."""
+
     async def return_home(self, way: Sequence[Waypoint] = ()) -> None:
         """Return to launch (and land there), forgetting the route. In the air with ``way``
         given: a mission through its points to home, landing there (PX4's return mode would

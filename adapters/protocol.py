@@ -20,6 +20,8 @@ class Robot(Protocol):
     ``home`` is where ``return_home`` takes the robot, in the planning frame (None until the
     robot has told it); ``return_home(way)`` goes there by way of ``way``'s points first (the
     daemon's way around the areas blocked for it), then as the robot's own return home does.
+    ``restore_home(home)`` gives back the home the robot had before the daemon restarted;
+    an adapter whose robot keeps its own home (a configured one, an autopilot's) ignores it.
     """
 
     @property
@@ -27,6 +29,8 @@ class Robot(Protocol):
 
     @property
     def home(self) -> tuple[float, float] | None: ...
+
+    def restore_home(self, home: tuple[float, float]) -> None: ...
 
     async def connect(self) -> None: ...
 

@@ -123,6 +123,9 @@ class SimulatedRobot:
     def home(self) -> tuple[float, float]:
         return self._spec.start
 
+    def restore_home(self, home: tuple[float, float]) -> None:
+        """Ignored: the simulated robot's home is its start."""
+
     async def connect(self) -> None:
         if self._task is None:
             self._t0 = self._clock.now()

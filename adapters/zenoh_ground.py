@@ -424,8 +424,15 @@ class ZenohGroundRobot:
 
     @property
     def home(self) -> tuple[float, float] | None:
-        """The configured home, or the first position the robot reported."""
+        """The configured home, else the one restored, else the first position the robot
+        reported."""
         return self._home
+
+    def restore_home(self, home: tuple[float, float]) -> None:
+        """Take ``home`` (the mission's, journaled) over the first position the robot reported
+        since the daemon started; a configured home is kept."""
+        if self._config.home is None:
+            self._home = home
 
     async def return_home(self, way: Sequence[Waypoint] = ()) -> None:
         self._command("return_home")

@@ -641,6 +641,8 @@ def test_facts_round_trip_through_the_journal_encoding() -> None:
     sim.plan()
     sim.answer_all()
     sim.step(ev.PauseRequested(sim.now()))
+    sim.step(ev.HomeKnown(sim.now(), "ugv1", 1.5, 1.5))
+    sim.step(ev.Acked(sim.now(), "ugv1", "return_home", None, ((4.0, 2.0), (3.0, 1.5), (1.5, 1.5))))
     import json
 
     for fact in sim.journal:
@@ -877,3 +879,18 @@ def test_a_robot_going_home_on_a_low_battery_is_asked_again_after_a_restart_and_
     area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
     sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ()))
     assert ReturnHome("ugv1") in sim.step(ev.AreaUnblocked(sim.now(), 1, "lifted")).commands
+
+
+def test_a_robots_home_and_the_way_it_was_sent_home_by_are_kept_until_it_is_enabled() -> None:
+    sim = Sim.dispatched()
+    sim.step(ev.HomeKnown(sim.now(), "ugv1", 1.5, 1.5))
+    sim.step(ev.SentHome(sim.now(), ("ugv1",)))
+    sim.inflight.clear()
+    way = ((6.0, 2.5), (3.0, 4.0), (1.5, 1.5))
+    sim.step(ev.Acked(sim.now(), "ugv1", "return_home", None, way))
+    sim.crash()
+    r = sim.state.robots["ugv1"]
+    assert r.home == (1.5, 1.5) and r.home_path == way, "both survive a restart"
+    sim.step(ev.RobotEnabled(sim.now(), "ugv1"))
+    r = sim.state.robots["ugv1"]
+    assert r.home_path == () and r.home == (1.5, 1.5), "enabled: no way home, the same home"

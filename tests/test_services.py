@@ -87,6 +87,8 @@ class FlakyRobot:
     def home(self) -> tuple[float, float] | None:
         return None
 
+    def restore_home(self, home: tuple[float, float]) -> None: ...
+
 
 SPEC = RobotSpec("flaky", Platform.GROUND, 0.5)
 

@@ -247,3 +247,62 @@ async def test_a_px4_style_drone_sent_home_across_a_no_fly_area_flies_around_it_
         safety = runner.spec.safety_distance
     closest = min(math.dist((t.x, t.y), area.centre) for t in seen[mark:]) - area.radius
     assert closest >= safety - 0.1, f"the drone came {closest:.2f} m from the no-fly area"
+
+
+@pytest.mark.sitl
+async def test_a_nav2_robot_sent_home_after_a_daemon_restart_goes_where_the_mission_began(
+    tmp_path: Path,
+) -> None:
+    """A Zenoh ground robot with no configured home has its first position as home. The home is
+    journaled: a restarted daemon gives it back to the adapter, where the robot's first position
+    since the restart would have sent it nowhere."""
+    scale = 10.0
+    team = orchard_team()
+    async with sitl_fleet(team.robots, {}, default_start=DEPOT, time_scale=scale, ground="zenoh") as robots:
+        state = tmp_path / "state"
+
+        def daemon() -> Daemon:
+            policy = {"behind_schedule_s": 1e6, "stall_after_s": 1e6}  # (the monitor leaves it be)
+            return Daemon(
+                config(state, robots, scale, **policy), clock=ScaledClock(scale), default_start=DEPOT
+            )
+
+        seen: list[Telemetry] = []
+
+        def watch(d: Daemon) -> None:
+            d.fleet.subscribe(
+                lambda u: seen.append(u) if isinstance(u, Telemetry) and u.robot == "ugv1" else None
+            )
+
+        first = daemon()
+        async with first:
+            watch(first)
+            await first.submit(MissionSpec(name="home", scenario="orchard", time_limit_s=0.5))
+            runner = first.running("t")
+
+            def journaled() -> Point | None:
+                robot = runner.state.robots.get("ugv1")
+                return None if robot is None else robot.home
+
+            await until(lambda: journaled() is not None, 30, "its home journaled")
+            home = journaled()
+            assert home is not None and home == first.fleet.adapter("ugv1").home
+
+            def away() -> bool:
+                return bool(seen) and math.dist((seen[-1].x, seen[-1].y), home) > 4.0
+
+            await until(away, 60, "the robot drives out")
+        second = daemon()
+        async with second:
+            watch(second)
+            runner = second.running("t")
+            assert runner.resumed
+            mark = len(seen)
+            await until(lambda: len(seen) > mark, 30, "heard again after the restart")
+            assert math.dist((seen[mark].x, seen[mark].y), home) > 3.0, "it was away at the restart"
+            adapter = second.fleet.adapter("ugv1")
+            assert adapter.home is not None and math.dist(adapter.home, home) < 1e-6
+            assert (await runner.return_home("ugv1")).refused == {}
+            await until(lambda: math.dist((seen[-1].x, seen[-1].y), home) < 0.3, 60, "back where it began")
+            homes = [r.data["robot"] for r in second.journal.events(runner.mission_id) if r.type == "home"]
+    assert homes.count("ugv1") == 1, "journaled once, not again after the restart"

@@ -194,6 +194,20 @@ async def test_commands_before_connect_fail_loudly() -> None:
         await anext(robot.updates())
 
 
+def test_a_restored_home_replaces_the_first_position_but_not_a_configured_home() -> None:
+    def robot(home: tuple[float, float] | None) -> ZenohGroundRobot:
+        config = ZenohGroundConfig("ugv1", connect=("tcp/127.0.0.1:1",), home=home)
+        return ZenohGroundRobot(config, ScaledClock(SCALE), ZenohSession())
+
+    unset = robot(None)
+    assert unset.home is None
+    unset.restore_home((4.0, 5.0))
+    assert unset.home == (4.0, 5.0)
+    configured = robot((1.0, 2.0))
+    configured.restore_home((4.0, 5.0))
+    assert configured.home == (1.0, 2.0)
+
+
 # -- against the fake process ----------------------------------------------------------------
 
 

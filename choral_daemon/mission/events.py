@@ -353,13 +353,16 @@ class Planned:
 
 @dataclass(frozen=True, slots=True)
 class Acked:
-    """A robot accepted ``command`` (follow, hold, pause, resume, return_home)."""
+    """A robot accepted ``command`` (follow, hold, pause, resume, return_home). For
+    return_home, ``path`` is the way it was sent, from where it was to its home (empty: its
+    own way, not known to the mission)."""
 
     kind: ClassVar[str] = "acked"
     at_s: float
     robot: str
     command: str
     route_id: str | None = None
+    path: tuple[Point, ...] = ()
 
 
 @dataclass(frozen=True, slots=True)
@@ -432,6 +435,18 @@ class RobotEnabled:
 
 
 @dataclass(frozen=True, slots=True)
+class HomeKnown:
+    """Where a robot's return home takes it, as its adapter told the mission (first, or after
+    it moved): a daemon that resumes the mission gives it back to the adapter."""
+
+    kind: ClassVar[str] = "home"
+    at_s: float
+    robot: str
+    x: float
+    y: float
+
+
+@dataclass(frozen=True, slots=True)
 class SentHome:
     kind: ClassVar[str] = "return_home"
     at_s: float
@@ -471,6 +486,7 @@ Fact = (
     | RobotDisabled
     | RobotEnabled
     | SentHome
+    | HomeKnown
 )
 
 FACTS: dict[str, type[Fact]] = {
@@ -508,6 +524,7 @@ FACTS: dict[str, type[Fact]] = {
         RobotDisabled,
         RobotEnabled,
         SentHome,
+        HomeKnown,
     )
 }
 

@@ -648,7 +648,8 @@ def _acked(c: _Change, f: ev.Acked) -> None:
                 c.command(Pause(f.robot))
         case "hold" | "return_home":
             if f.command == "return_home":
-                c.robot(f.robot, home_refused=None, home_pending=max(0, r.home_pending - 1))
+                pending = max(0, r.home_pending - 1)
+                c.robot(f.robot, home_refused=None, home_pending=pending, home_path=f.path)
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, paused=True, pause_refused=None)
@@ -766,6 +767,7 @@ def _enabled(c: _Change, f: ev.RobotEnabled) -> None:
         home_bound=False,
         home_refused=None,
         home_pending=0,
+        home_path=(),
         fault=None,
         pause_refused=None,
     )
@@ -777,6 +779,11 @@ def _sent_home(c: _Change, f: ev.SentHome) -> None:
         if name in c.s.robots:
             c.robot(name, sent_home=True)
             c.stop(name, "robot_disabled", home=True)
+
+
+def _home_known(c: _Change, f: ev.HomeKnown) -> None:
+    if f.robot in c.s.robots:
+        c.robot(f.robot, home=(f.x, f.y))
 
 
 _HANDLERS: dict[type, Any] = {
@@ -812,6 +819,7 @@ _HANDLERS: dict[type, Any] = {
     ev.RobotDisabled: _disabled,
     ev.RobotEnabled: _enabled,
     ev.SentHome: _sent_home,
+    ev.HomeKnown: _home_known,
 }
 assert set(_HANDLERS) == set(ev.FACTS.values())
 

@@ -149,8 +149,6 @@ class MissionRunner(Service):
         self._t0 = 0.0
         self._specs: dict[str, RobotSpec] = {}
         self._latest: dict[str, Telemetry] = {}
-        #: Each robot sent home: the way it was last given (None: its own, not known).
-        self._home_paths: dict[str, tuple[tuple[float, float], ...] | None] = {}
         self._heard: dict[str, float] = {}  # mission time of each robot's last telemetry
         self._blocked_grids: dict[tuple[tuple[int, BlockedArea], ...], SemanticGrid] = {}
         self._queues: dict[str, asyncio.Queue[tuple[Command, asyncio.Future[ev.Fact | None]]]] = {}
@@ -183,6 +181,9 @@ class MissionRunner(Service):
         records = self.journal.events(self.mission_id, facts_only=True)
         self.state = replay(ev.decode(r.type, r.at_s, r.data) for r in records)
         self.resumed = bool(records)
+        for name, robot in self.state.robots.items():
+            if robot.home is not None and name in self._specs:
+                self.fleet.adapter(name).restore_home(robot.home)
         self._unsubscribe = self.fleet.subscribe(self._on_update)
         self.spawn(self._main(), "main")
 
@@ -257,6 +258,10 @@ class MissionRunner(Service):
             fact = self._fact_of(update)
             if fact is not None:
                 self.step(fact)
+            if isinstance(update, Telemetry):
+                home = self._home_moved(update.robot)
+                if home is not None:
+                    self.step(home)
         except Exception as e:  # the journal cannot be written: the mission cannot go on safely
             log.exception("mission_update_failed", mission=self.spec.name, update=repr(update))
             self._fail(f"could not record an update from {update.robot}: {e}")
@@ -292,6 +297,17 @@ class MissionRunner(Service):
                     return None
                 return ev.RobotLost(now, u.robot, u.reason or "the adapter reported link loss")
         return None
+
+    def _home_moved(self, name: str) -> ev.HomeKnown | None:
+        """The robot's home as its adapter gives it, when the mission does not know it yet or
+        knew it elsewhere (a PX4 home is set again as the vehicle arms)."""
+        robot = self.state.robots.get(name)
+        home = self.fleet.adapter(name).home
+        if robot is None or home is None:
+            return None
+        if robot.home is not None and math.dist(robot.home, home) <= _HOME_MOVED_M:
+            return None
+        return ev.HomeKnown(self.now(), name, *home)
 
     def _way_blocked(self, u: RouteFailed, now: float) -> ev.WayBlocked | None:
         """The way ahead of a robot whose own planner found no path, as an area to block for
@@ -350,6 +366,7 @@ class MissionRunner(Service):
                 future.set_result(None)  # replaced or withdrawn before it could be sent
                 continue
             fact: ev.Fact
+            path: tuple[tuple[float, float], ...] = ()
             try:
                 async with asyncio.timeout(COMMAND_TIMEOUT_S):
                     match command:
@@ -362,8 +379,8 @@ class MissionRunner(Service):
                         case Resume():
                             await adapter.resume()
                         case ReturnHome():
-                            await self._send_home(name)
-                fact = ev.Acked(self.now(), name, command.name, route_id)
+                            path = await self._send_home(name)
+                fact = ev.Acked(self.now(), name, command.name, route_id, path)
             except TimeoutError:
                 fact = ev.Refused(
                     self.now(), name, command.name, f"no answer in {COMMAND_TIMEOUT_S:g} s", route_id
@@ -385,9 +402,10 @@ class MissionRunner(Service):
         here = None if latest is None else (latest.x, latest.y)
         return route_from_here(route, here, self._grid_for(name), self.spec.safety_distance)
 
-    async def _send_home(self, name: str) -> None:
+    async def _send_home(self, name: str) -> tuple[tuple[float, float], ...]:
         """Send ``name`` home by the way around the areas blocked for its kind (its own way
-        home where none are); with no such way, it holds where it is, and the command fails."""
+        home where none are); with no such way, it holds where it is, and the command fails.
+        Returns the way it goes, from where it is to home (empty where it takes its own)."""
         adapter = self.fleet.adapter(name)
         here, home = self._position(name), adapter.home
         try:
@@ -402,9 +420,8 @@ class MissionRunner(Service):
         await adapter.return_home(tuple(Waypoint(x, y) for x, y in way))
         straight = self._specs[name].platform is Platform.AERIAL  # (PX4's return: the straight line)
         if here is None or home is None or not (way or straight):
-            self._home_paths[name] = None
-        else:
-            self._home_paths[name] = (here, *way, home)
+            return ()
+        return (here, *way, home)
 
     def _position(self, name: str) -> tuple[float, float] | None:
         """Where ``name`` is: its latest telemetry, else the journal's last report."""
@@ -436,8 +453,8 @@ class MissionRunner(Service):
         home = self.fleet.adapter(name).home
         if home is not None and math.dist(here, home) <= _AT_HOME_M:
             return False
-        path = self._home_paths.get(name)
-        return path is None or entry_ahead(path, here, math.inf, comes_into) is not None
+        path = self.state.robots[name].home_path
+        return not path or entry_ahead(path, here, math.inf, comes_into) is not None
 
     def _grid_for(self, name: str) -> SemanticGrid:
         """The mission's map with the areas blocked for ``name``'s kind of robot."""
@@ -960,6 +977,7 @@ class MissionRunner(Service):
 
 
 _AT_HOME_M = 1.0  # a robot sent home this near its home is not sent again when the map changes
+_HOME_MOVED_M = 0.1  # a home the adapter gives this far from the journaled one is journaled again
 
 
 class _NoWayHome(Exception):

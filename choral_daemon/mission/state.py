@@ -91,6 +91,8 @@ class RobotState:
     home_bound: bool = False  # sent home (by the operator, or for a low battery) and not enabled since
     home_refused: str | None = None  # why it found no way home (sent again as an area lifts)
     home_pending: int = 0  # return-home commands it has not answered (asked again on a restart)
+    home: Point | None = None  # where its return home takes it, as its adapter said
+    home_path: tuple[Point, ...] = ()  # the way it was last sent home by (empty: its own way)
     fault: str | None = None
     paused: bool = False
     pause_refused: str | None = None
