@@ -12,6 +12,7 @@ import asyncio
 import io
 import itertools
 import json
+import math
 import threading
 from collections import Counter, defaultdict
 from pathlib import Path
@@ -21,9 +22,14 @@ import foxglove
 import pytest
 from mcap.reader import make_reader
 
+from adapters.types import Telemetry
 from choral_daemon.cli import main
+from choral_daemon.mission import events as ev
+from choral_daemon.mission.fold import replay
 from choral_daemon.view import channels as ch
+from choral_daemon.view.feed import Arrival, Batch, MissionInfo, RobotInfo, Switch, Translator
 from choral_daemon.view.replay import Player, Recording, read_messages
+from planners.team import Platform
 
 from .foxglove_client import FoxgloveClient, decoder
 
@@ -254,3 +260,49 @@ def test_a_file_cut_short_is_read_up_to_its_last_whole_chunk(
     assert whole.start_ns == part.start_ns < part.end_ns < whole.end_ns
     assert sum(1 for _ in read_messages(cut)) == part.messages
     assert main(["replay", str(tmp_path / "missing.mcap")]) == 2
+
+
+def test_the_robots_scene_draws_each_home_and_the_way_a_robot_was_sent_home_by() -> None:
+    way = ((6.0, 5.0), (6.0, 1.5), (1.5, 1.5))
+    state = replay(
+        [
+            ev.Started(0.0, ("ugv1", "ugv2")),
+            ev.Reported(0.1, "ugv1", 6.0, 5.0, 1.0),
+            ev.Reported(0.1, "ugv2", 3.0, 3.0, 1.0),
+            ev.HomeKnown(0.2, "ugv1", 1.5, 1.5),
+            ev.HomeKnown(0.2, "ugv2", 2.0, 4.0),
+            ev.SentHome(0.3, ("ugv1",)),
+            ev.Acked(0.4, "ugv1", "return_home", None, way),
+        ]
+    )
+    assert state.robots["ugv1"].home_bound and not state.robots["ugv2"].home_bound
+    view = Translator(
+        [RobotInfo(n, Platform.GROUND, ch.robot_colour(k)) for k, n in enumerate(("ugv1", "ugv2"))]
+    )
+    arrivals: list[Arrival] = [(Switch(MissionInfo(1, "m", False)), 0)]
+    arrivals += [(Telemetry("ugv1", 0.5, 6.0, 5.0, 1.0), 0), (Telemetry("ugv2", 0.5, 3.0, 3.0, 1.0), 0)]
+    out = view.process(Batch(arrivals, state, None, 10**9))
+    scenes = [m for topic, m, _ in out.items if topic == ch.ROBOTS]
+    assert scenes
+    schema = scenes[-1].get_schema()
+    scene = decoder(schema.name, schema.data).FromString(scenes[-1].encode())
+    homes = {e.id: e for e in scene.entities if e.id.startswith("home/")}
+    assert set(homes) == {"home/ugv1", "home/ugv2"}
+    for name, home in (("ugv1", (1.5, 1.5)), ("ugv2", (2.0, 4.0))):
+        ring = homes[f"home/{name}"].lines[0]
+        radii = [math.dist((p.x, p.y), home) for p in ring.points]
+        assert min(radii) > 0.3 and max(radii) < 0.5, f"{name}'s ring is around its home"
+    assert len(homes["home/ugv2"].lines) == 1, "not sent home: no way drawn"
+    dashes = [(p.x, p.y) for p in homes["home/ugv1"].lines[1].points]
+    assert len(dashes) % 2 == 0 and math.dist(dashes[0], way[0]) < 1e-9
+    on_the_way = [min(_to_segment(p, a, b) for a, b in itertools.pairwise(way)) for p in dashes]
+    assert max(on_the_way) < 1e-9, "every dash lies on the way"
+    drawn = sum(math.dist(a, b) for a, b in zip(dashes[::2], dashes[1::2], strict=True))
+    total = sum(math.dist(a, b) for a, b in itertools.pairwise(way))
+    assert 0.4 * total <= drawn <= 0.6 * total, "dashes half the way's length"
+
+
+def _to_segment(p: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:
+    ab = (b[0] - a[0], b[1] - a[1])
+    t = max(0.0, min(1.0, ((p[0] - a[0]) * ab[0] + (p[1] - a[1]) * ab[1]) / (ab[0] ** 2 + ab[1] ** 2)))
+    return math.dist(p, (a[0] + t * ab[0], a[1] + t * ab[1]))

@@ -36,6 +36,7 @@ def mission_report(
                 "platform": specs[n].platform.value if n in specs else None,
                 "link": r.link.value,
                 "position": _xy(r.position),
+                "home": _xy(r.home),
                 "battery": round(r.battery, 4),
                 "moving": bool(now.moving) if now is not None else r.moving,
                 "distance_m": round(r.distance_m, 3),

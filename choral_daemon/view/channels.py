@@ -11,7 +11,8 @@ topic                      schema                   what
 ``/map/grid``              ``foxglove.Grid``        the semantic grid the mission plans on, class colours
 ``/map/distance``          ``foxglove.Grid``        its distance to the nearest obstacle (m, float32)
 ``/map/classes``           ``choral.MapClasses``    the class table with each class's colour
-``/robots``                ``foxglove.SceneUpdate`` a model per platform and a label for every robot
+``/robots``                ``foxglove.SceneUpdate`` a model per platform and a label for every robot;
+                                                    its home, and the way it was sent home by
 ``/robots/NAME/pose``      ``foxglove.PoseInFrame`` one per telemetry report
 ``/robots/NAME/status``    ``choral.RobotStatus``   battery, link, state, route, on change
 ``/robots/NAME/fix``       ``foxglove.LocationFix`` robots with a geodetic origin (drones)
@@ -37,6 +38,7 @@ Builders here are pure: plain values in, Foxglove messages out.
 
 from __future__ import annotations
 
+import itertools
 import json
 import math
 from collections.abc import Iterable, Mapping, Sequence
@@ -343,6 +345,8 @@ class RobotPose:
     colour: RGBA
     label: str
     lost: bool = False
+    home: tuple[float, float] | None = None  # where its return home takes it
+    way_home: tuple[tuple[float, float], ...] = ()  # while it is sent home: the way it was given
 
     @property
     def z(self) -> float:
@@ -425,8 +429,57 @@ def robot_entity(p: RobotPose, ns: int) -> SceneEntity:
     )
 
 
+def home_entity(p: RobotPose, ns: int) -> SceneEntity:
+    """The robot's home as a ring on the ground with its name, and (sent home) the way it was
+    given, dashed in its colour at the height it goes at."""
+    assert p.home is not None
+    colour = _color(lighter(p.colour, 0.2, 0.9))
+    ring = [
+        (p.home[0] + 0.4 * math.cos(a), p.home[1] + 0.4 * math.sin(a))
+        for a in np.linspace(0, 2 * math.pi, 17)
+    ]
+    lines = [
+        LinePrimitive(
+            type=LinePrimitiveLineType.LineLoop, thickness=0.06, points=_points(ring[:-1], 0.03), color=colour
+        )
+    ]
+    if len(p.way_home) >= 2:
+        dashes = _points(_dashed(p.way_home), p.z + 0.05)
+        lines.append(
+            LinePrimitive(type=LinePrimitiveLineType.LineList, thickness=0.1, points=dashes, color=colour)
+        )
+    label = TextPrimitive(
+        pose=_pose(p.home[0], p.home[1], 0.4),
+        billboard=True,
+        font_size=11.0,
+        scale_invariant=True,
+        color=colour,
+        text=f"{p.name} home",
+    )
+    return SceneEntity(
+        timestamp=timestamp(ns), frame_id=FRAME, id=f"home/{p.name}", lines=lines, texts=[label]
+    )
+
+
+def _dashed(path: Sequence[tuple[float, float]], dash: float = 0.4) -> list[tuple[float, float]]:
+    """The pairs of points (a line list) of ``path`` drawn as dashes ``dash`` long, as far apart."""
+    out: list[tuple[float, float]] = []
+    done = 0.0  # of the path, at the start of each segment
+    for (ax, ay), (bx, by) in itertools.pairwise(path):
+        length = math.hypot(bx - ax, by - ay)
+        start = math.ceil(done / (2 * dash)) * 2 * dash - done  # the first dash on this segment
+        while start < length:
+            end = min(start + dash, length)
+            out += [(ax + (bx - ax) * start / length, ay + (by - ay) * start / length)]
+            out += [(ax + (bx - ax) * end / length, ay + (by - ay) * end / length)]
+            start += 2 * dash
+        done += length
+    return out
+
+
 def robots_scene(robots: Sequence[RobotPose], ns: int) -> SceneUpdate:
-    return SceneUpdate(entities=[robot_entity(p, ns) for p in robots])
+    homes = [home_entity(p, ns) for p in robots if p.home is not None]
+    return SceneUpdate(entities=[*(robot_entity(p, ns) for p in robots), *homes])
 
 
 def fix_message(lat: float, lon: float, alt: float, colour: RGBA, name: str, ns: int) -> LocationFix:

@@ -383,6 +383,8 @@ class Translator:
             robot.info.colour,
             label,
             lost,
+            r.home if r is not None else None,
+            r.home_path if r is not None and r.home_bound else (),
         )
 
     def _snapshots(self, ns: int, out: Output) -> None:
