@@ -371,9 +371,12 @@ class ZenohGroundRobot:
         self._command("follow")
         if not route.waypoints:
             raise CommandRejectedError(self.name, "follow", "empty", "the route has no waypoints")
+        await self._drive(route, "follow")
+
+    async def _drive(self, route: Route, command: str) -> None:
         run = _Run(route)
         with self._holding():
-            leg = await self._send_goal(run, route.waypoints, "follow")
+            leg = await self._send_goal(run, route.waypoints, command)
             self._install(leg)
 
     async def pause(self) -> None:
@@ -439,7 +442,7 @@ class ZenohGroundRobot:
         home = self._home
         if home is None:
             raise CommandRejectedError(self.name, "return_home", "no_home", "no position reported yet")
-        await self.follow(Route(f"{self.name}:home", (*way, Waypoint(*home))))
+        await self._drive(Route(f"{self.name}:home", (*way, Waypoint(*home))), "return_home")
 
     # -- commands ------------------------------------------------------------------------
 

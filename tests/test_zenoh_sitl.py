@@ -256,6 +256,11 @@ async def test_a_rejected_goal_raises_with_its_code() -> None:
         with pytest.raises(CommandRejectedError) as info:
             await robot.follow(SQUARE)
         assert (info.value.command, info.value.code) == ("follow", "rejected")
+        await collect(robot, lambda u: isinstance(u, Telemetry))  # (its home: the first position)
+        with pytest.raises(CommandRejectedError) as info:
+            await robot.return_home((Waypoint(2.0, 2.0),))
+        assert (info.value.command, info.value.code) == ("return_home", "rejected")
+        assert "return_home rejected (rejected)" in str(info.value)
 
 
 @sitl
