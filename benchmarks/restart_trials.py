@@ -14,6 +14,8 @@ daemon's ``events``) each trial checks:
 - no target was lost (every target inspected at the end);
 - every plan started each robot at its last report before the plan was asked for, since
   the daemon last started (``robots planned from elsewhere`` counts the exceptions);
+- every home the journal gives a robot is where that robot started, the restarted daemon's
+  included (a Nav2 robot has no home of its own: the daemon takes its first position);
 
 and measures the restart-to-resume time: wall seconds from starting the second daemon to
 its first plan (for a mission acknowledged before the kill that was not over yet).
@@ -64,6 +66,8 @@ class Trial:
     lost: int = 0
     planned_elsewhere: int = 0
     plans: int = 0
+    homes: int = 0
+    homes_elsewhere: int = 0
     resume_s: float | None = None
     wall_s: float = 0.0
     error: str = ""
@@ -77,6 +81,7 @@ class Trial:
             and not self.inspected_twice
             and not self.lost
             and not self.planned_elsewhere
+            and not self.homes_elsewhere
             and not self.error
         )
 
@@ -148,6 +153,7 @@ connect = {endpoints}
     )
 
 
+HOME_TOLERANCE_M = 0.3  # (the fake robots' first position is their start; PX4's home is geodetic)
 MISSION = 'name = "trial"\nscenario = "orchard"\ntime_limit_s = 1.0\n'
 
 
@@ -173,8 +179,14 @@ def wait_socket(sock: Path, timeout_s: float) -> float:
     raise TimeoutError(f"no socket at {sock} after {timeout_s} s")
 
 
-def check_journal(trial: Trial, events: list[dict[str, Any]], report: dict[str, Any]) -> None:
-    """Fill the trial's checks from the mission's events and final report."""
+def check_journal(
+    trial: Trial,
+    events: list[dict[str, Any]],
+    report: dict[str, Any],
+    starts: dict[str, tuple[float, float]],
+) -> None:
+    """Fill the trial's checks from the mission's events and final report (``starts``: where
+    each robot was started)."""
     targets = {t["id"] for t in report["targets"]}
     trial.targets = len(targets)
     counts: dict[int, int] = {}
@@ -201,6 +213,12 @@ def check_journal(trial: Trial, events: list[dict[str, Any]], report: dict[str, 
                     trial.planned_elsewhere += 1
                     last = before[-1] if before else None
                     trial.notes.append(f"plan {e['seq']}: {robot} from {(x, y)}, last report {last}")
+        elif e["type"] == "home":
+            trial.homes += 1
+            start = starts[e["robot"]]
+            if abs(e["x"] - start[0]) > HOME_TOLERANCE_M or abs(e["y"] - start[1]) > HOME_TOLERANCE_M:
+                trial.homes_elsewhere += 1
+                trial.notes.append(f"{e['robot']}'s home at {(e['x'], e['y'])}, started at {start}")
 
 
 async def run_trial(seed: int, *, scale: float, expected_s: float, base: Path) -> Trial:
@@ -274,7 +292,7 @@ async def run_trial(seed: int, *, scale: float, expected_s: float, base: Path) -
                 break
             await asyncio.sleep(0.1)
         events = request(sock, timeout_s=30.0, cmd="events")["events"]
-        check_journal(trial, events, report)
+        check_journal(trial, events, report, places)
         if report["outcome"] == "running":
             trial.error = f"not finished after 240 s: phase {report['phase']}"
     except Exception as e:  # a trial that breaks is a failed trial, with its reason
@@ -311,6 +329,8 @@ def table(trials: list[Trial]) -> str:
             str(sum(t.planned_elsewhere for t in trials)),
         ),
         ("plans checked", str(sum(t.plans for t in trials))),
+        ("homes journaled away from the robot's start", str(sum(t.homes_elsewhere for t in trials))),
+        ("homes checked", str(sum(t.homes for t in trials))),
         (
             "restart-to-resume s (median, max)",
             f"{statistics.median(resumes):.2f}, {max(resumes):.2f}" if resumes else "-",
