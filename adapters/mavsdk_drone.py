@@ -52,6 +52,7 @@ from .types import (
     TargetReached,
     Telemetry,
     Waypoint,
+    home_route_id,
 )
 
 log = logging.getLogger(__name__)
@@ -418,9 +419,18 @@ class MavsdkDrone:
         if not way or not self._airborne or home is None:
             await self._call("return_home", self._action.return_to_launch)
             return
-        items, _ = self._mission_items(Route(f"{self.name}:home", (*way, Waypoint(*home))), end="land")
+        route = Route(home_route_id(self.name), (*way, Waypoint(*home)))
+        items, seqs = self._mission_items(route, end="land")
+        self._last_text = ""
         await self._call("return_home", lambda: self._mission.upload_mission(items))
-        await self._call("return_home", self._mission.start_mission)
+        # Followed as a route: it is done once the vehicle lands at home, and failed if the
+        # vehicle leaves mission mode before (a pilot's mode switch, a failsafe).
+        self._flight = _Flight(route, seqs, len(items), expect_mission=True)
+        try:
+            await self._call("return_home", self._mission.start_mission)
+        except CommandRejectedError:
+            self._flight = None
+            raise
         log.info("%s: returning home by %d waypoints", self.name, len(way))
 
     # -- commands --------------------------------------------------------------------------------

@@ -26,6 +26,7 @@ from .types import (
     TargetReached,
     Telemetry,
     Waypoint,
+    home_route_id,
 )
 
 _PENDING, _ACTIVE, _OVER = range(3)
@@ -97,6 +98,7 @@ class SimulatedRobot:
         self._clock = clock
         self._faults = tuple(faults)
         self._x, self._y = spec.start
+        self._hidden = spec.hidden
         self._battery = 1.0
         self._route: Route | None = None
         self._next = 0  # index of the waypoint being approached
@@ -125,6 +127,12 @@ class SimulatedRobot:
 
     def restore_home(self, home: tuple[float, float]) -> None:
         """Ignored: the simulated robot's home is its start."""
+
+    def hide_obstacles(self, obstacles: tuple[tuple[float, float, float], ...]) -> None:
+        """From now on, ``obstacles`` (x, y, radius) are the ones the map does not have (a
+        fallen tree, a parked car) in place of the spec's: the robot stops short of one and
+        fails its route with NO_VALID_PATH, as Nav2's planner would."""
+        self._hidden = obstacles
 
     async def connect(self) -> None:
         if self._task is None:
@@ -163,7 +171,7 @@ class SimulatedRobot:
 
     async def return_home(self, way: Sequence[Waypoint] = ()) -> None:
         self._command("return_home")
-        home = Route(f"{self.name}:home", (*way, Waypoint(*self._spec.start)))
+        home = Route(home_route_id(self.name), (*way, Waypoint(*self._spec.start)))
         self._route, self._next, self._paused = home, 0, False
 
     # -- internals -----------------------------------------------------------------------
@@ -238,7 +246,7 @@ class SimulatedRobot:
         ax, ay = self._x, self._y
         dx, dy = x - ax, y - ay
         n2 = dx * dx + dy * dy
-        for hx, hy, hr in self._spec.hidden:
+        for hx, hy, hr in self._hidden:
             t = min(max(((hx - ax) * dx + (hy - ay) * dy) / n2, 0.0), 1.0) if n2 > 0 else 0.0
             if math.hypot(ax + t * dx - hx, ay + t * dy - hy) < hr:
                 return True

@@ -35,6 +35,12 @@ class Route:
         return tuple(w.target for w in self.waypoints if w.target is not None)
 
 
+def home_route_id(robot: str) -> str:
+    """The id of the route by which ``return_home`` takes ``robot`` home: its progress and its
+    outcome (done, or failed on the way) are reported under it."""
+    return f"{robot}:home"
+
+
 class LinkState(StrEnum):
     UP = "up"
     LOST = "lost"

@@ -54,6 +54,7 @@ from .types import (
     TargetReached,
     Telemetry,
     Waypoint,
+    home_route_id,
 )
 from .zenoh_config import ZenohGroundConfig, check_endpoint
 
@@ -442,7 +443,7 @@ class ZenohGroundRobot:
         home = self._home
         if home is None:
             raise CommandRejectedError(self.name, "return_home", "no_home", "no position reported yet")
-        await self._drive(Route(f"{self.name}:home", (*way, Waypoint(*home))), "return_home")
+        await self._drive(Route(home_route_id(self.name), (*way, Waypoint(*home))), "return_home")
 
     # -- commands ------------------------------------------------------------------------
 

@@ -818,7 +818,7 @@ def test_a_robot_sent_home_is_sent_again_when_an_area_is_blocked_on_its_way_or_o
     no_way = f"ugv1: {NO_WAY_HOME}: closed in; it holds where it is"
     sim.step(ev.Refused(sim.now(), "ugv1", "return_home", no_way))
     r = sim.state.robots["ugv1"]
-    assert r.home_refused == no_way and r.describe() == f"sent home, not going: {no_way}"
+    assert r.not_going_home == no_way and r.describe() == f"sent home, not going: {no_way}"
     assert r.home_pending == 0
     area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
     step = sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ("ugv1",)))
@@ -835,7 +835,7 @@ def test_a_robot_sent_home_is_sent_again_when_an_area_is_blocked_on_its_way_or_o
     sim.inflight.clear()
     sim.step(ev.Acked(sim.now(), "ugv1", "return_home"))
     r = sim.state.robots["ugv1"]
-    assert r.sent_home and r.home_refused is None and r.home_pending == 0 and r.describe() == "sent home"
+    assert r.sent_home and r.not_going_home is None and r.home_pending == 0 and r.describe() == "sent home"
     assert replay(sim.journal) == sim.state
     sim.crash()  # answered: not asked again
     assert ReturnHome("ugv1") not in sim.inflight
@@ -844,13 +844,13 @@ def test_a_robot_sent_home_is_sent_again_when_an_area_is_blocked_on_its_way_or_o
     assert ReturnHome("ugv1") not in sim.step(ev.AreaUnblocked(sim.now(), 2, "lifted")).commands
 
 
-def test_a_return_home_refused_for_a_lost_link_is_not_taken_for_no_way_home() -> None:
+def test_a_return_not_going_home_for_a_lost_link_is_not_taken_for_no_way_home() -> None:
     sim = Sim.dispatched()
     sim.step(ev.SentHome(sim.now(), ("ugv1",)))
     sim.inflight.clear()
     sim.step(ev.Refused(sim.now(), "ugv1", "return_home", "ugv1: return_home rejected (no_link)"))
     r = sim.state.robots["ugv1"]
-    assert r.home_refused is None and r.home_pending == 0 and r.describe() == "sent home"
+    assert r.not_going_home is None and r.home_pending == 0 and r.describe() == "sent home"
 
 
 def test_a_block_while_a_return_home_is_in_flight_sends_it_again_after_it() -> None:
@@ -894,3 +894,22 @@ def test_a_robots_home_and_the_way_it_was_sent_home_by_are_kept_until_it_is_enab
     sim.step(ev.RobotEnabled(sim.now(), "ugv1"))
     r = sim.state.robots["ugv1"]
     assert r.home_path == () and r.home == (1.5, 1.5), "enabled: no way home, the same home"
+
+
+def test_a_robot_whose_way_home_fails_is_named_not_going_home_and_sent_again_when_an_area_lifts() -> None:
+    sim = Sim.dispatched()
+    sim.step(ev.SentHome(sim.now(), ("ugv1",)))
+    sim.inflight.clear()
+    sim.step(ev.Acked(sim.now(), "ugv1", "return_home"))
+    late = sim.step(ev.LegFailed(sim.now(), "ugv2", "ugv2:home", "not sent home", "aborted"))
+    assert not late.notices and sim.state.robots["ugv2"].not_going_home is None, "only a robot sent home"
+    step = sim.step(ev.LegFailed(sim.now(), "ugv1", "ugv1:home", "the goal was aborted", "ABORTED"))
+    why = "it stopped on its way home: the goal was aborted (ABORTED)"
+    assert [n.data["text"] for n in step.notices if n.kind == "note"] == [f"ugv1: {why}"]
+    r = sim.state.robots["ugv1"]
+    assert r.describe() == f"sent home, not going: {why}" and r.fault is None
+    area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
+    sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ()))
+    assert ReturnHome("ugv1") in sim.step(ev.AreaUnblocked(sim.now(), 1, "lifted")).commands
+    sim.step(ev.Acked(sim.now(), "ugv1", "return_home"))
+    assert sim.state.robots["ugv1"].describe() == "sent home", "going again"

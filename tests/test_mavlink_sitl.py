@@ -49,6 +49,7 @@ from adapters.types import (
     TargetReached,
     Telemetry,
     Waypoint,
+    home_route_id,
 )
 
 HOME = GeoOrigin(47.397742, 8.545594, 488.0)
@@ -368,6 +369,8 @@ async def test_return_home_by_a_way_flies_through_it_then_lands_at_home(sitl: Si
     assert all(min(abs(u.x - 40.0), abs(u.y)) < 2.0 for u in track), "it flew by the way"
     assert min(math.hypot(u.x - 20.0, u.y - 15.0) for u in track) > 5.0, "not straight home"
     assert not updates.of(RouteFailed)
+    done = [u.route_id for u in updates.of(RouteCompleted, since=mark) if isinstance(u, RouteCompleted)]
+    assert done == [home_route_id(drone.name)], "followed as a route: done as it lands"
 
 
 @pytest.mark.sitl

@@ -185,7 +185,7 @@ async def test_a_robot_with_no_way_home_holds_the_operator_hears_why_and_it_goes
     assert status.startswith("sent home, not going: ") and "no way home" in status
     assert math.dist(track[-1], robot.home) < 0.05, "sent again once the area lifted, it reached home"
     r = runner.state.robots[name]
-    assert r.sent_home and r.home_refused is None and r.describe() == "sent home"
+    assert r.sent_home and r.not_going_home is None and r.describe() == "sent home"
 
 
 async def test_an_area_blocked_while_a_robot_goes_home_sends_it_home_again_around_it(tmp_path: Path) -> None:
@@ -204,6 +204,41 @@ async def test_an_area_blocked_while_a_robot_goes_home_sends_it_home_again_aroun
     clearance = float(np.hypot(*(samples(np.asarray(track)) - area.centre).T).min()) - area.radius
     assert clearance >= SAFETY - 2 * 0.1, f"{name} came {clearance:.2f} m from the area"
     assert math.dist(track[-1], robot.home) < 0.05, "it reached home"
+
+
+async def test_a_robot_whose_way_home_is_found_blocked_blocks_it_holds_says_why_and_goes_once_it_clears(
+    tmp_path: Path,
+) -> None:
+    fallen_tree = (10.5, 4.7, 0.7)  # across the corridor, its only way home; not on the map
+
+    async def send(
+        runner: MissionRunner, name: str, robot: SimulatedRobot
+    ) -> tuple[str, list[str], list[Point]]:
+        await runner.block(ON_THE_WAY)  # (so that the daemon gives it its way)
+        assert (await runner.return_home(name)).refused == {}
+        robot.hide_obstacles((fallen_tree,))
+        await until(
+            lambda: runner.state.robots[name].not_going_home is not None, 30, "it stops, and says why"
+        )
+        status = runner.state.robots[name].describe()
+        found = [i for i, b in runner.state.blocks.items() if b.robot == name]
+        assert len(found) == 1, "the way ahead of it is blocked"
+        notes = [str(r.data["text"]) for r in runner.journal.events(runner.mission_id) if r.type == "note"]
+        held = []
+        for _ in range(25):
+            held.append(robot.position)
+            await asyncio.sleep(0.02)
+        robot.hide_obstacles(())  # cleared: the operator lifts the area
+        await runner.unblock(found[0])
+        return status, notes, held
+
+    _, name, robot, (status, notes, held), track = await from_the_east_room(tmp_path, send, count=400)
+    assert any(n.startswith(f"{name} is sent home again, as its way home was blocked") for n in notes), notes
+    assert status.startswith("sent home, not going: ") and "no way home" in status, status
+    assert max(math.dist(p, held[0]) for p in held) < 0.05 and held[0][0] > fallen_tree[0], (
+        "it held before it"
+    )
+    assert math.dist(track[-1], robot.home) < 0.05, "sent again once the area lifted, it reached home"
 
 
 @pytest.mark.sitl

@@ -11,7 +11,7 @@ from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from typing import Any
 
-from adapters.types import Route, Waypoint
+from adapters.types import Route, Waypoint, home_route_id
 
 from . import events as ev
 from .commands import NO_WAY_HOME, Command, Follow, Hold, Pause, Resume, ReturnHome
@@ -466,6 +466,7 @@ def _route_done(c: _Change, f: ev.RouteDone) -> None:
 def _leg_failed(c: _Change, f: ev.LegFailed) -> None:
     route = _current(c, f.robot, f.route_id)
     if route is None:
+        _stopped_going_home(c, f)
         return
     why = f"{f.reason} ({f.code})"
     if route.survey:
@@ -474,6 +475,17 @@ def _leg_failed(c: _Change, f: ev.LegFailed) -> None:
     if r.fault is None and not route.stopping:
         c.robot(f.robot, fault=why)
     c.drop_route(f.robot, "leg_failed", why)
+
+
+def _stopped_going_home(c: _Change, f: ev.LegFailed) -> None:
+    """A robot sent home whose way home failed: the operator hears it, ``status`` says it is
+    not going home and why, and it is sent again as one that found no way home is."""
+    r = c.s.robots.get(f.robot)
+    if r is None or not r.home_bound or f.route_id != home_route_id(f.robot):
+        return
+    why = f"it stopped on its way home: {f.reason} ({f.code})"
+    c.robot(f.robot, not_going_home=why)
+    c.notice("note", robot=f.robot, text=f"{f.robot}: {why}")
 
 
 def _robot_lost(c: _Change, f: ev.RobotLost) -> None:
@@ -544,7 +556,7 @@ def _area_unblocked(c: _Change, f: ev.AreaUnblocked) -> None:
         return
     c.set(blocks={i: b for i, b in c.s.blocks.items() if i != f.area_id})
     for name, r in c.s.robots.items():
-        if r.home_bound and r.home_refused is not None:  # (it may have no way home without it)
+        if r.home_bound and r.not_going_home is not None:  # (it may have no way home without it)
             c.send_home(name, again=f"blocked area {f.area_id} lifted")
     c.trigger("area_unblocked", detail=str(f.area_id))
 
@@ -560,6 +572,8 @@ def _way_blocked(c: _Change, f: ev.WayBlocked) -> None:
         if route.survey:
             c._survey_failed(f"the survey flight failed: {f.reason} ({f.code})")
         c.drop_route(f.robot, "way_blocked", f"{f.reason} ({f.code})")
+    elif f.route_id == home_route_id(f.robot) and c.s.robots[f.robot].home_bound:
+        c.send_home(f.robot, again=f"its way home was blocked ({f.reason}; area {f.area_id})")
     others = (n for n in f.held if n != f.robot)  # of its kind, on their way there too
     _hold(c, others, f"its way ahead comes into blocked area {f.area_id}")
     c.trigger("area_blocked", detail=str(f.area_id))
@@ -649,7 +663,7 @@ def _acked(c: _Change, f: ev.Acked) -> None:
         case "hold" | "return_home":
             if f.command == "return_home":
                 pending = max(0, r.home_pending - 1)
-                c.robot(f.robot, home_refused=None, home_pending=pending, home_path=f.path)
+                c.robot(f.robot, not_going_home=None, home_pending=pending, home_path=f.path)
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, paused=True, pause_refused=None)
@@ -682,7 +696,7 @@ def _refused(c: _Change, f: ev.Refused) -> None:
             if f.command == "return_home":
                 c.robot(f.robot, home_pending=max(0, r.home_pending - 1))
                 if r.home_bound and NO_WAY_HOME in f.error:  # (not for a lost link: it may be going)
-                    c.robot(f.robot, home_refused=f.error)
+                    c.robot(f.robot, not_going_home=f.error)
             c.release(f.robot)
         case "pause":
             c.robot(f.robot, pause_refused=f.error)
@@ -765,7 +779,7 @@ def _enabled(c: _Change, f: ev.RobotEnabled) -> None:
         disabled=False,
         sent_home=False,
         home_bound=False,
-        home_refused=None,
+        not_going_home=None,
         home_pending=0,
         home_path=(),
         fault=None,

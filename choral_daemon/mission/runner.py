@@ -35,6 +35,7 @@ from adapters.types import (
     TargetReached,
     Telemetry,
     Waypoint,
+    home_route_id,
 )
 from planners.blocking import BlockedArea, Near, block_grid, entry_ahead, reached_from
 from planners.errors import MapError, PlanningError
@@ -311,14 +312,24 @@ class MissionRunner(Service):
 
     def _way_blocked(self, u: RouteFailed, now: float) -> ev.WayBlocked | None:
         """The way ahead of a robot whose own planner found no path, as an area to block for
-        robots of its kind; None when the failure is not on its current route."""
+        robots of its kind; None when the failure is not on its current route, or on the way
+        home the daemon gave it (not where the area would cover its home)."""
         robot = self.state.robots[u.robot]
         route = robot.route
-        if route is None or route.route_id != u.route_id or route.survey or robot.position is None:
+        r, safety = self.policy.block_radius_m, self.spec.safety_distance
+        home_way = robot.home_bound and u.route_id == home_route_id(u.robot)
+        if home_way and len(robot.home_path) >= 2:
+            path = robot.home_path
+        elif route is not None and route.route_id == u.route_id and not route.survey:
+            path = route.path
+        else:
             return None
-        r = self.policy.block_radius_m
+        if robot.position is None:
+            return None
         # Centred far enough ahead that the robot itself stays outside the area and its margin.
-        centre = way_ahead(route.path, robot.position, r + self.spec.safety_distance + 0.2)
+        centre = way_ahead(path, robot.position, r + safety + 0.2)
+        if home_way and math.dist(centre, path[-1]) < r + safety:
+            return None  # (home itself is not blocked: the robot is told it stopped)
         area = BlockedArea(centre=centre, radius=r, platform=self._specs[u.robot].platform)
         held = self._heading_into_area(area, but=u.robot)
         until = now + self.policy.block_ttl_s

@@ -89,7 +89,9 @@ class RobotState:
     disabled: bool = False
     sent_home: bool = False
     home_bound: bool = False  # sent home (by the operator, or for a low battery) and not enabled since
-    home_refused: str | None = None  # why it found no way home (sent again as an area lifts)
+    # Sent home, why it is not going: no way home, or its way home failed (sent again as an
+    # area lifts).
+    not_going_home: str | None = None
     home_pending: int = 0  # return-home commands it has not answered (asked again on a restart)
     home: Point | None = None  # where its return home takes it, as its adapter said
     home_path: tuple[Point, ...] = ()  # the way it was last sent home by (empty: its own way)
@@ -124,12 +126,13 @@ class RobotState:
         if self.link is Link.LOST:
             what = f"lost: {self.lost_reason}"
         elif self.sent_home:
-            what = "sent home" if self.home_refused is None else f"sent home, not going: {self.home_refused}"
+            why = self.not_going_home
+            what = "sent home" if why is None else f"sent home, not going: {why}"
         elif self.disabled:
             what = "disabled"
         elif self.fault is not None:
-            refused = "" if self.home_refused is None else f"; not going home: {self.home_refused}"
-            what = f"faulted: {self.fault}{refused}"
+            why = self.not_going_home
+            what = f"faulted: {self.fault}" + ("" if why is None else f"; not going home: {why}")
         elif self.link is Link.UNKNOWN:
             what = "not heard yet"
         elif self.route is None:
