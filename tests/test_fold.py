@@ -913,3 +913,16 @@ def test_a_robot_whose_way_home_fails_is_named_not_going_home_and_sent_again_whe
     assert ReturnHome("ugv1") in sim.step(ev.AreaUnblocked(sim.now(), 1, "lifted")).commands
     sim.step(ev.Acked(sim.now(), "ugv1", "return_home"))
     assert sim.state.robots["ugv1"].describe() == "sent home", "going again"
+
+
+def test_a_way_home_found_blocked_is_blocked_and_the_robot_sent_home_again() -> None:
+    sim = Sim.dispatched()
+    sim.step(ev.SentHome(sim.now(), ("ugv1",)))
+    sim.inflight.clear()
+    sim.step(ev.Acked(sim.now(), "ugv1", "return_home", None, ((4.0, 4.0), (1.5, 1.5))))
+    area = BlockedArea(centre=(3.0, 3.0), radius=0.5)
+    step = sim.step(ev.WayBlocked(sim.now(), "ugv1", "ugv1:home", "no path", "NO_VALID_PATH", 1, area))
+    assert step.commands == (ReturnHome("ugv1"),) and 1 in sim.state.blocks
+    assert any("its way home was blocked" in n.data.get("text", "") for n in step.notices)
+    other = sim.step(ev.WayBlocked(sim.now(), "ugv2", "ugv2:home", "no path", "NO_VALID_PATH", 2, area))
+    assert ReturnHome("ugv2") not in other.commands, "not sent home: not sent again"

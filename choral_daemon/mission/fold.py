@@ -572,7 +572,7 @@ def _way_blocked(c: _Change, f: ev.WayBlocked) -> None:
         if route.survey:
             c._survey_failed(f"the survey flight failed: {f.reason} ({f.code})")
         c.drop_route(f.robot, "way_blocked", f"{f.reason} ({f.code})")
-    elif f.route_id == home_route_id(f.robot) and c.s.robots[f.robot].home_bound:
+    elif f.route_id == home_route_id(f.robot) and f.robot in c.s.robots and c.s.robots[f.robot].home_bound:
         c.send_home(f.robot, again=f"its way home was blocked ({f.reason}; area {f.area_id})")
     others = (n for n in f.held if n != f.robot)  # of its kind, on their way there too
     _hold(c, others, f"its way ahead comes into blocked area {f.area_id}")
