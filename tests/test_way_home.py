@@ -116,7 +116,7 @@ async def from_the_east_room(
 ) -> tuple[MissionRunner, str, SimulatedRobot, T, list[tuple[float, float]]]:
     """A two-room mission: once a robot is in the east room, ``send`` is done. Returns the
     runner, the robot, its adapter, what ``send`` returned, and the robot's positions after it
-    (every 20 ms of wall time, ``count`` of them)."""
+    (every 20 ms of wall time, ``count`` of them, or until it has stood at home for 10)."""
     map_file = save_map(two_rooms(), tmp_path / "map")
     daemon = two_rooms_daemon(tmp_path, scale=10.0)
     async with daemon:
@@ -138,6 +138,8 @@ async def from_the_east_room(
         track = []
         for _ in range(count):
             track.append(robot.position)
+            if len(track) > 10 and all(math.dist(p, robot.home) < 1e-6 for p in track[-10:]):
+                break
             await asyncio.sleep(0.02)
         return runner, name, robot, sent, track
 
