@@ -139,6 +139,10 @@ class Px4Mode(Enum):
         return None
 
 
+#: The modes that end by landing: PX4 holds once one has landed the vehicle and it disarms.
+_HOLD_ONCE_LANDED = (Px4Mode.AUTO_MISSION, Px4Mode.AUTO_RTL, Px4Mode.AUTO_LAND)
+
+
 class FaultKind(StrEnum):
     LINK_LOSS = "link_loss"  # silent both ways, for DURATION or for good; flight goes on
     FAILED_LEG = "failed_leg"  # the current (or next) mission item fails: the mission aborts and it holds
@@ -402,6 +406,10 @@ class Vehicle:
         e0, n0, u0 = self.e, self.n, self.u
         if self.armed and not self.stuck:
             self._step_mode(t, dt)
+            if not self.armed and self.mode in _HOLD_ONCE_LANDED:
+                # PX4 switches a vehicle that an autonomous mode landed to Hold as it disarms
+                # (so that it can take off again).
+                self.mode = Px4Mode.AUTO_LOITER
         moved = math.dist((e0, n0, u0), (self.e, self.n, self.u))
         if dt > 0:
             self.ve, self.vn, self.vu = (self.e - e0) / dt, (self.n - n0) / dt, (self.u - u0) / dt

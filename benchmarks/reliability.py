@@ -1435,12 +1435,15 @@ def _signal_trial(tally: Tally, phase: str, *, again: bool) -> None:
         shutil.rmtree(base, ignore_errors=True)
 
 
-def run_signals(phases: list[str] | None = None, *, repeats: int = 1) -> Tally:
+def run_signals(
+    phases: list[str] | None = None, *, repeats: int = 1, again: tuple[bool, ...] = (False, True)
+) -> Tally:
+    """SIGTERM in each of ``phases`` (all), once and (``again``) again and again."""
     tally = Tally("signals per phase")
     for _ in range(repeats):
         for phase in phases or list(PHASES):
-            for again in (False, True):
-                _signal_trial(tally, phase, again=again)
+            for repeated in again:
+                _signal_trial(tally, phase, again=repeated)
     return tally
 
 

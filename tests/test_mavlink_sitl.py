@@ -17,6 +17,7 @@ from typing import Any
 import pytest
 from pymavlink.dialects.v20.common import (
     MAV_CMD_DO_CHANGE_SPEED,
+    MAV_CMD_NAV_LAND,
     MAV_CMD_NAV_TAKEOFF,
     MAV_CMD_NAV_WAYPOINT,
     MAV_FRAME_GLOBAL_RELATIVE_ALT_INT,
@@ -219,6 +220,17 @@ def test_the_fake_flies_its_mission_at_the_mission_speed() -> None:
     assert v.battery < 1.0 and v.mode is Px4Mode.AUTO_MISSION
 
 
+def test_the_fake_holds_once_a_mission_has_landed_it_and_it_disarms_as_px4_does() -> None:
+    v = Vehicle(origin=HOME, cruise_speed=5.0)
+    land = item(2, MAV_CMD_NAV_LAND, 10.0, 0.0, z=0.0)
+    v.load_mission([item(0, MAV_CMD_NAV_TAKEOFF), item(1, MAV_CMD_NAV_WAYPOINT, 10.0, 0.0), land])
+    v.armed = True
+    assert v.set_mode(Px4Mode.AUTO_MISSION)
+    fly(v, 60.0)
+    assert v.mission_state == MISSION_STATE_COMPLETE and not v.armed and v.u == 0.0
+    assert v.mode is Px4Mode.AUTO_LOITER
+
+
 def test_a_stuck_fake_stays_put_and_a_hold_holds() -> None:
     v = Vehicle(origin=HOME, cruise_speed=5.0)
     v.load_mission([item(0, MAV_CMD_NAV_WAYPOINT, 50.0, 0.0)])
@@ -348,8 +360,10 @@ async def test_return_home_lands_at_home(sitl: Sitl) -> None:
     await updates.until(lambda u: isinstance(u, RouteCompleted))
     mark = len(updates.seen)
     await drone.return_home()
-    t = await updates.telemetry(lambda t: near(t, 0.0, 0.0, tol=0.5) and not t.armed, since=mark)
-    assert t.mode == "return_to_launch"
+    landed = await updates.telemetry(lambda t: near(t, 0.0, 0.0, tol=0.5) and not t.armed, since=mark)
+    flown = [u for u in updates.of(Telemetry, since=mark) if isinstance(u, Telemetry) and u.armed]
+    assert flown and flown[-1].mode == "return_to_launch", "it came down in return mode"
+    assert landed.mode == "hold", "as PX4, it holds once it has landed and disarmed"
     assert not updates.of(RouteFailed)
 
 

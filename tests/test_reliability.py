@@ -80,7 +80,9 @@ def test_status_answers_under_a_connection_flood() -> None:
 
 @pytest.mark.timeout(300)
 def test_sigterm_early_and_during_a_long_solve_exits_0_and_leaves_nothing() -> None:
-    _all_held(rel.run_signals(["start 1 s", "PLAN"]))
+    # (each phase with the other way of signalling: `python -m benchmarks.reliability` runs both)
+    _all_held(rel.run_signals(["start 1 s"], again=(False,)))
+    _all_held(rel.run_signals(["PLAN"], again=(True,)))
 
 
 def test_pid_lock(tmp_path: Path) -> None:
