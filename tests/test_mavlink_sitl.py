@@ -476,7 +476,7 @@ async def test_a_flat_battery_fails_the_route_and_the_drone_lands(sitl: Sitl) ->
     failed = await updates.until(lambda u: isinstance(u, (RouteCompleted, RouteFailed)))
     assert isinstance(failed, RouteFailed) and failed.code == "battery"
     t = await updates.telemetry(lambda t: not t.armed, since=updates.seen.index(failed))
-    assert t.battery < 0.1 and t.mode == "land"
+    assert t.battery < 0.1 and t.mode == "hold", "landed (by its failsafe) and disarmed, it holds"
     with pytest.raises(CommandRejectedError) as err:
         await drone.follow(SQUARE)
     assert err.value.code == "COMMAND_DENIED"
