@@ -401,15 +401,18 @@ class Vehicle:
         self.landing = False
         self.armed = False
 
+    def _hold_if_landed(self) -> None:
+        """After a step that began armed: PX4 switches a vehicle that an autonomous mode has
+        landed to Hold as it disarms (so that it can take off again)."""
+        if not self.armed and self.mode in _HOLD_ONCE_LANDED:
+            self.mode = Px4Mode.AUTO_LOITER
+
     def step(self, t: float, dt: float) -> None:
         """Advance ``dt`` mission seconds ending at mission time ``t``."""
         e0, n0, u0 = self.e, self.n, self.u
         if self.armed and not self.stuck:
             self._step_mode(t, dt)
-            if not self.armed and self.mode in _HOLD_ONCE_LANDED:
-                # PX4 switches a vehicle that an autonomous mode landed to Hold as it disarms
-                # (so that it can take off again).
-                self.mode = Px4Mode.AUTO_LOITER
+            self._hold_if_landed()
         moved = math.dist((e0, n0, u0), (self.e, self.n, self.u))
         if dt > 0:
             self.ve, self.vn, self.vu = (self.e - e0) / dt, (self.n - n0) / dt, (self.u - u0) / dt
