@@ -423,8 +423,8 @@ class MavsdkDrone:
         items, seqs = self._mission_items(route, end="land")
         self._last_text = ""
         await self._call("return_home", lambda: self._mission.upload_mission(items))
-        # Followed as a route: it is done once the vehicle lands at home, and failed if the
-        # vehicle leaves mission mode before (a pilot's mode switch, a failsafe).
+        # Followed as a route: it is done once the vehicle begins to land at home, and failed if
+        # the vehicle leaves mission mode before (a pilot's mode switch, a failsafe).
         self._flight = _Flight(route, seqs, len(items), expect_mission=True)
         try:
             await self._call("return_home", self._mission.start_mission)

@@ -896,7 +896,7 @@ def test_a_robots_home_and_the_way_it_was_sent_home_by_are_kept_until_it_is_enab
     assert r.home_path == () and r.home == (1.5, 1.5), "enabled: no way home, the same home"
 
 
-def test_a_robot_whose_way_home_fails_is_named_not_going_home_and_sent_again_when_an_area_lifts() -> None:
+def test_a_robot_whose_way_home_fails_is_named_not_going_home_and_not_sent_again_by_itself() -> None:
     sim = Sim.dispatched()
     sim.step(ev.SentHome(sim.now(), ("ugv1",)))
     sim.inflight.clear()
@@ -910,7 +910,9 @@ def test_a_robot_whose_way_home_fails_is_named_not_going_home_and_sent_again_whe
     assert r.describe() == f"sent home, not going: {why}" and r.fault is None
     area = BlockedArea(centre=(0.0, 2.5), radius=0.5)
     sim.step(ev.AreaBlocked(sim.now(), 1, area, "the operator blocked it", None, ()))
-    assert ReturnHome("ugv1") in sim.step(ev.AreaUnblocked(sim.now(), 1, "lifted")).commands
+    lifted = sim.step(ev.AreaUnblocked(sim.now(), 1, "lifted"))
+    assert ReturnHome("ugv1") not in lifted.commands, "(it may be its own failsafe: a battery landing)"
+    sim.step(ev.SentHome(sim.now(), ("ugv1",)))  # the operator sends it again
     sim.step(ev.Acked(sim.now(), "ugv1", "return_home"))
     assert sim.state.robots["ugv1"].describe() == "sent home", "going again"
 

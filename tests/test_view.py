@@ -281,12 +281,18 @@ def test_the_robots_scene_draws_each_home_and_the_way_a_robot_was_sent_home_by()
     )
     arrivals: list[Arrival] = [(Switch(MissionInfo(1, "m", False)), 0)]
     arrivals += [(Telemetry("ugv1", 0.5, 6.0, 5.0, 1.0), 0), (Telemetry("ugv2", 0.5, 3.0, 3.0, 1.0), 0)]
-    out = view.process(Batch(arrivals, state, None, 10**9))
-    scenes = [m for topic, m, _ in out.items if topic == ch.ROBOTS]
-    assert scenes
-    schema = scenes[-1].get_schema()
-    scene = decoder(schema.name, schema.data).FromString(scenes[-1].encode())
-    homes = {e.id: e for e in scene.entities if e.id.startswith("home/")}
+
+    def homes_drawn(arrivals: list[Arrival], ns: int) -> dict[str, Any]:
+        scenes = [
+            m for topic, m, _ in view.process(Batch(arrivals, state, None, ns)).items if topic == ch.ROBOTS
+        ]
+        assert scenes
+        schema = scenes[-1].get_schema()
+        scene = decoder(schema.name, schema.data).FromString(scenes[-1].encode())
+        assert len(scene.deletions) == 1, "each scene replaces the last one whole"
+        return {e.id: e for e in scene.entities if e.id.startswith("home/")}
+
+    homes = homes_drawn(arrivals, 10**9)
     assert set(homes) == {"home/ugv1", "home/ugv2"}
     for name, home in (("ugv1", (1.5, 1.5)), ("ugv2", (2.0, 4.0))):
         ring = homes[f"home/{name}"].lines[0]
@@ -300,6 +306,17 @@ def test_the_robots_scene_draws_each_home_and_the_way_a_robot_was_sent_home_by()
     drawn = sum(math.dist(a, b) for a, b in zip(dashes[::2], dashes[1::2], strict=True))
     total = sum(math.dist(a, b) for a, b in itertools.pairwise(way))
     assert 0.4 * total <= drawn <= 0.6 * total, "dashes half the way's length"
+    home = homes_drawn([(Telemetry("ugv1", 9.0, 1.6, 1.5, 1.0), 0)], 2 * 10**9)["home/ugv1"]
+    assert len(home.lines) == 1, "at home: its way home is not drawn any more"
+
+
+def test_dashes_run_on_across_the_corners_of_a_way_of_short_segments() -> None:
+    circle = [(5 * math.cos(a), 5 * math.sin(a)) for a in [2 * math.pi * k / 200 for k in range(201)]]
+    dashes = ch._dashed(circle)
+    drawn = sum(math.dist(a, b) for a, b in zip(dashes[::2], dashes[1::2], strict=True))
+    total = sum(math.dist(a, b) for a, b in itertools.pairwise(circle))
+    assert abs(drawn / total - 0.5) < 0.02
+    assert ch._dashed([(1.0, 1.0), (1.0, 1.0)]) == [], "a way of no length: no dash"
 
 
 def _to_segment(p: tuple[float, float], a: tuple[float, float], b: tuple[float, float]) -> float:

@@ -478,8 +478,9 @@ def _leg_failed(c: _Change, f: ev.LegFailed) -> None:
 
 
 def _stopped_going_home(c: _Change, f: ev.LegFailed) -> None:
-    """A robot sent home whose way home failed: the operator hears it, ``status`` says it is
-    not going home and why, and it is sent again as one that found no way home is."""
+    """A robot sent home whose way home failed: the operator hears it and ``status`` says it
+    is not going home and why. It is not sent again by itself: the failure may be the robot's
+    own failsafe (a battery landing, its own return)."""
     r = c.s.robots.get(f.robot)
     if r is None or not r.home_bound or f.route_id != home_route_id(f.robot):
         return
@@ -556,7 +557,8 @@ def _area_unblocked(c: _Change, f: ev.AreaUnblocked) -> None:
         return
     c.set(blocks={i: b for i, b in c.s.blocks.items() if i != f.area_id})
     for name, r in c.s.robots.items():
-        if r.home_bound and r.not_going_home is not None:  # (it may have no way home without it)
+        why = r.not_going_home
+        if r.home_bound and why is not None and NO_WAY_HOME in why:  # (it may have a way home now)
             c.send_home(name, again=f"blocked area {f.area_id} lifted")
     c.trigger("area_unblocked", detail=str(f.area_id))
 

@@ -182,8 +182,8 @@ class MissionRunner(Service):
         records = self.journal.events(self.mission_id, facts_only=True)
         self.state = replay(ev.decode(r.type, r.at_s, r.data) for r in records)
         self.resumed = bool(records)
-        for name, robot in self.state.robots.items():
-            if robot.home is not None and name in self._specs:
+        for name, robot in self.state.robots.items():  # (an ended mission's homes are its own)
+            if robot.home is not None and name in self._specs and not self.state.phase.terminal:
                 self.fleet.adapter(name).restore_home(robot.home)
         self._unsubscribe = self.fleet.subscribe(self._on_update)
         self.spawn(self._main(), "main")

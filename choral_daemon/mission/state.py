@@ -89,8 +89,8 @@ class RobotState:
     disabled: bool = False
     sent_home: bool = False
     home_bound: bool = False  # sent home (by the operator, or for a low battery) and not enabled since
-    # Sent home, why it is not going: no way home, or its way home failed (sent again as an
-    # area lifts).
+    # Sent home, why it is not going: no way home (sent again as an area lifts), or its way
+    # home failed.
     not_going_home: str | None = None
     home_pending: int = 0  # return-home commands it has not answered (asked again on a restart)
     home: Point | None = None  # where its return home takes it, as its adapter said

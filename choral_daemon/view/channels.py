@@ -462,24 +462,34 @@ def home_entity(p: RobotPose, ns: int) -> SceneEntity:
 
 
 def _dashed(path: Sequence[tuple[float, float]], dash: float = 0.4) -> list[tuple[float, float]]:
-    """The pairs of points (a line list) of ``path`` drawn as dashes ``dash`` long, as far apart."""
+    """The pairs of points (a line list) of ``path`` drawn as dashes ``dash`` long, as far
+    apart, the dashes running on across its corners (dash k starts 2 * k * dash along it)."""
     out: list[tuple[float, float]] = []
-    done = 0.0  # of the path, at the start of each segment
-    for (ax, ay), (bx, by) in itertools.pairwise(path):
-        length = math.hypot(bx - ax, by - ay)
-        start = math.ceil(done / (2 * dash)) * 2 * dash - done  # the first dash on this segment
-        while start < length:
-            end = min(start + dash, length)
-            out += [(ax + (bx - ax) * start / length, ay + (by - ay) * start / length)]
-            out += [(ax + (bx - ax) * end / length, ay + (by - ay) * end / length)]
-            start += 2 * dash
-        done += length
+    period = 2 * dash
+    lengths = [math.dist(a, b) for a, b in itertools.pairwise(path)]
+    starts = itertools.accumulate(lengths, initial=0.0)
+    for ((ax, ay), (bx, by)), c0, length in zip(itertools.pairwise(path), starts, lengths, strict=False):
+        if length < 1e-9:
+            continue
+        k = math.floor(c0 / period)
+        while k * period < c0 + length:
+            s0, s1 = max(c0, k * period), min(c0 + length, k * period + dash)
+            if s1 > s0:
+                t0, t1 = (s0 - c0) / length, (s1 - c0) / length
+                out += [
+                    (ax + (bx - ax) * t0, ay + (by - ay) * t0),
+                    (ax + (bx - ax) * t1, ay + (by - ay) * t1),
+                ]
+            k += 1
     return out
 
 
 def robots_scene(robots: Sequence[RobotPose], ns: int) -> SceneUpdate:
+    """Every robot and its home, in place of what was drawn before (a home of the last
+    mission, a way home that has been gone)."""
     homes = [home_entity(p, ns) for p in robots if p.home is not None]
-    return SceneUpdate(entities=[*(robot_entity(p, ns) for p in robots), *homes])
+    entities = [*(robot_entity(p, ns) for p in robots), *homes]
+    return SceneUpdate(deletions=_clear(timestamp(ns)), entities=entities)
 
 
 def fix_message(lat: float, lon: float, alt: float, colour: RGBA, name: str, ns: int) -> LocationFix:

@@ -116,6 +116,8 @@ FIX_PERIOD_S = 0.5
 #: A driven track takes a point once the robot is this far from the last one; a track of more
 #: points than TRACK_POINTS keeps every other one of its older half.
 TRACK_STEP_M = 0.2
+#: A robot sent home this near its home is drawn there, its way home no more.
+AT_HOME_M = 1.0
 TRACK_POINTS = 4000
 
 
@@ -384,7 +386,7 @@ class Translator:
             label,
             lost,
             r.home if r is not None else None,
-            r.home_path if r is not None and r.home_bound else (),
+            r.home_path if r is not None and r.home_bound and not _home(robot, r.home) else (),
         )
 
     def _snapshots(self, ns: int, out: Output) -> None:
@@ -405,6 +407,11 @@ class Translator:
                 self._emit(out, ch.DRIVEN, ch.tracks_scene(tracks, self.colours, ns), ns)
             elif self._survey is not None and self._survey.coverage is not None:
                 self._emit(out, ch.SURVEY_COVERAGE, self._survey.coverage.message(ns), ns)
+
+
+def _home(robot: _Robot, home: tuple[float, float] | None) -> bool:
+    """Whether the robot is at ``home`` (as near as the mission takes a robot to be there)."""
+    return home is not None and math.hypot(robot.x - home[0], robot.y - home[1]) <= AT_HOME_M
 
 
 def _extend(robot: _Robot, x: float, y: float) -> bool:
