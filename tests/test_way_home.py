@@ -243,6 +243,39 @@ async def test_a_robot_whose_way_home_is_found_blocked_blocks_it_holds_says_why_
     assert math.dist(track[-1], robot.home) < 0.05, "sent again once the area lifted, it reached home"
 
 
+async def test_a_restarted_daemon_gives_back_the_homes_of_a_mission_that_goes_on_not_of_an_ended_one(
+    tmp_path: Path,
+) -> None:
+    map_file = save_map(two_rooms(), tmp_path / "map")
+    spec = MissionSpec(name="home", map=str(map_file), safety_distance=SAFETY, time_limit_s=1.0)
+
+    def restarted() -> tuple[Daemon, list[tuple[str, Point]]]:
+        daemon = two_rooms_daemon(tmp_path)
+        restored: list[tuple[str, Point]] = []
+        for name, member in daemon.fleet.members.items():
+            member.adapter.restore_home = lambda home, name=name: restored.append((name, home))  # type: ignore[method-assign]
+        return daemon, restored
+
+    first = two_rooms_daemon(tmp_path)
+    async with first:
+        await first.submit(spec)
+        runner = first.running("t")
+
+        def homes() -> list[Point | None]:
+            return [r.home for r in runner.state.robots.values()]
+
+        await until(lambda: len(homes()) == 2 and None not in homes(), 30, "both homes journaled")
+    second, restored = restarted()
+    async with second:
+        runner = second.running("t")
+        assert runner.resumed
+        assert sorted(restored) == [("ugv1", (1.5, 1.5)), ("ugv2", (2.5, 1.5))]
+        await runner.abort()
+    third, restored = restarted()
+    async with third:
+        assert restored == [], "an ended mission's homes are its own: a new mission takes new ones"
+
+
 @pytest.mark.sitl
 async def test_a_px4_style_drone_sent_home_across_a_no_fly_area_flies_around_it_and_lands(
     tmp_path: Path,
