@@ -116,9 +116,9 @@ FIX_PERIOD_S = 0.5
 #: A driven track takes a point once the robot is this far from the last one; a track of more
 #: points than TRACK_POINTS keeps every other one of its older half.
 TRACK_STEP_M = 0.2
+TRACK_POINTS = 4000
 #: A robot sent home this near its home is drawn there, its way home no more.
 AT_HOME_M = 1.0
-TRACK_POINTS = 4000
 
 
 @dataclass(slots=True)
