@@ -67,7 +67,7 @@ from .planning import (
 from .policy import ReplanPolicy
 from .report import mission_report
 from .spec import MissionSpec
-from .state import Link, MissionState
+from .state import AT_HOME_M, Link, MissionState
 from .survey import RouteProgress, SurveyCamera, SurveyError, survey_camera
 from .world import World, load_grid, new_target, target_specs, world_of, world_on
 
@@ -462,7 +462,7 @@ class MissionRunner(Service):
         """Whether ``name``, sent home and not there yet, may come where ``comes_into`` says on
         the way it was last given (any way, where the robot takes its own)."""
         home = self.fleet.adapter(name).home
-        if home is not None and math.dist(here, home) <= _AT_HOME_M:
+        if home is not None and math.dist(here, home) <= AT_HOME_M:
             return False
         path = self.state.robots[name].home_path
         return not path or entry_ahead(path, here, math.inf, comes_into) is not None
@@ -987,7 +987,6 @@ class MissionRunner(Service):
         return mission_report(self.state, self.spec.name, self._specs, self._latest, at_s)
 
 
-_AT_HOME_M = 1.0  # a robot sent home this near its home is not sent again when the map changes
 _HOME_MOVED_M = 0.1  # a home the adapter gives this far from the journaled one is journaled again
 
 

@@ -74,6 +74,11 @@ class RouteState:
     held: str = ""  # why the robot was told to hold on it until the next plan (it is not followed)
 
 
+#: A robot sent home this near its home is there: a map change does not send it again, and the
+#: view draws its way home no more.
+AT_HOME_M = 1.0
+
+
 @dataclass(frozen=True, slots=True)
 class RobotState:
     """What the mission knows of one robot."""

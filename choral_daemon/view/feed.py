@@ -31,7 +31,7 @@ from planners.grid import SemanticGrid
 from planners.team import Platform
 
 from ..journal import EventRecord
-from ..mission.state import Link, MissionState, TargetStatus
+from ..mission.state import AT_HOME_M, Link, MissionState, TargetStatus
 from ..mission.survey import CameraTrigger
 from ..service import Service
 from . import channels as ch
@@ -117,8 +117,6 @@ FIX_PERIOD_S = 0.5
 #: points than TRACK_POINTS keeps every other one of its older half.
 TRACK_STEP_M = 0.2
 TRACK_POINTS = 4000
-#: A robot sent home this near its home is drawn there, its way home no more.
-AT_HOME_M = 1.0
 
 
 @dataclass(slots=True)
